@@ -1,0 +1,91 @@
+"""Registration parameters: one pydantic model shared by the library, the CLI and the HTTP API.
+
+Lengths are fractions of the source's bounding-box diagonal, so defaults work at any scale.
+"""
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+class RegistrationParams(BaseModel):
+    """How to deform the source onto the target. Every field has a default that works untuned."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    # --- rigid pre-alignment -------------------------------------------------
+    rigid_prealign: bool = Field(True, description="Run rigid ICP (Horn's closed form) before deforming.")
+    rigid_iterations: int = Field(30, ge=0, le=500, description="Rigid ICP steps.")
+
+    # --- deformation graph (the subspace) ------------------------------------
+    node_spacing: float = Field(
+        0.04, gt=0.0, le=1.0,
+        description="Distance between deformation-graph nodes, as a fraction of the source diagonal.")
+    node_count: int | None = Field(
+        None, ge=4, le=20000,
+        description="Number of graph nodes; overrides node_spacing when set.")
+    blend_neighbors: int = Field(
+        6, ge=1, le=16, description="Nodes blended onto each point (k nearest on the graph).")
+
+    # --- matching --------------------------------------------------------------
+    normal_neighbors: int = Field(
+        12, ge=3, le=64, description="k of the k-nearest-neighbour plane fits for point-cloud normals.")
+    point_to_plane_weight: float = Field(
+        1.0, ge=0.0, le=1e6, description="Weight of the point-to-plane data term.")
+    point_to_point_weight: float = Field(
+        0.1, ge=0.0, le=1e6, description="Weight of the point-to-point data term.")
+    symmetric_weight: float = Field(
+        0.5, ge=0.0, le=1e6,
+        description="Weight of the symmetric term (target points matched back to the deformed source); 0 turns it off.")
+    surface_projection: bool = Field(
+        True, description="For mesh targets, match to the closest point on the triangles, not only to vertices.")
+    max_distance: float = Field(
+        0.15, gt=0.0, le=10.0,
+        description="Reject matches farther than this (fraction of the diagonal).")
+    max_distance_median_factor: float = Field(
+        4.0, gt=0.0, le=1000.0,
+        description="Reject matches farther than this multiple of the median match distance "
+                    "(never below 3 mean edge lengths).")
+    max_normal_angle: float = Field(
+        60.0, gt=0.0, le=180.0, description="Reject matches whose normals differ by more than this angle, in degrees.")
+    reject_boundary: bool = Field(True, description="Reject matches that land on the target's boundary.")
+    reject_many_to_one: bool = Field(
+        True, description="Reject matches whose target point maps back to a distant part of the source.")
+    max_data_points: int = Field(
+        30000, ge=100, le=10_000_000,
+        description="Source points used in the data term during the solve (a deterministic subsample); "
+                    "the result covers every point.")
+
+    # --- regularizer and schedule ------------------------------------------------
+    stiffness_start: float = Field(
+        100.0, gt=0.0, le=1e8, description="ARAP weight in the first (stiffest) stage.")
+    stiffness_end: float = Field(
+        1.0, gt=0.0, le=1e8, description="ARAP weight in the last (softest) stage.")
+    stiffness_stages: int = Field(
+        5, ge=1, le=50, description="Stages from stiff to soft, spaced geometrically.")
+    landmark_weight: float = Field(
+        10.0, ge=0.0, le=1e8, description="Weight of the landmark term, relative to the data term.")
+    landmark_decay: bool = Field(
+        True, description="Halve the landmark weight after each stage (landmarks guide, the data decides).")
+
+    # --- optimizer --------------------------------------------------------------
+    max_iterations: int = Field(15, ge=1, le=1000, description="Gauss-Newton steps per stage, at most.")
+    tolerance: float = Field(
+        1e-3, gt=0.0, lt=1.0, description="A stage ends when the relative energy change falls below this.")
+
+    @model_validator(mode="after")
+    def _check_schedule(self) -> "RegistrationParams":
+        if self.stiffness_end > self.stiffness_start:
+            raise ValueError("stiffness_end must not exceed stiffness_start (the schedule goes from stiff to soft)")
+        if self.point_to_plane_weight == 0 and self.point_to_point_weight == 0:
+            raise ValueError("point_to_plane_weight and point_to_point_weight cannot both be 0")
+        return self
+
+    def stiffness_schedule(self) -> list[float]:
+        """ARAP weights per stage, geometric from stiffness_start to stiffness_end."""
+        n = self.stiffness_stages
+        if n == 1:
+            return [self.stiffness_end]
+        ratio = (self.stiffness_end / self.stiffness_start) ** (1.0 / (n - 1))
+        return [self.stiffness_start * ratio**i for i in range(n)]
