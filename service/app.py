@@ -1,0 +1,72 @@
+"""The app factory. `create_app(settings)` builds the FastAPI app; its lifespan opens the data
+directory, the store, the upload parser pool and the runner, and closes them in reverse order.
+
+    uvicorn --factory service.app:create_app      (settings from DEFORMREG_* variables)
+"""
+from __future__ import annotations
+
+import logging
+import shutil
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from importlib.metadata import PackageNotFoundError, version
+
+from fastapi import Depends, FastAPI
+
+from . import problems
+from .deps import Services, require_api_key
+from .layout import DataLayout
+from .parser_pool import ParserPool
+from .routes import geometries, health, jobs
+from .runner import Runner
+from .settings import Settings
+from .store import JobStore
+
+log = logging.getLogger("deformreg")
+
+DESCRIPTION = """Non-rigid 3D registration as a service.
+
+Upload the source and the target (`POST /v1/geometries`), submit a job (`POST /v1/jobs`), poll it
+(`GET /v1/jobs/{id}`), then download `result.glb` (the deformed source, same vertices in the same order)
+and `result.json` (vertices, correspondences, metrics). Errors are `application/problem+json`.
+"""
+
+
+def _version() -> str:
+    try:
+        return version("deformreg")
+    except PackageNotFoundError:
+        return "0.0.0"
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings if settings is not None else Settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        layout = DataLayout(settings.data_dir.resolve())
+        layout.create()
+        shutil.rmtree(layout.tmp_dir, ignore_errors=True)  # half-received uploads of an earlier run
+        layout.tmp_dir.mkdir()
+        store = JobStore(layout.db_path)
+        parser = ParserPool(settings.parse_workers)
+        parser.start()
+        runner = Runner(store, layout, settings)
+        await runner.start()
+        app.state.services = Services(settings=settings, layout=layout, store=store, runner=runner,
+                                      parser=parser, api_key_hashes=settings.api_key_hashes)
+        log.info("deformreg: data in %s, %d workers", layout.root, settings.workers)
+        try:
+            yield
+        finally:
+            await runner.stop()
+            parser.stop()
+            store.close()
+
+    app = FastAPI(title="deformreg", version=_version(), description=DESCRIPTION, lifespan=lifespan)
+    problems.install(app)
+    app.include_router(health.router)
+    secured = [Depends(require_api_key)]
+    app.include_router(geometries.router, prefix="/v1", dependencies=secured)
+    app.include_router(jobs.router, prefix="/v1", dependencies=secured)
+    return app

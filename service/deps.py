@@ -1,0 +1,82 @@
+"""FastAPI dependencies as Annotated aliases, so routes read as plain signatures.
+
+The app's lifespan puts its `Services` on `app.state.services`; nothing here is global.
+"""
+from __future__ import annotations
+
+import asyncio
+import hmac
+from dataclasses import dataclass
+from typing import Annotated
+
+from fastapi import Depends, Path, Request, Security
+from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
+
+from .layout import DataLayout, is_id
+from .parser_pool import ParserPool
+from .problems import ProblemError, not_found
+from .records import GeometryRecord, JobRecord
+from .runner import Runner
+from .settings import Settings, hash_api_key
+from .store import JobStore
+
+
+@dataclass(frozen=True)
+class Services:
+    """What the lifespan built: one of each per app."""
+
+    settings: Settings
+    layout: DataLayout
+    store: JobStore
+    runner: Runner
+    parser: ParserPool
+    api_key_hashes: tuple[str, ...]
+
+
+def get_services(request: Request) -> Services:
+    return request.app.state.services
+
+
+ServicesDep = Annotated[Services, Depends(get_services)]
+
+_api_key_header = APIKeyHeader(name="X-API-Key", auto_error=False, description="An API key (or use Bearer).")
+_bearer = HTTPBearer(auto_error=False, description="An API key as a bearer token.")
+
+
+async def require_api_key(
+    services: ServicesDep,
+    header_key: Annotated[str | None, Security(_api_key_header)] = None,
+    bearer: Annotated[HTTPAuthorizationCredentials | None, Security(_bearer)] = None,
+) -> None:
+    """Open when no keys are configured; otherwise the key's hash must match one of the configured hashes."""
+    if not services.api_key_hashes:
+        return
+    given = header_key or (bearer.credentials if bearer else None)
+    if given:
+        digest = hash_api_key(given)
+        ok = False
+        for expected in services.api_key_hashes:  # compare against all, in constant time each
+            ok |= hmac.compare_digest(digest, expected)
+        if ok:
+            return
+    raise ProblemError(401, "a valid API key is required (header X-API-Key, or Authorization: Bearer)",
+                       headers={"WWW-Authenticate": "Bearer"})
+
+
+async def valid_job(job_id: Annotated[str, Path(description="A job id.")], services: ServicesDep) -> JobRecord:
+    job = await asyncio.to_thread(services.store.get_job, job_id) if is_id(job_id) else None
+    if job is None:
+        raise not_found("job", job_id)
+    return job
+
+
+async def valid_geometry(geometry_id: Annotated[str, Path(description="A geometry id.")],
+                         services: ServicesDep) -> GeometryRecord:
+    geom = await asyncio.to_thread(services.store.get_geometry, geometry_id) if is_id(geometry_id) else None
+    if geom is None:
+        raise not_found("geometry", geometry_id)
+    return geom
+
+
+JobDep = Annotated[JobRecord, Depends(valid_job)]
+GeometryDep = Annotated[GeometryRecord, Depends(valid_geometry)]

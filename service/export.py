@@ -1,0 +1,74 @@
+"""Result writers: the deformed source as binary glTF, and the result JSON.
+
+The GLB keeps the source's vertex count and order exactly: one primitive, no merging,
+no reordering (trimesh with process=False); triangles when the source had faces, a glTF
+POINTS primitive (mode 0) for point clouds. Positions are float32, as glTF requires.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, BinaryIO
+
+import numpy as np
+import trimesh
+
+from .atomic import atomic_write, atomic_write_bytes
+
+
+def glb_bytes(vertices: np.ndarray, faces: np.ndarray | None) -> bytes:
+    """vertices (N, 3), faces (F, 3) or None -> a GLB with exactly N vertices in the given order."""
+    vertices = np.asarray(vertices, dtype=np.float64)
+    if faces is not None and len(faces):
+        geometry = trimesh.Trimesh(vertices=vertices, faces=np.asarray(faces, dtype=np.int64),
+                                   process=False, validate=False)
+    else:
+        geometry = trimesh.PointCloud(vertices)
+    scene = trimesh.Scene()
+    scene.add_geometry(geometry, geom_name="deformed_source", node_name="deformed_source")
+    return trimesh.exchange.gltf.export_glb(scene, include_normals=False)
+
+
+def write_glb(path: Path, vertices: np.ndarray, faces: np.ndarray | None) -> str:
+    """Atomically write the GLB; returns its SHA-256 hex digest."""
+    return atomic_write_bytes(Path(path), glb_bytes(vertices, faces))
+
+
+def result_document(vertices: np.ndarray, target_points: np.ndarray, weights: np.ndarray,
+                    metrics: dict[str, Any]) -> dict[str, Any]:
+    return {
+        "vertices": np.asarray(vertices, dtype=np.float64).tolist(),
+        "correspondences": {
+            "target_points": np.asarray(target_points, dtype=np.float64).tolist(),
+            "weights": np.asarray(weights, dtype=np.float64).tolist(),
+        },
+        "metrics": json_safe(metrics),
+    }
+
+
+def write_result_json(path: Path, vertices: np.ndarray, target_points: np.ndarray, weights: np.ndarray,
+                      metrics: dict[str, Any]) -> str:
+    """Atomically write `{"vertices", "correspondences": {"target_points", "weights"}, "metrics"}`."""
+    doc = result_document(vertices, target_points, weights, metrics)
+
+    def write(fh: BinaryIO) -> None:
+        fh.write(json.dumps(doc, allow_nan=False, separators=(",", ":")).encode("utf-8"))
+
+    return atomic_write(Path(path), write)
+
+
+def json_safe(value: Any) -> Any:
+    """Replace NaN/Inf (not valid JSON) by None, numpy scalars by Python numbers, recursively."""
+    if isinstance(value, dict):
+        return {str(k): json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return json_safe(value.tolist())
+    if isinstance(value, (np.bool_, bool)):
+        return bool(value)
+    if isinstance(value, (np.integer, int)):
+        return int(value)
+    if isinstance(value, (np.floating, float)):
+        return float(value) if np.isfinite(value) else None
+    return value

@@ -1,0 +1,59 @@
+"""Parse and validate an uploaded file, then store it as arrays. Runs in a separate process.
+
+`choose_format` decides the format from the extension (or, without one, from the first
+bytes). `ingest` loads the file with solver.load_surface (from memory, so a glTF can never
+pull in files by relative URI), checks the vertex limit and writes `<id>.npz` atomically.
+"""
+from __future__ import annotations
+
+import io
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+import solver
+
+from .atomic import atomic_write_bytes
+
+
+@dataclass(frozen=True)
+class GeometryInfo:
+    kind: str
+    num_vertices: int
+    num_faces: int
+    bounds: list[list[float]]
+
+
+def choose_format(extension: str, head: bytes) -> str:
+    """The file type to parse with; raises solver.UnsupportedFormatError."""
+    if extension:
+        return solver.format_from_name(f"upload.{extension}")
+    sniffed = solver.sniff_format(head)
+    if sniffed is None:
+        raise solver.UnsupportedFormatError(
+            "the file has no extension and its content is not a recognised format; "
+            f"supported: {', '.join(solver.SUPPORTED_FORMATS)}")
+    return sniffed
+
+
+def ingest(upload_path: str, file_type: str, out_path: str, max_vertices: int) -> GeometryInfo:
+    """Load and validate the upload, write the arrays to `out_path`; raises solver.InvalidGeometryError."""
+    data = Path(upload_path).read_bytes()
+    surface = solver.load_surface(data, file_type=file_type, name="upload")
+    if len(surface.vertices) > max_vertices:
+        raise solver.InvalidGeometryError(
+            f"upload: {len(surface.vertices)} vertices exceed the limit of {max_vertices}")
+    faces = surface.faces if surface.faces is not None else np.zeros((0, 3), dtype=np.int64)
+    buffer = io.BytesIO()
+    np.savez(buffer, vertices=surface.vertices, faces=faces)
+    atomic_write_bytes(Path(out_path), buffer.getvalue())
+    return GeometryInfo(kind=surface.kind, num_vertices=int(len(surface.vertices)),
+                        num_faces=int(len(faces)), bounds=surface.bounds.tolist())
+
+
+def load_stored(path: Path) -> solver.Surface:
+    """Read a geometry written by `ingest` back as a Surface (no re-validation needed)."""
+    with np.load(path, allow_pickle=False) as npz:
+        vertices, faces = npz["vertices"], npz["faces"]
+    return solver.Surface(vertices=vertices, faces=faces if len(faces) else None)

@@ -1,0 +1,58 @@
+"""A small process pool that parses and validates uploads, off the event loop and off the GIL.
+
+A parser process that dies on a hostile file (a crash, out of memory) costs that upload a
+422 and the pool is rebuilt; the service itself is never taken down by a file.
+"""
+from __future__ import annotations
+
+import asyncio
+import threading
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from pathlib import Path
+
+import solver
+
+from . import ingest
+from .processes import ignore_sigint, kill, mp_context
+
+
+class ParserPool:
+    def __init__(self, workers: int):
+        self._workers = workers
+        self._lock = threading.Lock()
+        self._executor: ProcessPoolExecutor | None = None
+
+    def start(self) -> None:
+        self._executor = ProcessPoolExecutor(max_workers=self._workers, mp_context=mp_context(),
+                                             initializer=ignore_sigint)
+
+    def stop(self) -> None:
+        with self._lock:
+            if self._executor is not None:
+                pids = list(getattr(self._executor, "_processes", None) or {})
+                self._executor.shutdown(wait=False, cancel_futures=True)
+                for pid in pids:
+                    kill(pid)
+                self._executor = None
+
+    async def parse(self, upload: Path, file_type: str, out_path: Path, max_vertices: int) -> ingest.GeometryInfo:
+        """Parse in a child process; raises solver.InvalidGeometryError for unusable files."""
+        executor = self._executor
+        try:
+            future = executor.submit(ingest.ingest, str(upload), file_type, str(out_path), max_vertices)
+            return await asyncio.wrap_future(future)
+        except BrokenProcessPool:
+            self._replace(executor)
+            raise solver.InvalidGeometryError(
+                f"upload: the {file_type.upper()} parser crashed on this file (corrupt or too large to parse)"
+            ) from None
+        except MemoryError:
+            raise solver.InvalidGeometryError(
+                f"upload: the {file_type.upper()} file needs more memory to parse than is available") from None
+
+    def _replace(self, broken: ProcessPoolExecutor) -> None:
+        with self._lock:
+            if self._executor is broken:
+                broken.shutdown(wait=False, cancel_futures=True)
+                self.start()

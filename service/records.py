@@ -1,0 +1,79 @@
+"""The job vocabulary: statuses and the rows the store hands out (frozen dataclasses)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import Enum
+from typing import Any
+
+
+class JobStatus(str, Enum):
+    """Where a job is in its life. Terminal states never change again."""
+
+    QUEUED = "queued"
+    """Accepted and waiting for a free worker (also after a restart or a worker crash)."""
+    RUNNING = "running"
+    """Handed to a worker process; progress is reported while it runs."""
+    SUCCEEDED = "succeeded"
+    """Finished; result.glb and result.json are on disk."""
+    FAILED = "failed"
+    """Stopped by an error, a timeout or a worker that died too often; `error` says which."""
+    CANCELLED = "cancelled"
+    """Stopped by DELETE /v1/jobs/{id}."""
+
+    @property
+    def is_terminal(self) -> bool:
+        return self in (JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.CANCELLED)
+
+
+class StopReason(str, Enum):
+    """Why the service asked a running job to stop (the `stop_requested` column)."""
+
+    CANCEL = "cancel"
+    TIMEOUT = "timeout"
+
+
+@dataclass(frozen=True)
+class GeometryRecord:
+    id: str
+    kind: str
+    num_vertices: int
+    num_faces: int
+    bounds: list[list[float]]
+    format: str
+    filename: str
+    size_bytes: int
+    created_at: float
+
+
+@dataclass(frozen=True)
+class JobRecord:
+    id: str
+    seq: int
+    status: JobStatus
+    source_id: str
+    target_id: str
+    params: dict[str, Any]
+    landmarks: dict[str, Any] | None
+    idempotency_key: str | None
+    request_hash: str
+    created_at: float
+    started_at: float | None
+    finished_at: float | None
+    attempts: int
+    progress: dict[str, Any] | None
+    error: dict[str, Any] | None
+    metrics: dict[str, Any] | None
+    stop_requested: StopReason | None
+    result_etags: dict[str, str] | None
+    results_expired: bool
+
+
+@dataclass(frozen=True)
+class JobError:
+    """A job's failure, as stored and shown: a stable `code` and a sentence for people."""
+
+    code: str
+    detail: str
+
+    def as_dict(self) -> dict[str, str]:
+        return {"code": self.code, "detail": self.detail}

@@ -1,0 +1,83 @@
+"""POST/GET/DELETE /v1/geometries: uploads, streamed to disk, parsed and validated in a child process."""
+from __future__ import annotations
+
+import asyncio
+import time
+
+from fastapi import APIRouter, Request, Response
+
+import solver
+
+from ..deps import GeometryDep, ServicesDep
+from ..ingest import choose_format
+from ..layout import new_id
+from ..problems import ProblemError
+from ..records import GeometryRecord
+from ..schemas import GeometryOut, Problem
+from ..store import GeometryInUse
+from ..uploads import FILE_FIELD, UploadError, receive_file
+
+router = APIRouter(prefix="/geometries", tags=["geometries"])
+
+_PROBLEMS = {code: {"model": Problem, "content": {"application/problem+json": {}}}
+             for code in (400, 401, 404, 409, 413, 415, 422)}
+
+_UPLOAD_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {"multipart/form-data": {"schema": {
+            "type": "object", "required": [FILE_FIELD],
+            "properties": {FILE_FIELD: {
+                "type": "string", "format": "binary",
+                "description": "PLY, OBJ, OFF, STL, GLB/glTF, or XYZ text (points). The extension decides "
+                               "the format; without one, the content does."}},
+        }}},
+    }
+}
+
+
+@router.post("", status_code=201, response_model=GeometryOut, responses=_PROBLEMS, openapi_extra=_UPLOAD_BODY,
+             summary="Upload a mesh or point cloud")
+async def upload_geometry(request: Request, response: Response, services: ServicesDep) -> GeometryOut:
+    settings, layout = services.settings, services.layout
+    try:
+        received = await receive_file(request.headers.get("content-type"), request.headers.get("content-length"),
+                                      request.stream(), tmp_dir=layout.tmp_dir,
+                                      max_bytes=settings.max_upload_bytes)
+    except UploadError as exc:
+        raise ProblemError(exc.status, exc.detail, title=exc.title) from None
+    try:
+        try:
+            file_type = choose_format(received.extension, received.head)
+        except solver.UnsupportedFormatError as exc:
+            raise ProblemError(415, str(exc), title="Unsupported file type") from None
+        geometry_id = new_id()
+        out_path = layout.geometry_path(geometry_id)
+        try:
+            info = await services.parser.parse(received.path, file_type, out_path, settings.max_vertices)
+        except solver.InvalidGeometryError as exc:
+            raise ProblemError(422, str(exc), title="Invalid geometry") from None
+        rec = GeometryRecord(id=geometry_id, kind=info.kind, num_vertices=info.num_vertices,
+                             num_faces=info.num_faces, bounds=info.bounds, format=file_type,
+                             filename=received.filename, size_bytes=received.size, created_at=time.time())
+        await asyncio.to_thread(services.store.insert_geometry, rec)
+    finally:
+        await asyncio.to_thread(received.path.unlink, True)
+    response.headers["Location"] = f"/v1/geometries/{geometry_id}"
+    return GeometryOut.of(rec)
+
+
+@router.get("/{geometry_id}", response_model=GeometryOut, responses=_PROBLEMS, summary="Describe a geometry")
+async def get_geometry(geometry: GeometryDep) -> GeometryOut:
+    return GeometryOut.of(geometry)
+
+
+@router.delete("/{geometry_id}", status_code=204, responses=_PROBLEMS, summary="Delete a geometry")
+async def delete_geometry(geometry: GeometryDep, services: ServicesDep) -> Response:
+    try:
+        await asyncio.to_thread(services.store.delete_geometry, geometry.id)
+    except GeometryInUse as exc:
+        raise ProblemError(409, f"job {exc.job_id} is queued or running on this geometry; "
+                                "cancel it or wait for it to finish", title="Geometry in use") from None
+    await asyncio.to_thread(services.layout.geometry_path(geometry.id).unlink, True)
+    return Response(status_code=204)

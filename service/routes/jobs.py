@@ -1,0 +1,154 @@
+"""/v1/jobs: submit, inspect, list and cancel registration jobs, and download their results."""
+from __future__ import annotations
+
+import asyncio
+import hashlib
+from typing import Annotated
+
+from fastapi import APIRouter, Header, Query, Request, Response
+from fastapi.responses import FileResponse
+
+from ..deps import JobDep, ServicesDep
+from ..layout import new_id
+from ..problems import ProblemError
+from ..records import JobStatus, StopReason
+from ..schemas import JobCreate, JobList, JobOut, Problem
+from ..store import GeometryGone, IdempotencyConflict, QueueFull
+
+router = APIRouter(prefix="/jobs", tags=["jobs"])
+
+_PROBLEMS = {code: {"model": Problem, "content": {"application/problem+json": {}}}
+             for code in (401, 404, 409, 410, 422, 503)}
+
+MEDIA_TYPES = {"glb": "model/gltf-binary", "json": "application/json"}
+
+
+def _status_headers(response: Response, job: JobOut, retry_after: int) -> None:
+    if not job.status.is_terminal:
+        response.headers["Retry-After"] = str(retry_after)
+
+
+@router.post("", status_code=202, response_model=JobOut, responses=_PROBLEMS, summary="Submit a registration job")
+async def create_job(
+    body: JobCreate, response: Response, services: ServicesDep,
+    idempotency_key: Annotated[str | None, Header(max_length=200, description=(
+        "Resubmitting with the same key returns the first job instead of a new one."))] = None,
+) -> JobOut:
+    store, settings = services.store, services.settings
+    source, target = await asyncio.gather(asyncio.to_thread(store.get_geometry, body.source),
+                                          asyncio.to_thread(store.get_geometry, body.target))
+    for role, ident, geom in (("source", body.source, source), ("target", body.target, target)):
+        if geom is None:
+            raise ProblemError(422, f"{role}: no geometry with id '{ident[:64]}'", title="Unknown geometry")
+    landmarks = None
+    if body.landmarks is not None:
+        lm = body.landmarks
+        if len(lm.source_indices) > settings.max_landmarks:
+            raise ProblemError(422, f"landmarks: {len(lm.source_indices)} pairs exceed the limit of "
+                                    f"{settings.max_landmarks}", title="Invalid landmarks")
+        bad = [i for i in lm.source_indices if not 0 <= i < source.num_vertices]
+        if bad:
+            raise ProblemError(422, f"landmarks: source index {bad[0]} is out of range; the source has "
+                                    f"{source.num_vertices} vertices", title="Invalid landmarks")
+        landmarks = {"source_indices": lm.source_indices, "target_points": [list(p) for p in lm.target_points]}
+    params = body.params.model_dump(mode="json")
+    request_hash = hashlib.sha256(body.model_dump_json().encode()).hexdigest()
+    try:
+        job, created = await asyncio.to_thread(
+            store.create_job, job_id=new_id(), source_id=source.id, target_id=target.id, params=params,
+            landmarks=landmarks, idempotency_key=idempotency_key, request_hash=request_hash,
+            max_queued=settings.max_queued_jobs)
+    except IdempotencyConflict as exc:
+        raise ProblemError(409, f"Idempotency-Key was already used for job {exc.job_id} with a different "
+                                "request body", title="Idempotency key reused") from None
+    except GeometryGone as exc:
+        raise ProblemError(422, f"no geometry with id '{exc.geometry_id}'", title="Unknown geometry") from None
+    except QueueFull:
+        raise ProblemError(503, f"{settings.max_queued_jobs} jobs are already queued; retry later",
+                           headers={"Retry-After": "30"}) from None
+    if created:
+        services.runner.notify()
+    else:
+        response.headers["Idempotent-Replayed"] = "true"
+    out = JobOut.of(job)
+    response.headers["Location"] = out.links.self
+    _status_headers(response, out, settings.retry_after_s)
+    return out
+
+
+@router.get("", response_model=JobList, responses=_PROBLEMS, summary="List jobs, newest first")
+async def list_jobs(
+    services: ServicesDep,
+    limit: Annotated[int, Query(ge=1, le=200)] = 50,
+    cursor: Annotated[str | None, Query(pattern=r"^[0-9]{1,18}$", description="next_cursor of the previous page")] = None,
+    status: JobStatus | None = None,
+) -> JobList:
+    jobs = await asyncio.to_thread(services.store.list_jobs, limit=limit + 1,
+                                   before_seq=int(cursor) if cursor else None, status=status)
+    page = jobs[:limit]
+    next_cursor = str(page[-1].seq) if len(jobs) > limit else None
+    return JobList(items=[JobOut.of(j) for j in page], next_cursor=next_cursor)
+
+
+@router.get("/{job_id}", response_model=JobOut, responses=_PROBLEMS, summary="A job's status and progress")
+async def get_job(job: JobDep, response: Response, services: ServicesDep) -> JobOut:
+    out = JobOut.of(job)
+    _status_headers(response, out, services.settings.retry_after_s)
+    return out
+
+
+@router.delete("/{job_id}", response_model=JobOut, responses={**_PROBLEMS, 202: {"model": JobOut}},
+               summary="Cancel a job: a queued one at once (200), a running one at its next iteration (202)")
+async def cancel_job(job: JobDep, response: Response, services: ServicesDep) -> JobOut:
+    if job.status.is_terminal:
+        raise ProblemError(409, f"the job has already {job.status.value}; nothing to cancel", title="Job finished")
+    updated = await asyncio.to_thread(services.store.request_stop, job.id, StopReason.CANCEL)
+    services.runner.notify()
+    out = JobOut.of(updated)
+    if out.status is JobStatus.CANCELLED:
+        response.status_code = 200
+    elif out.status.is_terminal:
+        raise ProblemError(409, f"the job has already {out.status.value}; nothing to cancel", title="Job finished")
+    else:
+        response.status_code = 202
+        _status_headers(response, out, services.settings.retry_after_s)
+    return out
+
+
+def _result(kind: str):
+    async def download(job: JobDep, request: Request, services: ServicesDep) -> Response:
+        if job.status is not JobStatus.SUCCEEDED:
+            headers = {"Retry-After": str(services.settings.retry_after_s)} if not job.status.is_terminal else None
+            raise ProblemError(409, f"the job is {job.status.value}; results exist once it has succeeded",
+                               title="No result yet" if headers else "No result", headers=headers)
+        if job.results_expired:
+            raise ProblemError(410, "the results were deleted after the retention period", title="Result expired")
+        etag = f'"{job.result_etags[kind]}"'
+        headers = {"ETag": etag, "Cache-Control": "private, max-age=0, must-revalidate"}
+        if _etag_matches(request.headers.get("if-none-match"), etag):
+            return Response(status_code=304, headers=headers)
+        path = services.layout.result_path(job.id, kind)
+        if not await asyncio.to_thread(path.exists):
+            raise ProblemError(410, "the result file is gone from the data directory", title="Result missing")
+        return FileResponse(path, media_type=MEDIA_TYPES[kind], headers=headers,
+                            filename=f"deformreg-{job.id}.{kind}")
+    return download
+
+
+def _etag_matches(header: str | None, etag: str) -> bool:
+    if not header:
+        return False
+    candidates = [t.strip().removeprefix("W/") for t in header.split(",")]
+    return "*" in candidates or etag in candidates
+
+
+router.add_api_route("/{job_id}/result.glb", _result("glb"), methods=["GET"], responses={
+    **_PROBLEMS, 200: {"content": {"model/gltf-binary": {}}, "description": "The deformed source as binary glTF."},
+    304: {"description": "Not modified (If-None-Match)"}}, summary="The deformed source as GLB", name="result_glb",
+    response_class=Response)
+router.add_api_route("/{job_id}/result.json", _result("json"), methods=["GET"], responses={
+    **_PROBLEMS, 200: {"content": {"application/json": {}},
+                       "description": '{"vertices", "correspondences": {"target_points", "weights"}, "metrics"}'},
+    304: {"description": "Not modified (If-None-Match)"}}, summary="Deformed vertices, correspondences, metrics",
+    name="result_json",
+    response_class=Response)

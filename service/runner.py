@@ -1,0 +1,269 @@
+"""The runner: a dispatcher that hands queued jobs to solver processes and records what happened.
+
+Each of the WORKERS slots owns a ProcessPoolExecutor with one process (forkserver start
+method where available, else spawn). One pool per slot means a process that dies breaks
+only its own pool (BrokenProcessPool): that one job is retried or failed, that pool alone
+is rebuilt, and the jobs in the other slots keep running.
+
+    queued --claim--> running --outcome--> succeeded | failed | cancelled
+                        |  worker died, attempts left --> queued (error notes why)
+                        |  cancel / timeout flag -> the solver stops at its next iteration;
+                        |  still running kill_grace_s later -> its process is killed
+
+The dispatcher wakes on `notify()` (a new job, a cancel) and every TICK_S to enforce timeouts.
+All store calls run in threads; the event loop only awaits.
+"""
+from __future__ import annotations
+
+import asyncio
+import logging
+import multiprocessing.context
+import time
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass, field
+
+import solver
+
+from . import worker
+from .layout import DataLayout
+from .processes import ignore_sigint, kill, mp_context
+from .records import JobError, JobRecord, JobStatus, StopReason
+from .settings import Settings
+from .store import JobStore
+
+log = logging.getLogger("deformreg.runner")
+
+TICK_S = 0.5
+"""How often the dispatcher checks deadlines even when nothing woke it."""
+
+
+class _Slot:
+    """One solver process behind its own single-worker ProcessPoolExecutor."""
+
+    def __init__(self, index: int, ctx: multiprocessing.context.BaseContext):
+        self.index = index
+        self._ctx = ctx
+        self.executor: ProcessPoolExecutor | None = None
+        self.pid_future: asyncio.Future[int] | None = None
+        self.job_id: str | None = None
+
+    def start(self) -> None:
+        self.executor = ProcessPoolExecutor(max_workers=1, mp_context=self._ctx,
+                                            initializer=ignore_sigint)
+        self.pid_future = asyncio.wrap_future(self.executor.submit(worker.warm_up))
+        self.pid_future.add_done_callback(lambda f: f.exception())  # a dead warm-up is seen at submit
+
+    def rebuild(self) -> None:
+        self.shutdown()
+        self.start()
+
+    def shutdown(self) -> None:
+        if self.executor is None:
+            return
+        pids = list(getattr(self.executor, "_processes", None) or {})
+        self.executor.shutdown(wait=False, cancel_futures=True)
+        for pid in pids:  # a solve can take minutes; do not wait for it on shutdown
+            kill(pid)
+        self.executor = None
+
+    async def pid(self) -> int | None:
+        if self.pid_future is None:
+            return None
+        try:
+            return await asyncio.wait_for(asyncio.shield(self.pid_future), timeout=5)
+        except (BrokenProcessPool, asyncio.TimeoutError, asyncio.CancelledError):
+            return None
+
+
+@dataclass
+class _Running:
+    job: JobRecord
+    slot: _Slot
+    started: float = field(default_factory=time.monotonic)
+    stop_seen: float | None = None
+    killed_for: StopReason | None = None
+
+
+class Runner:
+    """Owns the solver processes and moves jobs through their states."""
+
+    def __init__(self, store: JobStore, layout: DataLayout, settings: Settings):
+        self._store = store
+        self._layout = layout
+        self._settings = settings
+        self._slots: list[_Slot] = []
+        self._running: dict[str, _Running] = {}
+        self._tasks: set[asyncio.Task] = set()
+        self._wake = asyncio.Event()
+        self._loop_task: asyncio.Task | None = None
+        self._sweep_task: asyncio.Task | None = None
+
+    # ---------------------------------------------------------------- lifecycle
+    async def start(self) -> None:
+        requeued, cancelled = await asyncio.to_thread(self._store.recover_interrupted)
+        if requeued or cancelled:
+            log.warning("after restart: %d jobs queued again, %d cancelled", len(requeued), len(cancelled))
+        ctx = mp_context()
+        self._slots = [_Slot(i, ctx) for i in range(self._settings.workers)]
+        for slot in self._slots:
+            slot.start()
+        self._loop_task = asyncio.create_task(self._dispatch_loop(), name="deformreg-dispatcher")
+        if self._settings.result_ttl_s > 0:
+            self._sweep_task = asyncio.create_task(self._sweep_loop(), name="deformreg-ttl-sweeper")
+
+    async def stop(self) -> None:
+        """Stop dispatching and end the solver processes; running jobs stay 'running' and are requeued at start."""
+        for task in (self._loop_task, self._sweep_task, *self._tasks):
+            if task is not None:
+                task.cancel()
+        for slot in self._slots:
+            slot.shutdown()
+        await asyncio.gather(*(t for t in (self._loop_task, self._sweep_task, *self._tasks) if t),
+                             return_exceptions=True)
+
+    def notify(self) -> None:
+        """Something changed (a job was queued or cancelled): look at the queue now."""
+        self._wake.set()
+
+    @property
+    def busy_workers(self) -> int:
+        return len(self._running)
+
+    @property
+    def num_workers(self) -> int:
+        return len(self._slots)
+
+    # --------------------------------------------------------------- dispatching
+    async def _dispatch_loop(self) -> None:
+        while True:
+            try:
+                await self._fill_slots()
+                await self._enforce_deadlines()
+            except asyncio.CancelledError:
+                raise
+            except Exception:  # keep dispatching; the failure is logged with its traceback
+                log.exception("dispatcher step failed")
+            try:
+                await asyncio.wait_for(self._wake.wait(), timeout=TICK_S)
+            except asyncio.TimeoutError:
+                pass
+            self._wake.clear()
+
+    async def _fill_slots(self) -> None:
+        for slot in self._slots:
+            if slot.job_id is not None:
+                continue
+            job = await asyncio.to_thread(self._store.claim_next)
+            if job is None:
+                return
+            self._submit(slot, job)
+
+    def _submit(self, slot: _Slot, job: JobRecord) -> None:
+        spec = self._spec(job)
+        try:
+            future = slot.executor.submit(worker.run_job, spec)
+        except BrokenProcessPool:  # its process died while idle
+            slot.rebuild()
+            future = slot.executor.submit(worker.run_job, spec)
+        slot.job_id = job.id
+        self._running[job.id] = _Running(job=job, slot=slot)
+        task = asyncio.create_task(self._await_job(job, slot, asyncio.wrap_future(future)))
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+
+    def _spec(self, job: JobRecord) -> worker.JobSpec:
+        return worker.JobSpec(
+            job_id=job.id, db_path=str(self._layout.db_path),
+            source_path=str(self._layout.geometry_path(job.source_id)),
+            target_path=str(self._layout.geometry_path(job.target_id)),
+            params=job.params, landmarks=job.landmarks,
+            glb_path=str(self._layout.result_path(job.id, "glb")),
+            json_path=str(self._layout.result_path(job.id, "json")),
+            progress_interval_s=self._settings.progress_interval_s,
+        )
+
+    async def _await_job(self, job: JobRecord, slot: _Slot, future: asyncio.Future) -> None:
+        try:
+            outcome: worker.JobOutcome = await future
+        except worker.JobStopped as exc:
+            await self._stopped(job, exc.reason)
+        except solver.RegistrationCancelled:
+            await self._stopped(job, StopReason.CANCEL)
+        except BrokenProcessPool:
+            slot.rebuild()
+            await self._worker_died(job)
+        except (solver.InvalidGeometryError, solver.InvalidLandmarksError) as exc:
+            await self._finish(job.id, JobStatus.FAILED, error=JobError("invalid_input", str(exc)))
+        except asyncio.CancelledError:
+            raise
+        except Exception as exc:  # the solver's own error: recorded with its type, message and traceback
+            log.error("job %s failed", job.id, exc_info=exc)
+            await self._finish(job.id, JobStatus.FAILED,
+                               error=JobError("solver_error", f"{type(exc).__name__}: {exc}"))
+        else:
+            await self._finish(job.id, JobStatus.SUCCEEDED, metrics=outcome.metrics, result_etags=outcome.etags)
+        finally:
+            self._running.pop(job.id, None)
+            if slot.job_id == job.id:
+                slot.job_id = None
+            self._wake.set()
+
+    async def _stopped(self, job: JobRecord, reason: StopReason) -> None:
+        if reason is StopReason.TIMEOUT:
+            await self._finish(job.id, JobStatus.FAILED, error=JobError(
+                "timeout", f"the job ran longer than the limit of {self._settings.job_timeout_s:g} s"))
+        else:
+            await self._finish(job.id, JobStatus.CANCELLED)
+
+    async def _worker_died(self, job: JobRecord) -> None:
+        running = self._running.get(job.id)
+        if running is not None and running.killed_for is not None:
+            await self._stopped(job, running.killed_for)
+            return
+        detail = ("the solver process running this job died unexpectedly "
+                  "(killed, or out of memory)")
+        if job.attempts < self._settings.max_attempts:
+            log.warning("job %s: worker died on attempt %d; queued again", job.id, job.attempts)
+            await asyncio.to_thread(self._store.requeue, job.id, JobError(
+                "worker_died", f"{detail} on attempt {job.attempts} of {self._settings.max_attempts}; "
+                               "queued again"))
+        else:
+            log.warning("job %s: worker died on attempt %d; failed", job.id, job.attempts)
+            await self._finish(job.id, JobStatus.FAILED, error=JobError(
+                "worker_died", f"{detail}; gave up after {job.attempts} attempt(s)"))
+
+    async def _finish(self, job_id: str, status: JobStatus, **fields) -> None:
+        await asyncio.to_thread(self._store.finish, job_id, status, **fields)
+
+    # ------------------------------------------------------- timeouts and kills
+    async def _enforce_deadlines(self) -> None:
+        now = time.monotonic()
+        for job_id, running in list(self._running.items()):
+            if running.killed_for is not None:
+                continue
+            if now - running.started > self._settings.job_timeout_s:
+                await asyncio.to_thread(self._store.request_stop, job_id, StopReason.TIMEOUT)
+            reason = await asyncio.to_thread(self._store.stop_reason, job_id)
+            if reason is None:
+                continue
+            if running.stop_seen is None:
+                running.stop_seen = now
+            elif now - running.stop_seen > self._settings.kill_grace_s:
+                pid = await running.slot.pid()
+                if pid is not None and running.slot.job_id == job_id:
+                    log.warning("job %s did not stop within %g s (%s); killing pid %d",
+                                job_id, self._settings.kill_grace_s, reason.value, pid)
+                    running.killed_for = reason
+                    kill(pid)
+
+    async def _sweep_loop(self) -> None:
+        ttl = self._settings.result_ttl_s
+        while True:
+            await asyncio.sleep(min(60.0, max(1.0, ttl / 2)))
+            expired = await asyncio.to_thread(self._store.expire_results, time.time() - ttl)
+            for job_id in expired:
+                for kind in ("glb", "json"):
+                    await asyncio.to_thread(self._layout.result_path(job_id, kind).unlink, True)
+            if expired:
+                log.info("deleted results of %d expired jobs", len(expired))

@@ -1,0 +1,143 @@
+"""The HTTP API's bodies (pydantic). Requests forbid unknown fields; `params` is the solver's own model."""
+from __future__ import annotations
+
+import math
+from datetime import datetime, timezone
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from solver import RegistrationParams
+
+from .records import GeometryRecord, JobRecord, JobStatus
+
+
+class _Request(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class LandmarksIn(_Request):
+    """Fixed pairs: source vertex `source_indices[i]` should land on `target_points[i]`."""
+
+    source_indices: list[int] = Field(min_length=1, description="Source vertex indices (L,).")
+    target_points: list[tuple[float, float, float]] = Field(min_length=1, description="Target points (L, 3).")
+
+    @field_validator("target_points")
+    @classmethod
+    def _finite(cls, points: list[tuple[float, float, float]]) -> list[tuple[float, float, float]]:
+        for i, p in enumerate(points):
+            if not all(math.isfinite(c) for c in p):
+                raise ValueError(f"target_points[{i}] is not finite")
+        return points
+
+    @model_validator(mode="after")
+    def _same_length(self) -> "LandmarksIn":
+        if len(self.source_indices) != len(self.target_points):
+            raise ValueError(f"{len(self.source_indices)} source_indices but {len(self.target_points)} target_points")
+        return self
+
+
+class JobCreate(_Request):
+    source: str = Field(description="Geometry id of the surface to deform.")
+    target: str = Field(description="Geometry id of the surface to deform onto.")
+    params: RegistrationParams = Field(default_factory=RegistrationParams)
+    landmarks: LandmarksIn | None = None
+
+
+class GeometryOut(BaseModel):
+    id: str
+    kind: Literal["mesh", "points"]
+    num_vertices: int
+    num_faces: int
+    bounds: list[list[float]] = Field(description="[[xmin, ymin, zmin], [xmax, ymax, zmax]]")
+    format: str
+    filename: str = Field(description="The uploaded file's base name, cleaned; for display only.")
+    size_bytes: int
+    created_at: datetime
+
+    @classmethod
+    def of(cls, rec: GeometryRecord) -> "GeometryOut":
+        return cls(id=rec.id, kind=rec.kind, num_vertices=rec.num_vertices, num_faces=rec.num_faces,
+                   bounds=rec.bounds, format=rec.format, filename=rec.filename, size_bytes=rec.size_bytes,
+                   created_at=_time(rec.created_at))
+
+
+class ProgressOut(BaseModel):
+    stage: str = Field(description='"rigid", "deform" or "finalize"')
+    stage_index: int
+    num_stages: int
+    iteration: int
+    energy: float | None
+    fraction: float = Field(ge=0, le=1)
+
+
+class JobErrorOut(BaseModel):
+    code: str = Field(description="invalid_input, solver_error, timeout, worker_died or interrupted")
+    detail: str
+
+
+class JobLinks(BaseModel):
+    self: str
+    result_glb: str
+    result_json: str
+
+
+class JobOut(BaseModel):
+    id: str
+    status: JobStatus
+    source: str
+    target: str
+    params: RegistrationParams
+    num_landmarks: int
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+    attempts: int = Field(description="Runs started so far (a run is repeated when its worker dies).")
+    cancel_requested: bool
+    progress: ProgressOut | None
+    error: JobErrorOut | None = Field(description="Why the job failed, or why an earlier run was repeated.")
+    metrics: dict[str, Any] | None
+    results_expired: bool
+    links: JobLinks
+
+    @classmethod
+    def of(cls, rec: JobRecord) -> "JobOut":
+        base = f"/v1/jobs/{rec.id}"
+        return cls(
+            id=rec.id, status=rec.status, source=rec.source_id, target=rec.target_id,
+            params=RegistrationParams.model_validate(rec.params),
+            num_landmarks=len(rec.landmarks["source_indices"]) if rec.landmarks else 0,
+            created_at=_time(rec.created_at), started_at=_time(rec.started_at),
+            finished_at=_time(rec.finished_at), attempts=rec.attempts,
+            cancel_requested=rec.stop_requested is not None and not rec.status.is_terminal,
+            progress=ProgressOut.model_validate(rec.progress) if rec.progress else None,
+            error=JobErrorOut.model_validate(rec.error) if rec.error else None,
+            metrics=rec.metrics, results_expired=rec.results_expired,
+            links=JobLinks(self=base, result_glb=f"{base}/result.glb", result_json=f"{base}/result.json"),
+        )
+
+
+class JobList(BaseModel):
+    items: list[JobOut]
+    next_cursor: str | None = Field(description="Pass as ?cursor= for the next (older) page; null on the last.")
+
+
+class Health(BaseModel):
+    status: Literal["ok"]
+    workers: int
+    busy_workers: int
+    jobs: dict[str, int]
+
+
+class Problem(BaseModel):
+    """RFC 9457 problem details, the body of every error (application/problem+json)."""
+
+    type: str = "about:blank"
+    title: str
+    status: int
+    detail: str
+    errors: list[dict[str, Any]] | None = None
+
+
+def _time(ts: float | None) -> datetime | None:
+    return None if ts is None else datetime.fromtimestamp(ts, tz=timezone.utc)

@@ -1,0 +1,59 @@
+"""Service settings, read from `DEFORMREG_*` environment variables (pydantic-settings).
+
+Nothing is read at import time: build a `Settings()` where it is needed (the app factory, the CLI).
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+def _default_workers() -> int:
+    return max(1, os.cpu_count() or 1)
+
+
+def hash_api_key(key: str) -> str:
+    """SHA-256 hex digest of an API key; only digests are kept in memory and compared."""
+    return hashlib.sha256(key.encode("utf-8")).hexdigest()
+
+
+class Settings(BaseSettings):
+    """Every knob of the service, each with a default that runs on a laptop."""
+
+    model_config = SettingsConfigDict(env_prefix="DEFORMREG_", extra="ignore")
+
+    data_dir: Path = Field(Path("data"), description="Holds jobs.sqlite3, uploaded geometry and results.")
+    workers: int = Field(default_factory=_default_workers, ge=1, le=256,
+                         description="Solver processes running jobs at the same time (default: core count).")
+    max_upload_bytes: int = Field(256 * 1024 * 1024, ge=1, description="Largest accepted upload, in bytes.")
+    max_vertices: int = Field(2_000_000, ge=4, description="Most vertices (or points) an uploaded geometry may have.")
+    max_landmarks: int = Field(10_000, ge=0, description="Most landmark pairs in one job.")
+    max_queued_jobs: int = Field(1000, ge=1, description="Queued jobs beyond which new submissions get 503.")
+    job_timeout_s: float = Field(3600.0, gt=0, description="A running job is stopped after this many seconds.")
+    kill_grace_s: float = Field(10.0, ge=0,
+                                description="After a timeout or a cancel, seconds to wait for the solver to "
+                                            "stop at its next iteration before its process is killed.")
+    max_attempts: int = Field(2, ge=1, le=10,
+                              description="Runs a job gets when its worker process dies (1 = no retry).")
+    result_ttl_s: float = Field(7 * 24 * 3600.0, ge=0,
+                                description="Results of finished jobs are deleted after this many seconds (0 = keep).")
+    api_keys: list[str] = Field(default_factory=list,
+                                description='JSON list of accepted API keys, e.g. ["k1","k2"]; empty = open.')
+    retry_after_s: int = Field(1, ge=1, description="Retry-After sent while a job is queued or running.")
+    progress_interval_s: float = Field(0.2, ge=0, description="Shortest interval between progress writes of a job.")
+    parse_workers: int = Field(1, ge=1, le=64, description="Processes that parse and validate uploads.")
+
+    @field_validator("api_keys")
+    @classmethod
+    def _no_empty_keys(cls, keys: list[str]) -> list[str]:
+        if any(not k for k in keys):
+            raise ValueError("API keys must not be empty strings")
+        return keys
+
+    @property
+    def api_key_hashes(self) -> tuple[str, ...]:
+        return tuple(hash_api_key(k) for k in self.api_keys)

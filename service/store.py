@@ -1,0 +1,328 @@
+"""The job store: one SQLite database (stdlib sqlite3, WAL) in the data directory.
+
+Two tables: `geometries` (one row per validated upload; the arrays are a .npz file beside
+the database) and `jobs` (one row per registration job). Every state change is committed
+(synchronous=FULL) before the caller reports it, so a crash never loses an answered request.
+
+The service process and its solver processes open the same file: the service changes a
+job's status; a solver process only writes the job's `progress` and reads `stop_requested`.
+One connection per JobStore, guarded by a lock; call the methods from worker threads, not
+from the event loop.
+"""
+from __future__ import annotations
+
+import json
+import sqlite3
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from .records import GeometryRecord, JobError, JobRecord, JobStatus, StopReason
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS geometries (
+    id           TEXT PRIMARY KEY,
+    kind         TEXT NOT NULL,
+    num_vertices INTEGER NOT NULL,
+    num_faces    INTEGER NOT NULL,
+    bounds       TEXT NOT NULL,
+    format       TEXT NOT NULL,
+    filename     TEXT NOT NULL,
+    size_bytes   INTEGER NOT NULL,
+    created_at   REAL NOT NULL
+);
+CREATE TABLE IF NOT EXISTS jobs (
+    seq             INTEGER PRIMARY KEY AUTOINCREMENT,
+    id              TEXT NOT NULL UNIQUE,
+    status          TEXT NOT NULL,
+    source_id       TEXT NOT NULL,
+    target_id       TEXT NOT NULL,
+    params          TEXT NOT NULL,
+    landmarks       TEXT,
+    idempotency_key TEXT UNIQUE,
+    request_hash    TEXT NOT NULL,
+    created_at      REAL NOT NULL,
+    started_at      REAL,
+    finished_at     REAL,
+    attempts        INTEGER NOT NULL DEFAULT 0,
+    progress        TEXT,
+    error           TEXT,
+    metrics         TEXT,
+    stop_requested  TEXT,
+    result_etags    TEXT,
+    results_expired INTEGER NOT NULL DEFAULT 0,
+    worker_pid      INTEGER
+);
+CREATE INDEX IF NOT EXISTS jobs_status ON jobs (status, seq);
+"""
+
+_UNFINISHED = (JobStatus.QUEUED.value, JobStatus.RUNNING.value)
+
+
+class IdempotencyConflict(Exception):
+    """An Idempotency-Key was reused with a different request body."""
+
+    def __init__(self, job_id: str):
+        super().__init__(job_id)
+        self.job_id = job_id
+
+
+class QueueFull(Exception):
+    """Too many queued jobs; the caller should retry later."""
+
+
+def _dumps(value: Any) -> str | None:
+    return None if value is None else json.dumps(value, allow_nan=False)
+
+
+def _loads(text: str | None) -> Any:
+    return None if text is None else json.loads(text)
+
+
+class JobStore:
+    """Rows of geometries and jobs. Thread-safe; every write is its own committed transaction."""
+
+    def __init__(self, db_path: Path, *, create: bool = True):
+        self.db_path = Path(db_path)
+        self._lock = threading.Lock()
+        self._conn = sqlite3.connect(self.db_path, timeout=30.0, isolation_level=None,
+                                     check_same_thread=False)
+        self._conn.row_factory = sqlite3.Row
+        self._conn.execute("PRAGMA journal_mode=WAL")
+        self._conn.execute("PRAGMA synchronous=FULL")
+        self._conn.execute("PRAGMA busy_timeout=30000")
+        if create:
+            with self._lock:
+                self._conn.executescript(SCHEMA)
+
+    def close(self) -> None:
+        with self._lock:
+            self._conn.close()
+
+    @contextmanager
+    def _write(self) -> Iterator[sqlite3.Connection]:
+        with self._lock:
+            self._conn.execute("BEGIN IMMEDIATE")
+            try:
+                yield self._conn
+            except BaseException:
+                self._conn.execute("ROLLBACK")
+                raise
+            self._conn.execute("COMMIT")
+
+    def _one(self, sql: str, args: tuple = ()) -> sqlite3.Row | None:
+        with self._lock:
+            return self._conn.execute(sql, args).fetchone()
+
+    # ----------------------------------------------------------------- geometries
+    def insert_geometry(self, rec: GeometryRecord) -> None:
+        with self._write() as c:
+            c.execute(
+                "INSERT INTO geometries (id, kind, num_vertices, num_faces, bounds, format, filename,"
+                " size_bytes, created_at) VALUES (?,?,?,?,?,?,?,?,?)",
+                (rec.id, rec.kind, rec.num_vertices, rec.num_faces, json.dumps(rec.bounds), rec.format,
+                 rec.filename, rec.size_bytes, rec.created_at))
+
+    def get_geometry(self, geometry_id: str) -> GeometryRecord | None:
+        row = self._one("SELECT * FROM geometries WHERE id = ?", (geometry_id,))
+        if row is None:
+            return None
+        return GeometryRecord(id=row["id"], kind=row["kind"], num_vertices=row["num_vertices"],
+                              num_faces=row["num_faces"], bounds=json.loads(row["bounds"]),
+                              format=row["format"], filename=row["filename"],
+                              size_bytes=row["size_bytes"], created_at=row["created_at"])
+
+    def delete_geometry(self, geometry_id: str) -> bool:
+        """Delete the row unless an unfinished job uses it; returns whether a row went.
+
+        Raises GeometryInUse when a queued or running job references the geometry.
+        """
+        with self._write() as c:
+            busy = c.execute(
+                "SELECT id FROM jobs WHERE status IN (?, ?) AND (source_id = ? OR target_id = ?) LIMIT 1",
+                (*_UNFINISHED, geometry_id, geometry_id)).fetchone()
+            if busy is not None:
+                raise GeometryInUse(busy["id"])
+            return c.execute("DELETE FROM geometries WHERE id = ?", (geometry_id,)).rowcount > 0
+
+    # ----------------------------------------------------------------------- jobs
+    def create_job(self, *, job_id: str, source_id: str, target_id: str, params: dict,
+                   landmarks: dict | None, idempotency_key: str | None, request_hash: str,
+                   max_queued: int) -> tuple[JobRecord, bool]:
+        """Insert a queued job; returns (job, created). With a known Idempotency-Key, the earlier job."""
+        with self._write() as c:
+            if idempotency_key is not None:
+                row = c.execute("SELECT * FROM jobs WHERE idempotency_key = ?", (idempotency_key,)).fetchone()
+                if row is not None:
+                    if row["request_hash"] != request_hash:
+                        raise IdempotencyConflict(row["id"])
+                    return _job(row), False
+            for gid in (source_id, target_id):
+                if c.execute("SELECT 1 FROM geometries WHERE id = ?", (gid,)).fetchone() is None:
+                    raise GeometryGone(gid)
+            queued = c.execute("SELECT COUNT(*) FROM jobs WHERE status = ?", (JobStatus.QUEUED.value,)).fetchone()[0]
+            if queued >= max_queued:
+                raise QueueFull()
+            c.execute(
+                "INSERT INTO jobs (id, status, source_id, target_id, params, landmarks, idempotency_key,"
+                " request_hash, created_at) VALUES (?,?,?,?,?,?,?,?,?)",
+                (job_id, JobStatus.QUEUED.value, source_id, target_id, json.dumps(params),
+                 _dumps(landmarks), idempotency_key, request_hash, time.time()))
+            return _job(c.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()), True
+
+    def get_job(self, job_id: str) -> JobRecord | None:
+        row = self._one("SELECT * FROM jobs WHERE id = ?", (job_id,))
+        return None if row is None else _job(row)
+
+    def list_jobs(self, *, limit: int, before_seq: int | None = None,
+                  status: JobStatus | None = None) -> list[JobRecord]:
+        """Newest first; `before_seq` is the cursor (the seq of the last job of the previous page)."""
+        sql, args = "SELECT * FROM jobs WHERE 1=1", []
+        if before_seq is not None:
+            sql += " AND seq < ?"
+            args.append(before_seq)
+        if status is not None:
+            sql += " AND status = ?"
+            args.append(status.value)
+        sql += " ORDER BY seq DESC LIMIT ?"
+        args.append(limit)
+        with self._lock:
+            return [_job(r) for r in self._conn.execute(sql, args).fetchall()]
+
+    def counts(self) -> dict[str, int]:
+        with self._lock:
+            rows = self._conn.execute("SELECT status, COUNT(*) FROM jobs GROUP BY status").fetchall()
+        return {r[0]: r[1] for r in rows}
+
+    def claim_next(self) -> JobRecord | None:
+        """Move the oldest queued job to running (attempts + 1) and return it; None if none is queued."""
+        with self._write() as c:
+            row = c.execute("SELECT id FROM jobs WHERE status = ? ORDER BY seq LIMIT 1",
+                            (JobStatus.QUEUED.value,)).fetchone()
+            if row is None:
+                return None
+            c.execute("UPDATE jobs SET status = ?, attempts = attempts + 1, started_at = ?, progress = NULL,"
+                      " stop_requested = NULL, worker_pid = NULL WHERE id = ?",
+                      (JobStatus.RUNNING.value, time.time(), row["id"]))
+            return _job(c.execute("SELECT * FROM jobs WHERE id = ?", (row["id"],)).fetchone())
+
+    def finish(self, job_id: str, status: JobStatus, *, error: JobError | None = None,
+               metrics: dict | None = None, result_etags: dict | None = None) -> JobRecord | None:
+        """Running -> a terminal status. Returns the new row, or None when the job was not running."""
+        if not status.is_terminal:
+            raise ValueError(f"{status} is not a terminal status")
+        with self._write() as c:
+            n = c.execute(
+                "UPDATE jobs SET status = ?, finished_at = ?, error = ?, metrics = ?, result_etags = ?"
+                " WHERE id = ? AND status = ?",
+                (status.value, time.time(), _dumps(error.as_dict() if error else None), _dumps(metrics),
+                 _dumps(result_etags), job_id, JobStatus.RUNNING.value)).rowcount
+            return _job(c.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()) if n else None
+
+    def requeue(self, job_id: str, error: JobError) -> None:
+        """Running -> queued again (its worker died); `error` records why, until the next outcome."""
+        with self._write() as c:
+            c.execute("UPDATE jobs SET status = ?, error = ?, progress = NULL, stop_requested = NULL"
+                      " WHERE id = ? AND status = ?",
+                      (JobStatus.QUEUED.value, json.dumps(error.as_dict()), job_id, JobStatus.RUNNING.value))
+
+    def request_stop(self, job_id: str, reason: StopReason) -> JobRecord | None:
+        """Cancel a queued job at once, or flag a running one to stop at its next iteration."""
+        with self._write() as c:
+            row = c.execute("SELECT status FROM jobs WHERE id = ?", (job_id,)).fetchone()
+            if row is None:
+                return None
+            if row["status"] == JobStatus.QUEUED.value:
+                c.execute("UPDATE jobs SET status = ?, finished_at = ?, error = NULL WHERE id = ?",
+                          (JobStatus.CANCELLED.value, time.time(), job_id))
+            elif row["status"] == JobStatus.RUNNING.value:
+                # a cancel never downgrades to a timeout and vice versa: the first reason wins
+                c.execute("UPDATE jobs SET stop_requested = COALESCE(stop_requested, ?) WHERE id = ?",
+                          (reason.value, job_id))
+            return _job(c.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone())
+
+    def recover_interrupted(self) -> tuple[list[str], list[str]]:
+        """After a restart: running jobs go back to the queue (or to cancelled when a cancel was pending).
+
+        Returns (requeued ids, cancelled ids).
+        """
+        with self._write() as c:
+            rows = c.execute("SELECT id, stop_requested FROM jobs WHERE status = ?",
+                             (JobStatus.RUNNING.value,)).fetchall()
+            requeued, cancelled = [], []
+            for r in rows:
+                if r["stop_requested"] == StopReason.CANCEL.value:
+                    c.execute("UPDATE jobs SET status = ?, finished_at = ? WHERE id = ?",
+                              (JobStatus.CANCELLED.value, time.time(), r["id"]))
+                    cancelled.append(r["id"])
+                else:
+                    c.execute("UPDATE jobs SET status = ?, progress = NULL, stop_requested = NULL, error = ?"
+                              " WHERE id = ?",
+                              (JobStatus.QUEUED.value,
+                               json.dumps(JobError("interrupted", "the service restarted while this job "
+                                                   "ran; it was queued again").as_dict()), r["id"]))
+                    requeued.append(r["id"])
+            return requeued, cancelled
+
+    def expire_results(self, finished_before: float) -> list[str]:
+        """Mark results of jobs finished before the time as expired; returns their ids (delete their files)."""
+        with self._write() as c:
+            rows = c.execute("SELECT id FROM jobs WHERE status = ? AND finished_at < ? AND results_expired = 0",
+                             (JobStatus.SUCCEEDED.value, finished_before)).fetchall()
+            ids = [r["id"] for r in rows]
+            c.executemany("UPDATE jobs SET results_expired = 1 WHERE id = ?", [(i,) for i in ids])
+            return ids
+
+    # ------------------------------------------------- used by the solver process
+    def set_progress(self, job_id: str, progress: dict) -> None:
+        with self._write() as c:
+            c.execute("UPDATE jobs SET progress = ? WHERE id = ? AND status = ?",
+                      (json.dumps(progress, allow_nan=False), job_id, JobStatus.RUNNING.value))
+
+    def set_worker_pid(self, job_id: str, pid: int) -> None:
+        with self._write() as c:
+            c.execute("UPDATE jobs SET worker_pid = ? WHERE id = ? AND status = ?",
+                      (pid, job_id, JobStatus.RUNNING.value))
+
+    def worker_pid(self, job_id: str) -> int | None:
+        row = self._one("SELECT worker_pid FROM jobs WHERE id = ? AND status = ?",
+                        (job_id, JobStatus.RUNNING.value))
+        return None if row is None else row["worker_pid"]
+
+    def stop_reason(self, job_id: str) -> StopReason | None:
+        row = self._one("SELECT stop_requested FROM jobs WHERE id = ?", (job_id,))
+        if row is None or row["stop_requested"] is None:
+            return None
+        return StopReason(row["stop_requested"])
+
+
+class GeometryInUse(Exception):
+    """A queued or running job still needs this geometry."""
+
+    def __init__(self, job_id: str):
+        super().__init__(job_id)
+        self.job_id = job_id
+
+
+class GeometryGone(Exception):
+    """A job names a geometry that does not exist (or was deleted meanwhile)."""
+
+    def __init__(self, geometry_id: str):
+        super().__init__(geometry_id)
+        self.geometry_id = geometry_id
+
+
+def _job(row: sqlite3.Row) -> JobRecord:
+    stop = row["stop_requested"]
+    return JobRecord(
+        id=row["id"], seq=row["seq"], status=JobStatus(row["status"]), source_id=row["source_id"],
+        target_id=row["target_id"], params=json.loads(row["params"]), landmarks=_loads(row["landmarks"]),
+        idempotency_key=row["idempotency_key"], request_hash=row["request_hash"],
+        created_at=row["created_at"], started_at=row["started_at"], finished_at=row["finished_at"],
+        attempts=row["attempts"], progress=_loads(row["progress"]), error=_loads(row["error"]),
+        metrics=_loads(row["metrics"]), stop_requested=StopReason(stop) if stop else None,
+        result_etags=_loads(row["result_etags"]), results_expired=bool(row["results_expired"]),
+    )
