@@ -1,6 +1,286 @@
-"""The public entry point: validate, normalize, pre-align, deform, report."""
+"""The public entry point: validate, normalize, pre-align rigidly, deform, report.
+
+Deformable ICP (the seeds' algorithm): start from f = id after a rigid pre-alignment,
+then, for each stiffness λ from stiff to soft, alternate
+
+    1. correspondences for the current f (closest points, robustly filtered),
+    2. one Levenberg-Marquardt step on E(f) = E_match(f) + λ E_arap(f) (+ landmarks),
+
+until the relative energy change falls below the tolerance.
+
+Everything runs in a normalized frame (source bounding-box centre at the origin, source
+diagonal 1), so lengths in the parameters are fractions of the diagonal.
+"""
 from __future__ import annotations
 
+import time
+from dataclasses import dataclass
 
-def register(source, target, params=None, landmarks=None, progress=None):
-    raise NotImplementedError("being written")
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .correspondence import Matches, backward_matches, forward_matches
+from .deformation import NodeTransforms
+from .energies import ArapTerm, PointPairTerm
+from .errors import InvalidGeometryError, InvalidLandmarksError
+from .gauss_newton import LMState, lm_step
+from .geometry import Surface, as_surface
+from .graph import DeformationGraph, build_graph
+from .normals import mesh_boundary_vertices, mesh_vertex_normals, point_cloud_normals
+from .params import RegistrationParams
+from .prealign import rigid_icp
+from .result import Progress, RegistrationResult
+from .rigid import to_homogeneous
+from .target import PreparedTarget, prepare_target
+
+
+@dataclass(frozen=True)
+class _Frame:
+    """x_solver = (x - center) / scale."""
+
+    center: np.ndarray
+    scale: float
+
+    def to(self, x: np.ndarray) -> np.ndarray:
+        return (x - self.center) / self.scale
+
+    def back(self, x: np.ndarray) -> np.ndarray:
+        return x * self.scale + self.center
+
+
+@dataclass(frozen=True)
+class _Source:
+    """The source in solver units: points (N, 3), normals (N, 3), boundary (N,), sample spacing."""
+
+    points: np.ndarray
+    faces: np.ndarray | None
+    normals: np.ndarray
+    boundary: np.ndarray
+    spacing: float
+
+
+def register(source, target, params: RegistrationParams | dict | None = None,
+             landmarks=None, progress=None) -> RegistrationResult:
+    """Deform `source` onto `target`.
+
+    source, target : trimesh.Trimesh, trimesh.PointCloud, Surface or (N, 3) array
+    params         : RegistrationParams (or a dict of its fields); defaults when None
+    landmarks      : (source_vertex_indices (L,), target_points (L, 3)) or None
+    progress       : callable(Progress) after each step; an exception it raises stops the solve
+    """
+    params = _as_params(params)
+    timings: dict[str, float] = {}
+    clock = time.perf_counter()
+    src_surface = as_surface(source, name="source")
+    tgt_surface = as_surface(target, name="target")
+    lm_index, lm_points = _check_landmarks(landmarks, len(src_surface.vertices))
+
+    frame = _Frame(center=src_surface.bounds.mean(axis=0), scale=src_surface.diagonal)
+    tgt = prepare_target(Surface(frame.to(tgt_surface.vertices), tgt_surface.faces), params.normal_neighbors)
+    src = _prepare_source(Surface(frame.to(src_surface.vertices), src_surface.faces), params.normal_neighbors)
+    lm_points = frame.to(lm_points) if lm_points is not None else None
+    landmarks_n = (lm_index, lm_points) if lm_points is not None else None
+    clock = _lap(timings, "prepare", clock)
+
+    rot, trans = np.eye(3), np.zeros(3)
+    if params.rigid_prealign and params.rigid_iterations > 0:
+        rot, trans, _ = rigid_icp(src.points, tgt, params.rigid_iterations, landmarks_n, params.landmark_weight)
+        _report(progress, Progress("rigid", 0, params.stiffness_stages, 0, float("nan"), 0.05))
+    points = src.points @ rot.T + trans
+    normals = src.normals @ rot.T
+    src = _Source(points, src.faces, normals, src.boundary, src.spacing)
+    _orient_target_like_source(tgt, src)
+    clock = _lap(timings, "rigid", clock)
+
+    graph = build_graph(src.points, src.faces, params.node_spacing, params.node_count, params.blend_neighbors)
+    clock = _lap(timings, "graph", clock)
+
+    transforms, history, iterations, converged, solve_times = _deform(src, tgt, graph, landmarks_n, params, progress)
+    timings.update(solve_times)
+    clock = _lap(timings, "deform", clock)
+
+    deformed = transforms.apply(src.points, graph.point_nodes, graph.point_weights)
+    deformed_normals = transforms.rotate_normals(src.normals, graph.point_nodes, graph.point_weights)
+    spacing = max(src.spacing, tgt.spacing)
+    final = forward_matches(tgt, np.arange(len(deformed)), deformed, deformed_normals, params, spacing,
+                            cKDTree(deformed) if params.reject_many_to_one else None)
+    _lap(timings, "finalize", clock)
+    _report(progress, Progress("finalize", params.stiffness_stages - 1, params.stiffness_stages,
+                               iterations, history[-1] if history else float("nan"), 1.0))
+
+    rigid = np.diag([1.0, 1.0, 1.0, 1.0])
+    # solver frame: x' = R (x - c)/s + t  =>  in caller units x ↦ R x + (s t + c - R c)
+    rigid[:3, :3] = rot
+    rigid[:3, 3] = frame.scale * trans + frame.center - rot @ frame.center
+    return RegistrationResult(
+        vertices=frame.back(deformed),
+        target_points=frame.back(final.points),
+        weights=final.weights,
+        energy_history=history,
+        iterations=iterations,
+        converged=converged,
+        timings=timings,
+        rigid_transform=rigid,
+        num_nodes=graph.num_nodes,
+        node_positions=frame.back(transforms.nodes + transforms.translations),
+    )
+
+
+def _deform(src: _Source, tgt: PreparedTarget, graph: DeformationGraph, landmarks, params: RegistrationParams,
+            progress):
+    """The stiff-to-soft deformable ICP loop. Returns transforms, energy history, steps, converged, timings."""
+    data_idx = _subsample(len(src.points), params.max_data_points)
+    rest = src.points[data_idx]
+    rest_normals = src.normals[data_idx]
+    nodes_of = graph.point_nodes[data_idx]
+    weights_of = graph.point_weights[data_idx]
+    target_sample = tgt.usable_index[_subsample(len(tgt.usable_index), params.max_data_points)]
+    spacing = max(src.spacing, tgt.spacing)
+    transforms = NodeTransforms.identity(graph.nodes)
+    state = LMState()
+    timings = {"correspondences": 0.0}
+    history: list[float] = []
+    schedule = params.stiffness_schedule()
+    iterations = 0
+    converged = False
+    lm_weight = params.landmark_weight
+    for stage, stiffness in enumerate(schedule):
+        previous = None
+        converged = False
+        for it in range(params.max_iterations):
+            t0 = time.perf_counter()
+            matches, pair_weight = _match(transforms, rest, rest_normals, nodes_of, weights_of,
+                                          src.boundary[data_idx], tgt, target_sample, params, spacing)
+            timings["correspondences"] += time.perf_counter() - t0
+            terms = [_data_term(matches, pair_weight, rest, nodes_of, weights_of, graph.num_nodes, params)]
+            if landmarks is not None and lm_weight > 0:
+                terms.append(_landmark_term(landmarks, src, graph, lm_weight))
+            terms.append(ArapTerm(graph.edges, stiffness, graph.spacing, graph.num_nodes))
+            transforms, _, energy = lm_step(terms, transforms, state)
+            history.append(energy)
+            iterations += 1
+            fraction = 0.05 + 0.9 * (stage + (it + 1) / params.max_iterations) / len(schedule)
+            _report(progress, Progress("deform", stage, len(schedule), it, energy, min(fraction, 0.95)))
+            if previous is not None and abs(previous - energy) <= params.tolerance * max(previous, 1e-300):
+                converged = True
+                break
+            previous = energy
+        if params.landmark_decay:
+            lm_weight *= 0.5
+    timings.update(state.timings)
+    return transforms, history, iterations, converged, timings
+
+
+def _match(transforms, rest, rest_normals, nodes_of, weights_of, boundary, tgt, target_sample, params, spacing):
+    """Forward (and, when on, backward) matches of the data points (U, 3) at the current deformation.
+
+    Returns the matches, with source_index local to the data points, and per-pair weights
+    (P,): the match weight over the number of queries, times symmetric_weight for backward pairs.
+    """
+    moved = transforms.apply(rest, nodes_of, weights_of)
+    moved_normals = transforms.rotate_normals(rest_normals, nodes_of, weights_of)
+    local = np.arange(len(rest))
+    tree = cKDTree(moved)
+    forward = forward_matches(tgt, local, moved, moved_normals, params, spacing, tree)
+    weight = forward.weights / max(len(local), 1)
+    if params.symmetric_weight <= 0:
+        return forward, weight
+    backward = backward_matches(tgt, target_sample, local, moved, moved_normals, boundary, params, spacing, tree)
+    weight_back = backward.weights * params.symmetric_weight / max(len(target_sample), 1)
+    return Matches.concatenate([forward, backward]), np.concatenate([weight, weight_back])
+
+
+def _data_term(matches: Matches, pair_weight, rest, nodes_of, weights_of, num_nodes, params) -> PointPairTerm:
+    """Point-to-plane plus point-to-point on the matches; pair_weight (P,) holds weight x normalization."""
+    return PointPairTerm(rest, nodes_of, weights_of, matches.source_index, matches.points, matches.normals,
+                         params.point_to_plane_weight * pair_weight, params.point_to_point_weight * pair_weight,
+                         num_nodes)
+
+
+def _landmark_term(landmarks, src: _Source, graph: DeformationGraph, weight: float):
+    idx, pts = landmarks
+    count = len(idx)
+    return PointPairTerm(src.points[idx], graph.point_nodes[idx], graph.point_weights[idx], np.arange(count),
+                         pts, np.zeros((count, 3)), np.zeros(count), np.full(count, weight / count), graph.num_nodes)
+
+
+def _prepare_source(surface: Surface, normal_neighbors: int) -> _Source:
+    pts = surface.vertices
+    if surface.is_mesh:
+        normals = mesh_vertex_normals(pts, surface.faces)
+        boundary = mesh_boundary_vertices(len(pts), surface.faces)
+        loose = np.linalg.norm(normals, axis=1) == 0
+        if loose.any():
+            loose_n, loose_b, _ = point_cloud_normals(pts, normal_neighbors)
+            normals[loose] = loose_n[loose]
+        edge = pts[surface.faces[:, [1, 2, 0]]] - pts[surface.faces]
+        spacing = float(np.linalg.norm(edge, axis=2).mean())
+    else:
+        normals, boundary, knn = point_cloud_normals(pts, normal_neighbors)
+        spacing = float(np.median(knn))
+    return _Source(pts, surface.faces, normals, boundary, spacing)
+
+
+def _orient_target_like_source(tgt: PreparedTarget, src: _Source) -> None:
+    """Flip all target normals when most matches disagree: the two inputs use opposite conventions."""
+    sample = _subsample(len(src.points), 5000)
+    _, j = tgt.tree.query(src.points[sample], k=1, workers=-1)
+    dots = np.einsum("ij,ij->i", src.normals[sample], tgt.normals[tgt.usable_index[j]])
+    if np.sum(dots < 0) > 0.5 * len(dots):
+        tgt.flip_normals()
+
+
+def _subsample(n: int, limit: int) -> np.ndarray:
+    """Indices of a deterministic subsample of at most `limit` of n items, in order."""
+    if n <= limit:
+        return np.arange(n)
+    return np.sort(np.random.default_rng(0).choice(n, limit, replace=False))
+
+
+def _as_params(params) -> RegistrationParams:
+    if params is None:
+        return RegistrationParams()
+    if isinstance(params, RegistrationParams):
+        return params
+    if isinstance(params, dict):
+        return RegistrationParams(**params)
+    raise TypeError("params must be a RegistrationParams, a dict or None")
+
+
+def _check_landmarks(landmarks, num_source: int):
+    if landmarks is None:
+        return None, None
+    try:
+        idx, pts = landmarks
+        idx = np.asarray(idx)
+        pts = np.asarray(pts, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InvalidLandmarksError("landmarks must be (source_indices (L,), target_points (L, 3))") from exc
+    if idx.ndim != 1 or pts.ndim != 2 or pts.shape != (len(idx), 3):
+        raise InvalidLandmarksError(
+            f"landmarks must be (L,) indices and (L, 3) points; got {idx.shape} and {pts.shape}")
+    if len(idx) == 0:
+        return None, None
+    if not np.issubdtype(idx.dtype, np.integer):
+        if not np.all(np.isfinite(idx)) or np.any(idx != np.round(idx)):
+            raise InvalidLandmarksError("landmark source indices must be integers")
+    idx = idx.astype(np.int64)
+    if idx.min() < 0 or idx.max() >= num_source:
+        raise InvalidLandmarksError(f"landmark source indices must lie in [0, {num_source - 1}]")
+    if not np.isfinite(pts).all():
+        raise InvalidLandmarksError("landmark target points must be finite")
+    return idx, pts
+
+
+def _report(progress, record: Progress) -> None:
+    if progress is not None:
+        progress(record)
+
+
+def _lap(timings: dict, name: str, since: float) -> float:
+    now = time.perf_counter()
+    timings[name] = timings.get(name, 0.0) + now - since
+    return now
+
+
+__all__ = ["register", "InvalidGeometryError"]

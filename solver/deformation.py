@@ -1,0 +1,86 @@
+"""The deformation f carried by the graph's node transforms, and its derivative.
+
+Each node j has a rotation R_j and a translation t_j; a point v with blend nodes j and
+weights w_j moves to
+
+    f(v) = Σ_j w_j [ R_j (v - g_j) + g_j + t_j ].
+
+Rotations are latent variables updated in the world frame,
+R_j ← exp([ω_j]×) R_j ≈ (I + [ω_j]×) R_j, so a Gauss-Newton step solves for
+x_j = (ω_j, δt_j) (6 unknowns per node, node-major: column 6j + 0..5) and
+
+    ∂f(v)/∂ω_j = -w_j [R_j (v - g_j)]×,     ∂f(v)/∂t_j = w_j I.
+
+After the step R_j is replaced by the exact exp([ω_j]×) R_j (Rodrigues), so it stays a
+rotation. Normals follow the blended rotation: n ↦ normalize(Σ_j w_j R_j n).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+DOF = 6
+"""Unknowns per node: rotation increment ω (3), translation increment δt (3)."""
+
+
+@dataclass
+class NodeTransforms:
+    """rotations (M, 3, 3) and translations (M, 3) of the graph nodes (positions (M, 3))."""
+
+    nodes: np.ndarray
+    rotations: np.ndarray
+    translations: np.ndarray
+
+    @classmethod
+    def identity(cls, nodes: np.ndarray) -> "NodeTransforms":
+        m = len(nodes)
+        return cls(nodes, np.tile(np.eye(3), (m, 1, 1)), np.zeros((m, 3)))
+
+    def copy(self) -> "NodeTransforms":
+        return NodeTransforms(self.nodes, self.rotations.copy(), self.translations.copy())
+
+    def updated(self, step: np.ndarray) -> "NodeTransforms":
+        """Apply a step (M * 6,) = per node (ω, δt): R ← exp([ω]×) R exactly, t ← t + δt."""
+        x = step.reshape(-1, DOF)
+        return NodeTransforms(self.nodes, rodrigues(x[:, :3]) @ self.rotations, self.translations + x[:, 3:])
+
+    def arms(self, points: np.ndarray, point_nodes: np.ndarray) -> np.ndarray:
+        """(N, K, 3) rotated offsets a_jk = R_j (v - g_j) of each point from its blend nodes."""
+        offset = points[:, None, :] - self.nodes[point_nodes]
+        return np.einsum("nkij,nkj->nki", self.rotations[point_nodes], offset)
+
+    def apply(self, points: np.ndarray, point_nodes: np.ndarray, point_weights: np.ndarray) -> np.ndarray:
+        """(N, 3) deformed points f(v) for points (N, 3) with blend nodes/weights (N, K)."""
+        arms = self.arms(points, point_nodes)
+        moved = arms + self.nodes[point_nodes] + self.translations[point_nodes]
+        return np.einsum("nk,nki->ni", point_weights, moved)
+
+    def rotate_normals(self, normals: np.ndarray, point_nodes: np.ndarray, point_weights: np.ndarray) -> np.ndarray:
+        """(N, 3) unit normals turned by the blended rotation."""
+        rot = np.einsum("nk,nkij->nij", point_weights, self.rotations[point_nodes])
+        out = np.einsum("nij,nj->ni", rot, normals)
+        length = np.linalg.norm(out, axis=1, keepdims=True)
+        return np.divide(out, length, out=np.zeros_like(out), where=length > 0)
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) cross-product matrices [v]× with [v]× u = v × u."""
+    z = np.zeros(v.shape[:-1])
+    x, y, w = v[..., 0], v[..., 1], v[..., 2]
+    return np.stack([
+        np.stack([z, -w, y], -1),
+        np.stack([w, z, -x], -1),
+        np.stack([-y, x, z], -1),
+    ], -2)
+
+
+def rodrigues(omega: np.ndarray) -> np.ndarray:
+    """(M, 3, 3) exp([ω]×) for ω (M, 3): I + sinθ/θ K + (1 - cosθ)/θ² K², K = [ω]×."""
+    theta = np.linalg.norm(omega, axis=1)
+    k = skew(omega)
+    small = theta < 1e-8
+    safe = np.where(small, 1.0, theta)
+    a = np.where(small, 1.0 - theta**2 / 6.0, np.sin(safe) / safe)
+    b = np.where(small, 0.5 - theta**2 / 24.0, (1.0 - np.cos(safe)) / safe**2)
+    return np.eye(3) + a[:, None, None] * k + b[:, None, None] * (k @ k)

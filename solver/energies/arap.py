@@ -1,0 +1,67 @@
+"""As-rigid-as-possible regularizer between neighbouring graph nodes, with latent rotations.
+
+For every directed edge (j, l) of the graph, node j's transform should carry node l to
+where node l's own transform puts it:
+
+    r_jl = s (h_ref / h) (R_j (g_l - g_j) + g_j + t_j - (g_l + t_l))
+
+h is the node spacing, so the residual is a strain times the fixed reference spacing
+h_ref, and a stretch costs the same at any graph resolution; s² = λ / E for E edges. With R_j ← exp([ω_j]×) R_j:
+
+    ∂r/∂ω_j = -(s h_ref/h) [R_j (g_l - g_j)]×,   ∂r/∂t_j = (s h_ref/h) I,   ∂r/∂t_l = -(s h_ref/h) I.
+
+This is the seeds' thin-shell approximation, Σ Σ ‖A_i (s_i - s_ij) - (s'_i - s'_ij)‖², with
+A_i the per-node rigid frame.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy import sparse
+
+from ..deformation import DOF, NodeTransforms, skew
+
+
+REFERENCE_SPACING = 0.04
+"""h_ref: the strain is scaled by h_ref / h, so at the default node spacing the residual is in diagonal units."""
+
+
+class ArapTerm:
+    """edges (E, 2) directed node pairs; weight λ; spacing h."""
+
+    def __init__(self, edges: np.ndarray, weight: float, spacing: float, num_nodes: int):
+        self.edges = edges
+        self.num_nodes = num_nodes
+        self.scale = np.sqrt(weight / max(len(edges), 1)) * REFERENCE_SPACING / spacing
+
+    def _arms(self, transforms: NodeTransforms) -> np.ndarray:
+        j, l = self.edges[:, 0], self.edges[:, 1]
+        rest = transforms.nodes[l] - transforms.nodes[j]
+        return np.einsum("eij,ej->ei", transforms.rotations[j], rest)
+
+    def residuals(self, transforms: NodeTransforms) -> np.ndarray:
+        j, l = self.edges[:, 0], self.edges[:, 1]
+        arms = self._arms(transforms)
+        nodes, t = transforms.nodes, transforms.translations
+        return (self.scale * (arms + nodes[j] + t[j] - nodes[l] - t[l])).ravel()
+
+    def linearize(self, transforms: NodeTransforms):
+        j, l = self.edges[:, 0], self.edges[:, 1]
+        arms = self._arms(transforms)
+        nodes, t = transforms.nodes, transforms.translations
+        r = (self.scale * (arms + nodes[j] + t[j] - nodes[l] - t[l])).ravel()
+        e = len(self.edges)
+        eye = np.broadcast_to(np.eye(3), (e, 3, 3))
+        blocks = np.concatenate([-skew(arms), eye, -eye], axis=2) * self.scale   # (E, 3, 9)
+        cols_j = j[:, None] * DOF + np.arange(DOF)                                 # (E, 6)
+        cols_l = l[:, None] * DOF + 3 + np.arange(3)                               # (E, 3)
+        cols = np.broadcast_to(np.concatenate([cols_j, cols_l], axis=1)[:, None, :], blocks.shape)
+        rows = np.broadcast_to((3 * np.arange(e)[:, None] + np.arange(3))[:, :, None], blocks.shape)
+        jac = sparse.csr_matrix((blocks.ravel(), (rows.ravel(), cols.ravel())),
+                                shape=(3 * e, DOF * self.num_nodes))
+        return r, jac
+
+    def normal_equations(self, transforms: NodeTransforms):
+        """JᵀJ (6M, 6M), Jᵀr (6M,) and r·r."""
+        r, jac = self.linearize(transforms)
+        jt = jac.T.tocsr()
+        return (jt @ jac).tocsr(), jt @ r, float(r @ r)

@@ -1,0 +1,131 @@
+"""Data terms: point-to-plane and point-to-point distances of deformed points to their matches.
+
+A pair joins a source point v (blend nodes j, weights w_j) to a target point c with the
+target normal n. With plane weight α and point weight β (each already holding its λ and
+normalization), the pair contributes two residuals
+
+    point-to-plane:  r_pl = √α nᵀ (f(v) - c)
+    point-to-point:  r_pt = √β (f(v) - c)                                      (3 rows)
+
+The deformed point is linear in the node increments: δf(v) = B_v x with the 3 x 6M
+point Jacobian B_v = Σ_j w_j [ -[a_j]×  I ] at columns 6j.., a_j = R_j (v - g_j) (see
+solver.deformation). So
+
+    ∂r_pl/∂x = √α nᵀ B_v,        ∂r_pt/∂x = √β B_v,
+
+and all pairs of one source point share one 3x3 metric Q_v = Σ_pairs (α n nᵀ + β I):
+the normal equations are JᵀJ = Bᵀ Q B and Jᵀr = Bᵀ Q (f - c) summed per point, which is
+how `normal_equations` assembles them (fewer, sparser products than JᵀJ of the stacked
+rows; `linearize` builds the stacked rows themselves, for checks).
+
+Forward matches, symmetric (backward) matches and landmarks are all such pairs.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy import sparse
+
+from ..deformation import DOF, NodeTransforms
+
+
+class PointPairTerm:
+    """Pairs between source points and fixed target points.
+
+    points        : (U, 3) rest positions of the source points that take part
+    point_nodes   : (U, K) blend nodes;  point_weights (U, K) blend weights
+    pair_point    : (P,) index into points for each pair
+    targets       : (P, 3) matched target positions;  normals (P, 3) unit target normals
+    plane_weight  : (P,) α ≥ 0;  point_weight (P,) β ≥ 0
+    """
+
+    def __init__(self, points, point_nodes, point_weights, pair_point, targets, normals,
+                 plane_weight, point_weight, num_nodes):
+        keep = (plane_weight > 0) | (point_weight > 0)
+        used, local = np.unique(pair_point[keep], return_inverse=True)
+        self.points = points[used]
+        self.point_nodes = point_nodes[used]
+        self.point_weights = point_weights[used]
+        self.pair_point = local.reshape(-1)
+        self.targets = targets[keep]
+        self.normals = normals[keep]
+        self.plane_weight = plane_weight[keep]
+        self.point_weight = point_weight[keep]
+        self.num_nodes = num_nodes
+
+    # -- pieces ---------------------------------------------------------------
+    def _deformed(self, transforms: NodeTransforms):
+        arms = transforms.arms(self.points, self.point_nodes)
+        moved = arms + transforms.nodes[self.point_nodes] + transforms.translations[self.point_nodes]
+        return arms, np.einsum("uk,uki->ui", self.point_weights, moved)
+
+    def point_jacobian(self, arms: np.ndarray) -> sparse.csr_matrix:
+        """B (3U, 6M): rows 3u + d, the derivative of deformed point u's coordinate d.
+
+        Only the true nonzeros are stored: in row d, ω's columns (d+1)%3 and (d+2)%3 with
+        values w a_{(d+2)%3} and -w a_{(d+1)%3} (the row of -[a]×), and t's column d with w.
+        """
+        u, k = self.point_nodes.shape
+        w = self.point_weights
+        base = self.point_nodes * DOF                                    # (U, K)
+        d = np.arange(3)
+        cols = np.stack([
+            base[:, None, :] + ((d + 1) % 3)[None, :, None],
+            base[:, None, :] + ((d + 2) % 3)[None, :, None],
+            base[:, None, :] + 3 + d[None, :, None],
+        ], axis=3)                                                       # (U, 3, K, 3)
+        a_next = arms[:, :, (d + 2) % 3].transpose(0, 2, 1)              # (U, 3, K)
+        a_prev = arms[:, :, (d + 1) % 3].transpose(0, 2, 1)
+        wk = np.broadcast_to(w[:, None, :], (u, 3, k))
+        vals = np.stack([wk * a_next, -wk * a_prev, wk], axis=3)         # (U, 3, K, 3)
+        indptr = np.arange(0, 3 * u * 3 * k + 1, 3 * k)
+        return sparse.csr_matrix((vals.ravel(), cols.ravel(), indptr), shape=(3 * u, DOF * self.num_nodes))
+
+    # -- the term interface -----------------------------------------------------
+    def residuals(self, transforms: NodeTransforms) -> np.ndarray:
+        _, p = self._deformed(transforms)
+        diff = p[self.pair_point] - self.targets
+        r_pl = np.sqrt(self.plane_weight) * np.einsum("pi,pi->p", self.normals, diff)
+        r_pt = (np.sqrt(self.point_weight)[:, None] * diff).ravel()
+        return np.concatenate([r_pl, r_pt])
+
+    def linearize(self, transforms: NodeTransforms):
+        """Stacked residuals (4P,) and Jacobian (4P, 6M): plane rows first, then point rows."""
+        arms, p = self._deformed(transforms)
+        b = self.point_jacobian(arms)
+        pairs = len(self.targets)
+        diff = p[self.pair_point] - self.targets
+        sa, sb = np.sqrt(self.plane_weight), np.sqrt(self.point_weight)
+        r = np.concatenate([sa * np.einsum("pi,pi->p", self.normals, diff), (sb[:, None] * diff).ravel()])
+        # selection/mixing matrix from point coordinates (3U) to residual rows (4P)
+        rows_pl = np.repeat(np.arange(pairs), 3)
+        cols_pl = (3 * self.pair_point[:, None] + np.arange(3)).ravel()
+        vals_pl = (sa[:, None] * self.normals).ravel()
+        rows_pt = pairs + np.arange(3 * pairs)
+        cols_pt = cols_pl
+        vals_pt = np.repeat(sb, 3)
+        mix = sparse.csr_matrix(
+            (np.concatenate([vals_pl, vals_pt]), (np.concatenate([rows_pl, rows_pt]), np.concatenate([cols_pl, cols_pt]))),
+            shape=(4 * pairs, 3 * len(self.points)))
+        return r, (mix @ b).tocsr()
+
+    def normal_equations(self, transforms: NodeTransforms):
+        """JᵀJ (6M, 6M), Jᵀr (6M,) and r·r, assembled as Bᵀ Q B and Bᵀ Q (f - c)."""
+        arms, p = self._deformed(transforms)
+        b = self.point_jacobian(arms)
+        u = len(self.points)
+        diff = p[self.pair_point] - self.targets                                 # (P, 3)
+        nn = np.einsum("pi,pj->pij", self.normals, self.normals)
+        metric = self.plane_weight[:, None, None] * nn + self.point_weight[:, None, None] * np.eye(3)
+        q = _sum_by(self.pair_point, metric.reshape(-1, 9), u).reshape(u, 3, 3)
+        qr = _sum_by(self.pair_point, np.einsum("pij,pj->pi", metric, diff), u)    # (U, 3)
+        energy = float(np.einsum("pi,pij,pj->", diff, metric, diff))
+        rows = np.repeat(np.arange(3 * u), 3)
+        cols = (3 * np.arange(u)[:, None, None] + np.zeros((1, 3, 1), dtype=np.int64) + np.arange(3)).ravel()
+        qmat = sparse.csr_matrix((q.ravel(), (rows, cols)), shape=(3 * u, 3 * u))
+        bt = b.T.tocsr()
+        return (bt @ (qmat @ b)).tocsr(), bt @ qr.ravel(), energy
+
+
+def _sum_by(index: np.ndarray, values: np.ndarray, size: int) -> np.ndarray:
+    """(size, C) column-wise sums of values (P, C) grouped by index (P,)."""
+    return np.stack([np.bincount(index, weights=values[:, c], minlength=size) for c in range(values.shape[1])], axis=1)

@@ -1,0 +1,207 @@
+"""The deformation graph: nodes sampled over the source, their neighbours, and blend weights.
+
+Nodes g_j (M, 3) are source points chosen by farthest-point sampling until every point
+lies within the spacing of a node (or a node count is reached), starting from the point
+nearest the centroid, so the graph is deterministic.
+
+Neighbours follow the surface: each point belongs to its geodesically nearest node (a
+multi-source Dijkstra over the mesh edges, or over a k-NN graph for point clouds), and
+two nodes are neighbours when an edge joins points that belong to them. Pieces that the
+surface does not join are tied to their spatially nearest nodes, so the graph is one
+connected component and no node floats free.
+
+Each point v blends its k nearest nodes among its own node and that node's neighbours,
+with Sumner et al.'s weights w_j ∝ (1 - ‖v - g_j‖ / d_max)², d_max the distance to the
+first node not used, normalized to sum 1.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import sparse
+from scipy.sparse import csgraph
+from scipy.spatial import cKDTree
+
+FPS_CANDIDATES = 60000
+"""Farthest-point sampling runs over at most this many source points (a fixed subsample)."""
+POINT_GRAPH_NEIGHBORS = 8
+"""k of the k-NN graph that stands in for mesh edges on point clouds and loose vertices."""
+POINT_GRAPH_MAX_EDGE = 1.0
+"""k-NN edges longer than this x node spacing are dropped (they would bridge gaps)."""
+COMPONENT_LINKS = 3
+"""A graph piece not joined to the rest is tied to this many nearest outside nodes."""
+
+
+@dataclass(frozen=True)
+class DeformationGraph:
+    """nodes (M, 3); edges (E, 2) int with both directions present;
+    point_nodes (N, K) node index per point, point_weights (N, K) summing to 1;
+    owner (N,) the geodesically nearest node of each point; spacing: node spacing."""
+
+    nodes: np.ndarray
+    edges: np.ndarray
+    point_nodes: np.ndarray
+    point_weights: np.ndarray
+    owner: np.ndarray
+    spacing: float
+
+    @property
+    def num_nodes(self) -> int:
+        return len(self.nodes)
+
+
+def build_graph(points: np.ndarray, faces: np.ndarray | None, spacing: float,
+                node_count: int | None, blend_neighbors: int) -> DeformationGraph:
+    """Sample nodes over points (N, 3), connect them along the surface and compute blend weights."""
+    node_ids, spacing = sample_nodes(points, spacing, node_count)
+    surface = surface_graph(points, faces, spacing)
+    owner = geodesic_owner(points, surface, node_ids)
+    edges = node_edges(points[node_ids], owner, surface)
+    point_nodes, point_weights = blend_weights(points, points[node_ids], owner, edges, blend_neighbors)
+    return DeformationGraph(points[node_ids].copy(), edges, point_nodes, point_weights, owner, spacing)
+
+
+def sample_nodes(points: np.ndarray, spacing: float, node_count: int | None):
+    """Farthest-point sampling. Returns node point indices (M,) and the achieved spacing."""
+    n = len(points)
+    if n > FPS_CANDIDATES:
+        cand = np.sort(np.random.default_rng(0).choice(n, FPS_CANDIDATES, replace=False))
+    else:
+        cand = np.arange(n)
+    pts = points[cand]
+    limit = min(node_count, len(pts)) if node_count else len(pts)
+    first = int(np.argmin(np.linalg.norm(pts - pts.mean(axis=0), axis=1)))
+    chosen = [first]
+    min_d = np.linalg.norm(pts - pts[first], axis=1)
+    while len(chosen) < limit:
+        nxt = int(np.argmax(min_d))
+        if node_count is None and min_d[nxt] <= spacing:
+            break
+        chosen.append(nxt)
+        np.minimum(min_d, np.linalg.norm(pts - pts[nxt], axis=1), out=min_d)
+    if node_count is not None:
+        spacing = float(min_d.max()) if len(chosen) < len(pts) else spacing
+        spacing = max(spacing, 1e-12)
+    return cand[np.asarray(chosen)], float(spacing)
+
+
+def surface_graph(points: np.ndarray, faces: np.ndarray | None, spacing: float) -> sparse.csr_matrix:
+    """(N, N) symmetric edge-length graph: mesh edges, plus k-NN edges for points in no face."""
+    n = len(points)
+    rows, cols = [], []
+    loose = np.ones(n, dtype=bool)
+    if faces is not None and len(faces):
+        e = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+        rows.append(e[:, 0])
+        cols.append(e[:, 1])
+        loose[faces.ravel()] = False
+    if loose.any():
+        k = min(POINT_GRAPH_NEIGHBORS, n - 1)
+        tree = cKDTree(points)
+        q = np.flatnonzero(loose)
+        dist, idx = tree.query(points[q], k=k + 1, workers=-1)
+        ok = (dist[:, 1:] <= POINT_GRAPH_MAX_EDGE * spacing)
+        r = np.repeat(q, k).reshape(-1, k)[ok]
+        rows.append(r)
+        cols.append(idx[:, 1:][ok])
+    if not rows:
+        return sparse.csr_matrix((n, n))
+    r = np.concatenate(rows)
+    c = np.concatenate(cols)
+    length = np.linalg.norm(points[r] - points[c], axis=1) + 1e-12
+    g = sparse.coo_matrix((length, (r, c)), shape=(n, n)).tocsr()
+    return g.maximum(g.T)
+
+
+def geodesic_owner(points: np.ndarray, surface: sparse.csr_matrix, node_ids: np.ndarray) -> np.ndarray:
+    """(N,) index of each point's nearest node along the surface; unreachable points take the nearest in space."""
+    dist, _, sources = csgraph.dijkstra(surface, directed=False, indices=node_ids,
+                                        return_predecessors=True, min_only=True)
+    owner_vertex = sources
+    lost = ~np.isfinite(dist) | (owner_vertex < 0)
+    node_of_vertex = np.full(len(points), -1, dtype=np.int64)
+    node_of_vertex[node_ids] = np.arange(len(node_ids))
+    owner = np.where(lost, -1, node_of_vertex[np.where(lost, 0, owner_vertex)])
+    if lost.any():
+        _, nearest = cKDTree(points[node_ids]).query(points[lost], k=1, workers=-1)
+        owner[lost] = nearest
+    return owner
+
+
+def node_edges(nodes: np.ndarray, owner: np.ndarray, surface: sparse.csr_matrix) -> np.ndarray:
+    """(E, 2) directed node pairs (both directions): surface-adjacent pieces, made one component."""
+    m = len(nodes)
+    s = surface.tocoo()
+    a, b = owner[s.row], owner[s.col]
+    diff = a != b
+    adj = sparse.coo_matrix((np.ones(int(diff.sum())), (a[diff], b[diff])), shape=(m, m)).tocsr()
+    adj = ((adj + adj.T) > 0).astype(np.float64).tocsr()
+    adj = _connect_components(nodes, adj)
+    coo = sparse.triu(adj, k=1).tocoo()
+    pairs = np.stack([coo.row, coo.col], axis=1)
+    return np.concatenate([pairs, pairs[:, ::-1]]).astype(np.int64)
+
+
+def _connect_components(nodes: np.ndarray, adj: sparse.csr_matrix) -> sparse.csr_matrix:
+    """Tie every piece of the node graph to its nearest nodes outside it (a few edges each)."""
+    m = len(nodes)
+    if m < 2:
+        return adj
+    num, labels = csgraph.connected_components(adj, directed=False)
+    if num == 1:
+        return adj
+    extra_r, extra_c = [], []
+    for part in range(num):
+        inside = np.flatnonzero(labels == part)
+        outside = np.flatnonzero(labels != part)
+        tree = cKDTree(nodes[outside])
+        dist, idx = tree.query(nodes[inside], k=1, workers=-1)
+        order = np.argsort(dist)[:COMPONENT_LINKS]
+        extra_r.append(inside[order])
+        extra_c.append(outside[idx[order]])
+    r = np.concatenate(extra_r)
+    c = np.concatenate(extra_c)
+    extra = sparse.coo_matrix((np.ones(len(r)), (r, c)), shape=(m, m)).tocsr()
+    return ((adj + extra + extra.T) > 0).astype(np.float64).tocsr()
+
+
+def blend_weights(points: np.ndarray, nodes: np.ndarray, owner: np.ndarray, edges: np.ndarray,
+                  k: int):
+    """(N, K) node indices and (N, K) weights: the k nearest of each point's own node and its neighbours."""
+    m = len(nodes)
+    order = np.argsort(edges[:, 0], kind="stable")
+    src, dst = edges[order, 0], edges[order, 1]
+    degree = np.bincount(src, minlength=m)
+    width = int(degree.max()) if len(degree) and degree.max() > 0 else 0
+    starts = np.concatenate([[0], np.cumsum(degree)[:-1]])
+    table = np.full((m, width + 1), -1, dtype=np.int64)
+    table[:, 0] = np.arange(m)
+    if width:
+        table[src, 1 + np.arange(len(src)) - starts[src]] = dst
+    cand = table[owner]                                              # (N, C)
+    valid = cand >= 0
+    d = np.linalg.norm(points[:, None, :] - nodes[np.where(valid, cand, 0)], axis=2)
+    d = np.where(valid, d, np.inf)
+    kk = min(k, cand.shape[1])
+    sort = np.argsort(d, axis=1)
+    rows = np.arange(len(points))[:, None]
+    d_sorted = d[rows, sort]
+    chosen = cand[rows, sort[:, :kk]]
+    d_k = d_sorted[:, :kk]
+    if cand.shape[1] > kk:
+        d_max = d_sorted[:, kk]
+    else:
+        d_max = np.full(len(points), np.inf)
+    finite_max = np.where(np.isfinite(d_k), d_k, 0).max(axis=1)
+    d_max = np.where(np.isfinite(d_max), d_max, 1.5 * finite_max + 1e-12)
+    w = np.clip(1.0 - d_k / d_max[:, None], 0.0, None) ** 2
+    w = np.where(np.isfinite(d_k), w, 0.0)
+    total = w.sum(axis=1)
+    dead = total <= 0
+    w[dead] = 0.0
+    w[dead, 0] = 1.0
+    total = w.sum(axis=1)
+    w /= total[:, None]
+    chosen = np.where(w > 0, chosen, chosen[:, :1])
+    return chosen.astype(np.int64), w

@@ -1,0 +1,110 @@
+"""Surface normals and boundary flags, for meshes and for point clouds.
+
+Meshes: area-weighted vertex normals from the faces; boundary vertices are those on
+an edge used by one face only.
+
+Point clouds: a plane fit to the k nearest neighbours of each point (the eigenvector of
+the smallest eigenvalue of the neighbourhood covariance, k about 6 to 20), oriented
+consistently by propagating along a minimum spanning tree of the k-NN graph (Hoppe et
+al. 1992), each connected piece then turned to face away from its centroid. A point is
+on the boundary when its neighbours' centroid lies far off the point, relative to
+their spread: interior points sit in the middle of their neighbourhood.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy import sparse
+from scipy.sparse import csgraph
+from scipy.spatial import cKDTree
+
+BOUNDARY_OFFSET_RATIO = 0.6
+"""A point-cloud point is a boundary point when |centroid(kNN) - p| > this x mean kNN distance."""
+
+
+def mesh_vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(V, 3) unit normals: the sum of incident face normals weighted by area.
+
+    Vertices in no face get a zero normal (callers treat zero as 'unknown').
+    """
+    tri = vertices[faces]                                   # (F, 3, 3)
+    face_n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # (F, 3), length = 2 area
+    corners = faces.ravel()
+    normals = np.stack(
+        [np.bincount(corners, weights=np.repeat(face_n[:, d], 3), minlength=len(vertices)) for d in range(3)],
+        axis=1,
+    )
+    return _unit(normals)
+
+
+def mesh_boundary_vertices(num_vertices: int, faces: np.ndarray) -> np.ndarray:
+    """(V,) bool: vertex lies on an edge that belongs to exactly one face."""
+    edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    uniq, counts = np.unique(edges, axis=0, return_counts=True)
+    flag = np.zeros(num_vertices, dtype=bool)
+    flag[uniq[counts == 1].ravel()] = True
+    return flag
+
+
+def point_cloud_normals(points: np.ndarray, k: int, tree: cKDTree | None = None):
+    """Normals and boundary flags of a point cloud from k-NN plane fits.
+
+    points : (N, 3)
+    Returns normals (N, 3) unit and consistently oriented, boundary (N,) bool, and
+    knn_dist (N,) the mean distance to the k neighbours (used for outlier tests).
+    """
+    n = len(points)
+    k = int(min(k, n - 1))
+    tree = tree or cKDTree(points)
+    dist, idx = tree.query(points, k=k + 1, workers=-1)     # (N, k+1), first column is the point
+    nbr = points[idx]                                       # (N, k+1, 3)
+    centroid = nbr.mean(axis=1)                             # (N, 3)
+    centered = nbr - centroid[:, None, :]
+    cov = np.einsum("nki,nkj->nij", centered, centered)     # (N, 3, 3)
+    _, eigvec = np.linalg.eigh(cov)
+    normals = eigvec[:, :, 0]                               # smallest eigenvalue's vector
+    knn_dist = dist[:, 1:].mean(axis=1)
+    offset = np.linalg.norm(centroid - points, axis=1)
+    boundary = offset > BOUNDARY_OFFSET_RATIO * np.maximum(knn_dist, 1e-300)
+    normals = orient_normals(points, normals, idx[:, 1:])
+    return normals, boundary, knn_dist
+
+
+def orient_normals(points: np.ndarray, normals: np.ndarray, neighbors: np.ndarray) -> np.ndarray:
+    """Flip normals so that neighbours agree, then turn each piece outward.
+
+    neighbors : (N, k) indices of each point's nearest neighbours.
+    The sign of every normal relative to its tree root is the parity of 'flip' edges
+    (n_i . n_j < 0) on the tree path; it is read off a shortest-path distance on the
+    tree where a flip edge costs 1 + L and a plain edge 1, with L larger than any path.
+    """
+    n, k = neighbors.shape
+    rows = np.repeat(np.arange(n), k)
+    cols = neighbors.ravel()
+    dots = np.einsum("ij,ij->i", normals[rows], normals[cols])
+    # MST on weights favouring parallel normals (Hoppe): 1 - |cos| (+eps so no weight is 0)
+    graph = sparse.coo_matrix((1.0 - np.abs(dots) + 1e-6, (rows, cols)), shape=(n, n)).tocsr()
+    graph = graph.maximum(graph.T)
+    tree = csgraph.minimum_spanning_tree(graph).tocoo()
+    tree_dots = np.einsum("ij,ij->i", normals[tree.row], normals[tree.col])
+    big = float(n + 1)
+    cost = np.where(tree_dots < 0, 1.0 + big, 1.0)
+    tree_graph = sparse.coo_matrix((cost, (tree.row, tree.col)), shape=(n, n)).tocsr()
+    tree_graph = tree_graph.maximum(tree_graph.T)
+    num_parts, labels = csgraph.connected_components(tree_graph, directed=False)
+    roots = np.unique(labels, return_index=True)[1]
+    dist = csgraph.dijkstra(tree_graph, directed=False, indices=roots, min_only=True)
+    flips = np.floor(dist / big + 1e-9).astype(np.int64)
+    oriented = np.where((flips % 2 == 1)[:, None], -normals, normals)
+    # each piece faces away from its centroid, by majority
+    counts = np.bincount(labels, minlength=num_parts)[:, None]
+    centroids = np.stack([np.bincount(labels, weights=points[:, d], minlength=num_parts) for d in range(3)], axis=1)
+    centroids /= counts
+    outward = np.einsum("ij,ij->i", oriented, points - centroids[labels])
+    score = np.bincount(labels, weights=np.sign(outward), minlength=num_parts)
+    flip_part = score < 0
+    return np.where(flip_part[labels][:, None], -oriented, oriented)
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    length = np.linalg.norm(v, axis=1, keepdims=True)
+    return np.divide(v, length, out=np.zeros_like(v), where=length > 0)

@@ -1,0 +1,127 @@
+"""The target, prepared once for repeated closest-point queries.
+
+Holds a KD-tree over the usable target points, their normals and boundary flags, and
+for meshes the vertex-to-face table used to project a query onto the nearest triangles.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .geometry import Surface
+from .normals import mesh_boundary_vertices, mesh_vertex_normals, point_cloud_normals
+
+OUTLIER_KNN_RATIO = 3.0
+"""A point-cloud target point is an outlier when its mean k-NN distance exceeds this x the median."""
+
+
+@dataclass
+class PreparedTarget:
+    """points (T, 3), normals (T, 3), boundary (T,) bool, usable (T,) bool (not an outlier).
+
+    For meshes: faces (F, 3) and vertex_faces (T, D) padded with -1.
+    tree indexes points[usable_index].
+    """
+
+    points: np.ndarray
+    normals: np.ndarray
+    boundary: np.ndarray
+    usable_index: np.ndarray
+    tree: cKDTree
+    spacing: float
+    faces: np.ndarray | None = None
+    vertex_faces: np.ndarray | None = None
+
+    def flip_normals(self) -> None:
+        self.normals = -self.normals
+
+
+def prepare_target(surface: Surface, normal_neighbors: int) -> PreparedTarget:
+    """Normals, boundary, outlier filtering and the KD-tree for a target in solver units."""
+    pts = surface.vertices
+    if surface.is_mesh:
+        faces = surface.faces
+        normals = mesh_vertex_normals(pts, faces)
+        boundary = mesh_boundary_vertices(len(pts), faces)
+        used = np.zeros(len(pts), dtype=bool)
+        used[faces.ravel()] = True
+        # unreferenced vertices are loose points: fit their normals from neighbours
+        if not used.all():
+            loose_n, _, _ = point_cloud_normals(pts, normal_neighbors)
+            normals[~used] = loose_n[~used]
+        usable = np.arange(len(pts))
+        edge = pts[faces[:, [1, 2, 0]]] - pts[faces]
+        spacing = float(np.linalg.norm(edge, axis=2).mean())
+        return PreparedTarget(
+            points=pts, normals=normals, boundary=boundary, usable_index=usable,
+            tree=cKDTree(pts), spacing=spacing, faces=faces,
+            vertex_faces=vertex_face_table(len(pts), faces),
+        )
+    tree_all = cKDTree(pts)
+    normals, boundary, knn_dist = point_cloud_normals(pts, normal_neighbors, tree=tree_all)
+    median = float(np.median(knn_dist))
+    inlier = knn_dist <= OUTLIER_KNN_RATIO * median
+    usable = np.flatnonzero(inlier)
+    if len(usable) < 4:
+        usable = np.arange(len(pts))
+    tree = tree_all if len(usable) == len(pts) else cKDTree(pts[usable])
+    return PreparedTarget(points=pts, normals=normals, boundary=boundary, usable_index=usable,
+                          tree=tree, spacing=median)
+
+
+def vertex_face_table(num_vertices: int, faces: np.ndarray) -> np.ndarray:
+    """(V, D) indices of the faces around each vertex, padded with -1 (D = max valence)."""
+    corners = faces.ravel()
+    face_ids = np.repeat(np.arange(len(faces)), 3)
+    order = np.argsort(corners, kind="stable")
+    corners, face_ids = corners[order], face_ids[order]
+    counts = np.bincount(corners, minlength=num_vertices)
+    width = int(counts.max()) if len(counts) else 0
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    slot = np.arange(len(corners)) - starts[corners]
+    table = np.full((num_vertices, max(width, 1)), -1, dtype=np.int64)
+    table[corners, slot] = face_ids
+    return table
+
+
+def closest_points_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray):
+    """Closest point on triangle (a, b, c) to p, for arrays of shape (..., 3).
+
+    Returns the points (..., 3) and barycentric coordinates (..., 3).
+    Ericson, Real-Time Collision Detection, 5.1.5, vectorized over the Voronoi regions.
+    """
+    ab, ac, ap = b - a, c - a, p - a
+    d1 = np.einsum("...i,...i", ab, ap)
+    d2 = np.einsum("...i,...i", ac, ap)
+    bp = p - b
+    d3 = np.einsum("...i,...i", ab, bp)
+    d4 = np.einsum("...i,...i", ac, bp)
+    cp = p - c
+    d5 = np.einsum("...i,...i", ab, cp)
+    d6 = np.einsum("...i,...i", ac, cp)
+    va = d3 * d6 - d5 * d4
+    vb = d5 * d2 - d1 * d6
+    vc = d1 * d4 - d3 * d2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        denom = va + vb + vc
+        v = np.where(denom != 0, vb / denom, 0.0)
+        w = np.where(denom != 0, vc / denom, 0.0)
+        bary = np.stack([1 - v - w, v, w], axis=-1)                      # interior
+        # Ericson tests A, B, AB, C, AC, BC in that order and returns at the first hit;
+        # applying the overrides in reverse order gives the same winner.
+        t_bc = np.clip(np.where((d4 - d3) + (d5 - d6) != 0, (d4 - d3) / ((d4 - d3) + (d5 - d6)), 0.0), 0, 1)
+        on_bc = (va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0)
+        bary = np.where(on_bc[..., None], np.stack([np.zeros_like(t_bc), 1 - t_bc, t_bc], -1), bary)
+        t_ac = np.clip(np.where(d2 - d6 != 0, d2 / (d2 - d6), 0.0), 0, 1)
+        on_ac = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
+        bary = np.where(on_ac[..., None], np.stack([1 - t_ac, np.zeros_like(t_ac), t_ac], -1), bary)
+        bary = np.where(((d6 >= 0) & (d5 <= d6))[..., None], [0.0, 0.0, 1.0], bary)
+        t_ab = np.clip(np.where(d1 - d3 != 0, d1 / (d1 - d3), 0.0), 0, 1)
+        on_ab = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
+        bary = np.where(on_ab[..., None], np.stack([1 - t_ab, t_ab, np.zeros_like(t_ab)], -1), bary)
+        bary = np.where(((d3 >= 0) & (d4 <= d3))[..., None], [0.0, 1.0, 0.0], bary)
+        bary = np.where(((d1 <= 0) & (d2 <= 0))[..., None], [1.0, 0.0, 0.0], bary)
+    point = bary[..., 0:1] * a + bary[..., 1:2] * b + bary[..., 2:3] * c
+    return point, bary
