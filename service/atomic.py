@@ -11,6 +11,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import BinaryIO
 
+FILE_MODE = 0o644
+"""Results are ordinary readable files (mkstemp alone would make them 0600)."""
+
 
 def atomic_write(path: Path, write: Callable[[BinaryIO], None]) -> str:
     """Write `path` through `write(fh)`; returns the SHA-256 hex digest of what was written."""
@@ -19,6 +22,7 @@ def atomic_write(path: Path, write: Callable[[BinaryIO], None]) -> str:
     fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     tmp = Path(tmp_name)
     try:
+        os.fchmod(fd, FILE_MODE)
         with os.fdopen(fd, "wb") as raw:
             hashing = _HashingWriter(raw)
             write(hashing)

@@ -14,7 +14,7 @@ from pathlib import Path
 import solver
 
 from . import ingest
-from .processes import ignore_sigint, kill, mp_context
+from .processes import child_init, kill, mp_context
 
 
 class ParserPool:
@@ -25,7 +25,7 @@ class ParserPool:
 
     def start(self) -> None:
         self._executor = ProcessPoolExecutor(max_workers=self._workers, mp_context=mp_context(),
-                                             initializer=ignore_sigint)
+                                             initializer=child_init)
 
     def stop(self) -> None:
         with self._lock:

@@ -6,6 +6,7 @@ import multiprocessing
 import multiprocessing.context
 import os
 import signal
+import sys
 
 PRELOAD = ["solver", "service.worker", "service.ingest"]
 
@@ -26,6 +27,25 @@ def kill(pid: int) -> None:
         pass
 
 
-def ignore_sigint() -> None:
-    """Pool initializer: leave Ctrl-C to the service, which ends its children itself."""
+def child_init() -> None:
+    """Pool initializer: leave Ctrl-C to the service (it ends its children itself), and on Linux
+    die with the parent, so a service killed with SIGKILL leaves no solver running behind it."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _die_with_parent()
+
+
+PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+    except OSError:
+        return
+    libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    if os.getppid() == 1:  # the parent died before prctl took effect
+        os._exit(1)

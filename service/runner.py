@@ -27,7 +27,7 @@ import solver
 
 from . import worker
 from .layout import DataLayout
-from .processes import ignore_sigint, kill, mp_context
+from .processes import child_init, kill, mp_context
 from .records import JobError, JobRecord, JobStatus, StopReason
 from .settings import Settings
 from .store import JobStore
@@ -50,7 +50,7 @@ class _Slot:
 
     def start(self) -> None:
         self.executor = ProcessPoolExecutor(max_workers=1, mp_context=self._ctx,
-                                            initializer=ignore_sigint)
+                                            initializer=child_init)
         self.pid_future = asyncio.wrap_future(self.executor.submit(worker.warm_up))
         self.pid_future.add_done_callback(lambda f: f.exception())  # a dead warm-up is seen at submit
 

@@ -1,0 +1,156 @@
+"""Test helpers: a real `deformreg serve` in a subprocess, small meshes, upload/submit/wait shortcuts."""
+from __future__ import annotations
+
+import io
+import os
+import signal
+import socket
+import sqlite3
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import httpx
+import numpy as np
+import trimesh
+
+FAST = {"stiffness_stages": 2, "max_iterations": 5, "node_count": 50}
+"""Real solver parameters that finish a 642-vertex job in well under a second."""
+MEDIUM = {"stiffness_stages": 8, "max_iterations": 20, "tolerance": 1e-9, "node_count": 100}
+"""A few seconds of solving: long enough to be caught running."""
+ENDLESS = {"stiffness_stages": 50, "max_iterations": 1000, "tolerance": 1e-12, "node_count": 100}
+"""Many minutes of solving: only ever cancelled or killed."""
+PROBLEM_JSON = "application/problem+json"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class Server:
+    data_dir: Path
+    env: dict[str, str]
+    log_path: Path
+    port: int = field(default_factory=free_port)
+    proc: subprocess.Popen | None = None
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def start(self, timeout: float = 60.0) -> "Server":
+        env = {**os.environ, "DEFORMREG_DATA_DIR": str(self.data_dir), **self.env}
+        log = open(self.log_path, "ab")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "service.cli", "serve", "--port", str(self.port), "--log-level", "warning"],
+            env=env, stdout=log, stderr=subprocess.STDOUT, cwd=self.data_dir.parent, start_new_session=True)
+        log.close()
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"server exited with {self.proc.returncode}:\n{self.log_path.read_text()}")
+            try:
+                if httpx.get(f"{self.url}/healthz", timeout=1).status_code == 200:
+                    return self
+            except httpx.TransportError:
+                pass
+            time.sleep(0.1)
+        raise RuntimeError(f"server did not come up:\n{self.log_path.read_text()}")
+
+    def kill_hard(self) -> None:
+        """SIGKILL the service process itself (not its group): a crash."""
+        self.proc.send_signal(signal.SIGKILL)
+        self.proc.wait(10)
+
+    def stop(self) -> None:
+        if self.proc is None:
+            return
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(15)
+            except subprocess.TimeoutExpired:
+                pass
+        try:  # anything left in its session (solver processes, the forkserver)
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        self.proc.wait(10)
+
+    def client(self, **kw) -> httpx.Client:
+        return httpx.Client(base_url=self.url, timeout=30, **kw)
+
+    def db(self) -> sqlite3.Connection:
+        return sqlite3.connect(self.data_dir / "jobs.sqlite3", timeout=10)
+
+    def worker_pid(self, job_id: str) -> int | None:
+        with self.db() as c:
+            row = c.execute("SELECT worker_pid FROM jobs WHERE id = ?", (job_id,)).fetchone()
+        return None if row is None else row[0]
+
+
+def sphere(subdivisions: int = 3) -> trimesh.Trimesh:
+    return trimesh.creation.icosphere(subdivisions=subdivisions)
+
+
+def squashed(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    """A smooth, known deformation of `mesh`: an anisotropic scale plus a bulge."""
+    v = np.asarray(mesh.vertices) * [1.2, 1.0, 0.9]
+    v[:, 2] += 0.1 * np.exp(-((v[:, 0] - 0.5) ** 2 + v[:, 1] ** 2) / 0.2)
+    return trimesh.Trimesh(v, mesh.faces, process=False)
+
+
+def ply_bytes(mesh: trimesh.Trimesh | trimesh.PointCloud) -> bytes:
+    return mesh.export(file_type="ply")
+
+
+def upload(client: httpx.Client, data: bytes, filename: str = "mesh.ply") -> httpx.Response:
+    return client.post("/v1/geometries", files={"file": (filename, data)})
+
+
+def upload_pair(client: httpx.Client, source=None, target=None) -> tuple[str, str]:
+    source = source if source is not None else sphere()
+    target = target if target is not None else squashed(source)
+    s = upload(client, ply_bytes(source), "source.ply")
+    t = upload(client, ply_bytes(target), "target.ply")
+    assert s.status_code == 201, s.text
+    assert t.status_code == 201, t.text
+    return s.json()["id"], t.json()["id"]
+
+
+def submit(client: httpx.Client, source: str, target: str, params: dict, **extra) -> dict:
+    r = client.post("/v1/jobs", json={"source": source, "target": target, "params": params, **extra})
+    assert r.status_code == 202, r.text
+    return r.json()
+
+
+def wait_for(client: httpx.Client, job_id: str, statuses=("succeeded", "failed", "cancelled"),
+             timeout: float = 60.0, predicate=None) -> dict:
+    deadline = time.monotonic() + timeout
+    while True:
+        job = client.get(f"/v1/jobs/{job_id}").json()
+        if job["status"] in statuses and (predicate is None or predicate(job)):
+            return job
+        if time.monotonic() > deadline:
+            raise AssertionError(f"job {job_id} still {job['status']} after {timeout} s: {job}")
+        time.sleep(0.05)
+
+
+def wait_running_with_progress(client: httpx.Client, job_id: str, timeout: float = 60.0) -> dict:
+    return wait_for(client, job_id, ("running",), timeout, predicate=lambda j: j["progress"] is not None)
+
+
+def load_glb(data: bytes):
+    scene = trimesh.load(io.BytesIO(data), file_type="glb", process=False, maintain_order=True)
+    geoms = list(scene.geometry.values()) if isinstance(scene, trimesh.Scene) else [scene]
+    assert len(geoms) == 1
+    return geoms[0]
+
+
+def files_under(root: Path) -> set[Path]:
+    return {p for p in root.rglob("*") if p.is_file()}
