@@ -6,6 +6,7 @@ A parser process that dies on a hostile file (a crash, out of memory) costs that
 from __future__ import annotations
 
 import asyncio
+import os
 import threading
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -25,7 +26,7 @@ class ParserPool:
 
     def start(self) -> None:
         self._executor = ProcessPoolExecutor(max_workers=self._workers, mp_context=mp_context(),
-                                             initializer=child_init)
+                                             initializer=child_init, initargs=(os.getpid(),))
 
     def stop(self) -> None:
         with self._lock:

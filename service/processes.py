@@ -5,8 +5,10 @@ from __future__ import annotations
 import multiprocessing
 import multiprocessing.context
 import os
+import select
 import signal
-import sys
+import threading
+import time
 
 PRELOAD = ["solver", "service.worker", "service.ingest"]
 
@@ -27,25 +29,35 @@ def kill(pid: int) -> None:
         pass
 
 
-def child_init() -> None:
-    """Pool initializer: leave Ctrl-C to the service (it ends its children itself), and on Linux
-    die with the parent, so a service killed with SIGKILL leaves no solver running behind it."""
+def child_init(service_pid: int) -> None:
+    """Pool initializer: leave Ctrl-C to the service (it ends its children itself), and exit
+    when the service process is gone, so a service killed with SIGKILL leaves no solver behind.
+
+    (PR_SET_PDEATHSIG would not do: under forkserver the parent is the fork server, which
+    itself lives as long as any of its children.)
+    """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    _die_with_parent()
+    threading.Thread(target=_exit_with, args=(service_pid,), name="deformreg-watchdog", daemon=True).start()
 
 
-PR_SET_PDEATHSIG = 1
+WATCHDOG_POLL_S = 1.0
 
 
-def _die_with_parent() -> None:
-    if not sys.platform.startswith("linux"):
-        return
-    import ctypes
-
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-    except OSError:
-        return
-    libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
-    if os.getppid() == 1:  # the parent died before prctl took effect
+def _exit_with(service_pid: int) -> None:
+    pidfd = None
+    if hasattr(os, "pidfd_open"):
+        try:
+            pidfd = os.pidfd_open(service_pid)
+        except OSError:
+            pidfd = None
+    if pidfd is not None:
+        select.select([pidfd], [], [])  # readable once the process has exited
         os._exit(1)
+    while True:
+        try:
+            os.kill(service_pid, 0)
+        except ProcessLookupError:
+            os._exit(1)
+        except PermissionError:
+            pass
+        time.sleep(WATCHDOG_POLL_S)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import os
 import multiprocessing.context
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -50,7 +51,7 @@ class _Slot:
 
     def start(self) -> None:
         self.executor = ProcessPoolExecutor(max_workers=1, mp_context=self._ctx,
-                                            initializer=child_init)
+                                            initializer=child_init, initargs=(os.getpid(),))
         self.pid_future = asyncio.wrap_future(self.executor.submit(worker.warm_up))
         self.pid_future.add_done_callback(lambda f: f.exception())  # a dead warm-up is seen at submit
 
