@@ -1,0 +1,75 @@
+"""The deformreg command: local register (with files, and the built-in demo) and submit against a server."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+
+from .helpers import FAST, load_glb, ply_bytes, sphere, squashed
+
+
+def _run(args, cwd, timeout=120):
+    return subprocess.run([sys.executable, "-m", "service.cli", *args], cwd=cwd, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def _write_inputs(tmp_path):
+    source = sphere()
+    (tmp_path / "source.ply").write_bytes(ply_bytes(source))
+    (tmp_path / "target.ply").write_bytes(ply_bytes(squashed(source)))
+    (tmp_path / "params.json").write_text(json.dumps(FAST))
+    (tmp_path / "landmarks.txt").write_text("0 0.0 0.0 0.9\n10 0.1 0.2 0.9\n")
+    return source
+
+
+def _check_outputs(glb, json_path, source):
+    mesh = load_glb(glb.read_bytes())
+    assert len(mesh.vertices) == len(source.vertices)
+    np.testing.assert_array_equal(mesh.faces, source.faces)
+    doc = json.loads(json_path.read_text())
+    assert set(doc) == {"vertices", "correspondences", "metrics"}
+    np.testing.assert_allclose(mesh.vertices, doc["vertices"], atol=1e-5)
+
+
+def test_register_locally(tmp_path):
+    source = _write_inputs(tmp_path)
+    r = _run(["register", "source.ply", "target.ply", "-o", "out.glb", "--json", "out.json",
+              "--params", "params.json", "--landmarks", "landmarks.txt"], tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "deform" in r.stderr  # the progress line
+    _check_outputs(tmp_path / "out.glb", tmp_path / "out.json", source)
+
+
+def test_register_reports_bad_input(tmp_path):
+    (tmp_path / "bad.ply").write_bytes(b"ply\ngarbage")
+    (tmp_path / "params.json").write_text('{"speed": 3}')
+    _write_inputs(tmp_path)
+    r = _run(["register", "bad.ply", "target.ply"], tmp_path)
+    assert r.returncode == 2 and "error" in r.stderr and "Traceback" not in r.stderr
+    (tmp_path / "params.json").write_text('{"speed": 3}')
+    r = _run(["register", "source.ply", "target.ply", "--params", "params.json"], tmp_path)
+    assert r.returncode == 2 and "speed" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_demo_runs_with_no_arguments(tmp_path):
+    r = _run(["register"], tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "error against the known deformation" in r.stdout
+    assert (tmp_path / "deformreg-demo.glb").stat().st_size > 0
+    doc = json.loads((tmp_path / "deformreg-demo.json").read_text())
+    assert len(doc["vertices"]) == len(load_glb((tmp_path / "deformreg-demo.glb").read_bytes()).vertices)
+
+
+def test_submit_waits_and_downloads(make_server, tmp_path):
+    server = make_server(DEFORMREG_WORKERS=1, DEFORMREG_API_KEYS='["s3cret"]')
+    source = _write_inputs(tmp_path)
+    denied = _run(["submit", "source.ply", "target.ply", "--server", server.url], tmp_path)
+    assert denied.returncode == 1 and "401" in denied.stderr
+    r = _run(["submit", "source.ply", "target.ply", "--server", server.url, "--params", "params.json",
+              "--landmarks", "landmarks.txt", "--api-key", "s3cret", "--wait", "-o", "r.glb", "--json", "r.json"],
+             tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "succeeded" in r.stdout
+    _check_outputs(tmp_path / "r.glb", tmp_path / "r.json", source)

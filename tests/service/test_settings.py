@@ -1,0 +1,41 @@
+"""Settings, API keys and result retention."""
+from __future__ import annotations
+
+import time
+
+import httpx
+
+from service.settings import Settings
+
+from .helpers import FAST, submit, upload_pair, wait_for
+
+
+def test_settings_from_environment(monkeypatch, tmp_path):
+    monkeypatch.setenv("DEFORMREG_DATA_DIR", str(tmp_path))
+    monkeypatch.setenv("DEFORMREG_WORKERS", "3")
+    monkeypatch.setenv("DEFORMREG_API_KEYS", '["a", "b"]')
+    s = Settings()
+    assert s.data_dir == tmp_path and s.workers == 3 and s.api_keys == ["a", "b"]
+    assert len(s.api_key_hashes) == 2 and "a" not in s.api_key_hashes
+    monkeypatch.delenv("DEFORMREG_WORKERS")
+    assert Settings().workers >= 1
+
+
+def test_api_keys_and_result_expiry(make_server):
+    server = make_server(DEFORMREG_WORKERS=1, DEFORMREG_API_KEYS='["k1", "k2"]', DEFORMREG_RESULT_TTL_S=1)
+    assert httpx.get(f"{server.url}/healthz").status_code == 200  # open
+    with server.client() as anon:
+        r = anon.get("/v1/jobs")
+        assert r.status_code == 401 and r.headers["content-type"] == "application/problem+json"
+        assert anon.get("/v1/jobs", headers={"X-API-Key": "wrong"}).status_code == 401
+        assert anon.get("/v1/jobs", headers={"Authorization": "Bearer k2"}).status_code == 200
+    with server.client(headers={"X-API-Key": "k1"}) as c:
+        src, tgt = upload_pair(c)
+        job = wait_for(c, submit(c, src, tgt, FAST)["id"])
+        assert job["status"] == "succeeded"
+        deadline = time.monotonic() + 10
+        while c.get(job["links"]["result_glb"]).status_code != 410:
+            assert time.monotonic() < deadline, "results did not expire"
+            time.sleep(0.2)
+        assert c.get(job["links"]["self"]).json()["results_expired"] is True
+        assert not (server.data_dir / "jobs" / job["id"] / "result.glb").exists()
