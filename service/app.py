@@ -14,6 +14,7 @@ from importlib.metadata import PackageNotFoundError, version
 from fastapi import Depends, FastAPI
 
 from . import problems
+from .body_limit import BodyLimitMiddleware
 from .deps import Services, require_api_key
 from .layout import DataLayout
 from .parser_pool import ParserPool
@@ -65,6 +66,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     app = FastAPI(title="deformreg", version=_version(), description=DESCRIPTION, lifespan=lifespan)
     problems.install(app)
+    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_request_bytes)
     app.include_router(health.router)
     secured = [Depends(require_api_key)]
     app.include_router(geometries.router, prefix="/v1", dependencies=secured)

@@ -222,6 +222,10 @@ class Runner:
         if running is not None and running.killed_for is not None:
             await self._stopped(job, running.killed_for)
             return
+        pending = await asyncio.to_thread(self._store.stop_reason, job.id)
+        if pending is not None:  # it was being cancelled or timed out anyway: do not run it again
+            await self._stopped(job, pending)
+            return
         detail = ("the solver process running this job died unexpectedly "
                   "(killed, or out of memory)")
         if job.attempts < self._settings.max_attempts:

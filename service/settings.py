@@ -30,6 +30,8 @@ class Settings(BaseSettings):
     workers: int = Field(default_factory=_default_workers, ge=1, le=256,
                          description="Solver processes running jobs at the same time (default: core count).")
     max_upload_bytes: int = Field(256 * 1024 * 1024, ge=1, description="Largest accepted upload, in bytes.")
+    max_request_bytes: int = Field(16 * 1024 * 1024, ge=1024,
+                                   description="Largest accepted JSON request body (uploads have their own limit).")
     max_vertices: int = Field(2_000_000, ge=4, description="Most vertices (or points) an uploaded geometry may have.")
     max_landmarks: int = Field(10_000, ge=0, description="Most landmark pairs in one job.")
     max_queued_jobs: int = Field(1000, ge=1, description="Queued jobs beyond which new submissions get 503.")

@@ -61,6 +61,7 @@ def run_job(spec: JobSpec) -> JobOutcome:
     store = JobStore(Path(spec.db_path), create=False)
     try:
         store.set_worker_pid(spec.job_id, os.getpid())
+        _remove_stale_temp_files(Path(spec.glb_path).parent)
         source = load_stored(Path(spec.source_path))
         target = load_stored(Path(spec.target_path))
         params = solver.RegistrationParams.model_validate(spec.params)
@@ -107,3 +108,10 @@ class _ProgressReporter:
     def final(self) -> None:
         if self._latest is not None:
             self._store.set_progress(self._job_id, {**self._latest, "fraction": 1.0})
+
+
+def _remove_stale_temp_files(job_dir: Path) -> None:
+    """Temp files of an earlier run of this job that died mid-write (see service.atomic)."""
+    if job_dir.is_dir():
+        for stale in job_dir.glob(".result.*.tmp"):
+            stale.unlink(missing_ok=True)

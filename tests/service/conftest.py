@@ -30,7 +30,7 @@ def shared_server(tmp_path_factory):
     data_dir = root / "data"
     data_dir.mkdir()
     server = Server(data_dir=data_dir, env={"DEFORMREG_WORKERS": "2", "DEFORMREG_MAX_UPLOAD_BYTES": "200000",
-                                            "DEFORMREG_MAX_VERTICES": "5000"},
+                                            "DEFORMREG_MAX_VERTICES": "5000", "DEFORMREG_MAX_REQUEST_BYTES": "100000"},
                     log_path=root / "server.log")
     server.start()
     yield server

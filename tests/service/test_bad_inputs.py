@@ -164,3 +164,18 @@ def test_finished_job_cannot_be_cancelled(shared_server, pair):
         assert job["status"] == "succeeded"
         _assert_problem(c.delete(f"/v1/jobs/{job['id']}"), 409)
 
+
+
+def test_oversized_json_body_gets_413(shared_server, pair):
+    src, tgt = pair
+    big = {"source": src, "target": tgt,
+           "landmarks": {"source_indices": [1] * 20_000, "target_points": [[0.0, 0.0, 0.0]] * 20_000}}
+    with shared_server.client() as c:
+        _assert_problem(c.post("/v1/jobs", json=big), 413)
+
+        def chunks():
+            data = json.dumps(big).encode()
+            for i in range(0, len(data), 8192):
+                yield data[i:i + 8192]
+        r = c.post("/v1/jobs", content=chunks(), headers={"content-type": "application/json"})
+        assert r.status_code in (400, 413) and r.headers["content-type"] == PROBLEM_JSON
