@@ -56,7 +56,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         await runner.start()
         app.state.services = Services(settings=settings, layout=layout, store=store, runner=runner,
                                       parser=parser, api_key_hashes=settings.api_key_hashes)
-        log.info("deformreg: data in %s, %d workers", layout.root, settings.workers)
+        log.info("data in %s, %d workers", layout.root, settings.workers)
         try:
             yield
         finally:

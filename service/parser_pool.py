@@ -15,7 +15,7 @@ from pathlib import Path
 import solver
 
 from . import ingest
-from .processes import child_init, kill, mp_context
+from .processes import child_init, mp_context, shutdown_pool
 
 
 class ParserPool:
@@ -31,10 +31,7 @@ class ParserPool:
     def stop(self) -> None:
         with self._lock:
             if self._executor is not None:
-                pids = list(getattr(self._executor, "_processes", None) or {})
-                self._executor.shutdown(wait=False, cancel_futures=True)
-                for pid in pids:
-                    kill(pid)
+                shutdown_pool(self._executor)
                 self._executor = None
 
     async def parse(self, upload: Path, file_type: str, out_path: Path, max_vertices: int) -> ingest.GeometryInfo:

@@ -9,6 +9,7 @@ import select
 import signal
 import threading
 import time
+from concurrent.futures import ProcessPoolExecutor
 
 PRELOAD = ["solver", "service.worker", "service.ingest"]
 
@@ -27,6 +28,15 @@ def kill(pid: int) -> None:
         os.kill(pid, signal.SIGKILL)
     except ProcessLookupError:
         pass
+
+
+def shutdown_pool(executor: ProcessPoolExecutor) -> None:
+    """End a pool now: a solve can take minutes, so its processes are killed, not awaited."""
+    pids = list(getattr(executor, "_processes", None) or {})  # private, hence the fallback
+    executor.shutdown(wait=False, cancel_futures=True)
+    for pid in pids:
+        kill(pid)
+    executor.shutdown(wait=True)  # returns once the pool's manager thread has seen them go
 
 
 def child_init(service_pid: int) -> None:

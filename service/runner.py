@@ -28,7 +28,7 @@ import solver
 
 from . import worker
 from .layout import DataLayout
-from .processes import child_init, kill, mp_context
+from .processes import child_init, kill, mp_context, shutdown_pool
 from .records import JobError, JobRecord, JobStatus, StopReason
 from .settings import Settings
 from .store import JobStore
@@ -62,10 +62,7 @@ class _Slot:
     def shutdown(self) -> None:
         if self.executor is None:
             return
-        pids = list(getattr(self.executor, "_processes", None) or {})
-        self.executor.shutdown(wait=False, cancel_futures=True)
-        for pid in pids:  # a solve can take minutes; do not wait for it on shutdown
-            kill(pid)
+        shutdown_pool(self.executor)
         self.executor = None
 
     async def pid(self) -> int | None:

@@ -2,6 +2,7 @@
 one line per stage otherwise, so logs stay readable)."""
 from __future__ import annotations
 
+import math
 import sys
 from typing import TextIO
 
@@ -18,7 +19,7 @@ class ProgressLine:
         width = 20
         filled = int(round(max(0.0, min(1.0, fraction)) * width))
         where = f"stage {stage_index + 1}/{num_stages}" if stage == "deform" else ""
-        energy_text = f"energy {energy:.3e}" if energy is not None else ""
+        energy_text = f"energy {energy:.3e}" if energy is not None and math.isfinite(energy) else ""
         text = (f"{stage:<8} {where:<11} iter {iteration:>3}  {energy_text:<18} "
                 f"[{'#' * filled}{'.' * (width - filled)}] {fraction * 100:5.1f}%")
         if self._tty:

@@ -80,3 +80,17 @@ def test_crash_and_restart_loses_nothing(make_server, tmp_path):
     except ProcessLookupError:
         alive = False
     assert not alive, f"solver process {old_worker} of the killed service is still running"
+
+
+def test_a_dying_worker_leaves_the_other_workers_jobs_alone(make_server):
+    server = make_server(DEFORMREG_WORKERS=2, DEFORMREG_MAX_ATTEMPTS=1)
+    with server.client() as c:
+        src, tgt = upload_pair(c)
+        victim = submit(c, src, tgt, ENDLESS)
+        bystander = submit(c, src, tgt, MEDIUM)
+        wait_running_with_progress(c, victim["id"])
+        wait_running_with_progress(c, bystander["id"])
+        _kill_worker(server, victim["id"])
+        assert wait_for(c, victim["id"], timeout=30)["error"]["code"] == "worker_died"
+        done = wait_for(c, bystander["id"], timeout=60)
+        assert done["status"] == "succeeded" and done["attempts"] == 1
