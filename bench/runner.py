@@ -1,0 +1,104 @@
+"""Run one (case, method) in a fresh spawned process, with a time cap.
+
+Time: perf_counter around the method call only (imports and case loading excluded).
+Memory: the worker's ru_maxrss (peak resident set of that fresh process, which includes the
+interpreter and the imported libraries, about the same for every method: every worker imports all
+of them before the clock starts), and the RSS just before the call, so the growth can be read too.
+A method that raises, dies or runs past the cap comes back as a failure with its reason.
+"""
+from __future__ import annotations
+
+import multiprocessing as mp
+import traceback
+from dataclasses import dataclass, field
+
+from .case import Case
+from .methods import Options
+
+
+@dataclass
+class RunRecord:
+    case: str
+    method: str
+    status: str                    # "ok" or "FAILED"
+    reason: str | None = None
+    wall_s: float | None = None
+    peak_rss_mb: float | None = None
+    rss_before_mb: float | None = None
+    iterations: int | None = None
+    metrics: dict = field(default_factory=dict)
+    details: dict = field(default_factory=dict)
+
+
+def _rss_mb() -> float | None:
+    try:
+        with open("/proc/self/statm") as fh:
+            import os
+            return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1024**2
+    except OSError:
+        return None
+
+
+def _import_everything() -> None:
+    """Load every method's libraries before timing, so import cost and RSS baseline are alike."""
+    import scipy.sparse.linalg  # noqa: F401
+    import trimesh.registration  # noqa: F401
+    for optional in ("pycpd", "solver", "rtree"):
+        try:
+            __import__(optional)
+        except Exception:  # an absent or broken optional library shows up when its method runs
+            pass
+
+
+def _worker(conn, method_name: str, case: Case, options: Options) -> None:
+    import resource
+    import time
+
+    from .methods import METHODS
+    try:
+        _import_everything()
+        before = _rss_mb()
+        t0 = time.perf_counter()
+        out = METHODS[method_name].run(case, options)
+        wall = time.perf_counter() - t0
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
+        conn.send({"ok": True, "vertices": out.vertices, "iterations": out.iterations, "details": out.details,
+                   "wall_s": wall, "peak_rss_mb": peak, "rss_before_mb": before})
+    except BaseException as exc:  # report every failure of the method, whatever its type
+        tb = traceback.format_exc(limit=6)
+        conn.send({"ok": False, "reason": f"{type(exc).__name__}: {str(exc).strip()[:300]}", "traceback": tb})
+    finally:
+        conn.close()
+
+
+def run_isolated(case: Case, method_name: str, options: Options, timeout_s: float):
+    """Returns (record, vertices or None)."""
+    ctx = mp.get_context("spawn")
+    recv, send = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_worker, args=(send, method_name, case, options), daemon=True)
+    proc.start()
+    send.close()
+    rec = RunRecord(case=case.name, method=method_name, status="FAILED")
+    try:
+        if not recv.poll(timeout_s):
+            rec.reason = f"time cap: no result after {timeout_s:.0f} s (killed)"
+            return rec, None
+        try:
+            msg = recv.recv()
+        except EOFError:
+            proc.join(5)
+            rec.reason = f"worker died (exit code {proc.exitcode})"
+            return rec, None
+    finally:
+        if proc.is_alive():
+            proc.kill()
+        proc.join(5)
+        recv.close()
+    if not msg["ok"]:
+        rec.reason = msg["reason"]
+        rec.details = {"traceback": msg["traceback"]}
+        return rec, None
+    rec.status = "ok"
+    rec.wall_s, rec.peak_rss_mb, rec.rss_before_mb = msg["wall_s"], msg["peak_rss_mb"], msg["rss_before_mb"]
+    rec.iterations, rec.details = msg["iterations"], msg["details"]
+    return rec, msg["vertices"]
