@@ -23,6 +23,13 @@ MEDIUM = {"stiffness_stages": 8, "max_iterations": 20, "tolerance": 1e-9, "node_
 ENDLESS = {"stiffness_stages": 50, "max_iterations": 1000, "tolerance": 1e-12, "node_count": 100}
 """Many minutes of solving: only ever cancelled or killed."""
 PROBLEM_JSON = "application/problem+json"
+REPO = Path(__file__).resolve().parents[2]
+
+
+def child_env(**extra: str) -> dict[str, str]:
+    """The environment for a subprocess: this checkout's packages first, whatever is installed."""
+    path = os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH", "")) if p)
+    return {**os.environ, "PYTHONPATH": path, **extra}
 
 
 def free_port() -> int:
@@ -44,7 +51,7 @@ class Server:
         return f"http://127.0.0.1:{self.port}"
 
     def start(self, timeout: float = 60.0) -> "Server":
-        env = {**os.environ, "DEFORMREG_DATA_DIR": str(self.data_dir), **self.env}
+        env = child_env(DEFORMREG_DATA_DIR=str(self.data_dir), **self.env)
         log = open(self.log_path, "ab")
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "service.cli", "serve", "--port", str(self.port), "--log-level", "warning"],

@@ -7,12 +7,12 @@ import sys
 
 import numpy as np
 
-from .helpers import FAST, load_glb, ply_bytes, sphere, squashed
+from .helpers import FAST, child_env, load_glb, ply_bytes, sphere, squashed
 
 
 def _run(args, cwd, timeout=120):
     return subprocess.run([sys.executable, "-m", "service.cli", *args], cwd=cwd, capture_output=True,
-                          text=True, timeout=timeout)
+                          text=True, timeout=timeout, env=child_env())
 
 
 def _write_inputs(tmp_path):
