@@ -5,6 +5,7 @@ directory, the store, the upload parser pool and the runner, and closes them in 
 """
 from __future__ import annotations
 
+import asyncio
 import logging
 import shutil
 from collections.abc import AsyncIterator
@@ -61,7 +62,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             yield
         finally:
             await runner.stop()
-            parser.stop()
+            await asyncio.to_thread(parser.stop)
             store.close()
 
     app = FastAPI(title="deformreg", version=_version(), description=DESCRIPTION, lifespan=lifespan)

@@ -29,9 +29,10 @@ class ParserPool:
                                              initializer=child_init, initargs=(os.getpid(),))
 
     def stop(self) -> None:
+        """Blocking: call from a thread."""
         with self._lock:
             if self._executor is not None:
-                shutdown_pool(self._executor)
+                shutdown_pool(self._executor, wait=True)
                 self._executor = None
 
     async def parse(self, upload: Path, file_type: str, out_path: Path, max_vertices: int) -> ingest.GeometryInfo:
@@ -52,5 +53,5 @@ class ParserPool:
     def _replace(self, broken: ProcessPoolExecutor) -> None:
         with self._lock:
             if self._executor is broken:
-                broken.shutdown(wait=False, cancel_futures=True)
+                shutdown_pool(broken, wait=False)
                 self.start()

@@ -30,13 +30,18 @@ def kill(pid: int) -> None:
         pass
 
 
-def shutdown_pool(executor: ProcessPoolExecutor) -> None:
-    """End a pool now: a solve can take minutes, so its processes are killed, not awaited."""
+def shutdown_pool(executor: ProcessPoolExecutor, *, wait: bool) -> None:
+    """End a pool now: a solve can take minutes, so its processes are killed, not awaited.
+
+    With wait=True, return once the pool's manager thread has seen them go (blocks: call it
+    from a thread, never from the event loop).
+    """
     pids = list(getattr(executor, "_processes", None) or {})  # private, hence the fallback
     executor.shutdown(wait=False, cancel_futures=True)
     for pid in pids:
         kill(pid)
-    executor.shutdown(wait=True)  # returns once the pool's manager thread has seen them go
+    if wait:
+        executor.shutdown(wait=True)
 
 
 def child_init(service_pid: int) -> None:

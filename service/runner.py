@@ -56,13 +56,16 @@ class _Slot:
         self.pid_future.add_done_callback(lambda f: f.exception())  # a dead warm-up is seen at submit
 
     def rebuild(self) -> None:
-        self.shutdown()
+        """Replace a broken pool (called on the event loop: does not wait for the old one)."""
+        if self.executor is not None:
+            shutdown_pool(self.executor, wait=False)
         self.start()
 
     def shutdown(self) -> None:
+        """Blocking: call from a thread."""
         if self.executor is None:
             return
-        shutdown_pool(self.executor)
+        shutdown_pool(self.executor, wait=True)
         self.executor = None
 
     async def pid(self) -> int | None:
@@ -115,8 +118,7 @@ class Runner:
         for task in (self._loop_task, self._sweep_task, *self._tasks):
             if task is not None:
                 task.cancel()
-        for slot in self._slots:
-            slot.shutdown()
+        await asyncio.gather(*(asyncio.to_thread(slot.shutdown) for slot in self._slots))
         await asyncio.gather(*(t for t in (self._loop_task, self._sweep_task, *self._tasks) if t),
                              return_exceptions=True)
 
