@@ -7,6 +7,7 @@ pull in files by relative URI), checks the vertex limit and writes `<id>.npz` at
 from __future__ import annotations
 
 import io
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -40,6 +41,8 @@ def choose_format(extension: str, head: bytes) -> str:
 def ingest(upload_path: str, file_type: str, out_path: str, max_vertices: int) -> GeometryInfo:
     """Load and validate the upload, write the arrays to `out_path`; raises solver.InvalidGeometryError."""
     data = Path(upload_path).read_bytes()
+    if file_type == "gltf":
+        _refuse_external_references(data)
     surface = solver.load_surface(data, file_type=file_type, name="upload")
     if len(surface.vertices) > max_vertices:
         raise solver.InvalidGeometryError(
@@ -50,6 +53,24 @@ def ingest(upload_path: str, file_type: str, out_path: str, max_vertices: int) -
     atomic_write_bytes(Path(out_path), buffer.getvalue())
     return GeometryInfo(kind=surface.kind, num_vertices=int(len(surface.vertices)),
                         num_faces=int(len(faces)), bounds=surface.bounds.tolist())
+
+
+def _refuse_external_references(data: bytes) -> None:
+    """A .gltf may point at other files by URI; the service never follows them (upload a GLB instead)."""
+    try:
+        doc = json.loads(data)
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise solver.InvalidGeometryError(f"upload: the glTF file is not valid JSON ({exc})") from exc
+    if not isinstance(doc, dict):
+        raise solver.InvalidGeometryError("upload: the glTF file is not a JSON object")
+    for key in ("buffers", "images"):
+        items = doc.get(key) or []
+        for item in items if isinstance(items, list) else []:
+            uri = item.get("uri") if isinstance(item, dict) else None
+            if isinstance(uri, str) and not uri.startswith("data:"):
+                raise solver.InvalidGeometryError(
+                    "upload: the glTF file refers to external files; embed its buffers as data: URIs "
+                    "or upload it as GLB")
 
 
 def load_stored(path: Path) -> solver.Surface:

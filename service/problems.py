@@ -46,8 +46,14 @@ def problem_response(status: int, detail: str, *, title: str | None = None, head
 def _validation_errors(exc: RequestValidationError) -> list[dict[str, Any]]:
     out = []
     for err in exc.errors():
-        out.append({"loc": [str(p) for p in err.get("loc", ())], "msg": str(err.get("msg", "")),
-                    "type": str(err.get("type", ""))})
+        msg = str(err.get("msg", ""))
+        if err.get("type") == "json_invalid":
+            reason = (err.get("ctx") or {}).get("error")
+            where = err.get("loc", ())[-1] if err.get("loc") else "?"
+            msg = f"not valid JSON ({reason} at character {where})" if reason else \
+                f"not valid JSON (at character {where})"
+            err = {**err, "loc": ("body",)}
+        out.append({"loc": [str(p) for p in err.get("loc", ())], "msg": msg, "type": str(err.get("type", ""))})
     return out
 
 

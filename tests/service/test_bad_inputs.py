@@ -49,7 +49,7 @@ UPLOADS = {
     "coincident points": ("p.xyz", b"1 1 1\n" * 10, 422, "coincide"),
     "non-numeric xyz": ("p.xyz", b"1 2 3\na b c\n4 5 6\n7 8 9\n", 422, "numeric"),
     "unknown extension": ("mesh.exe", ply_bytes(sphere(2)), 415, "unsupported"),
-    "gltf with an external buffer uri": ("evil.gltf", _glb_with_external_buffer(), 422, "GLTF"),
+    "gltf with an external buffer uri": ("evil.gltf", _glb_with_external_buffer(), 422, "external"),
     "too many vertices": ("big.xyz", b"\n".join(b"%d 0 %d" % (i, i % 7) for i in range(6000)), 422, "limit"),
 }
 

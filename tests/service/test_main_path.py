@@ -145,3 +145,27 @@ def test_status_calls_stay_fast_while_workers_are_busy(shared_server):
             c.delete(f"/v1/jobs/{job_id}")
         for job_id in jobs:
             assert wait_for(c, job_id, timeout=30)["status"] == "cancelled"
+
+
+def _embedded_gltf(mesh) -> bytes:
+    files = trimesh.exchange.gltf.export_gltf(trimesh.Scene(mesh), embed_buffers=True)
+    return files["model.gltf"]
+
+
+def test_every_supported_format_uploads(shared_server):
+    mesh = sphere(2)
+    n = len(mesh.vertices)
+    cases = {
+        "m.ply": (ply_bytes(mesh), n), "m.obj": (mesh.export(file_type="obj"), n),
+        "m.off": (mesh.export(file_type="off"), n), "m.glb": (mesh.export(file_type="glb"), n),
+        "m.gltf": (_embedded_gltf(mesh), n), "m.stl": (mesh.export(file_type="stl"), 3 * len(mesh.faces)),
+        "no-extension-ply": (ply_bytes(mesh), n), "M.PLY": (ply_bytes(mesh), n),
+    }
+    with shared_server.client() as c:
+        for filename, (data, vertices) in cases.items():
+            r = upload(c, data, filename)
+            assert r.status_code == 201, (filename, r.text)
+            body = r.json()
+            assert body["kind"] == "mesh" and body["num_vertices"] == vertices, (filename, body)
+            assert body["num_faces"] == len(mesh.faces)
+            assert c.get(f"/v1/geometries/{body['id']}").json() == body
