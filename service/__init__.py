@@ -1,9 +1,16 @@
 """deformreg's web service: FastAPI app, job store, process-pool runner, exports and the CLI.
 
-    create_app(settings)  service.app        the ASGI app; its lifespan owns the store and the runner
-    Settings              service.settings   DEFORMREG_* environment variables
-    JobStore              service.store      SQLite (WAL) rows for geometries and jobs
-    Runner                service.runner     dispatcher + process pool, timeouts, crash recovery
-    run_job               service.worker     what runs in a child process
-    write_glb / write_result_json  service.export
+    app.py          create_app(settings): the ASGI app; its lifespan owns the store, the parser pool, the runner
+    settings.py     Settings: DEFORMREG_* environment variables
+    routes/         one router per resource: health, geometries, jobs (and results)
+    deps.py         Annotated dependencies (services, API key, valid ids)
+    schemas.py      request and response bodies; validation.py: checks against stored geometries
+    problems.py     every error as application/problem+json; body_limit.py: cap on JSON bodies
+    uploads.py      streaming multipart receiver (limit, hostile names)
+    ingest.py       parse + validate an upload (runs in parser_pool.py's child process), store as .npz
+    records.py      JobStatus and the rows; store.py: SQLite (WAL) store; layout.py: paths in the data dir
+    runner.py       dispatcher + one single-process pool per worker slot, timeouts, crash recovery
+    worker.py       run_job: what a solver process runs; processes.py: start method, watchdog, kills
+    export.py       result.glb / result.json writers; atomic.py: temp file, fsync, rename
+    cli.py          the deformreg command; client.py: HTTP client for submit; demo.py; terminal.py
 """

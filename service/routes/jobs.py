@@ -14,6 +14,7 @@ from ..problems import ProblemError
 from ..records import JobStatus, StopReason
 from ..schemas import JobCreate, JobList, JobOut, Problem
 from ..store import GeometryGone, IdempotencyConflict, QueueFull
+from ..validation import checked_landmarks, existing
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
 
@@ -37,20 +38,9 @@ async def create_job(
     store, settings = services.store, services.settings
     source, target = await asyncio.gather(asyncio.to_thread(store.get_geometry, body.source),
                                           asyncio.to_thread(store.get_geometry, body.target))
-    for role, ident, geom in (("source", body.source, source), ("target", body.target, target)):
-        if geom is None:
-            raise ProblemError(422, f"{role}: no geometry with id '{ident[:64]}'", title="Unknown geometry")
-    landmarks = None
-    if body.landmarks is not None:
-        lm = body.landmarks
-        if len(lm.source_indices) > settings.max_landmarks:
-            raise ProblemError(422, f"landmarks: {len(lm.source_indices)} pairs exceed the limit of "
-                                    f"{settings.max_landmarks}", title="Invalid landmarks")
-        bad = [i for i in lm.source_indices if not 0 <= i < source.num_vertices]
-        if bad:
-            raise ProblemError(422, f"landmarks: source index {bad[0]} is out of range; the source has "
-                                    f"{source.num_vertices} vertices", title="Invalid landmarks")
-        landmarks = {"source_indices": lm.source_indices, "target_points": [list(p) for p in lm.target_points]}
+    source = existing("source", body.source, source)
+    target = existing("target", body.target, target)
+    landmarks = checked_landmarks(body.landmarks, source, settings.max_landmarks)
     params = body.params.model_dump(mode="json")
     request_hash = hashlib.sha256(body.model_dump_json().encode()).hexdigest()
     try:
