@@ -94,3 +94,19 @@ def test_a_dying_worker_leaves_the_other_workers_jobs_alone(make_server):
         assert wait_for(c, victim["id"], timeout=30)["error"]["code"] == "worker_died"
         done = wait_for(c, bystander["id"], timeout=60)
         assert done["status"] == "succeeded" and done["attempts"] == 1
+
+
+def test_graceful_stop_requeues_the_running_job(make_server, tmp_path):
+    data_dir = tmp_path / "data"
+    server = make_server(data_dir, DEFORMREG_WORKERS=1)
+    with server.client() as c:
+        src, tgt = upload_pair(c)
+        job = submit(c, src, tgt, MEDIUM)
+        wait_running_with_progress(c, job["id"])
+    server.proc.send_signal(signal.SIGTERM)
+    assert server.proc.wait(20) in (0, -signal.SIGTERM)  # uvicorn re-raises the signal after its shutdown
+    assert "Traceback" not in server.log_path.read_text()
+    restarted = make_server(data_dir, DEFORMREG_WORKERS=1)
+    with restarted.client() as c:
+        done = wait_for(c, job["id"], timeout=90)
+        assert done["status"] == "succeeded" and done["attempts"] == 2
