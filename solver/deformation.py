@@ -45,6 +45,20 @@ class NodeTransforms:
         x = step.reshape(-1, DOF)
         return NodeTransforms(self.nodes, rodrigues(x[:, :3]) @ self.rotations, self.translations + x[:, 3:])
 
+    def resampled(self, nodes: np.ndarray, point_nodes: np.ndarray, point_weights: np.ndarray) -> "NodeTransforms":
+        """Transforms for other nodes (M', 3) that reproduce this deformation there.
+
+        point_nodes / point_weights (M', K) blend the new nodes from this graph's nodes;
+        each new node takes t = f(g) - g and the rotation nearest (polar decomposition)
+        to the blended rotation Σ w_j R_j.
+        """
+        moved = self.apply(nodes, point_nodes, point_weights)
+        blended = np.einsum("mk,mkij->mij", point_weights, self.rotations[point_nodes])
+        u, _, vt = np.linalg.svd(blended)
+        fix = np.where(np.linalg.det(u @ vt) < 0, -1.0, 1.0)
+        u[:, :, 2] *= fix[:, None]
+        return NodeTransforms(nodes, u @ vt, moved - nodes)
+
     def arms(self, points: np.ndarray, point_nodes: np.ndarray) -> np.ndarray:
         """(N, K, 3) rotated offsets a_jk = R_j (v - g_j) of each point from its blend nodes."""
         offset = points[:, None, :] - self.nodes[point_nodes]

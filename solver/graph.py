@@ -35,10 +35,11 @@ COMPONENT_LINKS = 3
 
 @dataclass(frozen=True)
 class DeformationGraph:
-    """nodes (M, 3); edges (E, 2) int with both directions present;
+    """nodes (M, 3), the source points node_index (M,); edges (E, 2) int with both directions;
     point_nodes (N, K) node index per point, point_weights (N, K) summing to 1;
     owner (N,) the geodesically nearest node of each point; spacing: node spacing."""
 
+    node_index: np.ndarray
     nodes: np.ndarray
     edges: np.ndarray
     point_nodes: np.ndarray
@@ -57,9 +58,11 @@ def build_graph(points: np.ndarray, faces: np.ndarray | None, spacing: float,
     node_ids, spacing = sample_nodes(points, spacing, node_count)
     surface = surface_graph(points, faces, spacing)
     owner = geodesic_owner(points, surface, node_ids)
-    edges = node_edges(points[node_ids], owner, surface)
-    point_nodes, point_weights = blend_weights(points, points[node_ids], owner, edges, blend_neighbors)
-    return DeformationGraph(points[node_ids].copy(), edges, point_nodes, point_weights, owner, spacing)
+    surface_edges = node_edges(points[node_ids], owner, surface)
+    edges = connect_components(points[node_ids], surface_edges)
+    # blending follows the surface only: the links between pieces carry the regularizer, not the motion
+    point_nodes, point_weights = blend_weights(points, points[node_ids], owner, surface_edges, blend_neighbors)
+    return DeformationGraph(node_ids, points[node_ids].copy(), edges, point_nodes, point_weights, owner, spacing)
 
 
 def sample_nodes(points: np.ndarray, spacing: float, node_count: int | None):
@@ -130,27 +133,31 @@ def geodesic_owner(points: np.ndarray, surface: sparse.csr_matrix, node_ids: np.
 
 
 def node_edges(nodes: np.ndarray, owner: np.ndarray, surface: sparse.csr_matrix) -> np.ndarray:
-    """(E, 2) directed node pairs (both directions): surface-adjacent pieces, made one component."""
+    """(E, 2) directed node pairs (both directions) whose pieces of surface touch."""
     m = len(nodes)
     s = surface.tocoo()
     a, b = owner[s.row], owner[s.col]
     diff = a != b
     adj = sparse.coo_matrix((np.ones(int(diff.sum())), (a[diff], b[diff])), shape=(m, m)).tocsr()
     adj = ((adj + adj.T) > 0).astype(np.float64).tocsr()
-    adj = _connect_components(nodes, adj)
+    return _edge_list(adj)
+
+
+def _edge_list(adj: sparse.csr_matrix) -> np.ndarray:
     coo = sparse.triu(adj, k=1).tocoo()
     pairs = np.stack([coo.row, coo.col], axis=1)
     return np.concatenate([pairs, pairs[:, ::-1]]).astype(np.int64)
 
 
-def _connect_components(nodes: np.ndarray, adj: sparse.csr_matrix) -> sparse.csr_matrix:
-    """Tie every piece of the node graph to its nearest nodes outside it (a few edges each)."""
+def connect_components(nodes: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """edges plus links tying every piece of the node graph to its nearest nodes outside it."""
     m = len(nodes)
+    adj = sparse.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(m, m)).tocsr()
     if m < 2:
-        return adj
+        return edges
     num, labels = csgraph.connected_components(adj, directed=False)
     if num == 1:
-        return adj
+        return edges
     extra_r, extra_c = [], []
     for part in range(num):
         inside = np.flatnonzero(labels == part)
@@ -163,7 +170,7 @@ def _connect_components(nodes: np.ndarray, adj: sparse.csr_matrix) -> sparse.csr
     r = np.concatenate(extra_r)
     c = np.concatenate(extra_c)
     extra = sparse.coo_matrix((np.ones(len(r)), (r, c)), shape=(m, m)).tocsr()
-    return ((adj + extra + extra.T) > 0).astype(np.float64).tocsr()
+    return _edge_list(((adj + extra + extra.T) > 0).astype(np.float64).tocsr())
 
 
 def blend_weights(points: np.ndarray, nodes: np.ndarray, owner: np.ndarray, edges: np.ndarray,

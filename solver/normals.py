@@ -7,8 +7,8 @@ Point clouds: a plane fit to the k nearest neighbours of each point (the eigenve
 the smallest eigenvalue of the neighbourhood covariance, k about 6 to 20), oriented
 consistently by propagating along a minimum spanning tree of the k-NN graph (Hoppe et
 al. 1992), each connected piece then turned to face away from its centroid. A point is
-on the boundary when its neighbours' centroid lies far off the point, relative to
-their spread: interior points sit in the middle of their neighbourhood.
+on the boundary when its neighbours, projected to its tangent plane, leave a wide angular
+gap around it: interior points are surrounded by neighbours, edge points see a half-plane.
 """
 from __future__ import annotations
 
@@ -17,8 +17,9 @@ from scipy import sparse
 from scipy.sparse import csgraph
 from scipy.spatial import cKDTree
 
-BOUNDARY_OFFSET_RATIO = 0.6
-"""A point-cloud point is a boundary point when |centroid(kNN) - p| > this x mean kNN distance."""
+BOUNDARY_ANGLE_GAP = np.radians(110.0)
+"""A point-cloud point is on the boundary when its neighbours, seen in its tangent plane, leave an
+angular gap wider than this (interior points are surrounded; edge points see a half-plane)."""
 
 
 def mesh_vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -63,10 +64,21 @@ def point_cloud_normals(points: np.ndarray, k: int, tree: cKDTree | None = None)
     _, eigvec = np.linalg.eigh(cov)
     normals = eigvec[:, :, 0]                               # smallest eigenvalue's vector
     knn_dist = dist[:, 1:].mean(axis=1)
-    offset = np.linalg.norm(centroid - points, axis=1)
-    boundary = offset > BOUNDARY_OFFSET_RATIO * np.maximum(knn_dist, 1e-300)
+    boundary = _angular_gap(nbr[:, 1:] - points[:, None, :], eigvec[:, :, 2], eigvec[:, :, 1]) > BOUNDARY_ANGLE_GAP
     normals = orient_normals(points, normals, idx[:, 1:])
     return normals, boundary, knn_dist
+
+
+def _angular_gap(offsets: np.ndarray, axis_u: np.ndarray, axis_v: np.ndarray) -> np.ndarray:
+    """(N,) widest angle between consecutive neighbours around each point in its tangent plane.
+
+    offsets (N, k, 3) neighbour minus point; axis_u, axis_v (N, 3) span the tangent plane.
+    """
+    angles = np.arctan2(np.einsum("nki,ni->nk", offsets, axis_v), np.einsum("nki,ni->nk", offsets, axis_u))
+    angles.sort(axis=1)
+    gaps = np.diff(angles, axis=1)
+    wrap = angles[:, 0] + 2 * np.pi - angles[:, -1]
+    return np.maximum(gaps.max(axis=1, initial=0.0), wrap)
 
 
 def orient_normals(points: np.ndarray, normals: np.ndarray, neighbors: np.ndarray) -> np.ndarray:

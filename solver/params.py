@@ -25,6 +25,10 @@ class RegistrationParams(BaseModel):
     node_count: int | None = Field(
         None, ge=4, le=20000,
         description="Number of graph nodes; overrides node_spacing when set.")
+    coarse_levels: int = Field(
+        1, ge=0, le=4,
+        description="Coarser graphs solved first (each doubling the node spacing), so large motions of whole "
+                    "parts are found before the details.")
     blend_neighbors: int = Field(
         6, ge=1, le=16, description="Nodes blended onto each point (k nearest on the graph).")
 
@@ -59,9 +63,9 @@ class RegistrationParams(BaseModel):
 
     # --- regularizer and schedule ------------------------------------------------
     stiffness_start: float = Field(
-        100.0, gt=0.0, le=1e8, description="ARAP weight in the first (stiffest) stage.")
+        10.0, gt=0.0, le=1e8, description="ARAP weight in the first (stiffest) stage.")
     stiffness_end: float = Field(
-        1.0, gt=0.0, le=1e8, description="ARAP weight in the last (softest) stage.")
+        0.1, gt=0.0, le=1e8, description="ARAP weight in the last (softest) stage.")
     stiffness_stages: int = Field(
         5, ge=1, le=50, description="Stages from stiff to soft, spaced geometrically.")
     landmark_weight: float = Field(

@@ -34,6 +34,10 @@ from .rigid import to_homogeneous
 from .target import PreparedTarget, prepare_target
 
 
+COARSEST_NODES = 12
+"""A coarse level with fewer nodes than this is skipped: it could not follow the shape."""
+
+
 @dataclass(frozen=True)
 class _Frame:
     """x_solver = (x - center) / scale."""
@@ -92,10 +96,27 @@ def register(source, target, params: RegistrationParams | dict | None = None,
     _orient_target_like_source(tgt, src)
     clock = _lap(timings, "rigid", clock)
 
-    graph = build_graph(src.points, src.faces, params.node_spacing, params.node_count, params.blend_neighbors)
+    graphs = _graph_levels(src, params)
     clock = _lap(timings, "graph", clock)
 
-    transforms, history, iterations, converged, solve_times = _deform(src, tgt, graph, landmarks_n, params, progress)
+    transforms = None
+    history: list[float] = []
+    iterations, converged = 0, False
+    solve_times: dict[str, float] = {}
+    for level, graph in enumerate(graphs):
+        if transforms is None:
+            transforms = NodeTransforms.identity(graph.nodes)
+        else:
+            transforms = transforms.resampled(graph.nodes, coarse.point_nodes[graph.node_index],
+                                              coarse.point_weights[graph.node_index])
+        transforms, level_history, steps, converged, level_times = _deform(
+            src, tgt, graph, transforms, landmarks_n, params, progress, level, len(graphs))
+        history += level_history
+        iterations += steps
+        for key, value in level_times.items():
+            solve_times[key] = solve_times.get(key, 0.0) + value
+        coarse = graph
+    graph = graphs[-1]
     timings.update(solve_times)
     clock = _lap(timings, "deform", clock)
 
@@ -126,9 +147,25 @@ def register(source, target, params: RegistrationParams | dict | None = None,
     )
 
 
-def _deform(src: _Source, tgt: PreparedTarget, graph: DeformationGraph, landmarks, params: RegistrationParams,
-            progress):
-    """The stiff-to-soft deformable ICP loop. Returns transforms, energy history, steps, converged, timings."""
+def _graph_levels(src: _Source, params: RegistrationParams) -> list[DeformationGraph]:
+    """Deformation graphs from coarsest to finest: the finest at the requested spacing (or node count)."""
+    finest = build_graph(src.points, src.faces, params.node_spacing, params.node_count, params.blend_neighbors)
+    graphs = [finest]
+    for level in range(1, params.coarse_levels + 1):
+        spacing = finest.spacing * 2**level
+        graph = build_graph(src.points, src.faces, spacing, None, params.blend_neighbors)
+        if graph.num_nodes < COARSEST_NODES:
+            break
+        graphs.insert(0, graph)
+    return graphs
+
+
+def _deform(src: _Source, tgt: PreparedTarget, graph: DeformationGraph, transforms: NodeTransforms, landmarks,
+            params: RegistrationParams, progress, level: int, num_levels: int):
+    """The stiff-to-soft deformable ICP loop on one graph, from `transforms`.
+
+    Returns transforms, energy history, steps, converged, timings.
+    """
     data_idx = _subsample(len(src.points), params.max_data_points)
     rest = src.points[data_idx]
     rest_normals = src.normals[data_idx]
@@ -136,7 +173,6 @@ def _deform(src: _Source, tgt: PreparedTarget, graph: DeformationGraph, landmark
     weights_of = graph.point_weights[data_idx]
     target_sample = tgt.usable_index[_subsample(len(tgt.usable_index), params.max_data_points)]
     spacing = max(src.spacing, tgt.spacing)
-    transforms = NodeTransforms.identity(graph.nodes)
     state = LMState()
     timings = {"correspondences": 0.0}
     history: list[float] = []
@@ -159,7 +195,8 @@ def _deform(src: _Source, tgt: PreparedTarget, graph: DeformationGraph, landmark
             transforms, _, energy = lm_step(terms, transforms, state)
             history.append(energy)
             iterations += 1
-            fraction = 0.05 + 0.9 * (stage + (it + 1) / params.max_iterations) / len(schedule)
+            done = level + (stage + (it + 1) / params.max_iterations) / len(schedule)
+            fraction = 0.05 + 0.9 * done / num_levels
             _report(progress, Progress("deform", stage, len(schedule), it, energy, min(fraction, 0.95)))
             if previous is not None and abs(previous - energy) <= params.tolerance * max(previous, 1e-300):
                 converged = True

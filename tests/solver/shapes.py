@@ -1,0 +1,81 @@
+"""Synthetic shapes and deformations with exact ground truth, generated in code."""
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+
+
+def bumpy_bar(subdivisions: int = 4, bumps: int = 30, seed: int = 7) -> trimesh.Trimesh:
+    """An elongated ellipsoid (4 x 1 x 1) covered in random bumps, so no part of it is symmetric
+    and the true correspondence is the only good one."""
+    m = trimesh.creation.icosphere(subdivisions)
+    rng = np.random.default_rng(seed)
+    centres = m.vertices[rng.choice(len(m.vertices), bumps, replace=False)]
+    height = rng.uniform(0.1, 0.25, bumps) * rng.choice([-1, 1], bumps)
+    d2 = ((m.vertices[:, None, :] - centres[None]) ** 2).sum(-1)
+    radial = 1 + np.exp(-d2 / (2 * 0.18**2)) @ height
+    v = m.vertices * radial[:, None] * [2.0, 0.5, 0.5]
+    return trimesh.Trimesh(v, m.faces, process=False)
+
+
+def bend(v: np.ndarray, angle: float = 1.0) -> np.ndarray:
+    """Bend along x about the z axis by `angle` radians over the length (the centre line keeps its length)."""
+    x = v[:, 0]
+    length = x.max() - x.min()
+    theta = angle * (x - x.min()) / length - angle / 2
+    radius = length / angle
+    r = radius + v[:, 1]
+    return np.stack([r * np.sin(theta), r * np.cos(theta) - radius, v[:, 2]], axis=1)
+
+
+def twist(v: np.ndarray, angle: float = 1.2) -> np.ndarray:
+    """Twist about the x axis, by `angle` radians end to end."""
+    x = v[:, 0]
+    theta = angle * (x - x.min()) / (x.max() - x.min()) - angle / 2
+    c, s = np.cos(theta), np.sin(theta)
+    return np.stack([x, c * v[:, 1] - s * v[:, 2], s * v[:, 1] + c * v[:, 2]], axis=1)
+
+
+def smooth_warp(v: np.ndarray, amplitude: float = 0.08, seed: int = 3) -> np.ndarray:
+    """A smooth random displacement field: Gaussian RBFs at 6 centres, amplitude x diagonal."""
+    rng = np.random.default_rng(seed)
+    diag = np.linalg.norm(v.max(0) - v.min(0))
+    centres = v[rng.choice(len(v), 6, replace=False)]
+    coeff = rng.normal(size=(6, 3)) * amplitude * diag
+    width = 0.35 * diag
+    d2 = ((v[:, None, :] - centres[None]) ** 2).sum(-1)
+    return v + np.exp(-d2 / (2 * width**2)) @ coeff
+
+
+def resample(mesh: trimesh.Trimesh, count: int, seed: int = 0) -> np.ndarray:
+    """Points sampled uniformly on the surface (a different sampling than the vertices)."""
+    pts, _ = trimesh.sample.sample_surface(mesh, count, seed=seed)
+    return np.asarray(pts)
+
+
+def add_noise(points: np.ndarray, fraction: float = 0.005, seed: int = 1) -> np.ndarray:
+    diag = np.linalg.norm(points.max(0) - points.min(0))
+    return points + np.random.default_rng(seed).normal(scale=fraction * diag, size=points.shape)
+
+
+def add_outliers(points: np.ndarray, fraction: float = 0.1, seed: int = 2) -> np.ndarray:
+    """Append uniformly random points in the (10% enlarged) bounding box."""
+    rng = np.random.default_rng(seed)
+    lo, hi = points.min(0), points.max(0)
+    pad = 0.1 * (hi - lo)
+    extra = rng.uniform(lo - pad, hi + pad, size=(int(fraction * len(points)), 3))
+    return np.vstack([points, extra])
+
+
+def crop(mesh: trimesh.Trimesh, keep_fraction: float = 0.7, axis: int = 0) -> trimesh.Trimesh:
+    """Keep the faces whose centroid lies in the lowest keep_fraction along `axis`."""
+    c = mesh.triangles_center[:, axis]
+    cut = np.quantile(c, keep_fraction)
+    sub = mesh.submesh([np.flatnonzero(c <= cut)], append=True, repair=False)
+    return trimesh.Trimesh(sub.vertices, sub.faces, process=False)
+
+
+def error_percent(result_vertices: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """(N,) distance to the true positions in % of the true shape's bounding-box diagonal."""
+    diag = np.linalg.norm(truth.max(0) - truth.min(0))
+    return np.linalg.norm(result_vertices - truth, axis=1) / diag * 100

@@ -1,0 +1,141 @@
+"""Rigid fits, normals, boundaries, closest points and the deformation graph, each against ground truth."""
+import numpy as np
+import pytest
+import trimesh
+
+from solver.deformation import rodrigues
+from solver.graph import build_graph
+from solver.normals import mesh_boundary_vertices, point_cloud_normals
+from solver.rigid import horn_rigid
+from solver.target import closest_points_on_triangles, prepare_target
+from solver.geometry import Surface
+
+
+def test_horn_recovers_a_known_rigid_motion():
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=(100, 3))
+    rot = rodrigues(np.array([[0.4, -1.1, 2.0]]))[0]
+    t = np.array([1.0, -2.0, 0.5])
+    r_est, t_est = horn_rigid(p, p @ rot.T + t)
+    np.testing.assert_allclose(r_est, rot, atol=1e-10)
+    np.testing.assert_allclose(t_est, t, atol=1e-10)
+    # weights: a wild outlier with zero weight changes nothing
+    q = p @ rot.T + t
+    q[0] += 100
+    w = np.ones(100)
+    w[0] = 0
+    r_est, t_est = horn_rigid(p, q, w)
+    np.testing.assert_allclose(r_est, rot, atol=1e-10)
+
+
+def test_point_cloud_normals_on_a_sphere_point_outward():
+    pts = trimesh.creation.icosphere(4).vertices
+    normals, boundary, _ = point_cloud_normals(pts, k=12)
+    cos = np.einsum("ij,ij->i", normals, pts / np.linalg.norm(pts, axis=1, keepdims=True))
+    assert cos.min() > 0.99
+    assert not boundary.any()
+
+
+def test_boundaries_of_an_open_patch():
+    g = np.stack(np.meshgrid(np.linspace(0, 1, 30), np.linspace(0, 1, 30)), -1).reshape(-1, 2)
+    pts = np.column_stack([g, 0.05 * np.sin(3 * g[:, 0])])
+    on_edge = (g.min(1) < 1e-9) | (g.max(1) > 1 - 1e-9)
+    _, boundary, _ = point_cloud_normals(pts, k=10)
+    assert boundary[on_edge].mean() > 0.9
+    assert boundary[~on_edge].mean() < 0.1
+    mesh = trimesh.creation.icosphere(2)
+    assert not mesh_boundary_vertices(len(mesh.vertices), mesh.faces).any()
+    half = mesh.submesh([np.flatnonzero(mesh.triangles_center[:, 2] > 0)], append=True)
+    flags = mesh_boundary_vertices(len(half.vertices), half.faces)
+    assert flags.any() and np.abs(half.vertices[flags, 2]).max() < 0.5
+
+
+def test_closest_points_on_triangles_match_brute_force():
+    mesh = trimesh.creation.icosphere(2)
+    q = np.random.default_rng(1).normal(size=(500, 3)) * 0.8
+    tri = mesh.vertices[mesh.faces]
+    pts, bary = closest_points_on_triangles(q[:, None, :], tri[None, :, 0], tri[None, :, 1], tri[None, :, 2])
+    ours = np.linalg.norm(pts - q[:, None], axis=2).min(1)
+    _, ref, _ = trimesh.proximity.closest_point(mesh, q)
+    np.testing.assert_allclose(ours, ref, atol=1e-12)
+    np.testing.assert_allclose(bary.sum(-1), 1.0, atol=1e-12)
+    assert bary.min() >= -1e-12
+
+
+def test_target_projection_is_closer_than_vertices():
+    mesh = trimesh.creation.icosphere(2)
+    tgt = prepare_target(Surface(mesh.vertices, mesh.faces), 10)
+    from solver.correspondence import closest_on_target
+    q = np.random.default_rng(2).normal(size=(300, 3))
+    q = q / np.linalg.norm(q, axis=1, keepdims=True) * 1.05
+    p_proj, n_proj, _, d_proj = closest_on_target(tgt, q, project=True)
+    _, _, _, d_vert = closest_on_target(tgt, q, project=False)
+    _, ref, _ = trimesh.proximity.closest_point(mesh, q)
+    assert np.all(d_proj <= d_vert + 1e-12)
+    assert np.abs(d_proj - ref).max() < 0.02 * np.abs(d_vert - ref).max() + 1e-9 or np.allclose(d_proj, ref, atol=1e-3)
+    np.testing.assert_allclose(np.linalg.norm(n_proj, axis=1), 1.0, atol=1e-9)
+
+
+def _check_graph(graph, n):
+    assert graph.point_nodes.shape[0] == n
+    np.testing.assert_allclose(graph.point_weights.sum(1), 1.0, atol=1e-12)
+    assert graph.point_weights.min() >= 0
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    m = graph.num_nodes
+    adj = coo_matrix((np.ones(len(graph.edges)), (graph.edges[:, 0], graph.edges[:, 1])), shape=(m, m))
+    assert connected_components(adj, directed=False)[0] == 1
+
+
+def test_graph_covers_disconnected_pieces_and_isolated_points():
+    a = trimesh.creation.icosphere(3)
+    b = trimesh.creation.icosphere(2)
+    b.vertices += [3.0, 0, 0]
+    loose = np.array([[0, 5.0, 0], [7.0, 7.0, 7.0]])
+    verts = np.vstack([a.vertices, b.vertices, loose])
+    faces = np.vstack([a.faces, b.faces + len(a.vertices)])
+    diag = np.linalg.norm(verts.max(0) - verts.min(0))
+    graph = build_graph(verts / diag, faces, 0.05, None, 6)
+    _check_graph(graph, len(verts))
+    # a point is never blended from a node on the other sphere
+    owner_piece = (graph.nodes[graph.point_nodes][..., 0] * diag > 1.5)
+    on_b = np.zeros(len(verts), bool)
+    on_b[len(a.vertices):len(a.vertices) + len(b.vertices)] = True
+    used = graph.point_weights > 0
+    assert np.all(owner_piece[on_b][used[on_b]])
+    assert not np.any(owner_piece[:len(a.vertices)][used[:len(a.vertices)]])
+
+
+def test_graph_on_point_cloud_and_node_count_is_deterministic():
+    pts = trimesh.creation.icosphere(4).vertices
+    g1 = build_graph(pts / 2, None, 0.1, None, 4)
+    g2 = build_graph(pts / 2, None, 0.1, None, 4)
+    _check_graph(g1, len(pts))
+    np.testing.assert_array_equal(g1.node_index, g2.node_index)
+    g3 = build_graph(pts / 2, None, 0.1, 50, 4)
+    assert g3.num_nodes == 50
+
+
+def test_graph_follows_the_surface_not_space():
+    """Two parallel strips 0.02 apart but joined only at one end: points blend from their own strip."""
+    u = np.linspace(0, 1, 60)
+    v = np.linspace(0, 0.1, 6)
+    uu, vv = np.meshgrid(u, v, indexing="ij")
+    strip = np.column_stack([uu.ravel(), vv.ravel(), np.zeros(uu.size)])
+    idx = np.arange(uu.size).reshape(60, 6)
+    quads = np.stack([idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]], -1).reshape(-1, 4)
+    tris = np.vstack([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
+    top = strip + [0, 0, 0.02]
+    verts = np.vstack([strip, top])
+    faces = np.vstack([tris, tris + len(strip)])
+    # join the strips at u = 0 with a bridge of faces
+    a, b = idx[0], idx[0] + len(strip)
+    bridge = np.vstack([np.column_stack([a[:-1], a[1:], b[1:]]), np.column_stack([a[:-1], b[1:], b[:-1]])])
+    faces = np.vstack([faces, bridge])
+    graph = build_graph(verts, faces, 0.08, None, 4)
+    node_on_top = graph.nodes[:, 2] > 0.01
+    far = verts[:, 0] > 0.3
+    point_top = verts[:, 2] > 0.01
+    used = graph.point_weights > 0
+    mixed = (node_on_top[graph.point_nodes] != point_top[:, None]) & used
+    assert not mixed[far].any()

@@ -1,0 +1,102 @@
+"""Every energy's analytic Jacobian against central finite differences, and its normal equations against JᵀJ."""
+import numpy as np
+import pytest
+from scipy.linalg import expm
+
+from solver.deformation import NodeTransforms, rodrigues, skew
+from solver.energies import ArapTerm, PointPairTerm
+
+EPS = 1e-6
+
+
+def _random_state(seed=0, m=9, p=50, k=4):
+    rng = np.random.default_rng(seed)
+    nodes = rng.normal(size=(m, 3))
+    transforms = NodeTransforms(nodes, rodrigues(rng.normal(size=(m, 3)) * 0.7), rng.normal(size=(m, 3)) * 0.2)
+    points = rng.normal(size=(p, 3))
+    point_nodes = np.stack([rng.choice(m, k, replace=False) for _ in range(p)])
+    weights = rng.random((p, k))
+    weights /= weights.sum(1, keepdims=True)
+    return rng, transforms, points, point_nodes, weights
+
+
+def _check(term, transforms, rng, m):
+    r, jac = term.linearize(transforms)
+    np.testing.assert_allclose(r, term.residuals(transforms), atol=1e-12)
+    for _ in range(3):
+        direction = rng.normal(size=6 * m)
+        fd = (term.residuals(transforms.updated(EPS * direction))
+              - term.residuals(transforms.updated(-EPS * direction))) / (2 * EPS)
+        np.testing.assert_allclose(jac @ direction, fd, rtol=1e-6, atol=1e-7 * max(1.0, np.abs(fd).max()))
+    # column by column on a few unknowns, so a wrong sign in one block cannot cancel out
+    for col in rng.choice(6 * m, 12, replace=False):
+        e = np.zeros(6 * m)
+        e[col] = 1.0
+        fd = (term.residuals(transforms.updated(EPS * e)) - term.residuals(transforms.updated(-EPS * e))) / (2 * EPS)
+        np.testing.assert_allclose(jac[:, col].toarray().ravel(), fd, atol=1e-7)
+    hess, grad, energy = term.normal_equations(transforms)
+    np.testing.assert_allclose(hess.toarray(), (jac.T @ jac).toarray(), atol=1e-10)
+    np.testing.assert_allclose(grad, jac.T @ r, atol=1e-10)
+    assert energy == pytest.approx(float(r @ r), rel=1e-12)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_point_pair_term_jacobian(seed):
+    rng, transforms, points, point_nodes, weights = _random_state(seed)
+    pairs = 80
+    pair_point = rng.integers(0, len(points), pairs)
+    normals = rng.normal(size=(pairs, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    term = PointPairTerm(points, point_nodes, weights, pair_point, rng.normal(size=(pairs, 3)), normals,
+                         rng.random(pairs), rng.random(pairs), len(transforms.nodes))
+    _check(term, transforms, rng, len(transforms.nodes))
+
+
+def test_point_to_plane_only_and_point_to_point_only():
+    rng, transforms, points, point_nodes, weights = _random_state(2)
+    pairs = len(points)
+    normals = rng.normal(size=(pairs, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    targets = rng.normal(size=(pairs, 3))
+    for alpha, beta in [(np.ones(pairs), np.zeros(pairs)), (np.zeros(pairs), np.ones(pairs))]:
+        term = PointPairTerm(points, point_nodes, weights, np.arange(pairs), targets, normals, alpha, beta,
+                             len(transforms.nodes))
+        _check(term, transforms, rng, len(transforms.nodes))
+
+
+def test_arap_jacobian():
+    rng, transforms, *_ = _random_state(3)
+    m = len(transforms.nodes)
+    pairs = np.array([(i, j) for i in range(m) for j in range(m) if i != j and rng.random() < 0.4])
+    term = ArapTerm(pairs, weight=3.0, spacing=0.5, num_nodes=m)
+    _check(term, transforms, rng, m)
+
+
+def test_rotation_update_is_exact_and_orthonormal():
+    rng = np.random.default_rng(4)
+    omega = rng.normal(size=(20, 3))
+    rot = rodrigues(omega)
+    for w, r in zip(omega, rot):
+        np.testing.assert_allclose(r, expm(skew(w)), atol=1e-12)
+    transforms = NodeTransforms.identity(rng.normal(size=(20, 3)))
+    for _ in range(50):
+        transforms = transforms.updated(rng.normal(size=120) * 0.3)
+    gram = np.einsum("mji,mjk->mik", transforms.rotations, transforms.rotations)
+    np.testing.assert_allclose(gram, np.broadcast_to(np.eye(3), gram.shape), atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(transforms.rotations), 1.0, atol=1e-12)
+
+
+def test_identity_transforms_leave_points_in_place():
+    rng, _, points, point_nodes, weights = _random_state(5)
+    transforms = NodeTransforms.identity(rng.normal(size=(9, 3)))
+    np.testing.assert_allclose(transforms.apply(points, point_nodes, weights), points, atol=1e-12)
+
+
+def test_resampled_transforms_reproduce_a_rigid_motion():
+    rng, _, points, point_nodes, weights = _random_state(6)
+    rot = rodrigues(np.array([[0.3, -0.2, 0.5]]))[0]
+    nodes = rng.normal(size=(9, 3))
+    transforms = NodeTransforms(nodes, np.tile(rot, (9, 1, 1)), nodes @ rot.T - nodes + [0.1, 0.2, 0.3])
+    fine = transforms.resampled(points, point_nodes, weights)
+    np.testing.assert_allclose(fine.rotations, np.broadcast_to(rot, fine.rotations.shape), atol=1e-10)
+    np.testing.assert_allclose(fine.translations + points, points @ rot.T + [0.1, 0.2, 0.3], atol=1e-10)
