@@ -1,4 +1,4 @@
-"""The built-in demo: a capsule and the same capsule bent by a known smooth deformation.
+"""The built-in demo: a bumpy bar and the same bar bent by a known smooth deformation.
 
 `bend(points)` is the ground truth, so the demo can report how far each registered vertex
 is from where it should be.
@@ -11,7 +11,9 @@ import numpy as np
 import trimesh
 
 BEND_RADIUS = 2.5
-"""Radius of curvature of the bend; the capsule is about 2.6 long, so it bends by about 60 degrees."""
+"""Radius of curvature of the bend; the bar is about 2.6 long, so it bends by about 60 degrees."""
+BUMPS = 30
+"""Random bumps on the bar, so that no part of it is symmetric and the true match is the only good one."""
 
 
 @dataclass(frozen=True)
@@ -30,9 +32,19 @@ def bend(points: np.ndarray, radius: float = BEND_RADIUS) -> np.ndarray:
     return np.column_stack([radius - r * np.cos(theta), y, r * np.sin(theta)])
 
 
+def bumpy_bar(subdivisions: int = 4, seed: int = 7) -> trimesh.Trimesh:
+    """An ellipsoid 2.6 long along z and 0.8 across, covered in random bumps (2562 vertices)."""
+    sphere = trimesh.creation.icosphere(subdivisions)
+    rng = np.random.default_rng(seed)
+    centres = sphere.vertices[rng.choice(len(sphere.vertices), BUMPS, replace=False)]
+    height = rng.uniform(0.1, 0.25, BUMPS) * rng.choice([-1.0, 1.0], BUMPS)
+    d2 = ((sphere.vertices[:, None, :] - centres[None]) ** 2).sum(-1)
+    radial = 1 + np.exp(-d2 / (2 * 0.18**2)) @ height
+    return trimesh.Trimesh(sphere.vertices * radial[:, None] * [0.4, 0.4, 1.3], sphere.faces, process=False)
+
+
 def make_problem() -> DemoProblem:
-    source = trimesh.creation.capsule(height=1.8, radius=0.4, count=[24, 24])
-    source = trimesh.Trimesh(source.vertices, source.faces, process=False)
+    source = bumpy_bar()
     truth = bend(np.asarray(source.vertices))
     target = trimesh.Trimesh(truth, source.faces, process=False)
     return DemoProblem(source=source, target=target, ground_truth=truth)
