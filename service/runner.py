@@ -254,7 +254,7 @@ class Runner:
             if running.stop_seen is None:
                 running.stop_seen = now
             elif now - running.stop_seen > self._settings.kill_grace_s:
-                pid = await running.slot.pid()
+                pid = await asyncio.to_thread(self._store.worker_pid, job_id) or await running.slot.pid()
                 if pid is not None and running.slot.job_id == job_id:
                     log.warning("job %s did not stop within %g s (%s); killing pid %d",
                                 job_id, self._settings.kill_grace_s, reason.value, pid)

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import time
 
-from .helpers import ENDLESS, FAST, submit, upload_pair, wait_for, wait_running_with_progress
+from .helpers import ENDLESS, FAST, sphere, squashed, submit, upload_pair, wait_for, wait_running_with_progress
 
 
 def test_cancel_queued_and_running(make_server):
@@ -48,3 +48,19 @@ def test_timeout_fails_the_job(make_server):
         job = wait_for(c, submit(c, src, tgt, ENDLESS)["id"], timeout=30)
         assert job["status"] == "failed"
         assert job["error"]["code"] == "timeout" and "1.5 s" in job["error"]["detail"]
+
+
+def test_a_solver_that_does_not_reach_its_next_iteration_is_killed(make_server):
+    """Timeout, then no progress callback within the grace period: the process is killed, the job fails
+    with the timeout, and the slot's pool is rebuilt for the next job."""
+    server = make_server(DEFORMREG_WORKERS=1, DEFORMREG_JOB_TIMEOUT_S=0.2, DEFORMREG_KILL_GRACE_S=0.2)
+    big = sphere(6)  # 40962 vertices: the solver's set-up before its first iteration takes seconds
+    with server.client() as c:
+        src, tgt = upload_pair(c, big, squashed(big))
+        job = wait_for(c, submit(c, src, tgt, {"node_spacing": 0.01})["id"], timeout=60)
+        assert job["status"] == "failed" and job["error"]["code"] == "timeout", job
+        assert "killing pid" in server.log_path.read_text()
+        small_src, small_tgt = upload_pair(c)
+        nxt = wait_for(c, submit(c, small_src, small_tgt, FAST)["id"])  # the rebuilt pool runs it
+        assert nxt["status"] == "succeeded" or nxt["error"]["code"] == "timeout", nxt
+        assert c.get("/healthz").json()["busy_workers"] == 0
