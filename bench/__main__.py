@@ -8,9 +8,13 @@
 from __future__ import annotations
 
 import argparse
+import atexit
 import fnmatch
+import hashlib
+import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -71,6 +75,25 @@ def select_cases(args) -> tuple[dict, list[str]]:
     return chosen, skipped
 
 
+def snapshot_solver() -> str | None:
+    """Copy solver/ to a temporary folder that every worker imports from, and return its content hash.
+
+    Others may edit solver/ while a run goes on; the snapshot keeps one version for the whole run.
+    """
+    src = CHECKOUT / "solver"
+    if not src.is_dir():
+        return None
+    dest = Path(tempfile.mkdtemp(prefix="deformreg-bench-"))
+    shutil.copytree(src, dest / "solver", ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+    digest = hashlib.sha256()
+    for f in sorted((dest / "solver").rglob("*.py")):
+        digest.update(f.relative_to(dest).as_posix().encode())
+        digest.update(f.read_bytes())
+    atexit.register(shutil.rmtree, dest, ignore_errors=True)
+    sys.path.insert(0, str(dest))   # spawned workers inherit sys.path, so they import this copy
+    return digest.hexdigest()[:12]
+
+
 def code_version() -> str:
     def git(*a):
         return subprocess.run(["git", "-C", str(CHECKOUT), *a], capture_output=True, text=True).stdout.strip()
@@ -102,10 +125,12 @@ def main(argv=None) -> int:
     for s in skipped:
         print("skipped:", s, file=sys.stderr)
 
+    snapshot = snapshot_solver() if ("ours" in methods or args.scaling or args.scaling_only) else None
     t_run = time.perf_counter()
     run = {
         "machine": describe(), "command": "python -m bench " + " ".join(sys.argv[1:] if argv is None else argv),
-        "code": code_version(), "methods": methods,
+        "code": code_version() + (f"; solver/ snapshot sha256 {snapshot} taken at the start, used by every run"
+                                  if snapshot else ""), "methods": methods,
         "method_descriptions": {m: METHODS[m].description for m in methods},
         "options": {"timeout_s": args.timeout, "cpd_max_points": options.cpd_max_points,
                     "rigid_iterations": options.rigid_iterations, "quick": args.quick, "data": str(args.data)},

@@ -51,6 +51,7 @@ def run_ours(case: Case, options: Options) -> Output:
         "converged": bool(res.converged),
         "num_nodes": int(res.num_nodes),
         "timings": {k: float(v) for k, v in res.timings.items()},
+        "solver_file": solver.__file__,
     })
 
 

@@ -172,10 +172,11 @@ def markdown(run: dict) -> str:
     parts.append("")
     if run["skipped"]:
         parts += ["Skipped:", ""] + [f"- {s}" for s in run["skipped"]] + [""]
-    parts += ["## Results", "", results_table(run["cases"], run["_records"]), ""]
-    parts += ["## Ours / theirs (time ratio, mean-error ratio; below 1 is better for ours)", "",
-              ratio_table(run["cases"], run["ratios"]), ""]
-    parts += ["## Summary per group", "", summary_table(run["cases"], run["_records"]), ""]
+    if run["cases"]:
+        parts += ["## Results", "", results_table(run["cases"], run["_records"]), ""]
+        parts += ["## Ours / theirs (time ratio, mean-error ratio; below 1 is better for ours)", "",
+                  ratio_table(run["cases"], run["ratios"]), ""]
+        parts += ["## Summary per group", "", summary_table(run["cases"], run["_records"]), ""]
     if run.get("scaling"):
         from .scaling import markdown as scaling_md
         parts += [scaling_md(run["scaling"]), ""]
