@@ -157,7 +157,7 @@ def _run_demo(args: argparse.Namespace) -> int:
     glb = Path(args.output) if args.output else Path(DEMO_GLB)
     json_path = Path(args.json_out) if args.json_out else (glb.with_suffix(".json") if args.output
                                                            else Path(DEMO_JSON))
-    print(f"demo: a capsule ({len(problem.source.vertices)} vertices) registered onto the same capsule bent by "
+    print(f"demo: a bumpy bar ({len(problem.source.vertices)} vertices) registered onto the same bar bent along a "
           f"{demo.BEND_RADIUS:g}-radius arc; ground truth known", file=sys.stderr)
     source = solver.as_surface(problem.source, name="demo source")
     try:
