@@ -34,7 +34,7 @@ def _time(x) -> str:
 
 
 def results_table(cases: list[dict], records: list[RunRecord]) -> str:
-    head = ["case", "V / target", "method"] + [h for _, h in METRIC_COLUMNS] + ["time s", "peak MB", "iters"]
+    head = ["case", "V / target", "method"] + [h for _, h in METRIC_COLUMNS] + ["time s", "cpu s", "load", "peak MB", "iters"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     by_case: dict[str, list[RunRecord]] = {}
     for r in records:
@@ -45,15 +45,16 @@ def results_table(cases: list[dict], records: list[RunRecord]) -> str:
             size += f", {c['landmarks']} lm"
         start = c.get("initial", {})
         lines.append("| " + " | ".join([c["name"], size, "(start)"] + [_f(start.get(k)) for k, _ in METRIC_COLUMNS]
-                                       + ["", "", ""]) + " |")
+                                       + ["", "", "", "", ""]) + " |")
         for r in by_case.get(c["name"], []):
             if r.status != "ok":
                 cells = [f"**FAILED**: {r.reason}"] + [""] * (len(METRIC_COLUMNS) - 1)
-                lines.append("| " + " | ".join(["", "", r.method] + cells + [_time(r.wall_s), "", ""]) + " |")
+                lines.append("| " + " | ".join(["", "", r.method] + cells + [_time(r.wall_s), "", "", "", ""]) + " |")
                 continue
             cells = [_f(r.metrics.get(k)) for k, _ in METRIC_COLUMNS]
             lines.append("| " + " | ".join(["", "", r.method] + cells
-                                           + [_time(r.wall_s), _f(r.peak_rss_mb, 0), _f(r.iterations)]) + " |")
+                                           + [_time(r.wall_s), _time(r.cpu_s), _f(r.load_1min, 1),
+                                              _f(r.peak_rss_mb, 0), _f(r.iterations)]) + " |")
     return "\n".join(lines)
 
 
@@ -70,7 +71,8 @@ def ratios(records: list[RunRecord], ours: str = "ours") -> dict:
             mine = ok[(case, ours)]
             t = mine.wall_s / r.wall_s if r.wall_s else math.inf
             e = mine.metrics["mean"] / r.metrics["mean"] if r.metrics["mean"] > 0 else math.inf
-            per[case] = {"time": t, "mean_error": e}
+            c = mine.cpu_s / r.cpu_s if (mine.cpu_s is not None and r.cpu_s) else None
+            per[case] = {"time": t, "cpu": c, "mean_error": e}
         finite_t = [v["time"] for v in per.values() if 0 < v["time"] < math.inf]
         finite_e = [v["mean_error"] for v in per.values() if 0 < v["mean_error"] < math.inf]
         out[other] = {
@@ -164,7 +166,9 @@ def markdown(run: dict) -> str:
         "- Time: perf_counter around the method call only, in a fresh spawned process per (case, method), "
         "one at a time. Peak MB: that process's ru_maxrss (includes about "
         f"{run.get('baseline_rss_mb') or 0:.0f} MB of interpreter and libraries, the same for every method). "
-        f"Time cap {run['options']['timeout_s']:.0f} s per run.",
+        f"Time cap {run['options']['timeout_s']:.0f} s per run. cpu s: user+system CPU seconds of the call "
+        "(above the wall time when it uses both cores). load: the machine's 1-minute load average when the "
+        "call started; other work on this machine (above 1-2 on 2 cores) slows wall times down.",
         "",
     ]
     for m, d in run["method_descriptions"].items():

@@ -25,6 +25,8 @@ class RunRecord:
     wall_s: float | None = None
     peak_rss_mb: float | None = None
     rss_before_mb: float | None = None
+    cpu_s: float | None = None     # user + system CPU seconds of the worker during the call
+    load_1min: float | None = None  # the machine's 1-minute load average when the call started
     iterations: int | None = None
     metrics: dict = field(default_factory=dict)
     details: dict = field(default_factory=dict)
@@ -51,6 +53,7 @@ def _import_everything() -> None:
 
 
 def _worker(conn, method_name: str, case: Case, options: Options) -> None:
+    import os
     import resource
     import time
 
@@ -58,12 +61,16 @@ def _worker(conn, method_name: str, case: Case, options: Options) -> None:
     try:
         _import_everything()
         before = _rss_mb()
+        load = os.getloadavg()[0]
+        r0 = resource.getrusage(resource.RUSAGE_SELF)
         t0 = time.perf_counter()
         out = METHODS[method_name].run(case, options)
         wall = time.perf_counter() - t0
-        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
+        r1 = resource.getrusage(resource.RUSAGE_SELF)
+        cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+        peak = r1.ru_maxrss / 1024.0  # KiB on Linux
         conn.send({"ok": True, "vertices": out.vertices, "iterations": out.iterations, "details": out.details,
-                   "wall_s": wall, "peak_rss_mb": peak, "rss_before_mb": before})
+                   "wall_s": wall, "cpu_s": cpu, "load_1min": load, "peak_rss_mb": peak, "rss_before_mb": before})
     except BaseException as exc:  # report every failure of the method, whatever its type
         tb = traceback.format_exc(limit=6)
         conn.send({"ok": False, "reason": f"{type(exc).__name__}: {str(exc).strip()[:300]}", "traceback": tb})
@@ -100,5 +107,6 @@ def run_isolated(case: Case, method_name: str, options: Options, timeout_s: floa
         return rec, None
     rec.status = "ok"
     rec.wall_s, rec.peak_rss_mb, rec.rss_before_mb = msg["wall_s"], msg["peak_rss_mb"], msg["rss_before_mb"]
+    rec.cpu_s, rec.load_1min = msg["cpu_s"], msg["load_1min"]
     rec.iterations, rec.details = msg["iterations"], msg["details"]
     return rec, msg["vertices"]
