@@ -5,7 +5,7 @@ import math
 from datetime import datetime, timezone
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from solver import RegistrationParams
 
@@ -105,7 +105,7 @@ class JobOut(BaseModel):
         base = f"/v1/jobs/{rec.id}"
         return cls(
             id=rec.id, status=rec.status, source=rec.source_id, target=rec.target_id,
-            params=RegistrationParams.model_validate(rec.params),
+            params=stored_params(rec.params),
             num_landmarks=len(rec.landmarks["source_indices"]) if rec.landmarks else 0,
             created_at=_time(rec.created_at), started_at=_time(rec.started_at),
             finished_at=_time(rec.finished_at), attempts=rec.attempts,
@@ -137,6 +137,16 @@ class Problem(BaseModel):
     status: int
     detail: str
     errors: list[dict[str, Any]] | None = None
+
+
+def stored_params(params: dict[str, Any]) -> RegistrationParams:
+    """A job's params as stored at submission; a job stored by an older solver version still shows
+    (fields the solver no longer has are dropped rather than failing the whole response)."""
+    try:
+        return RegistrationParams.model_validate(params)
+    except ValidationError:
+        known = {k: v for k, v in params.items() if k in RegistrationParams.model_fields}
+        return RegistrationParams.model_construct(**known)
 
 
 def _time(ts: float | None) -> datetime | None:
