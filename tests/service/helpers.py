@@ -18,7 +18,7 @@ import trimesh
 
 FAST = {"stiffness_stages": 2, "max_iterations": 5, "node_count": 50}
 """Real solver parameters that finish a 642-vertex job in well under a second."""
-MEDIUM = {"stiffness_stages": 8, "max_iterations": 20, "tolerance": 1e-9, "node_count": 100}
+MEDIUM = {"stiffness_stages": 4, "max_iterations": 10, "tolerance": 1e-9, "node_count": 100}
 """A few seconds of solving: long enough to be caught running."""
 ENDLESS = {"stiffness_stages": 50, "max_iterations": 1000, "tolerance": 1e-12, "node_count": 100}
 """Many minutes of solving: only ever cancelled or killed."""
