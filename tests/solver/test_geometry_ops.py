@@ -50,14 +50,21 @@ def test_boundaries_of_an_open_patch():
     assert flags.any() and np.abs(half.vertices[flags, 2]).max() < 0.5
 
 
+def _brute_force_distance(mesh, queries):
+    """Distance to the surface by trimesh's per-triangle closest point, over every (query, triangle) pair."""
+    tri = np.repeat(mesh.triangles[None], len(queries), axis=0).reshape(-1, 3, 3)
+    pts = np.repeat(queries, len(mesh.triangles), axis=0)
+    closest = trimesh.triangles.closest_point(tri, pts)
+    return np.linalg.norm(closest - pts, axis=1).reshape(len(queries), -1).min(axis=1)
+
+
 def test_closest_points_on_triangles_match_brute_force():
     mesh = trimesh.creation.icosphere(2)
     q = np.random.default_rng(1).normal(size=(500, 3)) * 0.8
     tri = mesh.vertices[mesh.faces]
     pts, bary = closest_points_on_triangles(q[:, None, :], tri[None, :, 0], tri[None, :, 1], tri[None, :, 2])
     ours = np.linalg.norm(pts - q[:, None], axis=2).min(1)
-    _, ref, _ = trimesh.proximity.closest_point(mesh, q)
-    np.testing.assert_allclose(ours, ref, atol=1e-12)
+    np.testing.assert_allclose(ours, _brute_force_distance(mesh, q), atol=1e-12)
     np.testing.assert_allclose(bary.sum(-1), 1.0, atol=1e-12)
     assert bary.min() >= -1e-12
 
@@ -70,7 +77,7 @@ def test_target_projection_is_closer_than_vertices():
     q = q / np.linalg.norm(q, axis=1, keepdims=True) * 1.05
     p_proj, n_proj, _, d_proj = closest_on_target(tgt, q, project=True)
     _, _, _, d_vert = closest_on_target(tgt, q, project=False)
-    _, ref, _ = trimesh.proximity.closest_point(mesh, q)
+    ref = _brute_force_distance(mesh, q)
     assert np.all(d_proj <= d_vert + 1e-12)
     assert np.abs(d_proj - ref).max() < 0.02 * np.abs(d_vert - ref).max() + 1e-9 or np.allclose(d_proj, ref, atol=1e-3)
     np.testing.assert_allclose(np.linalg.norm(n_proj, axis=1), 1.0, atol=1e-9)

@@ -8,6 +8,7 @@ margin (see the solver issue's note for the numbers).
 import numpy as np
 import pytest
 import trimesh
+from scipy.spatial import cKDTree
 
 import solver
 from solver import InvalidGeometryError, InvalidLandmarksError, RegistrationCancelled
@@ -65,8 +66,8 @@ def test_synthetic_ground_truth(source, deformation, variant):
     result = solver.register(source, target)
     err = error_percent(result.vertices, truth)
     if variant == "crop":  # what was cropped away is not measurable: score the part the target covers
-        _, dist, _ = trimesh.proximity.closest_point(target, truth)
-        err = err[dist < 0.01 * np.linalg.norm(np.ptp(truth, axis=0))]
+        dist, _ = cKDTree(target.vertices).query(truth)
+        err = err[dist < 1e-9]
     mean_bound, p95_bound = BOUNDS[variant] if deformation != "warp" else WARP_BOUNDS.get(variant, WARP_DEFAULT)
     assert result.vertices.shape == source.vertices.shape
     assert err.mean() < mean_bound, f"mean error {err.mean():.3f}% (started at {initial:.2f}%)"
