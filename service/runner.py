@@ -37,6 +37,8 @@ log = logging.getLogger("deformreg.runner")
 
 TICK_S = 0.5
 """How often the dispatcher checks deadlines even when nothing woke it."""
+MAX_LOST_BEFORE_START = 3
+"""Times a job is handed to a process that turns out dead (killed while idle) before that counts as an attempt."""
 
 
 class _Slot:
@@ -95,6 +97,7 @@ class Runner:
         self._settings = settings
         self._slots: list[_Slot] = []
         self._running: dict[str, _Running] = {}
+        self._lost_before_start: dict[str, int] = {}
         self._tasks: set[asyncio.Task] = set()
         self._wake = asyncio.Event()
         self._loop_task: asyncio.Task | None = None
@@ -163,7 +166,8 @@ class Runner:
         spec = self._spec(job)
         try:
             future = slot.executor.submit(worker.run_job, spec)
-        except BrokenProcessPool:  # its process died while idle
+        except BrokenProcessPool:
+            log.warning("solver slot %d: its process died while idle; pool rebuilt", slot.index)
             slot.rebuild()
             future = slot.executor.submit(worker.run_job, spec)
         slot.job_id = job.id
@@ -225,6 +229,16 @@ class Runner:
         if pending is not None:  # it was being cancelled or timed out anyway: do not run it again
             await self._stopped(job, pending)
             return
+        started = await asyncio.to_thread(self._store.worker_pid, job.id) is not None
+        lost = self._lost_before_start.get(job.id, 0)
+        if not started and lost < MAX_LOST_BEFORE_START:
+            self._lost_before_start[job.id] = lost + 1
+            log.warning("job %s: its solver process was gone before the job started; queued again", job.id)
+            await asyncio.to_thread(self._store.requeue, job.id, JobError(
+                "worker_died", "the solver process was gone before this job started; queued again"),
+                refund_attempt=True)
+            return
+        self._lost_before_start.pop(job.id, None)
         detail = ("the solver process running this job died unexpectedly "
                   "(killed, or out of memory)")
         if job.attempts < self._settings.max_attempts:
@@ -238,6 +252,7 @@ class Runner:
                 "worker_died", f"{detail}; gave up after {job.attempts} attempt(s)"))
 
     async def _finish(self, job_id: str, status: JobStatus, **fields) -> None:
+        self._lost_before_start.pop(job_id, None)
         await asyncio.to_thread(self._store.finish, job_id, status, **fields)
 
     # ------------------------------------------------------- timeouts and kills

@@ -222,12 +222,17 @@ class JobStore:
                  _dumps(result_etags), job_id, JobStatus.RUNNING.value)).rowcount
             return _job(c.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()) if n else None
 
-    def requeue(self, job_id: str, error: JobError) -> None:
-        """Running -> queued again (its worker died); `error` records why, until the next outcome."""
+    def requeue(self, job_id: str, error: JobError, *, refund_attempt: bool = False) -> None:
+        """Running -> queued again (its worker died); `error` records why, until the next outcome.
+
+        refund_attempt: the run never reached the solver (its process was gone before it started),
+        so it does not count against max_attempts.
+        """
         with self._write() as c:
-            c.execute("UPDATE jobs SET status = ?, error = ?, progress = NULL, stop_requested = NULL"
-                      " WHERE id = ? AND status = ?",
-                      (JobStatus.QUEUED.value, json.dumps(error.as_dict()), job_id, JobStatus.RUNNING.value))
+            c.execute("UPDATE jobs SET status = ?, error = ?, progress = NULL, stop_requested = NULL,"
+                      " attempts = attempts - ? WHERE id = ? AND status = ?",
+                      (JobStatus.QUEUED.value, json.dumps(error.as_dict()), int(refund_attempt), job_id,
+                       JobStatus.RUNNING.value))
 
     def request_stop(self, job_id: str, reason: StopReason) -> JobRecord | None:
         """Cancel a queued job at once, or flag a running one to stop at its next iteration."""

@@ -110,3 +110,36 @@ def test_graceful_stop_requeues_the_running_job(make_server, tmp_path):
     with restarted.client() as c:
         done = wait_for(c, job["id"], timeout=90)
         assert done["status"] == "succeeded" and done["attempts"] == 2
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                stat = open(f"/proc/{entry}/stat").read()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                out.append(int(entry))
+    return out
+
+
+def _cmdline(pid: int) -> str:
+    return open(f"/proc/{pid}/cmdline", "rb").read().replace(b"\0", b" ").decode()
+
+
+def test_an_idle_worker_that_died_costs_no_attempt(make_server):
+    server = make_server(DEFORMREG_WORKERS=1, DEFORMREG_MAX_ATTEMPTS=1)
+    forkserver = [p for p in _children(server.proc.pid) if "forkserver" in _cmdline(p)]
+    assert len(forkserver) == 1
+    idle = _children(forkserver[0])
+    assert len(idle) == 1  # the solver slot's process, warmed up at start; no upload has been parsed yet
+    os.kill(idle[0], signal.SIGKILL)
+    with server.client() as c:
+        src, tgt = upload_pair(c)
+        job = wait_for(c, submit(c, src, tgt, FAST)["id"], timeout=60)
+        assert job["status"] == "succeeded", job
+        assert job["attempts"] == 1
+    log = server.log_path.read_text()
+    assert "died while idle" in log or "gone before the job started" in log
