@@ -43,14 +43,21 @@ _api_key_header = APIKeyHeader(name="X-API-Key", auto_error=False, description="
 _bearer = HTTPBearer(auto_error=False, description="An API key as a bearer token.")
 
 
+OPEN_OWNER = ""
+"""The owner of everything when the service runs without API keys."""
+
+
 async def require_api_key(
     services: ServicesDep,
     header_key: Annotated[str | None, Security(_api_key_header)] = None,
     bearer: Annotated[HTTPAuthorizationCredentials | None, Security(_bearer)] = None,
-) -> None:
-    """Open when no keys are configured; otherwise the key's hash must match one of the configured hashes."""
+) -> str:
+    """The caller's owner id: the SHA-256 of its key (OPEN_OWNER when no keys are configured).
+
+    The key's hash must match one of the configured hashes, compared in constant time.
+    """
     if not services.api_key_hashes:
-        return
+        return OPEN_OWNER
     given = header_key or (bearer.credentials if bearer else None)
     if given:
         digest = hash_api_key(given)
@@ -58,21 +65,27 @@ async def require_api_key(
         for expected in services.api_key_hashes:  # compare against all, in constant time each
             ok |= hmac.compare_digest(digest, expected)
         if ok:
-            return
+            return digest
     raise ProblemError(401, "a valid API key is required (header X-API-Key, or Authorization: Bearer)",
                        headers={"WWW-Authenticate": "Bearer"})
 
 
-async def valid_job(job_id: Annotated[str, Path(description="A job id.")], services: ServicesDep) -> JobRecord:
-    job = await asyncio.to_thread(services.store.get_job, job_id) if is_id(job_id) else None
+OwnerDep = Annotated[str, Depends(require_api_key)]
+"""Who is calling: rows of another owner are answered as if they did not exist (404)."""
+
+
+async def valid_job(job_id: Annotated[str, Path(description="A job id.")], services: ServicesDep,
+                    owner: OwnerDep) -> JobRecord:
+    job = await asyncio.to_thread(services.store.get_job, job_id, owner=owner) if is_id(job_id) else None
     if job is None:
         raise not_found("job", job_id)
     return job
 
 
 async def valid_geometry(geometry_id: Annotated[str, Path(description="A geometry id.")],
-                         services: ServicesDep) -> GeometryRecord:
-    geom = await asyncio.to_thread(services.store.get_geometry, geometry_id) if is_id(geometry_id) else None
+                         services: ServicesDep, owner: OwnerDep) -> GeometryRecord:
+    geom = await asyncio.to_thread(services.store.get_geometry, geometry_id, owner=owner) \
+        if is_id(geometry_id) else None
     if geom is None:
         raise not_found("geometry", geometry_id)
     return geom

@@ -43,6 +43,8 @@ class GeometryRecord:
     filename: str
     size_bytes: int
     created_at: float
+    owner: str = ""
+    """The SHA-256 of the API key that uploaded it ('' when the service runs without keys)."""
 
 
 @dataclass(frozen=True)
@@ -66,6 +68,8 @@ class JobRecord:
     stop_requested: StopReason | None
     result_etags: dict[str, str] | None
     results_expired: bool
+    owner: str = ""
+    """The SHA-256 of the API key that submitted it ('' when the service runs without keys)."""
 
 
 @dataclass(frozen=True)

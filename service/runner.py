@@ -206,7 +206,8 @@ class Runner:
             await self._finish(job.id, JobStatus.FAILED,
                                error=JobError("solver_error", f"{type(exc).__name__}: {exc}"))
         else:
-            await self._finish(job.id, JobStatus.SUCCEEDED, metrics=outcome.metrics, result_etags=outcome.etags)
+            await self._finish(job.id, JobStatus.SUCCEEDED, metrics=outcome.metrics, result_etags=outcome.etags,
+                               result_bytes=outcome.result_bytes)
         finally:
             self._running.pop(job.id, None)
             if slot.job_id == job.id:

@@ -7,6 +7,7 @@ from __future__ import annotations
 import hashlib
 import os
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -48,6 +49,16 @@ class Settings(BaseSettings):
     retry_after_s: int = Field(1, ge=1, description="Retry-After sent while a job is queued or running.")
     progress_interval_s: float = Field(0.2, ge=0, description="Shortest interval between progress writes of a job.")
     parse_workers: int = Field(1, ge=1, le=64, description="Processes that parse and validate uploads.")
+    max_active_jobs_per_key: int = Field(100, ge=1, description="Queued plus running jobs one API key may have "
+                                                                 "(beyond: 429).")
+    max_stored_bytes_per_key: int = Field(10 * 1024**3, ge=1, description="Bytes of uploads and results one API "
+                                                                          "key may keep stored (beyond: 507).")
+    worker_memory_mb: int = Field(0, ge=0, description="Address-space cap (RLIMIT_AS) of every solver and parser "
+                                                       "process, in MiB; a job over it fails (0 = no cap).")
+    shutdown_grace_s: float = Field(0.0, ge=0, description="On SIGTERM, seconds to let running jobs finish before "
+                                                           "they are stopped and queued again.")
+    log_format: Literal["text", "json"] = Field("text", description="Service log lines: text, or one JSON "
+                                                                    "object per line (with job_id where known).")
 
     @field_validator("api_keys")
     @classmethod

@@ -32,7 +32,8 @@ CREATE TABLE IF NOT EXISTS geometries (
     format       TEXT NOT NULL,
     filename     TEXT NOT NULL,
     size_bytes   INTEGER NOT NULL,
-    created_at   REAL NOT NULL
+    created_at   REAL NOT NULL,
+    owner        TEXT NOT NULL DEFAULT ''
 );
 CREATE TABLE IF NOT EXISTS jobs (
     seq             INTEGER PRIMARY KEY AUTOINCREMENT,
@@ -54,10 +55,23 @@ CREATE TABLE IF NOT EXISTS jobs (
     stop_requested  TEXT,
     result_etags    TEXT,
     results_expired INTEGER NOT NULL DEFAULT 0,
-    worker_pid      INTEGER
+    worker_pid      INTEGER,
+    owner           TEXT NOT NULL DEFAULT '',
+    result_bytes    INTEGER NOT NULL DEFAULT 0
 );
 CREATE INDEX IF NOT EXISTS jobs_status ON jobs (status, seq);
 """
+
+INDEXES = """
+CREATE INDEX IF NOT EXISTS jobs_owner ON jobs (owner, seq);
+CREATE INDEX IF NOT EXISTS geometries_owner ON geometries (owner);
+"""
+
+ADDED_COLUMNS = {
+    # table: [(column, declaration)] added after the first release; old databases get them on open
+    "geometries": [("owner", "TEXT NOT NULL DEFAULT ''")],
+    "jobs": [("owner", "TEXT NOT NULL DEFAULT ''"), ("result_bytes", "INTEGER NOT NULL DEFAULT 0")],
+}
 
 _UNFINISHED = (JobStatus.QUEUED.value, JobStatus.RUNNING.value)
 
@@ -72,6 +86,14 @@ class IdempotencyConflict(Exception):
 
 class QueueFull(Exception):
     """Too many queued jobs; the caller should retry later."""
+
+
+class TooManyJobs(Exception):
+    """The owner already has `limit` queued or running jobs."""
+
+    def __init__(self, limit: int):
+        super().__init__(limit)
+        self.limit = limit
 
 
 def _dumps(value: Any) -> str | None:
@@ -97,6 +119,19 @@ class JobStore:
         if create:
             with self._lock:
                 self._conn.executescript(SCHEMA)
+                self._add_missing_columns()
+                self._conn.executescript(INDEXES)
+
+    def _add_missing_columns(self) -> None:
+        for table, columns in ADDED_COLUMNS.items():
+            have = {r["name"] for r in self._conn.execute(f"PRAGMA table_info({table})")}
+            for name, decl in columns:
+                if name not in have:
+                    self._conn.execute(f"ALTER TABLE {table} ADD COLUMN {name} {decl}")
+
+    def ping(self) -> None:
+        """A read through the connection (for /readyz); raises sqlite3.Error when the store is unusable."""
+        self._one("SELECT 1 FROM jobs LIMIT 1")
 
     def close(self) -> None:
         with self._lock:
@@ -122,18 +157,40 @@ class JobStore:
         with self._write() as c:
             c.execute(
                 "INSERT INTO geometries (id, kind, num_vertices, num_faces, bounds, format, filename,"
-                " size_bytes, created_at) VALUES (?,?,?,?,?,?,?,?,?)",
+                " size_bytes, created_at, owner) VALUES (?,?,?,?,?,?,?,?,?,?)",
                 (rec.id, rec.kind, rec.num_vertices, rec.num_faces, json.dumps(rec.bounds), rec.format,
-                 rec.filename, rec.size_bytes, rec.created_at))
+                 rec.filename, rec.size_bytes, rec.created_at, rec.owner))
 
-    def get_geometry(self, geometry_id: str) -> GeometryRecord | None:
+    def get_geometry(self, geometry_id: str, *, owner: str | None = None) -> GeometryRecord | None:
+        """The geometry, or None when there is none (or, given an owner, when it is someone else's)."""
         row = self._one("SELECT * FROM geometries WHERE id = ?", (geometry_id,))
-        if row is None:
+        if row is None or (owner is not None and row["owner"] != owner):
             return None
-        return GeometryRecord(id=row["id"], kind=row["kind"], num_vertices=row["num_vertices"],
-                              num_faces=row["num_faces"], bounds=json.loads(row["bounds"]),
-                              format=row["format"], filename=row["filename"],
-                              size_bytes=row["size_bytes"], created_at=row["created_at"])
+        return _geometry(row)
+
+    def stored_bytes(self, owner: str) -> int:
+        """Bytes an owner keeps in the data directory: its geometries plus its unexpired results."""
+        with self._lock:
+            geoms = self._conn.execute("SELECT COALESCE(SUM(size_bytes), 0) FROM geometries WHERE owner = ?",
+                                       (owner,)).fetchone()[0]
+            results = self._conn.execute("SELECT COALESCE(SUM(result_bytes), 0) FROM jobs"
+                                         " WHERE owner = ? AND results_expired = 0", (owner,)).fetchone()[0]
+        return int(geoms) + int(results)
+
+    def expire_geometries(self, created_before: float) -> list[str]:
+        """Delete the rows of geometries created before the time that no queued or running job uses.
+
+        Returns their ids (delete their files). In one transaction, so a job submitted meanwhile
+        either sees the geometry (and keeps it) or finds it gone (GeometryGone).
+        """
+        with self._write() as c:
+            rows = c.execute(
+                "SELECT g.id FROM geometries g WHERE g.created_at < ? AND NOT EXISTS ("
+                " SELECT 1 FROM jobs j WHERE j.status IN (?, ?) AND (j.source_id = g.id OR j.target_id = g.id))",
+                (created_before, *_UNFINISHED)).fetchall()
+            ids = [r["id"] for r in rows]
+            c.executemany("DELETE FROM geometries WHERE id = ?", [(i,) for i in ids])
+            return ids
 
     def delete_geometry(self, geometry_id: str) -> bool:
         """Delete the row unless an unfinished job uses it; returns whether a row went.
@@ -151,36 +208,53 @@ class JobStore:
     # ----------------------------------------------------------------------- jobs
     def create_job(self, *, job_id: str, source_id: str, target_id: str, params: dict,
                    landmarks: dict | None, idempotency_key: str | None, request_hash: str,
-                   max_queued: int) -> tuple[JobRecord, bool]:
-        """Insert a queued job; returns (job, created). With a known Idempotency-Key, the earlier job."""
+                   max_queued: int, owner: str = "", max_active: int | None = None) -> tuple[JobRecord, bool]:
+        """Insert a queued job for `owner`; returns (job, created). With a known Idempotency-Key, the earlier job.
+
+        Idempotency keys are per owner (stored prefixed with the owner), so one key's jobs are
+        never found through another's. The geometries must exist and be the owner's (GeometryGone).
+        `max_active`: the most queued or running jobs the owner may have (TooManyJobs).
+        """
+        scoped_key = None if idempotency_key is None else f"{owner}:{idempotency_key}"
         with self._write() as c:
-            if idempotency_key is not None:
-                row = c.execute("SELECT * FROM jobs WHERE idempotency_key = ?", (idempotency_key,)).fetchone()
+            if scoped_key is not None:
+                row = c.execute("SELECT * FROM jobs WHERE idempotency_key = ?", (scoped_key,)).fetchone()
                 if row is not None:
                     if row["request_hash"] != request_hash:
                         raise IdempotencyConflict(row["id"])
                     return _job(row), False
             for gid in (source_id, target_id):
-                if c.execute("SELECT 1 FROM geometries WHERE id = ?", (gid,)).fetchone() is None:
+                if c.execute("SELECT 1 FROM geometries WHERE id = ? AND owner = ?", (gid, owner)).fetchone() is None:
                     raise GeometryGone(gid)
             queued = c.execute("SELECT COUNT(*) FROM jobs WHERE status = ?", (JobStatus.QUEUED.value,)).fetchone()[0]
             if queued >= max_queued:
                 raise QueueFull()
+            if max_active is not None:
+                active = c.execute("SELECT COUNT(*) FROM jobs WHERE owner = ? AND status IN (?, ?)",
+                                   (owner, *_UNFINISHED)).fetchone()[0]
+                if active >= max_active:
+                    raise TooManyJobs(max_active)
             c.execute(
                 "INSERT INTO jobs (id, status, source_id, target_id, params, landmarks, idempotency_key,"
-                " request_hash, created_at) VALUES (?,?,?,?,?,?,?,?,?)",
+                " request_hash, created_at, owner) VALUES (?,?,?,?,?,?,?,?,?,?)",
                 (job_id, JobStatus.QUEUED.value, source_id, target_id, json.dumps(params),
-                 _dumps(landmarks), idempotency_key, request_hash, time.time()))
+                 _dumps(landmarks), scoped_key, request_hash, time.time(), owner))
             return _job(c.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()), True
 
-    def get_job(self, job_id: str) -> JobRecord | None:
+    def get_job(self, job_id: str, *, owner: str | None = None) -> JobRecord | None:
+        """The job, or None when there is none (or, given an owner, when it is someone else's)."""
         row = self._one("SELECT * FROM jobs WHERE id = ?", (job_id,))
-        return None if row is None else _job(row)
+        if row is None or (owner is not None and row["owner"] != owner):
+            return None
+        return _job(row)
 
     def list_jobs(self, *, limit: int, before_seq: int | None = None,
-                  status: JobStatus | None = None) -> list[JobRecord]:
+                  status: JobStatus | None = None, owner: str | None = None) -> list[JobRecord]:
         """Newest first; `before_seq` is the cursor (the seq of the last job of the previous page)."""
         sql, args = "SELECT * FROM jobs WHERE 1=1", []
+        if owner is not None:
+            sql += " AND owner = ?"
+            args.append(owner)
         if before_seq is not None:
             sql += " AND seq < ?"
             args.append(before_seq)
@@ -210,16 +284,17 @@ class JobStore:
             return _job(c.execute("SELECT * FROM jobs WHERE id = ?", (row["id"],)).fetchone())
 
     def finish(self, job_id: str, status: JobStatus, *, error: JobError | None = None,
-               metrics: dict | None = None, result_etags: dict | None = None) -> JobRecord | None:
+               metrics: dict | None = None, result_etags: dict | None = None,
+               result_bytes: int = 0) -> JobRecord | None:
         """Running -> a terminal status. Returns the new row, or None when the job was not running."""
         if not status.is_terminal:
             raise ValueError(f"{status} is not a terminal status")
         with self._write() as c:
             n = c.execute(
-                "UPDATE jobs SET status = ?, finished_at = ?, error = ?, metrics = ?, result_etags = ?"
-                " WHERE id = ? AND status = ?",
+                "UPDATE jobs SET status = ?, finished_at = ?, error = ?, metrics = ?, result_etags = ?,"
+                " result_bytes = ? WHERE id = ? AND status = ?",
                 (status.value, time.time(), _dumps(error.as_dict() if error else None), _dumps(metrics),
-                 _dumps(result_etags), job_id, JobStatus.RUNNING.value)).rowcount
+                 _dumps(result_etags), int(result_bytes), job_id, JobStatus.RUNNING.value)).rowcount
             return _job(c.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()) if n else None
 
     def requeue(self, job_id: str, error: JobError, *, refund_attempt: bool = False) -> None:
@@ -320,6 +395,13 @@ class GeometryGone(Exception):
         self.geometry_id = geometry_id
 
 
+def _geometry(row: sqlite3.Row) -> GeometryRecord:
+    return GeometryRecord(id=row["id"], kind=row["kind"], num_vertices=row["num_vertices"],
+                          num_faces=row["num_faces"], bounds=json.loads(row["bounds"]),
+                          format=row["format"], filename=row["filename"],
+                          size_bytes=row["size_bytes"], created_at=row["created_at"], owner=row["owner"])
+
+
 def _job(row: sqlite3.Row) -> JobRecord:
     stop = row["stop_requested"]
     return JobRecord(
@@ -330,4 +412,5 @@ def _job(row: sqlite3.Row) -> JobRecord:
         attempts=row["attempts"], progress=_loads(row["progress"]), error=_loads(row["error"]),
         metrics=_loads(row["metrics"]), stop_requested=StopReason(stop) if stop else None,
         result_etags=_loads(row["result_etags"]), results_expired=bool(row["results_expired"]),
+        owner=row["owner"],
     )

@@ -23,6 +23,7 @@ def checked_landmarks(landmarks: LandmarksIn | None, source: GeometryRecord, lim
 
 
 def existing(role: str, ident: str, geometry: GeometryRecord | None) -> GeometryRecord:
+    """The geometry a job names; 404 when it does not exist or belongs to another API key (the same answer)."""
     if geometry is None:
-        raise ProblemError(422, f"{role}: no geometry with id '{ident[:64]}'", title="Unknown geometry")
+        raise ProblemError(404, f"{role}: no geometry with id '{ident[:64]}'", title="Unknown geometry")
     return geometry

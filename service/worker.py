@@ -42,6 +42,8 @@ class JobSpec:
 class JobOutcome:
     metrics: dict[str, Any]
     etags: dict[str, str]
+    result_bytes: int = 0
+    """Size of result.glb plus result.json (counted against the owner's storage quota)."""
 
 
 class JobStopped(solver.RegistrationCancelled):
@@ -76,7 +78,8 @@ def run_job(spec: JobSpec) -> JobOutcome:
         glb_etag = export.write_glb(Path(spec.glb_path), result.vertices, source.faces)
         json_etag = export.write_result_json(Path(spec.json_path), result.vertices, result.target_points,
                                              result.weights, metrics)
-        return JobOutcome(metrics=metrics, etags={"glb": glb_etag, "json": json_etag})
+        size = Path(spec.glb_path).stat().st_size + Path(spec.json_path).stat().st_size
+        return JobOutcome(metrics=metrics, etags={"glb": glb_etag, "json": json_etag}, result_bytes=size)
     finally:
         store.close()
 

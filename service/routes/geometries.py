@@ -8,7 +8,7 @@ from fastapi import APIRouter, Request, Response
 
 import solver
 
-from ..deps import GeometryDep, ServicesDep
+from ..deps import GeometryDep, OwnerDep, ServicesDep
 from ..ingest import choose_format
 from ..layout import new_id
 from ..problems import ProblemError
@@ -20,7 +20,7 @@ from ..uploads import FILE_FIELD, UploadError, receive_file
 router = APIRouter(prefix="/geometries", tags=["geometries"])
 
 _PROBLEMS = {code: {"model": Problem, "content": {"application/problem+json": {}}}
-             for code in (400, 401, 404, 409, 413, 415, 422)}
+             for code in (400, 401, 404, 409, 413, 415, 422, 503, 507)}
 
 _UPLOAD_BODY = {
     "requestBody": {
@@ -38,8 +38,10 @@ _UPLOAD_BODY = {
 
 @router.post("", status_code=201, response_model=GeometryOut, responses=_PROBLEMS, openapi_extra=_UPLOAD_BODY,
              summary="Upload a mesh or point cloud")
-async def upload_geometry(request: Request, response: Response, services: ServicesDep) -> GeometryOut:
+async def upload_geometry(request: Request, response: Response, services: ServicesDep,
+                          owner: OwnerDep) -> GeometryOut:
     settings, layout = services.settings, services.layout
+    await _check_quota(services, owner, 0)
     try:
         received = await receive_file(request.headers.get("content-type"), request.headers.get("content-length"),
                                       request.stream(), tmp_dir=layout.tmp_dir,
@@ -47,6 +49,7 @@ async def upload_geometry(request: Request, response: Response, services: Servic
     except UploadError as exc:
         raise ProblemError(exc.status, exc.detail, title=exc.title) from None
     try:
+        await _check_quota(services, owner, received.size)
         try:
             file_type = choose_format(received.extension, received.head)
         except solver.UnsupportedFormatError as exc:
@@ -59,12 +62,23 @@ async def upload_geometry(request: Request, response: Response, services: Servic
             raise ProblemError(422, str(exc), title="Invalid geometry") from None
         rec = GeometryRecord(id=geometry_id, kind=info.kind, num_vertices=info.num_vertices,
                              num_faces=info.num_faces, bounds=info.bounds, format=file_type,
-                             filename=received.filename, size_bytes=received.size, created_at=time.time())
+                             filename=received.filename, size_bytes=received.size, created_at=time.time(),
+                             owner=owner)
         await asyncio.to_thread(services.store.insert_geometry, rec)
     finally:
         await asyncio.to_thread(received.path.unlink, True)
     response.headers["Location"] = f"/v1/geometries/{geometry_id}"
     return GeometryOut.of(rec)
+
+
+async def _check_quota(services, owner: str, incoming: int) -> None:
+    """507 when the owner's stored bytes plus the new upload would pass max_stored_bytes_per_key."""
+    limit = services.settings.max_stored_bytes_per_key
+    used = await asyncio.to_thread(services.store.stored_bytes, owner)
+    if used + incoming > limit:
+        raise ProblemError(507, f"this API key stores {used} bytes; with this upload of {incoming} bytes it would "
+                                f"pass its quota of {limit} bytes; delete geometries or wait for results to expire",
+                           title="Storage quota exceeded")
 
 
 @router.get("/{geometry_id}", response_model=GeometryOut, responses=_PROBLEMS, summary="Describe a geometry")

@@ -8,18 +8,18 @@ from typing import Annotated
 from fastapi import APIRouter, Header, Query, Request, Response
 from fastapi.responses import FileResponse
 
-from ..deps import JobDep, ServicesDep
+from ..deps import JobDep, OwnerDep, ServicesDep
 from ..layout import new_id
 from ..problems import ProblemError
 from ..records import JobStatus, StopReason
 from ..schemas import JobCreate, JobList, JobOut, Problem
-from ..store import GeometryGone, IdempotencyConflict, QueueFull
+from ..store import GeometryGone, IdempotencyConflict, QueueFull, TooManyJobs
 from ..validation import checked_landmarks, existing
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
 
 _PROBLEMS = {code: {"model": Problem, "content": {"application/problem+json": {}}}
-             for code in (401, 404, 409, 410, 422, 503)}
+             for code in (401, 404, 409, 410, 413, 422, 429, 503, 507)}
 
 MEDIA_TYPES = {"glb": "model/gltf-binary", "json": "application/json"}
 
@@ -31,13 +31,13 @@ def _status_headers(response: Response, job: JobOut, retry_after: int) -> None:
 
 @router.post("", status_code=202, response_model=JobOut, responses=_PROBLEMS, summary="Submit a registration job")
 async def create_job(
-    body: JobCreate, response: Response, services: ServicesDep,
+    body: JobCreate, response: Response, services: ServicesDep, owner: OwnerDep,
     idempotency_key: Annotated[str | None, Header(max_length=200, description=(
         "Resubmitting with the same key returns the first job instead of a new one."))] = None,
 ) -> JobOut:
     store, settings = services.store, services.settings
-    source, target = await asyncio.gather(asyncio.to_thread(store.get_geometry, body.source),
-                                          asyncio.to_thread(store.get_geometry, body.target))
+    source, target = await asyncio.gather(asyncio.to_thread(store.get_geometry, body.source, owner=owner),
+                                          asyncio.to_thread(store.get_geometry, body.target, owner=owner))
     source = existing("source", body.source, source)
     target = existing("target", body.target, target)
     landmarks = checked_landmarks(body.landmarks, source, settings.max_landmarks)
@@ -47,15 +47,18 @@ async def create_job(
         job, created = await asyncio.to_thread(
             store.create_job, job_id=new_id(), source_id=source.id, target_id=target.id, params=params,
             landmarks=landmarks, idempotency_key=idempotency_key, request_hash=request_hash,
-            max_queued=settings.max_queued_jobs)
+            max_queued=settings.max_queued_jobs, owner=owner, max_active=settings.max_active_jobs_per_key)
     except IdempotencyConflict as exc:
         raise ProblemError(409, f"Idempotency-Key was already used for job {exc.job_id} with a different "
                                 "request body", title="Idempotency key reused") from None
     except GeometryGone as exc:
-        raise ProblemError(422, f"no geometry with id '{exc.geometry_id}'", title="Unknown geometry") from None
+        raise ProblemError(404, f"no geometry with id '{exc.geometry_id}'", title="Unknown geometry") from None
     except QueueFull:
         raise ProblemError(503, f"{settings.max_queued_jobs} jobs are already queued; retry later",
                            headers={"Retry-After": "30"}) from None
+    except TooManyJobs as exc:
+        raise ProblemError(429, f"this API key already has {exc.limit} queued or running jobs; wait for one "
+                                "to finish", title="Too many jobs", headers={"Retry-After": "30"}) from None
     if created:
         services.runner.notify()
     else:
@@ -68,13 +71,13 @@ async def create_job(
 
 @router.get("", response_model=JobList, responses=_PROBLEMS, summary="List jobs, newest first")
 async def list_jobs(
-    services: ServicesDep,
+    services: ServicesDep, owner: OwnerDep,
     limit: Annotated[int, Query(ge=1, le=200)] = 50,
     cursor: Annotated[str | None, Query(pattern=r"^[0-9]{1,18}$", description="next_cursor of the previous page")] = None,
     status: JobStatus | None = None,
 ) -> JobList:
     jobs = await asyncio.to_thread(services.store.list_jobs, limit=limit + 1,
-                                   before_seq=int(cursor) if cursor else None, status=status)
+                                   before_seq=int(cursor) if cursor else None, status=status, owner=owner)
     page = jobs[:limit]
     next_cursor = str(page[-1].seq) if len(jobs) > limit else None
     return JobList(items=[JobOut.of(j) for j in page], next_cursor=next_cursor)

@@ -138,8 +138,8 @@ def test_bad_job_requests(shared_server, pair):
                                                 "params": {"max_iterations": "many"}}).encode(), 422),
         "inconsistent params": (json.dumps({"source": src, "target": tgt,
                                             "params": {"stiffness_start": 1, "stiffness_end": 10}}).encode(), 422),
-        "unknown source": (json.dumps({"source": "0" * 32, "target": tgt}).encode(), 422),
-        "hostile geometry id": (json.dumps({"source": "../../etc/passwd", "target": tgt}).encode(), 422),
+        "unknown source": (json.dumps({"source": "0" * 32, "target": tgt}).encode(), 404),
+        "hostile geometry id": (json.dumps({"source": "../../etc/passwd", "target": tgt}).encode(), 404),
         "landmark index out of range": (json.dumps({"source": src, "target": tgt, "landmarks": {
             "source_indices": [10_000], "target_points": [[0, 0, 0]]}}).encode(), 422),
         "landmark lengths differ": (json.dumps({"source": src, "target": tgt, "landmarks": {
