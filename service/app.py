@@ -19,7 +19,7 @@ from .body_limit import BodyLimitMiddleware
 from .deps import Services, require_api_key
 from .layout import DataLayout
 from .parser_pool import ParserPool
-from .routes import geometries, health, jobs
+from .routes import docs, files, geometries, health, jobs, viewer
 from .runner import Runner
 from .settings import Settings
 from .store import JobStore
@@ -65,11 +65,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             await asyncio.to_thread(parser.stop)
             store.close()
 
-    app = FastAPI(title="deformreg", version=_version(), description=DESCRIPTION, lifespan=lifespan)
+    app = FastAPI(title="deformreg", version=_version(), description=DESCRIPTION, lifespan=lifespan,
+                  docs_url=None, redoc_url=None)  # docs.install serves both without a CDN
     problems.install(app)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_request_bytes)
     app.include_router(health.router)
     secured = [Depends(require_api_key)]
     app.include_router(geometries.router, prefix="/v1", dependencies=secured)
     app.include_router(jobs.router, prefix="/v1", dependencies=secured)
+    app.include_router(files.geometry_router, prefix="/v1", dependencies=secured)
+    app.include_router(files.job_router, prefix="/v1", dependencies=secured)
+    docs.install(app)
+    viewer.install(app)
     return app

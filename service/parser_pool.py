@@ -50,6 +50,16 @@ class ParserPool:
             raise solver.InvalidGeometryError(
                 f"upload: the {file_type.upper()} file needs more memory to parse than is available") from None
 
+    async def run(self, fn, *args):
+        """Run another CPU-bound task (a preview render) in the pool. A crashed child rebuilds the
+        pool and raises BrokenProcessPool to the caller."""
+        executor = self._executor
+        try:
+            return await asyncio.wrap_future(executor.submit(fn, *args))
+        except BrokenProcessPool:
+            self._replace(executor)
+            raise
+
     def _replace(self, broken: ProcessPoolExecutor) -> None:
         with self._lock:
             if self._executor is broken:

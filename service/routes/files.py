@@ -1,0 +1,92 @@
+"""Files made from stored data: a geometry as GLB (for the viewer), and a job's preview.png.
+
+    GET /v1/geometries/{id}/file.glb      the stored source or target, as binary glTF
+    GET /v1/jobs/{id}/preview.png         the deformed result coloured by residual (service/preview.py)
+
+Both are rendered in the parser's child processes, off the event loop, and carry an ETag
+(a geometry never changes; a preview changes only with its result and its size).
+"""
+from __future__ import annotations
+
+import asyncio
+import math
+from typing import Annotated
+
+from fastapi import APIRouter, Query, Request, Response
+
+from .. import export, ingest, preview
+from ..deps import GeometryDep, JobDep, ServicesDep
+from ..problems import ProblemError
+from ..records import JobStatus
+from ..schemas import Problem
+
+geometry_router = APIRouter(prefix="/geometries", tags=["geometries"])
+job_router = APIRouter(prefix="/jobs", tags=["jobs"])
+
+_PROBLEMS = {code: {"model": Problem, "content": {"application/problem+json": {}}}
+             for code in (401, 404, 409, 410, 422)}
+PREVIEW_VERSION = "1"
+"""Part of a preview's ETag: bump it when the rendering changes."""
+
+
+def stored_glb(npz_path: str) -> bytes:
+    """A stored geometry (`<id>.npz`) as GLB, vertices in their stored order (runs in a child process)."""
+    surface = ingest.load_stored(npz_path)
+    return export.glb_bytes(surface.vertices, surface.faces)
+
+
+def _cached(request: Request, etag: str) -> tuple[dict[str, str], bool]:
+    headers = {"ETag": etag, "Cache-Control": "private, max-age=0, must-revalidate"}
+    given = request.headers.get("if-none-match")
+    hit = bool(given) and any(t.strip().removeprefix("W/") in (etag, "*") for t in given.split(","))
+    return headers, hit
+
+
+@geometry_router.get("/{geometry_id}/file.glb", response_class=Response, responses={
+    **_PROBLEMS, 200: {"content": {"model/gltf-binary": {}}, "description": "The geometry as binary glTF."},
+    304: {"description": "Not modified (If-None-Match)"}}, summary="A stored geometry as GLB")
+async def geometry_file(geometry: GeometryDep, request: Request, services: ServicesDep) -> Response:
+    headers, hit = _cached(request, f'"geometry-{geometry.id}"')
+    if hit:
+        return Response(status_code=304, headers=headers)
+    path = services.layout.geometry_path(geometry.id)
+    if not await asyncio.to_thread(path.exists):
+        raise ProblemError(410, "the geometry's file is gone from the data directory", title="Geometry missing")
+    data = await services.parser.run(stored_glb, str(path))
+    headers["Content-Disposition"] = f'attachment; filename="deformreg-geometry-{geometry.id}.glb"'
+    return Response(data, media_type="model/gltf-binary", headers=headers)
+
+
+@job_router.get("/{job_id}/preview.png", response_class=Response, responses={
+    **_PROBLEMS, 200: {"content": {"image/png": {}},
+                       "description": "The deformed result coloured by residual, in % of the source diagonal."},
+    304: {"description": "Not modified (If-None-Match)"}}, summary="A picture of the result, coloured by residual")
+async def job_preview(
+    job: JobDep, request: Request, services: ServicesDep,
+    width: Annotated[int, Query(ge=preview.MIN_SIZE, le=preview.MAX_SIZE)] = 640,
+    height: Annotated[int, Query(ge=preview.MIN_SIZE, le=preview.MAX_SIZE)] = 480,
+) -> Response:
+    if job.status is not JobStatus.SUCCEEDED:
+        headers = {"Retry-After": str(services.settings.retry_after_s)} if not job.status.is_terminal else None
+        raise ProblemError(409, f"the job is {job.status.value}; a preview exists once it has succeeded",
+                           title="No result yet" if headers else "No result", headers=headers)
+    if job.results_expired:
+        raise ProblemError(410, "the results were deleted after the retention period", title="Result expired")
+    headers, hit = _cached(request, f'"preview-{PREVIEW_VERSION}-{job.result_etags["glb"][:32]}-{width}x{height}"')
+    if hit:
+        return Response(status_code=304, headers=headers)
+    glb, doc = services.layout.result_path(job.id, "glb"), services.layout.result_path(job.id, "json")
+    if not (await asyncio.to_thread(glb.exists) and await asyncio.to_thread(doc.exists)):
+        raise ProblemError(410, "the result file is gone from the data directory", title="Result missing")
+    diagonal = await _source_diagonal(job, services)
+    data = await services.parser.run(preview.job_preview, str(glb), str(doc), diagonal, width, height)
+    return Response(data, media_type="image/png", headers=headers)
+
+
+async def _source_diagonal(job, services) -> float:
+    """The source's bounding-box diagonal (the solver's unit); the result's when the source was deleted."""
+    source = await asyncio.to_thread(services.store.get_geometry, job.source_id)
+    if source is not None:
+        lo, hi = source.bounds
+        return math.dist(lo, hi) or 1.0
+    return 0.0  # job_preview falls back to the deformed result's own diagonal

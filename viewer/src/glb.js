@@ -1,0 +1,46 @@
+// A minimal reader for the GLB files this service writes (service/export.py): one mesh with one
+// primitive, float32 POSITION, optional indices; mode 4 (triangles) or 0 (points). Node
+// transforms are not applied: the service writes none.
+
+const GLB_MAGIC = 0x46546c67; // "glTF"
+const CHUNK_JSON = 0x4e4f534a;
+const CHUNK_BIN = 0x004e4942;
+const COMPONENTS = { SCALAR: 1, VEC3: 3 };
+const ARRAYS = { 5121: Uint8Array, 5123: Uint16Array, 5125: Uint32Array, 5126: Float32Array };
+
+export function parseGlb(buffer) {
+  const view = new DataView(buffer);
+  if (buffer.byteLength < 20 || view.getUint32(0, true) !== GLB_MAGIC) throw new Error('not a GLB file');
+  let offset = 12;
+  let json = null;
+  let bin = null;
+  while (offset + 8 <= buffer.byteLength) {
+    const length = view.getUint32(offset, true);
+    const type = view.getUint32(offset + 4, true);
+    const start = offset + 8;
+    if (type === CHUNK_JSON) json = JSON.parse(new TextDecoder().decode(new Uint8Array(buffer, start, length)));
+    else if (type === CHUNK_BIN) bin = buffer.slice(start, start + length);
+    offset = start + length;
+  }
+  if (!json || !json.meshes || !json.meshes.length) throw new Error('the GLB holds no mesh');
+  const primitive = json.meshes[0].primitives[0];
+  const positions = readAccessor(json, bin, primitive.attributes.POSITION);
+  const indices = primitive.indices === undefined ? null : readAccessor(json, bin, primitive.indices);
+  const mode = primitive.mode === undefined ? 4 : primitive.mode;
+  return { positions: Float32Array.from(positions), indices: indices ? Uint32Array.from(indices) : null, mode };
+}
+
+function readAccessor(json, bin, index) {
+  const accessor = json.accessors[index];
+  const bufferView = json.bufferViews[accessor.bufferView];
+  const Array = ARRAYS[accessor.componentType];
+  const size = COMPONENTS[accessor.type];
+  if (!Array || !size) throw new Error(`unsupported accessor ${accessor.type}/${accessor.componentType}`);
+  if (bufferView.byteStride && bufferView.byteStride !== size * Array.BYTES_PER_ELEMENT) {
+    throw new Error('interleaved GLB buffers are not supported');
+  }
+  const byteOffset = (bufferView.byteOffset || 0) + (accessor.byteOffset || 0);
+  const count = accessor.count * size;
+  // copy: the typed array's offset must be a multiple of its element size
+  return new Array(bin.slice(byteOffset, byteOffset + count * Array.BYTES_PER_ELEMENT));
+}
