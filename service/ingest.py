@@ -16,6 +16,7 @@ import numpy as np
 import solver
 
 from .atomic import atomic_write_bytes
+from .precheck import check_declared_sizes
 
 
 @dataclass(frozen=True)
@@ -43,6 +44,7 @@ def ingest(upload_path: str, file_type: str, out_path: str, max_vertices: int) -
     data = Path(upload_path).read_bytes()
     if file_type == "gltf":
         _refuse_external_references(data)
+    check_declared_sizes(data, file_type, max_vertices)
     surface = solver.load_surface(data, file_type=file_type, name="upload")
     if len(surface.vertices) > max_vertices:
         raise solver.InvalidGeometryError(
