@@ -213,20 +213,19 @@ def _cmd_submit(args: argparse.Namespace) -> int:
         try:
             source = client.upload(Path(args.source))
             target = client.upload(Path(args.target))
-            print(f"uploaded {args.source} ({source['kind']}, {source['num_vertices']} vertices) as {source['id']}, "
-                  f"{args.target} ({target['kind']}, {target['num_vertices']} vertices) as {target['id']}",
+            print(f"uploaded {args.source} ({source.kind}, {source.num_vertices} vertices) as {source.id}, "
+                  f"{args.target} ({target.kind}, {target.num_vertices} vertices) as {target.id}",
                   file=sys.stderr)
-            job = client.submit(source["id"], target["id"], params, landmarks)
-            job_id = job["id"]
-            print(f"job {job_id}: {job['status']}", file=sys.stderr)
+            job = client.submit(source, target, params, landmarks)
+            job_id = job.id
+            print(f"job {job_id}: {job.status.value}", file=sys.stderr)
             if not args.wait:
                 print(job_id)
                 return 0
             job = client.wait(job_id, on_progress=lambda j: _show_job(line, j))
             line.close()
-            if job["status"] != "succeeded":
-                error = job.get("error") or {}
-                return _fail(f"job {job_id} {job['status']}: {error.get('detail', '')}".rstrip(": "))
+            if job.status.value != "succeeded":
+                return _fail(f"job {job_id} {job.status.value}: {job.error.detail if job.error else ''}".rstrip(": "))
             glb, json_path = _outputs(args, args.source)
             client.download(job_id, "glb", glb)
             client.download(job_id, "json", json_path)
@@ -242,16 +241,16 @@ def _cmd_submit(args: argparse.Namespace) -> int:
                 except ServiceError as exc:
                     print(f"could not cancel job {job_id}: {exc}", file=sys.stderr)
             return 130
-    m = job.get("metrics") or {}
+    m = job.metrics or {}
     print(f"job {job_id} succeeded: {m.get('iterations')} iterations, mean residual "
           f"{_num(m.get('residual_mean'))}; wrote {glb} and {json_path}")
     return 0
 
 
-def _show_job(line, job: dict[str, Any]) -> None:
-    p = job.get("progress")
+def _show_job(line, job) -> None:
+    p = job.progress
     if p:
-        line.update(p["stage"], p["stage_index"], p["num_stages"], p["iteration"], p["energy"], p["fraction"])
+        line.update(p.stage, p.stage_index, p.num_stages, p.iteration, p.energy, p.fraction)
 
 
 def _landmarks_body(path: str, target_path: str) -> dict[str, Any]:

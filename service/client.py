@@ -1,31 +1,251 @@
-"""A small HTTP client for the service (httpx): upload, submit, wait with progress, download.
+"""A typed HTTP client for the service (httpx): upload, submit, wait with progress, download, cancel.
 
-Errors from the server arrive as problem+json and are raised as ServiceError with its detail.
+    from service.client import Client
+
+    with Client("http://127.0.0.1:8000", api_key=None) as client:
+        source, target = client.upload("source.ply"), client.upload("target.obj")
+        job = client.wait(client.submit(source, target, params={"node_count": 200}).id, on_progress=print)
+        client.download(job.id, "glb", "result.glb"), client.download(job.id, "json", "result.json")
+
+Every error the server answers is application/problem+json; it is raised as the
+ProblemError subclass of its status, carrying the problem's fields. The tree:
+
+    ServiceError                    anything this client raises
+    ├── TransportError              no answer: connection refused or broken, timeout
+    ├── JobFailed                   wait(..., raise_on_failure=True): the job failed or was cancelled
+    └── ProblemError                the server answered 4xx/5xx (.status .title .detail .errors .retry_after)
+        ├── BadRequest              400  a malformed upload
+        ├── Unauthorized            401  no API key, or a wrong one
+        ├── NotFound                404  no such job or geometry (or not yours)
+        ├── Conflict                409  no result yet, job already finished, geometry in use, key reused
+        ├── Gone                    410  the result expired
+        ├── PayloadTooLarge         413
+        ├── UnsupportedMediaType    415  a file format the service does not read
+        ├── InvalidRequest          422  the request or the geometry did not validate
+        ├── TooManyRequests         429  a per-key limit; see retry_after
+        ├── ServiceUnavailable      503  the queue is full; see retry_after
+        └── InsufficientStorage     507  a per-key storage quota
 """
 from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from dataclasses import dataclass, field
+from datetime import datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO, Literal
 
 import httpx
 
-TERMINAL = ("succeeded", "failed", "cancelled")
+from .records import JobStatus
+
+TERMINAL = tuple(s.value for s in JobStatus if s.is_terminal)
+ResultKind = Literal["glb", "json"]
 
 
+# ---------------------------------------------------------------------------- errors
 class ServiceError(Exception):
-    """The server answered with an error (its problem+json detail), or could not be reached."""
+    """The base of everything this client raises."""
 
     def __init__(self, message: str, status: int | None = None):
         super().__init__(message)
         self.status = status
 
 
+class TransportError(ServiceError):
+    """The server could not be reached, or the connection broke before an answer."""
+
+
+class JobFailed(ServiceError):
+    """A waited-for job ended without a result (failed or cancelled); `.job` is its last state."""
+
+    def __init__(self, job: "Job"):
+        detail = f": {job.error.detail}" if job.error else ""
+        super().__init__(f"job {job.id} {job.status.value}{detail}")
+        self.job = job
+
+
+class ProblemError(ServiceError):
+    """The server answered with an error; the fields are those of its problem+json body."""
+
+    def __init__(self, status: int, title: str, detail: str, *, type: str = "about:blank",
+                 errors: list[dict[str, Any]] | None = None, retry_after: float | None = None):
+        super().__init__(f"{status} {title}: {detail}" if detail else f"{status} {title}", status)
+        self.status: int = status
+        self.title = title
+        self.detail = detail
+        self.type = type
+        self.errors = errors
+        self.retry_after = retry_after
+
+
+class BadRequest(ProblemError):
+    """400: the request is not a usable upload."""
+
+
+class Unauthorized(ProblemError):
+    """401: no API key, or one the server does not know."""
+
+
+class NotFound(ProblemError):
+    """404: no such job or geometry (or it belongs to another key)."""
+
+
+class Conflict(ProblemError):
+    """409: no result yet, the job already finished, a geometry in use, an Idempotency-Key reused."""
+
+
+class Gone(ProblemError):
+    """410: the result was deleted after the retention period."""
+
+
+class PayloadTooLarge(ProblemError):
+    """413: the upload or body is over the limit."""
+
+
+class UnsupportedMediaType(ProblemError):
+    """415: a file format the service does not read."""
+
+
+class InvalidRequest(ProblemError):
+    """422: the request or the geometry did not validate (see .errors)."""
+
+
+class TooManyRequests(ProblemError):
+    """429: a per-key limit; retry after .retry_after seconds."""
+
+
+class ServiceUnavailable(ProblemError):
+    """503: the queue is full; retry after .retry_after seconds."""
+
+
+class InsufficientStorage(ProblemError):
+    """507: the key's storage quota is used up."""
+
+PROBLEM_CLASSES: dict[int, type[ProblemError]] = {
+    400: BadRequest, 401: Unauthorized, 404: NotFound, 409: Conflict, 410: Gone, 413: PayloadTooLarge,
+    415: UnsupportedMediaType, 422: InvalidRequest, 429: TooManyRequests, 503: ServiceUnavailable,
+    507: InsufficientStorage,
+}
+
+
+def problem_from_response(response: httpx.Response) -> ProblemError:
+    """The typed error for an error response (its body need not be problem+json)."""
+    status = response.status_code
+    title, detail, type_, errors = response.reason_phrase or "Error", "", "about:blank", None
+    try:
+        body = response.json()
+    except ValueError:
+        body = None
+    if isinstance(body, dict):
+        title = str(body.get("title") or title)
+        detail = str(body.get("detail") or "")
+        type_ = str(body.get("type") or type_)
+        errors = body.get("errors") if isinstance(body.get("errors"), list) else None
+    cls = PROBLEM_CLASSES.get(status, ProblemError)
+    return cls(status, title, detail, type=type_, errors=errors, retry_after=_retry_after(response, None))
+
+
+def _retry_after(response: httpx.Response, default: float | None) -> float | None:
+    try:
+        return float(response.headers["retry-after"])
+    except (KeyError, ValueError):
+        return default
+
+
+# ----------------------------------------------------------------------------- types
+@dataclass(frozen=True)
+class Geometry:
+    id: str
+    kind: Literal["mesh", "points"]
+    num_vertices: int
+    num_faces: int
+    bounds: list[list[float]]
+    format: str
+    filename: str
+    size_bytes: int
+    created_at: datetime
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> "Geometry":
+        return cls(id=d["id"], kind=d["kind"], num_vertices=d["num_vertices"], num_faces=d["num_faces"],
+                   bounds=d["bounds"], format=d["format"], filename=d["filename"], size_bytes=d["size_bytes"],
+                   created_at=_datetime(d["created_at"]))
+
+
+@dataclass(frozen=True)
+class Progress:
+    stage: str
+    stage_index: int
+    num_stages: int
+    iteration: int
+    energy: float | None
+    fraction: float
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> "Progress":
+        return cls(stage=d["stage"], stage_index=d["stage_index"], num_stages=d["num_stages"],
+                   iteration=d["iteration"], energy=d.get("energy"), fraction=d["fraction"])
+
+
+@dataclass(frozen=True)
+class JobError:
+    code: str
+    detail: str
+
+
+@dataclass(frozen=True)
+class Job:
+    id: str
+    status: JobStatus
+    source: str
+    target: str
+    params: dict[str, Any]
+    num_landmarks: int
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+    attempts: int
+    cancel_requested: bool
+    progress: Progress | None
+    error: JobError | None
+    metrics: dict[str, Any] | None
+    results_expired: bool
+    links: dict[str, str] = field(default_factory=dict)
+    retry_after: float = 1.0
+    """The server's Retry-After when the job was read (seconds; 1 when it sent none)."""
+
+    @property
+    def done(self) -> bool:
+        return self.status.is_terminal
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any], retry_after: float = 1.0) -> "Job":
+        return cls(
+            id=d["id"], status=JobStatus(d["status"]), source=d["source"], target=d["target"],
+            params=d.get("params") or {}, num_landmarks=d.get("num_landmarks", 0),
+            created_at=_datetime(d["created_at"]), started_at=_datetime(d.get("started_at")),
+            finished_at=_datetime(d.get("finished_at")), attempts=d.get("attempts", 0),
+            cancel_requested=bool(d.get("cancel_requested")),
+            progress=Progress.from_json(d["progress"]) if d.get("progress") else None,
+            error=JobError(d["error"]["code"], d["error"]["detail"]) if d.get("error") else None,
+            metrics=d.get("metrics"), results_expired=bool(d.get("results_expired")),
+            links=dict(d.get("links") or {}), retry_after=retry_after)
+
+
+def _datetime(text: str | None) -> datetime | None:
+    return None if text is None else datetime.fromisoformat(text.replace("Z", "+00:00"))
+
+
+# ---------------------------------------------------------------------------- client
 class Client:
-    def __init__(self, server: str, *, api_key: str | None = None, timeout: float = 60.0):
+    """One server. `transport` is httpx's seam: pass httpx.MockTransport in tests."""
+
+    def __init__(self, server: str, *, api_key: str | None = None, timeout: float = 60.0,
+                 transport: httpx.BaseTransport | None = None):
         headers = {"X-API-Key": api_key} if api_key else {}
-        self._http = httpx.Client(base_url=server.rstrip("/"), headers=headers, timeout=timeout)
+        self._http = httpx.Client(base_url=server.rstrip("/"), headers=headers, timeout=timeout,
+                                  transport=transport)
 
     def close(self) -> None:
         self._http.close()
@@ -40,67 +260,92 @@ class Client:
         try:
             response = self._http.request(method, url, **kwargs)
         except httpx.HTTPError as exc:
-            raise ServiceError(f"{method} {url}: {exc}") from exc
+            raise TransportError(f"{method} {url}: {exc}") from exc
         if response.status_code >= 400:
-            raise ServiceError(_problem_text(response), response.status_code)
+            raise problem_from_response(response)
         return response
 
-    def upload(self, path: Path) -> dict[str, Any]:
-        with open(path, "rb") as fh:
-            return self._call("POST", "/v1/geometries", files={"file": (Path(path).name, fh)}).json()
+    # ----------------------------------------------------------------- geometries
+    def upload(self, file: str | Path | BinaryIO, filename: str | None = None) -> Geometry:
+        """Upload a mesh or point cloud (a path, or an open binary file with `filename` for its format)."""
+        if isinstance(file, (str, Path)):
+            with open(file, "rb") as fh:
+                return self.upload(fh, filename or Path(file).name)
+        files = {"file": (filename or getattr(file, "name", "upload"), file)}
+        return Geometry.from_json(self._call("POST", "/v1/geometries", files=files).json())
 
-    def submit(self, source_id: str, target_id: str, params: dict[str, Any] | None = None,
-               landmarks: dict[str, Any] | None = None, idempotency_key: str | None = None) -> dict[str, Any]:
-        body: dict[str, Any] = {"source": source_id, "target": target_id, "params": params or {}}
+    def geometry(self, geometry_id: str) -> Geometry:
+        return Geometry.from_json(self._call("GET", f"/v1/geometries/{geometry_id}").json())
+
+    def delete_geometry(self, geometry_id: str) -> None:
+        self._call("DELETE", f"/v1/geometries/{geometry_id}")
+
+    # ----------------------------------------------------------------------- jobs
+    def submit(self, source: str | Geometry, target: str | Geometry, params: dict[str, Any] | None = None,
+               landmarks: dict[str, Any] | None = None, idempotency_key: str | None = None) -> Job:
+        """Queue a job; `landmarks` is {"source_indices": [...], "target_points": [[x, y, z], ...]}."""
+        body: dict[str, Any] = {"source": getattr(source, "id", source), "target": getattr(target, "id", target),
+                                "params": params or {}}
         if landmarks is not None:
             body["landmarks"] = landmarks
         headers = {"Idempotency-Key": idempotency_key} if idempotency_key else {}
-        return self._call("POST", "/v1/jobs", json=body, headers=headers).json()
+        response = self._call("POST", "/v1/jobs", json=body, headers=headers)
+        return Job.from_json(response.json(), _retry_after(response, 1.0))
 
-    def job(self, job_id: str) -> tuple[dict[str, Any], float]:
-        """The job and the server's Retry-After (seconds; 1 when absent)."""
+    def job(self, job_id: str) -> Job:
         response = self._call("GET", f"/v1/jobs/{job_id}")
-        try:
-            retry = float(response.headers.get("retry-after", "1"))
-        except ValueError:
-            retry = 1.0
-        return response.json(), retry
+        return Job.from_json(response.json(), _retry_after(response, 1.0))
 
-    def cancel(self, job_id: str) -> dict[str, Any]:
-        return self._call("DELETE", f"/v1/jobs/{job_id}").json()
+    def cancel(self, job_id: str) -> Job:
+        """Cancel: a queued job at once, a running one at its next iteration (wait() for the end)."""
+        response = self._call("DELETE", f"/v1/jobs/{job_id}")
+        return Job.from_json(response.json(), _retry_after(response, 1.0))
 
-    def wait(self, job_id: str, on_progress: Callable[[dict[str, Any]], None] | None = None,
-             poll_s: float = 0.5) -> dict[str, Any]:
+    def wait(self, job_id: str, on_progress: Callable[[Job], None] | None = None, *, poll_s: float = 0.5,
+             timeout: float | None = None, raise_on_failure: bool = False) -> Job:
+        """Poll until the job is terminal (at most every `poll_s`, or the server's Retry-After if shorter);
+        `on_progress` sees every state read. TimeoutError after `timeout` seconds; JobFailed with
+        `raise_on_failure` when it ends without a result."""
+        deadline = None if timeout is None else time.monotonic() + timeout
         while True:
-            job, retry = self.job(job_id)
+            job = self.job(job_id)
             if on_progress is not None:
                 on_progress(job)
-            if job["status"] in TERMINAL:
+            if job.done:
+                if raise_on_failure and job.status is not JobStatus.SUCCEEDED:
+                    raise JobFailed(job)
                 return job
-            time.sleep(min(poll_s, retry))
+            pause = min(poll_s, job.retry_after)
+            if deadline is not None and time.monotonic() + pause > deadline:
+                raise TimeoutError(f"job {job_id} still {job.status.value} after {timeout} s")
+            time.sleep(pause)
 
-    def download(self, job_id: str, kind: str, out: Path) -> None:
-        """Stream result.<kind> to `out` (written to a temp name, then renamed)."""
-        out = Path(out)
+    # ------------------------------------------------------------------ downloads
+    def download(self, job_id: str, kind: ResultKind, out: str | Path) -> Path:
+        """Stream result.<kind> ("glb" or "json") to `out` (written to a temp name, then renamed)."""
+        return self._stream(f"/v1/jobs/{job_id}/result.{kind}", Path(out))
+
+    def download_geometry(self, geometry_id: str, out: str | Path) -> Path:
+        """The stored geometry as GLB."""
+        return self._stream(f"/v1/geometries/{geometry_id}/file.glb", Path(out))
+
+    def preview(self, job_id: str, out: str | Path, *, width: int = 640, height: int = 480) -> Path:
+        """The result rendered as PNG, coloured by residual."""
+        return self._stream(f"/v1/jobs/{job_id}/preview.png?width={int(width)}&height={int(height)}", Path(out))
+
+    def _stream(self, url: str, out: Path) -> Path:
         tmp = out.with_name(f".{out.name}.part")
         try:
-            with self._http.stream("GET", f"/v1/jobs/{job_id}/result.{kind}") as response:
+            with self._http.stream("GET", url) as response:
                 if response.status_code >= 400:
                     response.read()
-                    raise ServiceError(_problem_text(response), response.status_code)
+                    raise problem_from_response(response)
                 with open(tmp, "wb") as fh:
                     for chunk in response.iter_bytes():
                         fh.write(chunk)
             tmp.replace(out)
         except httpx.HTTPError as exc:
-            raise ServiceError(f"downloading result.{kind}: {exc}") from exc
+            raise TransportError(f"GET {url}: {exc}") from exc
         finally:
             tmp.unlink(missing_ok=True)
-
-
-def _problem_text(response: httpx.Response) -> str:
-    try:
-        body = response.json()
-        return f"{response.status_code} {body.get('title', '')}: {body.get('detail', '')}".strip()
-    except ValueError:
-        return f"{response.status_code} {response.reason_phrase}"
+        return out

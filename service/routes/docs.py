@@ -3,19 +3,23 @@
 The assets are the builds shipped by the `fastapi-offline` package (MIT; Swagger UI is
 Apache-2.0, ReDoc MIT), mounted read-only at /static/docs/. FastAPI's own pages would load
 them, the favicon and ReDoc's fonts from third-party hosts; these pages reference nothing
-but this origin, so they work on an air-gapped machine.
+but this origin, so they work on an air-gapped machine. ReDoc's bundle would also fetch
+Redocly's logo from its CDN: it is served with that one address pointed at our favicon.
 """
 from __future__ import annotations
 
+from functools import cache
 from importlib.resources import files
 from pathlib import Path
 
 from fastapi import FastAPI, Request
 from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
-from fastapi.responses import HTMLResponse
+from fastapi.responses import HTMLResponse, Response
 from fastapi.staticfiles import StaticFiles
 
 DOCS_ASSETS = "/static/docs"
+REDOC_JS = "redoc.standalone.js"
+REDOC_LOGO = "https://cdn.redoc.ly/redoc/logo-mini.svg"
 
 SWAGGER_PARAMETERS = {
     "validatorUrl": None,  # the default would send the spec to validator.swagger.io
@@ -27,8 +31,21 @@ def assets_dir() -> Path:
     return Path(str(files("fastapi_offline") / "static"))
 
 
+@cache
+def redoc_bundle() -> bytes:
+    """ReDoc's bundle with the address of Redocly's logo replaced by the favicon's."""
+    js = (assets_dir() / REDOC_JS).read_text(encoding="utf-8")
+    return js.replace(REDOC_LOGO, f"{DOCS_ASSETS}/favicon.png").encode("utf-8")
+
+
 def install(app: FastAPI) -> None:
     """Add /docs, /redoc and their assets; create the app with docs_url=None and redoc_url=None."""
+
+    @app.get(f"{DOCS_ASSETS}/{REDOC_JS}", include_in_schema=False)
+    async def redoc_js() -> Response:  # registered before the mount, so it is the one that answers
+        return Response(redoc_bundle(), media_type="text/javascript; charset=utf-8",
+                        headers={"Cache-Control": "public, max-age=3600"})
+
     app.mount(DOCS_ASSETS, StaticFiles(directory=assets_dir()), name="docs-assets")
     openapi_url = app.openapi_url or "/openapi.json"
 
@@ -47,5 +64,5 @@ def install(app: FastAPI) -> None:
         root = request.scope.get("root_path", "")
         return get_redoc_html(
             openapi_url=f"{root}{openapi_url}", title=f"{app.title} - ReDoc",
-            redoc_js_url=f"{root}{DOCS_ASSETS}/redoc.standalone.js",
+            redoc_js_url=f"{root}{DOCS_ASSETS}/{REDOC_JS}",
             redoc_favicon_url=f"{root}{DOCS_ASSETS}/favicon.png", with_google_fonts=False)

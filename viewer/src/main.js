@@ -7,7 +7,7 @@
 
 import {
   AmbientLight, BufferAttribute, BufferGeometry, Color, DirectionalLight, DoubleSide, LineBasicMaterial,
-  LineSegments, Mesh, MeshLambertMaterial, PerspectiveCamera, Points, PointsMaterial, Scene, Vector3,
+  LineSegments, Mesh, MeshBasicMaterial, MeshLambertMaterial, PerspectiveCamera, Points, PointsMaterial, Scene, Vector3,
   WebGLRenderer,
 } from 'three';
 import { OrbitControls } from 'three/examples/jsm/controls/OrbitControls.js';
@@ -78,9 +78,9 @@ renderer.setPixelRatio(window.devicePixelRatio || 1);
 renderer.setClearColor(new Color(BACKGROUND));
 const scene = new Scene();
 const camera = new PerspectiveCamera(40, 1, 0.001, 1000);
-const headlight = new DirectionalLight(0xffffff, 2.2);
+const headlight = new DirectionalLight(0xffffff, 1.6);
 camera.add(headlight);
-scene.add(camera, new AmbientLight(0xffffff, 0.9));
+scene.add(camera, new AmbientLight(0xffffff, 0.6));
 const controls = new OrbitControls(camera, canvas);
 controls.addEventListener('change', requestRender);
 const layers = {};
@@ -109,7 +109,7 @@ function resize() {
 }
 window.addEventListener('resize', requestRender);
 
-function surface(glb, material) {
+function surface(glb, material, Material = MeshLambertMaterial) {
   const geometry = new BufferGeometry();
   geometry.setAttribute('position', new BufferAttribute(glb.positions, 3));
   if (glb.mode === 0 || !glb.indices) {
@@ -118,7 +118,7 @@ function surface(glb, material) {
   }
   geometry.setIndex(new BufferAttribute(glb.indices, 1));
   geometry.computeVertexNormals();
-  return new Mesh(geometry, new MeshLambertMaterial({ side: DoubleSide, ...material }));
+  return new Mesh(geometry, new Material({ side: DoubleSide, ...material }));
 }
 
 function addLayer(name, object, visible) {
@@ -225,7 +225,7 @@ function showLegend(scale) {
   $('legend-bar').style.background = cssGradient();
   $('legend-ticks').replaceChildren(...[0, scale / 2, scale].map((v, i) => {
     const span = document.createElement('span');
-    span.textContent = `${i === 2 ? '≥ ' : ''}${fmt(v)} %`;
+    span.textContent = `${i === 2 ? '≥ ' : ''}${Number(v.toPrecision(3))} %`;
     return span;
   }));
 }
@@ -262,8 +262,8 @@ async function load() {
     const deformed = surface(parseGlb(result), { vertexColors: true });
     deformed.geometry.setAttribute('color', new BufferAttribute(residuals.colours, 3));
     const sourceMesh = surface(parseGlb(sourceFile), { color: new Color(0x3b6fd8), transparent: true, opacity: 0.85 });
-    const targetMesh = surface(parseGlb(targetFile), { color: new Color(0x9a9a9a), transparent: true, opacity: 0.35,
-      depthWrite: false });
+    const targetMesh = surface(parseGlb(targetFile), { color: new Color(0x707070), wireframe: true, transparent: true,
+      opacity: 0.3, depthWrite: false }, MeshBasicMaterial);
     const corr = correspondenceLines(doc);
     addLayer('source', sourceMesh, false);
     addLayer('target', targetMesh, true);
