@@ -19,6 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .spatial import query_workers
+
 from .params import RegistrationParams
 from .target import PreparedTarget, closest_points_on_triangles
 
@@ -58,7 +60,7 @@ def closest_on_target(target: PreparedTarget, queries: np.ndarray, project: bool
 
     Returns points (Q, 3), normals (Q, 3), nearest target vertex (Q,) and distances (Q,).
     """
-    _, j = target.tree.query(queries, k=1, workers=-1)
+    _, j = target.tree.query(queries, k=1, workers=query_workers(len(queries)))
     vertex = target.usable_index[j]
     if not (project and target.faces is not None):
         pts = target.points[vertex]
@@ -120,7 +122,7 @@ def forward_matches(target: PreparedTarget, source_index: np.ndarray, points: np
     if params.reject_boundary:
         keep &= ~target.boundary[tvert]
     if params.reject_many_to_one and source_tree is not None:
-        _, back = source_tree.query(tpts, k=1, workers=-1)
+        _, back = source_tree.query(tpts, k=1, workers=query_workers(len(tpts)))
         keep &= np.linalg.norm(points[back] - points, axis=1) <= RECIPROCAL_SPACINGS * spacing + RECIPROCAL_SLACK * dist
     return Matches(source_index, tpts, tnrm, keep.astype(np.float64))
 
@@ -135,10 +137,10 @@ def backward_matches(target: PreparedTarget, target_sample: np.ndarray, source_i
     """
     q = target.points[target_sample]
     qn = target.normals[target_sample]
-    dist, j = source_tree.query(q, k=1, workers=-1)
+    dist, j = source_tree.query(q, k=1, workers=query_workers(len(q)))
     keep = distance_keep(dist, params, spacing) & normal_keep(normals[j], qn, params.max_normal_angle)
     keep &= ~source_boundary[j]
     if params.reject_many_to_one:
-        _, back = target.tree.query(points[j], k=1, workers=-1)
+        _, back = target.tree.query(points[j], k=1, workers=query_workers(len(j)))
         keep &= np.linalg.norm(target.points[target.usable_index[back]] - q, axis=1) <= RECIPROCAL_SPACINGS * spacing + RECIPROCAL_SLACK * dist
     return Matches(source_index[j], q, qn, keep.astype(np.float64))

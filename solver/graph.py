@@ -23,6 +23,8 @@ from scipy import sparse
 from scipy.sparse import csgraph
 from scipy.spatial import cKDTree
 
+from .spatial import query_workers
+
 FPS_CANDIDATES = 60000
 """Farthest-point sampling runs over at most this many source points (a fixed subsample)."""
 POINT_GRAPH_NEIGHBORS = 8
@@ -103,7 +105,7 @@ def surface_graph(points: np.ndarray, faces: np.ndarray | None, spacing: float) 
         k = min(POINT_GRAPH_NEIGHBORS, n - 1)
         tree = cKDTree(points)
         q = np.flatnonzero(loose)
-        dist, idx = tree.query(points[q], k=k + 1, workers=-1)
+        dist, idx = tree.query(points[q], k=k + 1, workers=query_workers(len(q)))
         ok = (dist[:, 1:] <= POINT_GRAPH_MAX_EDGE * spacing)
         r = np.repeat(q, k).reshape(-1, k)[ok]
         rows.append(r)
@@ -127,7 +129,7 @@ def geodesic_owner(points: np.ndarray, surface: sparse.csr_matrix, node_ids: np.
     node_of_vertex[node_ids] = np.arange(len(node_ids))
     owner = np.where(lost, -1, node_of_vertex[np.where(lost, 0, owner_vertex)])
     if lost.any():
-        _, nearest = cKDTree(points[node_ids]).query(points[lost], k=1, workers=-1)
+        _, nearest = cKDTree(points[node_ids]).query(points[lost], k=1, workers=query_workers(int(lost.sum())))
         owner[lost] = nearest
     return owner
 
@@ -163,7 +165,7 @@ def connect_components(nodes: np.ndarray, edges: np.ndarray) -> np.ndarray:
         inside = np.flatnonzero(labels == part)
         outside = np.flatnonzero(labels != part)
         tree = cKDTree(nodes[outside])
-        dist, idx = tree.query(nodes[inside], k=1, workers=-1)
+        dist, idx = tree.query(nodes[inside], k=1, workers=query_workers(len(inside)))
         order = np.argsort(dist)[:COMPONENT_LINKS]
         extra_r.append(inside[order])
         extra_c.append(outside[idx[order]])

@@ -17,6 +17,8 @@ from scipy import sparse
 from scipy.sparse import csgraph
 from scipy.spatial import cKDTree
 
+from .spatial import query_workers
+
 BOUNDARY_ANGLE_GAP = np.radians(110.0)
 """A point-cloud point is on the boundary when its neighbours, seen in its tangent plane, leave an
 angular gap wider than this (interior points are surrounded; edge points see a half-plane)."""
@@ -56,7 +58,7 @@ def point_cloud_normals(points: np.ndarray, k: int, tree: cKDTree | None = None)
     n = len(points)
     k = int(min(k, n - 1))
     tree = tree or cKDTree(points)
-    dist, idx = tree.query(points, k=k + 1, workers=-1)     # (N, k+1), first column is the point
+    dist, idx = tree.query(points, k=k + 1, workers=query_workers(len(points)))     # (N, k+1), first column is the point
     nbr = points[idx]                                       # (N, k+1, 3)
     centroid = nbr.mean(axis=1)                             # (N, 3)
     centered = nbr - centroid[:, None, :]

@@ -26,11 +26,11 @@ class RegistrationParams(BaseModel):
         None, ge=4, le=20000,
         description="Number of graph nodes; overrides node_spacing when set.")
     coarse_levels: int = Field(
-        1, ge=0, le=4,
+        0, ge=0, le=4,
         description="Coarser graphs solved first (each doubling the node spacing), so large motions of whole "
                     "parts are found before the details.")
     blend_neighbors: int = Field(
-        6, ge=1, le=16, description="Nodes blended onto each point (k nearest on the graph).")
+        4, ge=1, le=16, description="Nodes blended onto each point (k nearest on the graph).")
 
     # --- matching --------------------------------------------------------------
     normal_neighbors: int = Field(
@@ -43,7 +43,8 @@ class RegistrationParams(BaseModel):
         0.5, ge=0.0, le=1e6,
         description="Weight of the symmetric term (target points matched back to the deformed source); 0 turns it off.")
     surface_projection: bool = Field(
-        True, description="For mesh targets, match to the closest point on the triangles, not only to vertices.")
+        False, description="For mesh targets, match to the closest point on the triangles, not only to the nearest "
+                           "vertex (point-to-plane already follows the surface; measured less accurate by default).")
     max_distance: float = Field(
         0.15, gt=0.0, le=10.0,
         description="Reject matches farther than this (fraction of the diagonal).")
@@ -77,6 +78,10 @@ class RegistrationParams(BaseModel):
     max_iterations: int = Field(15, ge=1, le=1000, description="Gauss-Newton steps per stage, at most.")
     tolerance: float = Field(
         1e-3, gt=0.0, lt=1.0, description="A stage ends when the relative energy change falls below this.")
+
+    motion_tolerance: float = Field(
+        1e-3, gt=0.0, lt=1.0,
+        description="A stage also ends when no graph node moves farther than this in a step (fraction of the diagonal).")
 
     @model_validator(mode="after")
     def _check_schedule(self) -> "RegistrationParams":

@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from .rigid import horn_rigid
+from .spatial import query_workers
 from .target import PreparedTarget
 
 RIGID_SAMPLE = 5000
@@ -43,7 +44,7 @@ def _icp_from(sample, target, rot, trans, iterations, lm_src, lm_tgt, landmark_w
     steps = 0
     for steps in range(1, iterations + 1):
         moved = sample @ rot.T + trans
-        dist, j = target.tree.query(moved, k=1, workers=-1)
+        dist, j = target.tree.query(moved, k=1, workers=query_workers(len(moved)))
         matched = target.points[target.usable_index[j]]
         keep = dist <= np.quantile(dist, TRIM_QUANTILE)
         p, q = sample[keep], matched[keep]
@@ -58,6 +59,6 @@ def _icp_from(sample, target, rot, trans, iterations, lm_src, lm_tgt, landmark_w
         if change < RIGID_TOLERANCE:
             break
     moved = sample @ rot.T + trans
-    dist, _ = target.tree.query(moved, k=1, workers=-1)
+    dist, _ = target.tree.query(moved, k=1, workers=query_workers(len(moved)))
     score = float(np.mean(np.sort(dist)[: max(1, int(TRIM_QUANTILE * len(dist)))]))
     return rot, trans, steps, score

@@ -19,6 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .spatial import query_workers
+
 from .correspondence import Matches, backward_matches, forward_matches
 from .deformation import NodeTransforms
 from .energies import ArapTerm, PointPairTerm
@@ -177,6 +179,8 @@ def _deform(src: _Source, tgt: PreparedTarget, graph: DeformationGraph, transfor
     timings = {"correspondences": 0.0}
     history: list[float] = []
     schedule = params.stiffness_schedule()
+    if level < num_levels - 1:  # a coarse level only finds the large motion: its stiff half of the schedule
+        schedule = schedule[: max(1, (len(schedule) + 1) // 2)]
     iterations = 0
     converged = False
     lm_weight = params.landmark_weight
@@ -192,13 +196,16 @@ def _deform(src: _Source, tgt: PreparedTarget, graph: DeformationGraph, transfor
             if landmarks is not None and lm_weight > 0:
                 terms.append(_landmark_term(landmarks, src, graph, lm_weight))
             terms.append(ArapTerm(graph.edges, stiffness, graph.spacing, graph.num_nodes))
+            before = transforms.translations
             transforms, _, energy = lm_step(terms, transforms, state)
+            motion = float(np.abs(transforms.translations - before).max(initial=0.0))
             history.append(energy)
             iterations += 1
             done = level + (stage + (it + 1) / params.max_iterations) / len(schedule)
             fraction = 0.05 + 0.9 * done / num_levels
             _report(progress, Progress("deform", stage, len(schedule), it, energy, min(fraction, 0.95)))
-            if previous is not None and abs(previous - energy) <= params.tolerance * max(previous, 1e-300):
+            settled = previous is not None and abs(previous - energy) <= params.tolerance * max(previous, 1e-300)
+            if settled or (it > 0 and motion <= params.motion_tolerance):
                 converged = True
                 break
             previous = energy
@@ -261,7 +268,7 @@ def _prepare_source(surface: Surface, normal_neighbors: int) -> _Source:
 def _orient_target_like_source(tgt: PreparedTarget, src: _Source) -> None:
     """Flip all target normals when most matches disagree: the two inputs use opposite conventions."""
     sample = _subsample(len(src.points), 5000)
-    _, j = tgt.tree.query(src.points[sample], k=1, workers=-1)
+    _, j = tgt.tree.query(src.points[sample], k=1, workers=query_workers(len(sample)))
     dots = np.einsum("ij,ij->i", src.normals[sample], tgt.normals[tgt.usable_index[j]])
     if np.sum(dots < 0) > 0.5 * len(dots):
         tgt.flip_normals()
