@@ -24,6 +24,10 @@ BOUNDARY_ANGLE_GAP = np.radians(110.0)
 angular gap wider than this (interior points are surrounded; edge points see a half-plane)."""
 
 
+ORIENT_NEIGHBORS = 6
+"""Neighbours per point in the graph whose spanning tree orients the normals."""
+
+
 def mesh_vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(V, 3) unit normals: the sum of incident face normals weighted by area.
 
@@ -67,7 +71,7 @@ def point_cloud_normals(points: np.ndarray, k: int, tree: cKDTree | None = None)
     normals = eigvec[:, :, 0]                               # smallest eigenvalue's vector
     knn_dist = dist[:, 1:].mean(axis=1)
     boundary = _angular_gap(nbr[:, 1:] - points[:, None, :], eigvec[:, :, 2], eigvec[:, :, 1]) > BOUNDARY_ANGLE_GAP
-    normals = orient_normals(points, normals, idx[:, 1:])
+    normals = orient_normals(points, normals, idx[:, 1 : 1 + ORIENT_NEIGHBORS])
     return normals, boundary, knn_dist
 
 

@@ -62,6 +62,10 @@ class RegistrationParams(BaseModel):
         description="Source points used in the data term during the solve (a deterministic subsample); "
                     "the result covers every point.")
 
+    max_target_points: int = Field(
+        300_000, ge=1000, le=50_000_000,
+        description="A larger target is thinned to this many points (a fixed random subset) before matching.")
+
     # --- regularizer and schedule ------------------------------------------------
     stiffness_start: float = Field(
         10.0, gt=0.0, le=1e8, description="ARAP weight in the first (stiffest) stage.")

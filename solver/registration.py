@@ -33,7 +33,7 @@ from .params import RegistrationParams
 from .prealign import rigid_icp
 from .result import Progress, RegistrationResult
 from .rigid import to_homogeneous
-from .target import PreparedTarget, prepare_target
+from .target import PreparedTarget, prepare_target, thin
 
 
 COARSEST_NODES = 12
@@ -82,7 +82,8 @@ def register(source, target, params: RegistrationParams | dict | None = None,
     lm_index, lm_points = _check_landmarks(landmarks, len(src_surface.vertices))
 
     frame = _Frame(center=src_surface.bounds.mean(axis=0), scale=src_surface.diagonal)
-    tgt = prepare_target(Surface(frame.to(tgt_surface.vertices), tgt_surface.faces), params.normal_neighbors)
+    tgt = prepare_target(Surface(frame.to(tgt_surface.vertices), tgt_surface.faces), params.normal_neighbors,
+                         params.max_target_points)
     src = _prepare_source(Surface(frame.to(src_surface.vertices), src_surface.faces), params.normal_neighbors)
     lm_points = frame.to(lm_points) if lm_points is not None else None
     landmarks_n = (lm_index, lm_points) if lm_points is not None else None
@@ -168,12 +169,12 @@ def _deform(src: _Source, tgt: PreparedTarget, graph: DeformationGraph, transfor
 
     Returns transforms, energy history, steps, converged, timings.
     """
-    data_idx = _subsample(len(src.points), params.max_data_points)
+    data_idx = thin(len(src.points), params.max_data_points)
     rest = src.points[data_idx]
     rest_normals = src.normals[data_idx]
     nodes_of = graph.point_nodes[data_idx]
     weights_of = graph.point_weights[data_idx]
-    target_sample = tgt.usable_index[_subsample(len(tgt.usable_index), params.max_data_points)]
+    target_sample = tgt.usable_index[thin(len(tgt.usable_index), params.max_data_points)]
     spacing = max(src.spacing, tgt.spacing)
     state = LMState()
     timings = {"correspondences": 0.0}
@@ -267,18 +268,11 @@ def _prepare_source(surface: Surface, normal_neighbors: int) -> _Source:
 
 def _orient_target_like_source(tgt: PreparedTarget, src: _Source) -> None:
     """Flip all target normals when most matches disagree: the two inputs use opposite conventions."""
-    sample = _subsample(len(src.points), 5000)
+    sample = thin(len(src.points), 5000)
     _, j = tgt.tree.query(src.points[sample], k=1, workers=query_workers(len(sample)))
     dots = np.einsum("ij,ij->i", src.normals[sample], tgt.normals[tgt.usable_index[j]])
     if np.sum(dots < 0) > 0.5 * len(dots):
         tgt.flip_normals()
-
-
-def _subsample(n: int, limit: int) -> np.ndarray:
-    """Indices of a deterministic subsample of at most `limit` of n items, in order."""
-    if n <= limit:
-        return np.arange(n)
-    return np.sort(np.random.default_rng(0).choice(n, limit, replace=False))
 
 
 def _as_params(params) -> RegistrationParams:

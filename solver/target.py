@@ -38,8 +38,13 @@ class PreparedTarget:
         self.normals = -self.normals
 
 
-def prepare_target(surface: Surface, normal_neighbors: int) -> PreparedTarget:
-    """Normals, boundary, outlier filtering and the KD-tree for a target in solver units."""
+def prepare_target(surface: Surface, normal_neighbors: int, max_points: int) -> PreparedTarget:
+    """Normals, boundary, outlier filtering and the KD-tree for a target in solver units.
+
+    A target with more than `max_points` points is thinned to a fixed random subset of that
+    size (a mesh keeps the normals and boundary flags computed from all its faces, and is then
+    matched as points): far denser than the source, the extra points only cost time.
+    """
     pts = surface.vertices
     if surface.is_mesh:
         faces = surface.faces
@@ -51,14 +56,20 @@ def prepare_target(surface: Surface, normal_neighbors: int) -> PreparedTarget:
         if not used.all():
             loose_n, _, _ = point_cloud_normals(pts, normal_neighbors)
             normals[~used] = loose_n[~used]
-        usable = np.arange(len(pts))
         edge = pts[faces[:, [1, 2, 0]]] - pts[faces]
         spacing = float(np.linalg.norm(edge, axis=2).mean())
+        if len(pts) > max_points:
+            keep = thin(len(pts), max_points)
+            pts, normals, boundary = pts[keep], normals[keep], boundary[keep]
+            return PreparedTarget(points=pts, normals=normals, boundary=boundary, usable_index=np.arange(len(pts)),
+                                  tree=cKDTree(pts), spacing=spacing * np.sqrt(len(used) / max_points))
         return PreparedTarget(
-            points=pts, normals=normals, boundary=boundary, usable_index=usable,
+            points=pts, normals=normals, boundary=boundary, usable_index=np.arange(len(pts)),
             tree=cKDTree(pts), spacing=spacing, faces=faces,
             vertex_faces=vertex_face_table(len(pts), faces),
         )
+    if len(pts) > max_points:
+        pts = pts[thin(len(pts), max_points)]
     tree_all = cKDTree(pts)
     normals, boundary, knn_dist = point_cloud_normals(pts, normal_neighbors, tree=tree_all)
     median = float(np.median(knn_dist))
@@ -69,6 +80,13 @@ def prepare_target(surface: Surface, normal_neighbors: int) -> PreparedTarget:
     tree = tree_all if len(usable) == len(pts) else cKDTree(pts[usable])
     return PreparedTarget(points=pts, normals=normals, boundary=boundary, usable_index=usable,
                           tree=tree, spacing=median)
+
+
+def thin(n: int, limit: int) -> np.ndarray:
+    """Indices of a fixed random subset of at most `limit` of n items, in order (seeded: deterministic)."""
+    if n <= limit:
+        return np.arange(n)
+    return np.sort(np.random.default_rng(0).choice(n, limit, replace=False))
 
 
 def vertex_face_table(num_vertices: int, faces: np.ndarray) -> np.ndarray:

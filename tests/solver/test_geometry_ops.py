@@ -71,7 +71,7 @@ def test_closest_points_on_triangles_match_brute_force():
 
 def test_target_projection_is_closer_than_vertices():
     mesh = trimesh.creation.icosphere(2)
-    tgt = prepare_target(Surface(mesh.vertices, mesh.faces), 10)
+    tgt = prepare_target(Surface(mesh.vertices, mesh.faces), 10, 10**6)
     from solver.correspondence import closest_on_target
     q = np.random.default_rng(2).normal(size=(300, 3))
     q = q / np.linalg.norm(q, axis=1, keepdims=True) * 1.05
@@ -146,3 +146,17 @@ def test_graph_follows_the_surface_not_space():
     used = graph.point_weights > 0
     mixed = (node_on_top[graph.point_nodes] != point_top[:, None]) & used
     assert not mixed[far].any()
+
+
+def test_large_targets_are_thinned_keeping_face_normals():
+    mesh = trimesh.creation.icosphere(4)
+    full = prepare_target(Surface(mesh.vertices, mesh.faces), 10, 10**6)
+    thinned = prepare_target(Surface(mesh.vertices, mesh.faces), 10, 1000)
+    assert len(thinned.points) == 1000 and thinned.faces is None
+    # the kept points carry the normals computed from all faces
+    from scipy.spatial import cKDTree
+    _, j = cKDTree(full.points).query(thinned.points)
+    np.testing.assert_allclose(thinned.normals, full.normals[j], atol=1e-12)
+    assert thinned.spacing > full.spacing
+    cloud = prepare_target(Surface(mesh.vertices, None), 10, 1500)
+    assert len(cloud.points) == 1500
