@@ -51,6 +51,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--timeout", type=float, default=300.0, help="time cap per (case, method) run, seconds")
     p.add_argument("--cpd-max-points", type=int, default=None,
                    help="subsample cap per side for pycpd (default 2000, 1000 with --quick)")
+    p.add_argument("--solver-rev", default=None,
+                   help="benchmark solver/ as committed at this git revision (default: the working tree, copied "
+                        "at the start)")
     p.add_argument("--scaling", action="store_true", help="run the scaling study after the cases")
     p.add_argument("--scaling-only", action="store_true", help="run only the scaling study")
     return p.parse_args(argv)
@@ -75,16 +78,25 @@ def select_cases(args) -> tuple[dict, list[str]]:
     return chosen, skipped
 
 
-def snapshot_solver() -> str | None:
+def snapshot_solver(rev: str | None = None) -> str | None:
     """Copy solver/ to a temporary folder that every worker imports from, and return its content hash.
 
     Others may edit solver/ while a run goes on; the snapshot keeps one version for the whole run.
+    rev: take solver/ as committed at this git revision instead of the working tree.
     """
     src = CHECKOUT / "solver"
     if not src.is_dir():
         return None
     dest = Path(tempfile.mkdtemp(prefix="deformreg-bench-"))
-    shutil.copytree(src, dest / "solver", ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+    if rev:
+        archive = subprocess.run(["git", "-C", str(CHECKOUT), "archive", rev, "solver"], capture_output=True,
+                                 check=True).stdout
+        import io
+        import tarfile
+        with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
+            tar.extractall(dest)
+    else:
+        shutil.copytree(src, dest / "solver", ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
     digest = hashlib.sha256()
     for f in sorted((dest / "solver").rglob("*.py")):
         digest.update(f.relative_to(dest).as_posix().encode())
@@ -125,12 +137,16 @@ def main(argv=None) -> int:
     for s in skipped:
         print("skipped:", s, file=sys.stderr)
 
-    snapshot = snapshot_solver() if ("ours" in methods or args.scaling or args.scaling_only) else None
+    if args.solver_rev:
+        args.solver_rev = subprocess.run(["git", "-C", str(CHECKOUT), "rev-parse", "--short", args.solver_rev],
+                                         capture_output=True, text=True, check=True).stdout.strip()
+    snapshot = snapshot_solver(args.solver_rev) if ("ours" in methods or args.scaling or args.scaling_only) else None
     t_run = time.perf_counter()
     run = {
         "machine": describe(), "command": "python -m bench " + " ".join(sys.argv[1:] if argv is None else argv),
-        "code": code_version() + (f"; solver/ snapshot sha256 {snapshot} taken at the start, used by every run"
-                                  if snapshot else ""), "methods": methods,
+        "code": code_version() + (f"; solver/ snapshot sha256 {snapshot} taken at the start"
+                                  + (f" from git {args.solver_rev}" if args.solver_rev else " from the working tree")
+                                  + ", used by every run" if snapshot else ""), "methods": methods,
         "method_descriptions": {m: METHODS[m].description for m in methods},
         "options": {"timeout_s": args.timeout, "cpd_max_points": options.cpd_max_points,
                     "rigid_iterations": options.rigid_iterations, "quick": args.quick, "data": str(args.data)},
