@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import os
 import sys
 from pathlib import Path
@@ -190,8 +189,11 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         settings = Settings()
     except ValidationError as exc:
         return _fail(f"invalid DEFORMREG_* settings:\n{exc}", EXIT_USAGE)
-    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level)
+    from .logs import configure
+
+    configure(settings.log_format, args.log_level)
+    json_logs = {"log_config": None} if settings.log_format == "json" else {}  # uvicorn's lines as JSON too
+    uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level, **json_logs)
     return 0
 
 

@@ -19,14 +19,19 @@ from .processes import child_init, mp_context, shutdown_pool
 
 
 class ParserPool:
-    def __init__(self, workers: int):
+    def __init__(self, workers: int, memory_mb: int = 0):
         self._workers = workers
+        self._memory_mb = memory_mb
         self._lock = threading.Lock()
         self._executor: ProcessPoolExecutor | None = None
 
     def start(self) -> None:
         self._executor = ProcessPoolExecutor(max_workers=self._workers, mp_context=mp_context(),
-                                             initializer=child_init, initargs=(os.getpid(),))
+                                             initializer=child_init, initargs=(os.getpid(), self._memory_mb))
+
+    @property
+    def ready(self) -> bool:
+        return self._executor is not None
 
     def stop(self) -> None:
         """Blocking: call from a thread."""

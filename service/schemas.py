@@ -72,7 +72,8 @@ class ProgressOut(BaseModel):
 
 
 class JobErrorOut(BaseModel):
-    code: str = Field(description="invalid_input, solver_error, timeout, worker_died or interrupted")
+    code: str = Field(description="invalid_input, solver_error, timeout, out_of_memory, worker_died, interrupted, "
+                                  "storage_full, storage_unwritable or storage_error")
     detail: str
 
 
@@ -127,6 +128,10 @@ class Health(BaseModel):
     workers: int
     busy_workers: int
     jobs: dict[str, int]
+
+
+class Ready(BaseModel):
+    status: Literal["ready"]
 
 
 class Problem(BaseModel):
