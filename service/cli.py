@@ -246,6 +246,7 @@ def _cmd_submit(args: argparse.Namespace) -> int:
     m = job.metrics or {}
     print(f"job {job_id} succeeded: {m.get('iterations')} iterations, mean residual "
           f"{_num(m.get('residual_mean'))}; wrote {glb} and {json_path}")
+    print(f"view it at {args.server.rstrip('/')}{job.links.get('viewer', f'/viewer/jobs/{job_id}')}", file=sys.stderr)
     return 0
 
 

@@ -81,6 +81,8 @@ class JobLinks(BaseModel):
     self: str
     result_glb: str
     result_json: str
+    preview_png: str = Field(description="The result rendered as PNG, coloured by residual.")
+    viewer: str = Field(description="A page that shows the result in the browser (enter the API key there).")
 
 
 class JobOut(BaseModel):
@@ -114,7 +116,8 @@ class JobOut(BaseModel):
             progress=ProgressOut.model_validate(rec.progress) if rec.progress else None,
             error=JobErrorOut.model_validate(rec.error) if rec.error else None,
             metrics=rec.metrics, results_expired=rec.results_expired,
-            links=JobLinks(self=base, result_glb=f"{base}/result.glb", result_json=f"{base}/result.json"),
+            links=JobLinks(self=base, result_glb=f"{base}/result.glb", result_json=f"{base}/result.json",
+                           preview_png=f"{base}/preview.png", viewer=f"/viewer/jobs/{rec.id}"),
         )
 
 
