@@ -37,8 +37,8 @@ VIEW_DIRECTION = np.array([0.35, 0.45, 1.0])
 UP = np.array([0.0, 1.0, 0.0])
 MARGIN = 0.08
 """Fraction of the image left empty around the shape."""
-MAX_CANDIDATES = 4_000_000
-"""Candidate pixels rasterized per batch (memory: ~100 bytes each)."""
+MAX_CANDIDATES = 1_000_000
+"""Candidate pixels rasterized per batch (memory: about 200 bytes each)."""
 MIN_SIZE, MAX_SIZE = 64, 2048
 AMBIENT = 0.35
 

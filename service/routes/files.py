@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+from concurrent.futures.process import BrokenProcessPool
 from typing import Annotated
 
 from fastapi import APIRouter, Query, Request, Response
@@ -24,7 +25,7 @@ geometry_router = APIRouter(prefix="/geometries", tags=["geometries"])
 job_router = APIRouter(prefix="/jobs", tags=["jobs"])
 
 _PROBLEMS = {code: {"model": Problem, "content": {"application/problem+json": {}}}
-             for code in (401, 404, 409, 410, 422)}
+             for code in (401, 404, 409, 410, 422, 503)}
 PREVIEW_VERSION = "1"
 """Part of a preview's ETag: bump it when the rendering changes."""
 
@@ -52,7 +53,7 @@ async def geometry_file(geometry: GeometryDep, request: Request, services: Servi
     path = services.layout.geometry_path(geometry.id)
     if not await asyncio.to_thread(path.exists):
         raise ProblemError(410, "the geometry's file is gone from the data directory", title="Geometry missing")
-    data = await services.parser.run(stored_glb, str(path))
+    data = await _in_child(services, "writing the geometry as GLB", stored_glb, str(path))
     headers["Content-Disposition"] = f'attachment; filename="deformreg-geometry-{geometry.id}.glb"'
     return Response(data, media_type="model/gltf-binary", headers=headers)
 
@@ -79,8 +80,17 @@ async def job_preview(
     if not (await asyncio.to_thread(glb.exists) and await asyncio.to_thread(doc.exists)):
         raise ProblemError(410, "the result file is gone from the data directory", title="Result missing")
     diagonal = await _source_diagonal(job, services)
-    data = await services.parser.run(preview.job_preview, str(glb), str(doc), diagonal, width, height)
+    data = await _in_child(services, "rendering the preview", preview.job_preview, str(glb), str(doc), diagonal,
+                           width, height)
     return Response(data, media_type="image/png", headers=headers)
+
+
+async def _in_child(services, what: str, fn, *args) -> bytes:
+    try:
+        return await services.parser.run(fn, *args)
+    except (BrokenProcessPool, MemoryError):
+        raise ProblemError(503, f"{what} needed more memory than this server's child processes may use",
+                           title="Too large to render here") from None
 
 
 async def _source_diagonal(job, services) -> float:
