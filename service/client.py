@@ -4,7 +4,7 @@
 
     with Client("http://127.0.0.1:8000", api_key=None) as client:
         source, target = client.upload("source.ply"), client.upload("target.obj")
-        job = client.wait(client.submit(source, target, params={"node_count": 200}).id, on_progress=print)
+        job = client.wait(client.submit(source, target).id, on_progress=lambda j: print(j.status.value, j.progress))
         client.download(job.id, "glb", "result.glb"), client.download(job.id, "json", "result.json")
 
 Every error the server answers is application/problem+json; it is raised as the

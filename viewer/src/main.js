@@ -172,6 +172,18 @@ function correspondenceLines(doc) {
   return { lines, shown: chosen.length, matched: matched.length };
 }
 
+function boundsOf(positions) {
+  const lo = [Infinity, Infinity, Infinity];
+  const hi = [-Infinity, -Infinity, -Infinity];
+  for (let i = 0; i < positions.length; i += 3) {
+    for (let k = 0; k < 3; k++) {
+      lo[k] = Math.min(lo[k], positions[i + k]);
+      hi[k] = Math.max(hi[k], positions[i + k]);
+    }
+  }
+  return [lo, hi];
+}
+
 function frameCamera(objects) {
   const lo = new Vector3(Infinity, Infinity, Infinity);
   const hi = new Vector3(-Infinity, -Infinity, -Infinity);
@@ -251,29 +263,42 @@ async function load() {
       return;
     }
     setStatus('loading geometry…');
+    // the source and target may have been deleted since the job ran: show the result without them
+    const optional = (promise) => promise.catch((error) => { if (error instanceof AuthError) throw error; return null; });
     const [source, result, doc, sourceFile, targetFile] = await Promise.all([
-      api(`/v1/geometries/${job.source}`), api(job.links.result_glb, 'binary'), api(job.links.result_json),
-      api(`/v1/geometries/${job.source}/file.glb`, 'binary'), api(`/v1/geometries/${job.target}/file.glb`, 'binary'),
+      optional(api(`/v1/geometries/${job.source}`)), api(job.links.result_glb, 'binary'), api(job.links.result_json),
+      optional(api(`/v1/geometries/${job.source}/file.glb`, 'binary')),
+      optional(api(`/v1/geometries/${job.target}/file.glb`, 'binary')),
     ]);
-    const [lo, hi] = source.bounds;
+    const deformedGlb = parseGlb(result);
+    const [lo, hi] = source ? source.bounds : boundsOf(deformedGlb.positions);
     const diagonal = Math.hypot(hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]) || 1;
     showJob(job, diagonal);
     const residuals = residualColours(doc, diagonal);
-    const deformed = surface(parseGlb(result), { vertexColors: true });
+    const deformed = surface(deformedGlb, { vertexColors: true });
     deformed.geometry.setAttribute('color', new BufferAttribute(residuals.colours, 3));
-    const sourceMesh = surface(parseGlb(sourceFile), { color: new Color(0x3b6fd8), transparent: true, opacity: 0.85 });
-    const targetMesh = surface(parseGlb(targetFile), { color: new Color(0x707070), wireframe: true, transparent: true,
-      opacity: 0.3, depthWrite: false }, MeshBasicMaterial);
-    const corr = correspondenceLines(doc);
-    addLayer('source', sourceMesh, false);
-    addLayer('target', targetMesh, true);
+    const shown = [deformed];
+    const missing = [];
+    if (sourceFile) {
+      const mesh = surface(parseGlb(sourceFile), { color: new Color(0x3b6fd8), transparent: true, opacity: 0.85 });
+      addLayer('source', mesh, false);
+      shown.push(mesh);
+    } else missing.push('source');
+    if (targetFile) {
+      const mesh = surface(parseGlb(targetFile), { color: new Color(0x707070), wireframe: true, transparent: true,
+        opacity: 0.3, depthWrite: false }, MeshBasicMaterial);
+      addLayer('target', mesh, true);
+      shown.push(mesh);
+    } else missing.push('target');
     addLayer('result', deformed, true);
+    const corr = correspondenceLines(doc);
     addLayer('lines', corr.lines, true);
     $('lines-count').textContent = `${corr.shown} of ${corr.matched}`;
     showLegend(residuals.scale);
-    frameCamera([sourceMesh, targetMesh, deformed]);
+    frameCamera(shown);
     loaded = true;
-    setStatus(`${doc.vertices.length} vertices, ${residuals.matched} matched; drag to rotate, scroll to zoom`);
+    const gone = missing.length ? `; the ${missing.join(' and ')} geometry is no longer stored` : '';
+    setStatus(`${doc.vertices.length} vertices, ${residuals.matched} matched${gone}; drag to rotate, scroll to zoom`);
     document.body.dataset.state = 'ready';
     requestRender();
   } catch (error) {
