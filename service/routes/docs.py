@@ -14,8 +14,10 @@ from pathlib import Path
 
 from fastapi import FastAPI, Request
 from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
-from fastapi.responses import HTMLResponse, Response
+from fastapi.responses import HTMLResponse
 from fastapi.staticfiles import StaticFiles
+
+from . import assets
 
 DOCS_ASSETS = "/static/docs"
 REDOC_JS = "redoc.standalone.js"
@@ -40,12 +42,10 @@ def redoc_bundle() -> bytes:
 
 def install(app: FastAPI) -> None:
     """Add /docs, /redoc and their assets; create the app with docs_url=None and redoc_url=None."""
-
-    @app.get(f"{DOCS_ASSETS}/{REDOC_JS}", include_in_schema=False)
-    async def redoc_js() -> Response:  # registered before the mount, so it is the one that answers
-        return Response(redoc_bundle(), media_type="text/javascript; charset=utf-8",
-                        headers={"Cache-Control": "public, max-age=3600"})
-
+    js, css = "text/javascript; charset=utf-8", "text/css; charset=utf-8"
+    assets.add(app, f"{DOCS_ASSETS}/{REDOC_JS}", assets.Asset(redoc_bundle, js))
+    for name, media_type in (("swagger-ui-bundle.js", js), ("swagger-ui.css", css)):
+        assets.add(app, f"{DOCS_ASSETS}/{name}", assets.Asset((assets_dir() / name).read_bytes, media_type))
     app.mount(DOCS_ASSETS, StaticFiles(directory=assets_dir()), name="docs-assets")
     openapi_url = app.openapi_url or "/openapi.json"
 

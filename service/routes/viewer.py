@@ -12,6 +12,7 @@ from fastapi.staticfiles import StaticFiles
 
 from ..layout import is_id
 from ..problems import not_found
+from . import assets
 
 VIEWER_DIR = Path(__file__).resolve().parent.parent / "static" / "viewer"
 VIEWER_ASSETS = "/static/viewer"
@@ -35,5 +36,7 @@ async def viewer_page(job_id: str) -> HTMLResponse:
 
 
 def install(app: FastAPI) -> None:
+    bundle = assets.Asset((VIEWER_DIR / "viewer.js").read_bytes, "text/javascript; charset=utf-8")
+    assets.add(app, f"{VIEWER_ASSETS}/viewer.js", bundle)
     app.mount(VIEWER_ASSETS, StaticFiles(directory=VIEWER_DIR), name="viewer-assets")
     app.include_router(router)

@@ -148,3 +148,16 @@ def _rotation_onto(a, b) -> np.ndarray:
 def test_png_writer_round_trips():
     image = np.random.default_rng(0).integers(0, 256, size=(7, 11, 3), dtype=np.uint8)
     np.testing.assert_array_equal(_decode_own_png(preview.png_bytes(image)), image)
+
+
+@pytest.mark.parametrize("url", ["/static/viewer/viewer.js", "/static/docs/swagger-ui-bundle.js",
+                                 "/static/docs/redoc.standalone.js", "/static/docs/swagger-ui.css"])
+def test_large_assets_are_sent_compressed(shared_server, url):
+    with shared_server.client() as c:
+        plain = c.get(url, headers={"Accept-Encoding": "identity"})
+        assert plain.status_code == 200 and "content-encoding" not in plain.headers
+        packed = c.get(url, headers={"Accept-Encoding": "gzip, deflate"})
+        assert packed.headers["content-encoding"] == "gzip" and packed.headers["vary"] == "Accept-Encoding"
+        assert int(packed.headers["content-length"]) < 0.5 * len(plain.content)
+        assert packed.content == plain.content  # httpx decoded it
+        assert c.get(url, headers={"If-None-Match": plain.headers["etag"]}).status_code == 304
