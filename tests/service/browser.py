@@ -18,6 +18,7 @@ import json
 import os
 import queue
 import shutil
+import signal
 import subprocess
 import threading
 import time
@@ -45,8 +46,34 @@ class BrowserError(Exception):
     pass
 
 
+class _Process:
+    """The spawned browser: wait with a timeout, kill (the subprocess.Popen calls used here)."""
+
+    def __init__(self, pid: int):
+        self.pid = pid
+        self.returncode: int | None = None
+
+    def wait(self, timeout: float) -> int:
+        deadline = time.monotonic() + timeout
+        while self.returncode is None:
+            pid, status = os.waitpid(self.pid, os.WNOHANG)
+            if pid:
+                self.returncode = os.waitstatus_to_exitcode(status)
+            elif time.monotonic() > deadline:
+                raise subprocess.TimeoutExpired(str(self.pid), timeout)
+            else:
+                time.sleep(0.05)
+        return self.returncode
+
+    def kill(self) -> None:
+        try:
+            os.killpg(self.pid, signal.SIGKILL)  # its own session: the renderers and helpers too
+        except ProcessLookupError:
+            pass
+
+
 class Browser:
-    def __init__(self, proc: subprocess.Popen, to_browser: int, from_browser: int):
+    def __init__(self, proc: _Process, to_browser: int, from_browser: int):
         self._proc = proc
         self._out = os.fdopen(to_browser, "wb", buffering=0)
         self._in = os.fdopen(from_browser, "rb", buffering=0)
@@ -64,17 +91,24 @@ class Browser:
             raise BrowserError("no chromium on PATH")
         cmd_r, cmd_w = os.pipe()  # we write commands, chromium reads them on fd 3
         ev_r, ev_w = os.pipe()  # chromium writes on fd 4, we read
-
-        def fds() -> None:  # in the child: the two ends at fds 3 and 4, by way of fds >= 10
-            high = [fcntl.fcntl(fd, fcntl.F_DUPFD, 10) for fd in (cmd_r, ev_w)]
-            os.dup2(high[0], 3)
-            os.dup2(high[1], 4)
-
+        # chromium's ends moved to fds 3 and 4 by posix_spawn's file actions (a fork of this
+        # threaded process runs no Python code in the child); the originals are close-on-exec
+        ends = [fcntl.fcntl(fd, fcntl.F_DUPFD_CLOEXEC, 10) for fd in (cmd_r, ev_w)]
+        for fd in (cmd_r, ev_w):
+            os.close(fd)
         args = [exe, *FLAGS, f"--user-data-dir={user_data_dir}", f"--window-size={width},{height}", "about:blank"]
-        proc = subprocess.Popen(args, preexec_fn=fds, pass_fds=(3, 4), stdin=subprocess.DEVNULL,
-                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-        os.close(cmd_r)
-        os.close(ev_w)
+        try:
+            pid = os.posix_spawn(exe, args, os.environ, setsid=True, file_actions=[
+                (os.POSIX_SPAWN_OPEN, 0, os.devnull, os.O_RDONLY, 0),
+                (os.POSIX_SPAWN_OPEN, 1, os.devnull, os.O_WRONLY, 0),
+                (os.POSIX_SPAWN_OPEN, 2, os.devnull, os.O_WRONLY, 0),
+                (os.POSIX_SPAWN_DUP2, ends[0], 3),
+                (os.POSIX_SPAWN_DUP2, ends[1], 4),
+            ])
+        finally:
+            for fd in ends:
+                os.close(fd)
+        proc = _Process(pid)
         return cls(proc, cmd_w, ev_r)
 
     def __enter__(self) -> "Browser":
@@ -93,6 +127,7 @@ class Browser:
         except subprocess.TimeoutExpired:
             self._proc.kill()
             self._proc.wait(10)
+        self._proc.kill()  # any helper process left in its session
         for f in (self._out, self._in):
             try:
                 f.close()

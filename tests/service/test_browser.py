@@ -115,7 +115,7 @@ def test_viewer_shows_a_finished_job(make_server, browser):
     empty = _set_layers(page, source=False, target=False, result=False, lines=False)
     assert empty["fraction"] < 0.001, empty
     source = _set_layers(page, source=True)
-    r, g, b = source["mean"]
+    r, _, b = source["mean"]
     assert source["fraction"] > 0.05 and b > r + 40, source  # the source alone, in blue
     result = _set_layers(page, source=False, result=True)
     assert result["fraction"] > 0.05 and max(abs(x - y) for x, y in zip(result["mean"], source["mean"])) > 25, result
