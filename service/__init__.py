@@ -2,7 +2,8 @@
 
     app.py          create_app(settings): the ASGI app; its lifespan owns the store, the parser pool, the runner
     settings.py     Settings: DEFORMREG_* environment variables
-    routes/         one router per resource: health, geometries, jobs (and results)
+    routes/         one router per resource: health, geometries, jobs (and results); files: geometry GLB and
+                    preview.png; docs: /docs and /redoc offline; viewer: /viewer/jobs/{id}; assets: gzip
     deps.py         Annotated dependencies (services, API key, valid ids)
     schemas.py      request and response bodies; validation.py: checks against stored geometries
     problems.py     every error as application/problem+json; body_limit.py: cap on JSON bodies
@@ -12,5 +13,7 @@
     runner.py       dispatcher + one single-process pool per worker slot, timeouts, crash recovery
     worker.py       run_job: what a solver process runs; processes.py: start method, watchdog, kills
     export.py       result.glb / result.json writers; atomic.py: temp file, fsync, rename
-    cli.py          the deformreg command; client.py: HTTP client for submit; demo.py; terminal.py
+    preview.py      preview.png: a numpy rasterizer coloured by residual, and a PNG writer
+    static/viewer/  the built result viewer (source in viewer/, `npm ci && npm run build`)
+    cli.py          the deformreg command; client.py: the typed HTTP client (errors from problem+json)
 """
