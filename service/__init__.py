@@ -16,4 +16,5 @@
     preview.py      preview.png: a numpy rasterizer coloured by residual, and a PNG writer
     static/viewer/  the built result viewer (source in viewer/, `npm ci && npm run build`)
     cli.py          the deformreg command; client.py: the typed HTTP client (errors from problem+json)
+    demo.py         the built-in demo problem; terminal.py: the progress line
 """
