@@ -51,7 +51,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         shutil.rmtree(layout.tmp_dir, ignore_errors=True)  # half-received uploads of an earlier run
         layout.tmp_dir.mkdir()
         store = JobStore(layout.db_path)
-        parser = ParserPool(settings.parse_workers)
+        parser = ParserPool(settings.parse_workers, memory_mb=settings.worker_memory_mb)
         parser.start()
         runner = Runner(store, layout, settings)
         await runner.start()
@@ -61,7 +61,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         try:
             yield
         finally:
-            await runner.stop()
+            await runner.stop(grace_s=settings.shutdown_grace_s)
             await asyncio.to_thread(parser.stop)
             store.close()
 

@@ -7,6 +7,7 @@ validation errors (-> 422, with a JSON-safe `errors` list) into problem response
 from __future__ import annotations
 
 import logging
+import sqlite3
 from http import HTTPStatus
 from typing import Any
 
@@ -14,6 +15,8 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from .storage_errors import classify
 
 PROBLEM_JSON = "application/problem+json"
 log = logging.getLogger("deformreg.http")
@@ -82,6 +85,16 @@ def install(app: FastAPI) -> None:
     async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
         errors = _validation_errors(exc)
         return problem_response(422, _summary(errors), title="Invalid request", errors=errors)
+
+    async def _storage(request: Request, exc: Exception) -> JSONResponse:
+        failure = classify(exc)
+        if failure is None:
+            return await _unexpected(request, exc)
+        log.error("storage failure on %s %s: %s", request.method, request.url.path, exc)
+        return problem_response(failure.status, failure.detail, title=failure.title, headers={"Retry-After": "60"})
+
+    app.add_exception_handler(OSError, _storage)
+    app.add_exception_handler(sqlite3.Error, _storage)
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import multiprocessing
 import multiprocessing.context
 import os
+import resource
 import select
 import signal
 import threading
@@ -44,14 +45,20 @@ def shutdown_pool(executor: ProcessPoolExecutor, *, wait: bool) -> None:
         executor.shutdown(wait=True)
 
 
-def child_init(service_pid: int) -> None:
+def child_init(service_pid: int, memory_mb: int = 0) -> None:
     """Pool initializer: leave Ctrl-C to the service (it ends its children itself), and exit
     when the service process is gone, so a service killed with SIGKILL leaves no solver behind.
+
+    memory_mb > 0 caps the process's address space (RLIMIT_AS): an allocation past it raises
+    MemoryError in the job (or kills the process), never the service or its other jobs.
 
     (PR_SET_PDEATHSIG would not do: under forkserver the parent is the fork server, which
     itself lives as long as any of its children.)
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if memory_mb > 0:
+        cap = memory_mb << 20
+        resource.setrlimit(resource.RLIMIT_AS, (cap, cap))
     threading.Thread(target=_exit_with, args=(service_pid,), name="deformreg-watchdog", daemon=True).start()
 
 

@@ -28,9 +28,11 @@ import solver
 
 from . import worker
 from .layout import DataLayout
+from .metrics import Histogram
 from .processes import child_init, kill, mp_context, shutdown_pool
 from .records import JobError, JobRecord, JobStatus, StopReason
 from .settings import Settings
+from .storage_errors import classify
 from .store import JobStore
 
 log = logging.getLogger("deformreg.runner")
@@ -44,16 +46,17 @@ MAX_LOST_BEFORE_START = 3
 class _Slot:
     """One solver process behind its own single-worker ProcessPoolExecutor."""
 
-    def __init__(self, index: int, ctx: multiprocessing.context.BaseContext):
+    def __init__(self, index: int, ctx: multiprocessing.context.BaseContext, memory_mb: int = 0):
         self.index = index
         self._ctx = ctx
+        self._memory_mb = memory_mb
         self.executor: ProcessPoolExecutor | None = None
         self.pid_future: asyncio.Future[int] | None = None
         self.job_id: str | None = None
 
     def start(self) -> None:
         self.executor = ProcessPoolExecutor(max_workers=1, mp_context=self._ctx,
-                                            initializer=child_init, initargs=(os.getpid(),))
+                                            initializer=child_init, initargs=(os.getpid(), self._memory_mb))
         self.pid_future = asyncio.wrap_future(self.executor.submit(worker.warm_up))
         self.pid_future.add_done_callback(lambda f: f.exception())  # a dead warm-up is seen at submit
 
@@ -102,6 +105,9 @@ class Runner:
         self._wake = asyncio.Event()
         self._loop_task: asyncio.Task | None = None
         self._sweep_task: asyncio.Task | None = None
+        self._stopping = False
+        self.durations = Histogram()
+        """Seconds from start to outcome of the jobs this process ran, by outcome (for /metrics)."""
 
     # ---------------------------------------------------------------- lifecycle
     async def start(self) -> None:
@@ -109,21 +115,42 @@ class Runner:
         if requeued or cancelled:
             log.warning("after restart: %d jobs queued again, %d cancelled", len(requeued), len(cancelled))
         ctx = mp_context()
-        self._slots = [_Slot(i, ctx) for i in range(self._settings.workers)]
+        self._slots = [_Slot(i, ctx, self._settings.worker_memory_mb) for i in range(self._settings.workers)]
         for slot in self._slots:
             slot.start()
         self._loop_task = asyncio.create_task(self._dispatch_loop(), name="deformreg-dispatcher")
         if self._settings.result_ttl_s > 0:
             self._sweep_task = asyncio.create_task(self._sweep_loop(), name="deformreg-ttl-sweeper")
 
-    async def stop(self) -> None:
-        """Stop dispatching and end the solver processes; running jobs stay 'running' and are requeued at start."""
-        for task in (self._loop_task, self._sweep_task, *self._tasks):
+    async def stop(self, grace_s: float = 0.0) -> None:
+        """Graceful stop: take no new job, give running jobs up to `grace_s` to finish, queue the rest
+        again (committed before the processes are killed), then end the solver processes."""
+        self._stopping = True
+        self._wake.set()
+        if self._loop_task is not None:  # it sees _stopping at its next step; cancel only as a fallback
+            done, _ = await asyncio.wait([self._loop_task], timeout=TICK_S * 4)
+            if not done:
+                self._loop_task.cancel()
+        if grace_s > 0 and self._tasks:
+            log.info("waiting up to %g s for %d running jobs", grace_s, len(self._tasks))
+            await asyncio.wait(list(self._tasks), timeout=grace_s)
+        interrupted = [job_id for job_id in self._running]
+        for task in (self._sweep_task, *self._tasks):
             if task is not None:
                 task.cancel()
-        await asyncio.gather(*(asyncio.to_thread(slot.shutdown) for slot in self._slots))
         await asyncio.gather(*(t for t in (self._loop_task, self._sweep_task, *self._tasks) if t),
                              return_exceptions=True)
+        for job_id in interrupted:
+            await asyncio.to_thread(self._store.requeue, job_id, JobError(
+                "interrupted", "the service stopped while this job ran; it was queued again"))
+            log.info("job queued again at shutdown", extra={"job_id": job_id, "event": "requeued"})
+        await asyncio.gather(*(asyncio.to_thread(slot.shutdown) for slot in self._slots))
+
+    @property
+    def ready(self) -> bool:
+        """Dispatching, with a process pool in every slot (for /readyz)."""
+        return (not self._stopping and self._loop_task is not None and not self._loop_task.done()
+                and all(slot.executor is not None for slot in self._slots))
 
     def notify(self) -> None:
         """Something changed (a job was queued or cancelled): look at the queue now."""
@@ -139,7 +166,7 @@ class Runner:
 
     # --------------------------------------------------------------- dispatching
     async def _dispatch_loop(self) -> None:
-        while True:
+        while not self._stopping:
             try:
                 await self._fill_slots()
                 await self._enforce_deadlines()
@@ -155,10 +182,16 @@ class Runner:
 
     async def _fill_slots(self) -> None:
         for slot in self._slots:
+            if self._stopping:
+                return
             if slot.job_id is not None:
                 continue
             job = await asyncio.to_thread(self._store.claim_next)
             if job is None:
+                return
+            if self._stopping:  # claimed while the service began to stop: back to the queue, no attempt spent
+                await asyncio.to_thread(self._store.requeue, job.id, JobError(
+                    "interrupted", "the service stopped before this job started; queued again"), refund_attempt=True)
                 return
             self._submit(slot, job)
 
@@ -172,6 +205,8 @@ class Runner:
             future = slot.executor.submit(worker.run_job, spec)
         slot.job_id = job.id
         self._running[job.id] = _Running(job=job, slot=slot)
+        log.info("job started on slot %d (attempt %d)", slot.index, job.attempts,
+                 extra={"job_id": job.id, "event": "started", "attempt": job.attempts})
         task = asyncio.create_task(self._await_job(job, slot, asyncio.wrap_future(future)))
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
@@ -199,6 +234,18 @@ class Runner:
             await self._worker_died(job)
         except (solver.InvalidGeometryError, solver.InvalidLandmarksError) as exc:
             await self._finish(job.id, JobStatus.FAILED, error=JobError("invalid_input", str(exc)))
+        except MemoryError:
+            limit = self._settings.worker_memory_mb
+            await self._finish(job.id, JobStatus.FAILED, error=JobError(
+                "out_of_memory", "the job needed more memory than a solver process may use"
+                                 + (f" (worker_memory_mb = {limit})" if limit else "")
+                                 + "; use fewer points (max_data_points), fewer nodes, or a smaller upload"))
+        except OSError as exc:  # results could not be written: say so, rather than "solver_error"
+            failure = classify(exc)
+            log.error("job %s: %s", job.id, exc)
+            await self._finish(job.id, JobStatus.FAILED, error=JobError(
+                failure.code if failure else "storage_error",
+                f"the results could not be written ({exc.strerror or exc}); the data directory needs attention"))
         except asyncio.CancelledError:
             raise
         except Exception as exc:  # the solver's own error: recorded with its type, message and traceback
@@ -240,10 +287,12 @@ class Runner:
                 refund_attempt=True)
             return
         self._lost_before_start.pop(job.id, None)
+        cap = self._settings.worker_memory_mb
         detail = ("the solver process running this job died unexpectedly "
-                  "(killed, or out of memory)")
+                  + (f"(killed, or over the memory cap of {cap} MiB per worker)" if cap else "(killed, or out of memory)"))
         if job.attempts < self._settings.max_attempts:
-            log.warning("job %s: worker died on attempt %d; queued again", job.id, job.attempts)
+            log.warning("job %s: worker died on attempt %d; queued again", job.id, job.attempts,
+                        extra={"job_id": job.id, "event": "worker_died", "attempt": job.attempts})
             await asyncio.to_thread(self._store.requeue, job.id, JobError(
                 "worker_died", f"{detail} on attempt {job.attempts} of {self._settings.max_attempts}; "
                                "queued again"))
@@ -254,7 +303,15 @@ class Runner:
 
     async def _finish(self, job_id: str, status: JobStatus, **fields) -> None:
         self._lost_before_start.pop(job_id, None)
-        await asyncio.to_thread(self._store.finish, job_id, status, **fields)
+        done = await asyncio.to_thread(self._store.finish, job_id, status, **fields)
+        running = self._running.get(job_id)
+        seconds = time.monotonic() - running.started if running is not None else None
+        if done is not None and seconds is not None:
+            self.durations.observe(status.value, seconds)
+        error = fields.get("error")
+        log.info("job %s%s", status.value, f" ({error.code}: {error.detail})" if error else "",
+                 extra={"job_id": job_id, "event": "finished", "status": status.value,
+                        "duration_s": None if seconds is None else round(seconds, 3)})
 
     # ------------------------------------------------------- timeouts and kills
     async def _enforce_deadlines(self) -> None:
@@ -279,11 +336,26 @@ class Runner:
 
     async def _sweep_loop(self) -> None:
         ttl = self._settings.result_ttl_s
-        while True:
+        while not self._stopping:
             await asyncio.sleep(min(60.0, max(1.0, ttl / 2)))
-            expired = await asyncio.to_thread(self._store.expire_results, time.time() - ttl)
-            for job_id in expired:
-                for kind in ("glb", "json"):
-                    await asyncio.to_thread(self._layout.result_path(job_id, kind).unlink, True)
-            if expired:
-                log.info("deleted results of %d expired jobs", len(expired))
+            try:
+                await self.sweep(time.time() - ttl)
+            except asyncio.CancelledError:
+                raise
+            except Exception:  # a busy or failing store: try again at the next tick
+                log.exception("retention sweep failed")
+
+    async def sweep(self, before: float) -> tuple[list[str], list[str]]:
+        """Retention: delete results of jobs finished before `before`, and geometries created before it
+        that no queued or running job uses (rows first, in one transaction each; then the files).
+        Returns (job ids whose results went, geometry ids that went)."""
+        expired = await asyncio.to_thread(self._store.expire_results, before)
+        for job_id in expired:
+            for kind in ("glb", "json"):
+                await asyncio.to_thread(self._layout.result_path(job_id, kind).unlink, True)
+        geometries = await asyncio.to_thread(self._store.expire_geometries, before)
+        for geometry_id in geometries:
+            await asyncio.to_thread(self._layout.geometry_path(geometry_id).unlink, True)
+        if expired or geometries:
+            log.info("retention: deleted results of %d jobs and %d geometries", len(expired), len(geometries))
+        return expired, geometries

@@ -64,7 +64,11 @@ async def upload_geometry(request: Request, response: Response, services: Servic
                              num_faces=info.num_faces, bounds=info.bounds, format=file_type,
                              filename=received.filename, size_bytes=received.size, created_at=time.time(),
                              owner=owner)
-        await asyncio.to_thread(services.store.insert_geometry, rec)
+        try:
+            await asyncio.to_thread(services.store.insert_geometry, rec)
+        except BaseException:  # no row, so no file either (a full disk, a read-only store)
+            await asyncio.to_thread(out_path.unlink, True)
+            raise
     finally:
         await asyncio.to_thread(received.path.unlink, True)
     response.headers["Location"] = f"/v1/geometries/{geometry_id}"

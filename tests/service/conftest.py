@@ -10,11 +10,11 @@ def make_server(tmp_path):
     """Start servers on a data dir under tmp_path; every one is stopped (and its children killed) after the test."""
     started: list[Server] = []
 
-    def make(data_dir=None, **env) -> Server:
+    def make(data_dir=None, log_level="warning", **env) -> Server:
         data_dir = data_dir or tmp_path / "data"
         data_dir.mkdir(parents=True, exist_ok=True)
         server = Server(data_dir=data_dir, env={k: str(v) for k, v in env.items()},
-                        log_path=tmp_path / f"server-{len(started)}.log")
+                        log_path=tmp_path / f"server-{len(started)}.log", log_level=log_level)
         started.append(server)
         return server.start()
 

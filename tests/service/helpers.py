@@ -18,9 +18,10 @@ import trimesh
 
 FAST = {"stiffness_stages": 2, "max_iterations": 5, "node_count": 50}
 """Real solver parameters that finish a 642-vertex job in well under a second."""
-MEDIUM = {"stiffness_stages": 4, "max_iterations": 10, "tolerance": 1e-9, "node_count": 100}
+MEDIUM = {"stiffness_stages": 4, "max_iterations": 10, "tolerance": 1e-9, "motion_tolerance": 1e-12, "node_count": 100}
 """A few seconds of solving: long enough to be caught running."""
-ENDLESS = {"stiffness_stages": 50, "max_iterations": 1000, "tolerance": 1e-12, "node_count": 100}
+ENDLESS = {"stiffness_stages": 50, "max_iterations": 1000, "tolerance": 1e-12, "motion_tolerance": 1e-12,
+           "node_count": 100}
 """Many minutes of solving: only ever cancelled or killed."""
 PROBLEM_JSON = "application/problem+json"
 REPO = Path(__file__).resolve().parents[2]
@@ -45,6 +46,7 @@ class Server:
     log_path: Path
     port: int = field(default_factory=free_port)
     proc: subprocess.Popen | None = None
+    log_level: str = "warning"
 
     @property
     def url(self) -> str:
@@ -54,7 +56,7 @@ class Server:
         env = child_env(DEFORMREG_DATA_DIR=str(self.data_dir), **self.env)
         log = open(self.log_path, "ab")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "service.cli", "serve", "--port", str(self.port), "--log-level", "warning"],
+            [sys.executable, "-m", "service.cli", "serve", "--port", str(self.port), "--log-level", self.log_level],
             env=env, stdout=log, stderr=subprocess.STDOUT, cwd=self.data_dir.parent, start_new_session=True)
         log.close()
         deadline = time.monotonic() + timeout
