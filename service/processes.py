@@ -45,6 +45,11 @@ def shutdown_pool(executor: ProcessPoolExecutor, *, wait: bool) -> None:
         executor.shutdown(wait=True)
 
 
+CHILD_NICENESS = 10
+"""Solver and parser processes yield the CPU to the service's event loop, so status calls stay fast
+while every core is solving."""
+
+
 def child_init(service_pid: int, memory_mb: int = 0) -> None:
     """Pool initializer: leave Ctrl-C to the service (it ends its children itself), and exit
     when the service process is gone, so a service killed with SIGKILL leaves no solver behind.
@@ -56,6 +61,7 @@ def child_init(service_pid: int, memory_mb: int = 0) -> None:
     itself lives as long as any of its children.)
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    os.nice(CHILD_NICENESS)
     if memory_mb > 0:
         cap = memory_mb << 20
         resource.setrlimit(resource.RLIMIT_AS, (cap, cap))

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 import signal
 import sqlite3
@@ -29,7 +30,9 @@ def test_readyz_metrics_and_json_logs(make_server):
         assert job["status"] == "succeeded"
         running = submit(c, src, tgt, ENDLESS)
         queued = submit(c, src, tgt, FAST)
-        wait_for(c, running["id"], ("running",))
+        wait_running_with_progress(c, running["id"])
+        # solver processes run niced, so the event loop gets the CPU first (status calls stay fast under load)
+        assert os.getpriority(os.PRIO_PROCESS, server.worker_pid(running["id"])) >= 10
         r = httpx.get(f"{server.url}/metrics")
         assert r.status_code == 200 and r.headers["content-type"].startswith("text/plain; version=0.0.4")
         text = r.text
