@@ -31,6 +31,9 @@ DESCRIPTION = """Non-rigid 3D registration as a service.
 Upload the source and the target (`POST /v1/geometries`), submit a job (`POST /v1/jobs`), poll it
 (`GET /v1/jobs/{id}`), then download `result.glb` (the deformed source, same vertices in the same order)
 and `result.json` (vertices, correspondences, metrics). Errors are `application/problem+json`.
+
+See a result in the browser at `/viewer/jobs/{id}` (source, target, deformed result, residual heat map,
+metrics; an API key is typed into the page), or as a picture at `GET /v1/jobs/{id}/preview.png`.
 """
 
 
