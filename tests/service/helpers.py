@@ -1,6 +1,7 @@
 """Test helpers: a real `deformreg serve` in a subprocess, small meshes, upload/submit/wait shortcuts."""
 from __future__ import annotations
 
+import asyncio
 import io
 import os
 import signal
@@ -9,6 +10,7 @@ import sqlite3
 import subprocess
 import sys
 import time
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -101,6 +103,21 @@ class Server:
         with self.db() as c:
             row = c.execute("SELECT worker_pid FROM jobs WHERE id = ?", (job_id,)).fetchone()
         return None if row is None else row[0]
+
+
+def run_app(tmp_path: Path, scenario: Callable[[httpx.AsyncClient], Awaitable[None]], **settings) -> None:
+    """Run `scenario(client)` against the app in this process (its lifespan running, httpx's ASGI
+    transport), so a test can patch a seam inside the service. Settings: 1 worker, no keys, plus `settings`."""
+    from service.app import create_app
+    from service.settings import Settings
+
+    async def main() -> None:
+        app = create_app(Settings(_env_file=None, data_dir=tmp_path / "data", workers=1, api_keys=[], **settings))
+        async with app.router.lifespan_context(app):
+            transport = httpx.ASGITransport(app=app)
+            async with httpx.AsyncClient(transport=transport, base_url="http://app", timeout=30) as client:
+                await scenario(client)
+    asyncio.run(main())
 
 
 def sphere(subdivisions: int = 3) -> trimesh.Trimesh:

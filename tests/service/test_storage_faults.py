@@ -9,28 +9,15 @@ from __future__ import annotations
 import asyncio
 import errno
 import sqlite3
-from collections.abc import Awaitable, Callable
-from pathlib import Path
 
 import httpx
 import pytest
 
 from service import uploads
-from service.app import create_app
 from service.settings import Settings
 from service.store import JobStore
 
-from .helpers import FAST, PROBLEM_JSON, ply_bytes, sphere
-
-
-def run_app(tmp_path: Path, scenario: Callable[[httpx.AsyncClient], Awaitable[None]], **settings) -> None:
-    async def main() -> None:
-        app = create_app(Settings(_env_file=None, data_dir=tmp_path / "data", workers=1, api_keys=[], **settings))
-        async with app.router.lifespan_context(app):
-            transport = httpx.ASGITransport(app=app)
-            async with httpx.AsyncClient(transport=transport, base_url="http://app", timeout=30) as client:
-                await scenario(client)
-    asyncio.run(main())
+from .helpers import FAST, PROBLEM_JSON, ply_bytes, run_app, sphere
 
 
 PLY = ply_bytes(sphere(2))
