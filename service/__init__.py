@@ -4,13 +4,16 @@
     settings.py     Settings: DEFORMREG_* environment variables
     routes/         one router per resource: health, geometries, jobs (and results); files: geometry GLB and
                     preview.png; docs: /docs and /redoc offline; viewer: /viewer/jobs/{id}; assets: gzip
-    deps.py         Annotated dependencies (services, API key, valid ids)
+    deps.py         Annotated dependencies (services, API key -> owner, valid ids of the caller's own rows)
     schemas.py      request and response bodies; validation.py: checks against stored geometries
     problems.py     every error as application/problem+json; body_limit.py: cap on JSON bodies
     uploads.py      streaming multipart receiver (limit, hostile names)
-    ingest.py       parse + validate an upload (runs in parser_pool.py's child process), store as .npz
+    ingest.py       parse + validate an upload (runs in parser_pool.py's child process), store as .npz;
+                    precheck.py: refuse allocation bombs by their headers before any parser runs
     records.py      JobStatus and the rows; store.py: SQLite (WAL) store; layout.py: paths in the data dir
-    runner.py       dispatcher + one single-process pool per worker slot, timeouts, crash recovery
+    runner.py       dispatcher + one single-process pool per worker slot, timeouts, crash recovery,
+                    graceful stop, retention sweep; metrics.py: Prometheus text; logs.py: text/JSON log lines
+    storage_errors.py  disk full -> 507, unwritable data directory -> 503
     worker.py       run_job: what a solver process runs; processes.py: start method, watchdog, kills
     export.py       result.glb / result.json writers; atomic.py: temp file, fsync, rename
     preview.py      preview.png: a numpy rasterizer coloured by residual, and a PNG writer

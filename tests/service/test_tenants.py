@@ -62,8 +62,9 @@ def test_another_key_sees_nothing_of_mine(tenant_server):
         bob_src = upload(bob, PLY, "b.ply").json()["id"]
 
         # reading, listing, cancelling, downloading: as if the rows did not exist
-        for url in (f"/v1/geometries/{src}", f"/v1/jobs/{job['id']}", job["links"]["result_glb"],
-                    job["links"]["result_json"], f"/v1/jobs/{running['id']}"):
+        for url in (f"/v1/geometries/{src}", f"/v1/geometries/{src}/file.glb", f"/v1/jobs/{job['id']}",
+                    job["links"]["result_glb"], job["links"]["result_json"], f"/v1/jobs/{job['id']}/preview.png",
+                    f"/v1/jobs/{running['id']}"):
             foreign = _problem(bob.get(url), 404)
             unknown = _problem(bob.get(url.replace(src, "0" * 32).replace(job["id"], "0" * 32)
                                        .replace(running["id"], "0" * 32)), 404)
