@@ -1,0 +1,214 @@
+"""Sequences: solver.register_sequence on the real animations in ../shared/data, against ground truth.
+
+    python -m bench.sequences                          # all three sequences, clean / noise / crop
+    python -m bench.sequences --sequences crane --variants noise --frames 8
+    python -m bench.sequences --scaling                # joint-solve time against the frame count
+
+Data (read at run time, never copied into the repository): vlasic-crane (16 frames, 10002 vertices),
+sumner-horse/gallop (12 frames, 8431), elastic-cow-pcow (10 frames, 2904). Every frame shares the
+template's vertex order, so template vertex i's true position in frame t is frame t's vertex i.
+
+Variants: "clean" (the frames as meshes), "noise" (each frame resampled as a point cloud of as many
+points as it has vertices, plus Gaussian noise of 0.5% of its diagonal), "crop" (every third frame,
+t = 2, 5, 8, ..., cut by a plane that removes 30% of its vertices). The template is always the clean
+first frame.
+
+Measures, per frame: the mean over template vertices of |registered - true| in % of the frame's
+bounding-box diagonal (the full, clean frame's); drift = the least-squares slope of that error over
+the frame index (% per frame); frames/s = (T - 1) / (time after the first frame's registration);
+"tracked" is the same solve before the global refinement. "pairwise" registers the template into a
+few frames independently with solver.register (default: the middle and the last frame).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+import solver
+
+from .case import crop_mesh
+
+NOISE = 0.005
+CROP = 0.30
+CROP_EVERY = 3
+
+SEQUENCES = {
+    "crane": ("vlasic-crane", lambda d: sorted(d.glob("mesh_*.obj"))),
+    "gallop": ("sumner-horse/gallop", lambda d: sorted(d.glob("horse-gallop-*.obj"))),
+    "cow": ("elastic-cow-pcow", lambda d: sorted(d.glob("pcow-*.obj"))),
+}
+
+
+def _load(path: Path) -> trimesh.Trimesh:
+    return trimesh.load(path, process=False, maintain_order=True, force="mesh")
+
+
+def load_sequence(root: Path, name: str, frames: int | None):
+    folder, lister = SEQUENCES[name]
+    paths = lister(Path(root) / folder)
+    if frames:
+        paths = paths[:frames]
+    meshes = [_load(p) for p in paths]
+    faces = np.asarray(meshes[0].faces, dtype=np.int64)
+    return [np.asarray(m.vertices, dtype=np.float64) for m in meshes], faces
+
+
+def make_frames(truth, faces, variant: str, seed: int = 0):
+    out = []
+    for t, v in enumerate(truth):
+        diag = float(np.linalg.norm(v.max(0) - v.min(0)))
+        if variant == "clean":
+            out.append(trimesh.Trimesh(v, faces, process=False))
+        elif variant == "noise":
+            pts, _ = trimesh.sample.sample_surface(trimesh.Trimesh(v, faces, process=False), len(v), seed=seed + t)
+            rng = np.random.default_rng(seed + 100 + t)
+            out.append(trimesh.PointCloud(np.asarray(pts) + rng.normal(scale=NOISE * diag, size=pts.shape)))
+        elif variant == "crop":
+            if t % CROP_EVERY == CROP_EVERY - 1:
+                cv, cf = crop_mesh(v, faces, CROP)
+                out.append(trimesh.Trimesh(cv, cf, process=False))
+            else:
+                out.append(trimesh.Trimesh(v, faces, process=False))
+        else:
+            raise ValueError(variant)
+    return out
+
+
+def errors(vertices, truth) -> float:
+    diag = float(np.linalg.norm(truth.max(0) - truth.min(0)))
+    return float(100.0 * np.linalg.norm(vertices - truth, axis=1).mean() / diag)
+
+
+def drift(errs) -> float:
+    t = np.arange(len(errs))
+    return float(np.polyfit(t, errs, 1)[0]) if len(errs) > 1 else 0.0
+
+
+def run_case(root, name, variant, frames, pairwise, params):
+    truth, faces = load_sequence(root, name, frames)
+    template = trimesh.Trimesh(truth[0], faces, process=False)
+    data = make_frames(truth, faces, variant)
+    t0 = time.perf_counter()
+    res = solver.register_sequence(template, data, params)
+    total = time.perf_counter() - t0
+    refined = [errors(f.vertices, g) for f, g in zip(res.frames, truth)]
+    tracked = [errors(f.tracked_vertices, g) for f, g in zip(res.frames, truth)]
+    after_first = total - res.timings.get("first_frame", 0.0)
+    row = {
+        "sequence": name, "variant": variant, "frames": len(truth), "vertices": len(truth[0]),
+        "nodes": int(res.node_trajectories.shape[1]),
+        "error_mean": float(np.mean(refined)), "error_max_frame": float(np.max(refined)),
+        "error_first": refined[0], "error_last": refined[-1], "drift": drift(refined),
+        "tracked_mean": float(np.mean(tracked)), "tracked_drift": drift(tracked),
+        "fps_after_first": (len(truth) - 1) / after_first if after_first > 0 else float("inf"),
+        "seconds": total, "first_frame_seconds": res.timings.get("first_frame", 0.0),
+        "refine_seconds": res.timings.get("refine", 0.0),
+        "per_frame": refined, "per_frame_tracked": tracked, "timings": res.timings,
+    }
+    if variant == "crop":
+        cropped = [t for t in range(len(truth)) if t % CROP_EVERY == CROP_EVERY - 1]
+        row["cropped_frames_refined"] = float(np.mean([refined[t] for t in cropped])) if cropped else None
+        row["cropped_frames_tracked"] = float(np.mean([tracked[t] for t in cropped])) if cropped else None
+    if pairwise:
+        picks = sorted({len(truth) // 2, len(truth) - 1})
+        pe, ps = [], []
+        for t in picks:
+            t1 = time.perf_counter()
+            r = solver.register(template, data[t], params.registration)
+            ps.append(time.perf_counter() - t1)
+            pe.append(errors(r.vertices, truth[t]))
+        row["pairwise_frames"] = picks
+        row["pairwise_error"] = float(np.mean(pe))
+        row["sequence_error_same_frames"] = float(np.mean([refined[t] for t in picks]))
+        row["pairwise_seconds_per_frame"] = float(np.mean(ps))
+    return row
+
+
+def scaling(counts, methods):
+    """Time one joint refinement pass (assembly + solve) against the frame count, on a bent bumpy bar."""
+    from tests.solver.shapes import bend, bumpy_bar  # synthetic, generated in code
+    bar = bumpy_bar(3)
+    rows = []
+    for count in counts:
+        frames = [trimesh.Trimesh(bend(bar.vertices, 0.05 + 1.0 * t / max(count - 1, 1)), bar.faces, process=False)
+                  for t in range(count)]
+        for method in methods:
+            if method == "direct" and count > 25:
+                continue
+            p = solver.SequenceParams(refine_iterations=1, refine_solver=method)
+            res = solver.register_sequence(bar, frames, p)
+            rows.append({"frames": count, "method": method, "nodes": int(res.node_trajectories.shape[1]),
+                         "unknowns": 6 * count * int(res.node_trajectories.shape[1]),
+                         "refine_pass_seconds": res.timings["refine"],
+                         "linear_solve_seconds": res.timings.get("refine_linear_solve", 0.0),
+                         "cg_iterations": res.timings.get("refine_cg_iterations", 0)})
+            print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
+def markdown(rows) -> str:
+    out = [("| sequence | variant | frames | verts | nodes | mean err % | tracked % | first / last / worst frame % | "
+            "drift %/frame | cropped frames: refined / tracked % | frames/s after 1st | pairwise % (frames) | "
+            "sequence % same frames | pairwise s/frame |"),
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        crop = (f"{r['cropped_frames_refined']:.3f} / {r['cropped_frames_tracked']:.3f}"
+                if r.get("cropped_frames_refined") is not None else "")
+        pw = f"{r['pairwise_error']:.3f} ({','.join(map(str, r['pairwise_frames']))})" if "pairwise_error" in r else ""
+        same = f"{r['sequence_error_same_frames']:.3f}" if "pairwise_error" in r else ""
+        pws = f"{r['pairwise_seconds_per_frame']:.1f}" if "pairwise_error" in r else ""
+        out.append(f"| {r['sequence']} | {r['variant']} | {r['frames']} | {r['vertices']} | {r['nodes']} | "
+                   f"{r['error_mean']:.3f} | {r['tracked_mean']:.3f} | {r['error_first']:.3f} / {r['error_last']:.3f}"
+                   f" / {r['error_max_frame']:.3f} | {r['drift']:+.4f} | {crop} | {r['fps_after_first']:.2f} | "
+                   f"{pw} | {same} | {pws} |")
+    return "\n".join(out)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--data", default=str(Path(__file__).resolve().parents[1].parent / "shared" / "data"))
+    ap.add_argument("--sequences", default="crane,gallop,cow")
+    ap.add_argument("--variants", default="clean,noise,crop")
+    ap.add_argument("--frames", type=int, default=None, help="only the first N frames of each sequence")
+    ap.add_argument("--no-pairwise", action="store_true", help="skip the independent pairwise baseline")
+    ap.add_argument("--params", default=None, help="SequenceParams as JSON")
+    ap.add_argument("--json", default=None, help="write the rows (with per-frame errors) here")
+    ap.add_argument("--scaling", action="store_true", help="only the joint-solve time against the frame count")
+    ap.add_argument("--scaling-frames", default="5,10,25,50,100")
+    args = ap.parse_args(argv)
+    if args.scaling:
+        rows = scaling([int(c) for c in args.scaling_frames.split(",")], ["pcg", "direct"])
+        if args.json:
+            Path(args.json).write_text(json.dumps(rows, indent=1))
+        return
+    root = Path(args.data)
+    if not root.exists():
+        print(f"no data at {root}: nothing to run")
+        return
+    params = solver.SequenceParams(**json.loads(args.params)) if args.params else solver.SequenceParams()
+    params = params.model_copy(update={"keep_tracking": True})
+    print(f"# bench.sequences  cpus={os.cpu_count()}  load={os.getloadavg()[0]:.2f}  params={params.model_dump_json()}",
+          flush=True)
+    rows = []
+    for name in args.sequences.split(","):
+        for variant in args.variants.split(","):
+            row = run_case(root, name, variant, args.frames, not args.no_pairwise, params)
+            rows.append(row)
+            brief = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()
+                     if k not in ("per_frame", "per_frame_tracked", "timings")}
+            print(json.dumps(brief), flush=True)
+            print("  per-frame %:", " ".join(f"{e:.3f}" for e in row["per_frame"]), flush=True)
+            print("  tracked   %:", " ".join(f"{e:.3f}" for e in row["per_frame_tracked"]), flush=True)
+    print(markdown(rows))
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,214 @@
+"""solver.register_sequence: a template tracked through the frames of an animation, then refined jointly."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ..correspondence import forward_matches
+from ..deformation import NodeTransforms
+from ..errors import InvalidGeometryError, InvalidLandmarksError
+from ..geometry import Surface, as_surface
+from ..prealign import rigid_icp
+from ..registration import (
+    _check_landmarks,
+    _deform,
+    _Frame,
+    _graph_levels,
+    _orient_target_like_source,
+    _prepare_source,
+    _Source,
+)
+from .params import SequenceParams
+from .refine import refine
+from .result import FrameResult, SequenceProgress, SequenceResult
+from .tracking import (
+    DataSample,
+    TargetCache,
+    causal_priors,
+    extrapolate,
+    fit_frame,
+    frame_terms,
+)
+from .trajectory import FramesTerm, SequenceTransforms, TrajectoryTerm
+
+
+def register_sequence(template, frames, params: SequenceParams | dict | None = None, landmarks=None,
+                      progress=None) -> SequenceResult:
+    """Deform `template` into every frame of `frames`.
+
+    template  : trimesh.Trimesh, trimesh.PointCloud, Surface or (N, 3) array; None takes the first frame
+    frames    : list of the same kinds (noisy, partial, any sizes), in time order
+    params    : SequenceParams (or a dict of its fields); defaults when None
+    landmarks : (template_vertex_indices (L,), points (T, L, 3)) with one row of target points per frame
+                (a NaN row leaves that frame without landmarks), or None
+    progress  : callable(SequenceProgress) after the first frame's steps, each tracked frame and each
+                refinement pass; an exception it raises stops the solve
+    """
+    params = _as_params(params)
+    reg = params.registration
+    timings: dict[str, float] = {}
+    clock = time.perf_counter()
+    frames = list(frames) if frames is not None else []
+    if not frames:
+        raise InvalidGeometryError("frames: a sequence needs at least one frame")
+    surfaces = [as_surface(f, name=f"frames[{i}]") for i, f in enumerate(frames)]
+    tpl = surfaces[0] if template is None else as_surface(template, name="template")
+    count = len(surfaces)
+    lm_index, lm_points = _check_sequence_landmarks(landmarks, len(tpl.vertices), count)
+
+    frame = _Frame(center=tpl.bounds.mean(axis=0), scale=tpl.diagonal)
+    src = _prepare_source(Surface(frame.to(tpl.vertices), tpl.faces), reg.normal_neighbors)
+
+    cache = TargetCache(params)
+
+    def target(i):
+        s = surfaces[i]
+        return cache.prepare(Surface(frame.to(s.vertices), s.faces))
+
+    def lm_of(i):
+        if lm_points is None:
+            return None
+        ok = np.isfinite(lm_points[i]).all(axis=1)
+        return (lm_index[ok], frame.to(lm_points[i][ok])) if ok.any() else None
+
+    # --- frame 0: the full pair registration ------------------------------------------------
+    targets = [target(0)]
+    rot, trans = np.eye(3), np.zeros(3)
+    if reg.rigid_prealign and reg.rigid_iterations > 0:
+        rot, trans, _ = rigid_icp(src.points, targets[0], reg.rigid_iterations, lm_of(0), reg.landmark_weight)
+    src = _Source(src.points @ rot.T + trans, src.faces, src.normals @ rot.T, src.boundary, src.spacing)
+    _orient_target_like_source(targets[0], src)
+    graphs = _graph_levels(src, reg)
+    first_progress = None
+    if progress is not None:
+        def first_progress(p):
+            progress(SequenceProgress("first", 0, count, p.iteration, p.energy, 0.1 * p.fraction))
+    transforms = None
+    coarse = graphs[0]
+    first_steps = 0
+    for level, graph in enumerate(graphs):
+        if transforms is None:
+            transforms = NodeTransforms.identity(graph.nodes)
+        else:
+            transforms = transforms.resampled(graph.nodes, coarse.point_nodes[graph.node_index],
+                                              coarse.point_weights[graph.node_index])
+        transforms, _, steps, _, _ = _deform(src, targets[0], graph, transforms, lm_of(0), reg, first_progress,
+                                             level, len(graphs))
+        first_steps += steps
+        coarse = graph
+    graph = graphs[-1]
+    clock = _lap(timings, "first_frame", clock)
+
+    # --- tracking ------------------------------------------------------------------------
+    sample = DataSample(src, graph, params.tracking_data_points)
+    tracked = [transforms]
+    final_terms = [frame_terms(transforms, sample, src, targets[0], graph, params, lm_of(0))]
+    steps_per_frame = [first_steps]
+    for i in range(1, count):
+        tgt = target(i)
+        previous = tracked[-1]
+        before = tracked[-2] if len(tracked) >= 2 else None
+        start = extrapolate(previous, before) if params.extrapolate else previous.copy()
+        moved = start.apply(src.points, graph.point_nodes, graph.point_weights)
+        moved_n = start.rotate_normals(src.normals, graph.point_nodes, graph.point_weights)
+        _orient_target_like_source(tgt, _Source(moved, src.faces, moved_n, src.boundary, src.spacing))
+        fitted, history, steps, last_terms = fit_frame(start, sample, src, tgt, graph, causal_priors(previous, before, params),
+                                           params, lm_of(i))
+        targets.append(tgt)
+        tracked.append(fitted)
+        final_terms.append(last_terms[:3] if lm_of(i) is not None else last_terms[:2])
+        steps_per_frame.append(steps)
+        if progress is not None:
+            progress(SequenceProgress("track", i, count, steps, history[-1] if history else float("nan"),
+                                      0.1 + 0.5 * i / max(count - 1, 1)))
+    clock = _lap(timings, "tracking", clock)
+
+    # --- global refinement -----------------------------------------------------------------
+    seq = SequenceTransforms(tracked)
+    lms = [lm_of(i) for i in range(count)]
+    history: list[float] = []
+    if params.refine_iterations > 0 and count > 1:
+        def report(it, energy):
+            if progress is not None:
+                progress(SequenceProgress("refine", it, count, it + 1, energy,
+                                          0.6 + 0.35 * (it + 1) / params.refine_iterations))
+        seq, history, refine_times, _, final_terms = refine(seq, sample, src, targets, graph, params, lms, report)
+        timings.update(refine_times)
+    clock = _lap(timings, "refine", clock)
+
+    # --- results -------------------------------------------------------------------------
+    trajectory = TrajectoryTerm(count, graph.num_nodes, params.acceleration_weight, params.velocity_weight)
+    # energies at the final transforms, with each frame's last correspondences (of the refinement, or of tracking)
+    per_frame = FramesTerm(final_terms).per_frame_energy(seq)
+    traj_share = trajectory.per_frame_energy(seq)
+    results = []
+    for i, (f, tgt) in enumerate(zip(seq.frames, targets)):
+        deformed = f.apply(src.points, graph.point_nodes, graph.point_weights)
+        normals = f.rotate_normals(src.normals, graph.point_nodes, graph.point_weights)
+        spacing = max(src.spacing, tgt.spacing)
+        final = forward_matches(tgt, np.arange(len(deformed)), deformed, normals, reg, spacing,
+                                cKDTree(deformed) if reg.reject_many_to_one else None)
+        energies = {"data": per_frame[i][0], "arap": per_frame[i][1], "trajectory": float(traj_share[i])}
+        if len(per_frame[i]) > 2:
+            energies["landmarks"] = per_frame[i][2]
+        energies["total"] = float(sum(energies.values()))
+        kept = None
+        if params.keep_tracking:
+            kept = frame.back(tracked[i].apply(src.points, graph.point_nodes, graph.point_weights))
+        results.append(FrameResult(vertices=frame.back(deformed), target_points=frame.back(final.points),
+                                   weights=final.weights, energies=energies, iterations=steps_per_frame[i],
+                                   tracked_vertices=kept))
+    _lap(timings, "finalize", clock)
+    if progress is not None:
+        progress(SequenceProgress("finalize", count - 1, count, 0, history[-1] if history else float("nan"), 1.0))
+
+    rigid = np.eye(4)
+    rigid[:3, :3] = rot
+    rigid[:3, 3] = frame.scale * trans + frame.center - rot @ frame.center
+    return SequenceResult(
+        frames=results,
+        node_trajectories=frame.back(seq.positions()),
+        node_rest=frame.back(graph.nodes),
+        template_vertices=tpl.vertices.copy(),
+        template_faces=None if tpl.faces is None else tpl.faces.copy(),
+        timings=timings,
+        energy_history=history,
+        rigid_transform=rigid,
+    )
+
+
+def _as_params(params) -> SequenceParams:
+    if params is None:
+        return SequenceParams()
+    if isinstance(params, SequenceParams):
+        return params
+    if isinstance(params, dict):
+        return SequenceParams(**params)
+    raise TypeError("params must be a SequenceParams, a dict or None")
+
+
+def _check_sequence_landmarks(landmarks, num_template: int, num_frames: int):
+    if landmarks is None:
+        return None, None
+    try:
+        idx, pts = landmarks
+        pts = np.asarray(pts, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InvalidLandmarksError("landmarks must be (template_indices (L,), points (T, L, 3))") from exc
+    if pts.ndim != 3 or pts.shape[0] != num_frames or pts.shape[2] != 3:
+        raise InvalidLandmarksError(f"landmark points must have shape (T={num_frames}, L, 3); got {pts.shape}")
+    filled = np.where(np.isfinite(pts), pts, 0.0)
+    for t in range(num_frames):
+        _check_landmarks((idx, filled[t]), num_template)
+    idx, _ = _check_landmarks((idx, filled[0]), num_template)
+    if idx is None:
+        return None, None
+    return idx, pts
+
+
+def _lap(timings: dict, name: str, since: float) -> float:
+    now = time.perf_counter()
+    timings[name] = timings.get(name, 0.0) + now - since
+    return now

@@ -1,0 +1,71 @@
+"""Sequence parameters: the pair registration's parameters plus the tracking and trajectory fields.
+
+Lengths are fractions of the template's bounding-box diagonal (the solver frame), as for pairs.
+"""
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from ..params import RegistrationParams
+
+
+class SequenceParams(BaseModel):
+    """How to track a template through a sequence of frames and refine all frames jointly."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    registration: RegistrationParams = Field(
+        default_factory=RegistrationParams,
+        description="The pair registration used for the first frame (stiff-to-soft schedule, rigid pre-alignment), "
+                    "and its matching, graph and robustness settings for every frame.")
+
+    # --- tracking (frame t from frame t-1) ---------------------------------------
+    extrapolate: bool = Field(
+        True, description="Start frame t from frame t-1 extrapolated with its velocity (else from frame t-1 itself).")
+    tracking_iterations: int = Field(
+        4, ge=1, le=200, description="Gauss-Newton steps per stage of a frame fit after the first, at most.")
+    tracking_stages: int = Field(
+        2, ge=1, le=10,
+        description="Stiffness stages of each frame fit after the first, a factor 10 apart, ending at the frame "
+                    "stiffness (1: the frame stiffness only).")
+    tracking_stiffness: float | None = Field(
+        None, gt=0.0, le=1e8,
+        description="ARAP weight of the frame fits and the refinement; None takes the registration's stiffness_end "
+                    "(measured: on the stretching cow 1.0 doubles the error of 0.1; on a noisy bent bar 1.0 is better).")
+    tracking_data_points: int = Field(
+        3000, ge=100, le=10_000_000,
+        description="Template points in the data term of each frame fit and of the refinement (a fixed subsample).")
+
+    # --- trajectories ---------------------------------------------------------------
+    acceleration_weight: float = Field(
+        0.01, ge=0.0, le=1e8,
+        description="Weight of Σ‖x(t+1) - 2x(t) + x(t-1)‖² on the node positions (per frame and per node, relative "
+                    "to the per-frame data term, which is a mean over points).")
+    velocity_weight: float = Field(
+        0.0005, ge=0.0, le=1e8, description="Weight of the weak damping term Σ‖x(t+1) - x(t)‖² on the node positions.")
+    causal_prior: bool = Field(
+        False, description="While tracking frame t, also apply the acceleration and velocity terms towards the "
+                          "already tracked frames t-1 and t-2 (the causal half of the trajectory energy). Off by default: "
+                          "it biases the weakly constrained tangential motion (measured worse on the bent bar).")
+
+    # --- global refinement ------------------------------------------------------------
+    refine_iterations: int = Field(
+        3, ge=0, le=100,
+        description="Passes of the global refinement: each re-matches every frame, then takes one joint "
+                    "Gauss-Newton step over all frames; 0 keeps the tracking result.")
+    refine_solver: Literal["auto", "direct", "pcg"] = Field(
+        "auto",
+        description="Linear solver of the joint system: one sparse Cholesky of the whole ('direct'), or conjugate "
+                    "gradients preconditioned by the per-frame blocks ('pcg', linear in the frame count); 'auto' "
+                    "takes 'direct' for small systems.")
+    keep_tracking: bool = Field(
+        False, description="Also return each frame's vertices before the refinement (for comparisons).")
+
+    def tracking_schedule(self) -> list[float]:
+        end = self.frame_stiffness()
+        return [end * 10.0 ** k for k in range(self.tracking_stages - 1, -1, -1)]
+
+    def frame_stiffness(self) -> float:
+        return self.tracking_stiffness if self.tracking_stiffness is not None else self.registration.stiffness_end

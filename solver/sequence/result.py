@@ -1,0 +1,89 @@
+"""What a sequence registration returns, and the progress record handed to callbacks."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class SequenceProgress:
+    """One step of a sequence solve.
+
+    stage      : "first" (the full registration of frame 0), "track", "refine" or "finalize"
+    frame      : 0-based frame just finished (for "refine": the pass index)
+    num_frames : frames in the sequence
+    iteration  : steps taken in this frame fit / refinement pass
+    energy     : energy after the step
+    fraction   : rough overall completion in [0, 1]
+    """
+
+    stage: str
+    frame: int
+    num_frames: int
+    iteration: int
+    energy: float
+    fraction: float
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    """The template deformed into one frame, in the caller's coordinates.
+
+    vertices      : (N, 3) deformed template vertices, in template order
+    target_points : (N, 3) matched frame point per template vertex
+    weights       : (N,) in [0, 1]; 0 where the match was rejected (no data there, e.g. a cropped part)
+    energies      : final energies of this frame: "data", "arap", "trajectory" (its share of the
+                    acceleration and velocity terms), "total"
+    iterations    : Gauss-Newton steps of this frame's tracking fit
+    tracked_vertices : (N, 3) before the global refinement, when SequenceParams.keep_tracking
+    """
+
+    vertices: np.ndarray
+    target_points: np.ndarray
+    weights: np.ndarray
+    energies: dict[str, float]
+    iterations: int
+    tracked_vertices: np.ndarray | None = field(default=None, repr=False)
+
+    def metrics(self) -> dict:
+        d = np.linalg.norm(self.vertices - self.target_points, axis=1)
+        ok = self.weights > 0
+        return {
+            "num_vertices": len(self.vertices),
+            "iterations": int(self.iterations),
+            "matched_fraction": float(ok.mean()) if len(ok) else 0.0,
+            "residual_mean": float(d[ok].mean()) if ok.any() else None,
+            "residual_p95": float(np.percentile(d[ok], 95)) if ok.any() else None,
+            "energies": {k: float(v) for k, v in self.energies.items()},
+        }
+
+
+@dataclass(frozen=True)
+class SequenceResult:
+    """frames: one FrameResult per input frame; node_trajectories (T, M, 3) the deformation-graph node
+    positions g_j + t_j(t) per frame; node_rest (M, 3) the nodes on the (rigidly pre-aligned) template;
+    template_vertices / template_faces: the template used (the given one, or the urshape); timings in seconds;
+    energy_history: the total energy after each refinement step."""
+
+    frames: list[FrameResult]
+    node_trajectories: np.ndarray
+    node_rest: np.ndarray
+    template_vertices: np.ndarray
+    template_faces: np.ndarray | None
+    timings: dict[str, float]
+    energy_history: list[float]
+    rigid_transform: np.ndarray
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.frames)
+
+    def metrics(self) -> dict:
+        return {
+            "num_frames": self.num_frames,
+            "num_nodes": int(self.node_trajectories.shape[1]),
+            "timings": {k: float(v) for k, v in self.timings.items()},
+            "energy_history": [float(e) for e in self.energy_history],
+            "frames": [f.metrics() for f in self.frames],
+        }

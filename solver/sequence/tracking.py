@@ -1,0 +1,139 @@
+"""Tracking: the template registered into frame 0, then carried from frame to frame.
+
+Frame 0 gets the full pair registration (rigid pre-alignment, stiff-to-soft deformable ICP).
+Every later frame t starts from frame t-1's node transforms extrapolated with its velocity,
+
+    R_j(t) = (R_j(t-1) R_j(t-2)ᵀ) R_j(t-1),     t_j(t) = 2 t_j(t-1) - t_j(t-2),
+
+and takes a few deformable-ICP steps on a short stiff-to-soft schedule (tracking_stages stiffnesses, a
+factor 10 apart, ending at the frame stiffness; measured: one soft stage slides off on a bar bent
+0.16 rad per frame), optionally with the causal half of the trajectory energy pulling towards the prediction.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..deformation import NodeTransforms
+from ..energies import ArapTerm
+from ..gauss_newton import LMState, lm_step
+from ..graph import DeformationGraph
+from ..registration import _data_term, _landmark_term, _match, _Source
+from ..target import PreparedTarget, prepare_target, thin
+from .params import SequenceParams
+from .trajectory import TranslationPriorTerm
+
+
+class DataSample:
+    """The template points that take part in the data terms (a fixed subsample), with their blend nodes."""
+
+    def __init__(self, src: _Source, graph: DeformationGraph, count: int):
+        idx = thin(len(src.points), count)
+        self.index = idx
+        self.rest = src.points[idx]
+        self.normals = src.normals[idx]
+        self.nodes_of = graph.point_nodes[idx]
+        self.weights_of = graph.point_weights[idx]
+        self.boundary = src.boundary[idx]
+
+
+def frame_terms(transforms: NodeTransforms, sample: DataSample, src: _Source, tgt: PreparedTarget,
+                graph: DeformationGraph, params: SequenceParams, landmarks=None, stiffness: float | None = None) -> list:
+    """Data (fresh correspondences at `transforms`), ARAP (at `stiffness`, default the frame stiffness) and
+    landmark terms of one frame."""
+    reg = params.registration
+    target_sample = tgt.usable_index[thin(len(tgt.usable_index), params.tracking_data_points)]
+    spacing = max(src.spacing, tgt.spacing)
+    matches, pair_weight = _match(transforms, sample.rest, sample.normals, sample.nodes_of, sample.weights_of,
+                                  sample.boundary, tgt, target_sample, reg, spacing)
+    terms = [_data_term(matches, pair_weight, sample.rest, sample.nodes_of, sample.weights_of, graph.num_nodes, reg),
+             ArapTerm(graph.edges, params.frame_stiffness() if stiffness is None else stiffness, graph.spacing,
+                      graph.num_nodes)]
+    if landmarks is not None and reg.landmark_weight > 0:
+        terms.append(_landmark_term(landmarks, src, graph, reg.landmark_weight))
+    return terms
+
+
+def extrapolate(previous: NodeTransforms, before: NodeTransforms | None) -> NodeTransforms:
+    """Frame t's start from frames t-1 and t-2 (constant velocity); frame t-1 itself without t-2."""
+    if before is None:
+        return previous.copy()
+    turn = previous.rotations @ np.transpose(before.rotations, (0, 2, 1))
+    return NodeTransforms(previous.nodes, turn @ previous.rotations,
+                          2.0 * previous.translations - before.translations)
+
+
+def causal_priors(previous: NodeTransforms, before: NodeTransforms | None, params: SequenceParams) -> list:
+    """The acceleration and velocity terms of frame t with frames t-1 and t-2 held fixed."""
+    if not params.causal_prior:
+        return []
+    terms = []
+    if before is not None and params.acceleration_weight > 0:
+        terms.append(TranslationPriorTerm(2.0 * previous.translations - before.translations,
+                                          params.acceleration_weight))
+    if params.velocity_weight > 0:
+        terms.append(TranslationPriorTerm(previous.translations.copy(), params.velocity_weight))
+    return terms
+
+
+def fit_frame(transforms: NodeTransforms, sample: DataSample, src: _Source, tgt: PreparedTarget,
+              graph: DeformationGraph, priors: list, params: SequenceParams, landmarks=None):
+    """A few deformable-ICP steps on one frame from `transforms`, per stage of the short tracking schedule.
+
+    Returns transforms, energy history, steps, and the last step's terms.
+    """
+    reg = params.registration
+    state = LMState()
+    history: list[float] = []
+    steps = 0
+    terms = []
+    for stiffness in params.tracking_schedule():
+        previous = None
+        for _ in range(params.tracking_iterations):
+            terms = frame_terms(transforms, sample, src, tgt, graph, params, landmarks, stiffness) + priors
+            before = transforms.translations
+            transforms, _, energy = lm_step(terms, transforms, state)
+            steps += 1
+            history.append(energy)
+            motion = float(np.abs(transforms.translations - before).max(initial=0.0))
+            if motion <= reg.motion_tolerance:
+                break
+            if previous is not None and abs(previous - energy) <= reg.tolerance * max(previous, 1e-300):
+                break
+            previous = energy
+    return transforms, history, steps, terms
+
+
+class TargetCache:
+    """Frames are often meshes with one connectivity: their boundary flags and vertex-face table are
+    computed once (solver.target.prepare_target does the rest, and everything for other frames)."""
+
+    def __init__(self, params: SequenceParams):
+        self.reg = params.registration
+        self.faces = None
+        self.boundary = None
+        self.vertex_faces = None
+
+    def prepare(self, surface) -> PreparedTarget:
+        from scipy.spatial import cKDTree
+
+        from ..normals import mesh_vertex_normals
+        pts, faces = surface.vertices, surface.faces
+        same = (surface.is_mesh and self.faces is not None and faces.shape == self.faces.shape
+                and len(pts) <= self.reg.max_target_points and len(pts) == len(self.boundary)
+                and np.array_equal(faces, self.faces))
+        if not same:
+            tgt = prepare_target(surface, self.reg.normal_neighbors, self.reg.max_target_points)
+            used = np.zeros(len(pts), dtype=bool)
+            if surface.is_mesh:
+                used[faces.ravel()] = True
+            if surface.is_mesh and used.all() and tgt.faces is not None:
+                self.faces, self.boundary, self.vertex_faces = faces, tgt.boundary.copy(), tgt.vertex_faces
+            else:
+                self.faces = None
+            return tgt
+        normals = mesh_vertex_normals(pts, faces)
+        edge = pts[faces[:, [1, 2, 0]]] - pts[faces]
+        spacing = float(np.linalg.norm(edge, axis=2).mean())
+        return PreparedTarget(points=pts, normals=normals, boundary=self.boundary.copy(),
+                              usable_index=np.arange(len(pts)), tree=cKDTree(pts), spacing=spacing, faces=faces,
+                              vertex_faces=self.vertex_faces)

@@ -1,0 +1,241 @@
+"""Sequences: a bumpy bar bent progressively over a few frames, with exact ground truth; FD checks of the
+trajectory terms; the joint solvers against each other.
+
+Errors are in % of each frame's bounding-box diagonal (mean over template vertices). Bounds are set from
+measured values with a margin (measured: clean 0.01-0.05 % per frame; cropped frames 0.81 refined vs 1.14
+tracked; 1 % noise 1.72 refined vs 1.77 tracked).
+"""
+import numpy as np
+import pydantic
+import pytest
+import trimesh
+from scipy import sparse
+
+import solver
+from solver import InvalidGeometryError, InvalidLandmarksError
+from solver.deformation import NodeTransforms, rodrigues
+from solver.energies import ArapTerm, PointPairTerm
+from solver.sequence.joint import pcg, solve_joint
+from solver.sequence.tracking import extrapolate
+from solver.sequence.trajectory import (
+    FramesTerm,
+    SequenceTransforms,
+    TrajectoryTerm,
+    TranslationPriorTerm,
+)
+
+from .shapes import add_noise, bend, bumpy_bar, crop, error_percent, resample
+
+EPS = 1e-6
+FRAMES = 6
+
+
+@pytest.fixture(scope="module")
+def bar():
+    return bumpy_bar(3)
+
+
+@pytest.fixture(scope="module")
+def truth(bar):
+    return [bend(bar.vertices, a) if a > 0 else bar.vertices.copy() for a in np.linspace(0.0, 0.8, FRAMES)]
+
+
+@pytest.fixture(scope="module")
+def clean_result(bar, truth):
+    frames = [trimesh.Trimesh(v, bar.faces, process=False) for v in truth]
+    records = []
+    result = solver.register_sequence(bar, frames, solver.SequenceParams(keep_tracking=True), progress=records.append)
+    return result, records
+
+
+def _errors(result, truth, tracked=False):
+    return np.array([error_percent(f.tracked_vertices if tracked else f.vertices, g).mean()
+                     for f, g in zip(result.frames, truth)])
+
+
+# --- the energies ----------------------------------------------------------------------------
+
+def _random_sequence(seed=0, frames=5, m=7):
+    rng = np.random.default_rng(seed)
+    nodes = rng.normal(size=(m, 3))
+    seq = SequenceTransforms([NodeTransforms(nodes, rodrigues(rng.normal(size=(m, 3)) * 0.5),
+                                             rng.normal(size=(m, 3)) * 0.3) for _ in range(frames)])
+    return rng, seq
+
+
+def _fd_check(term, state, rng, n):
+    r, jac = term.linearize(state)
+    np.testing.assert_allclose(r, term.residuals(state), atol=1e-12)
+    for _ in range(3):
+        d = rng.normal(size=n)
+        fd = (term.residuals(state.updated(EPS * d)) - term.residuals(state.updated(-EPS * d))) / (2 * EPS)
+        np.testing.assert_allclose(jac @ d, fd, rtol=1e-6, atol=1e-7 * max(1.0, np.abs(fd).max()))
+    for col in rng.choice(n, 12, replace=False):
+        e = np.zeros(n)
+        e[col] = 1.0
+        fd = (term.residuals(state.updated(EPS * e)) - term.residuals(state.updated(-EPS * e))) / (2 * EPS)
+        np.testing.assert_allclose(jac[:, col].toarray().ravel(), fd, atol=1e-7)
+    hess, grad, energy = term.normal_equations(state)
+    np.testing.assert_allclose(hess.toarray(), (jac.T @ jac).toarray(), atol=1e-10)
+    np.testing.assert_allclose(grad, jac.T @ r, atol=1e-10)
+    assert energy == pytest.approx(float(r @ r), rel=1e-12)
+
+
+@pytest.mark.parametrize("weights", [(2.0, 0.3), (1.0, 0.0), (0.0, 0.5)])
+def test_trajectory_term_jacobian(weights):
+    rng, seq = _random_sequence(1)
+    term = TrajectoryTerm(seq.num_frames, seq.num_nodes, *weights)
+    _fd_check(term, seq, rng, 6 * seq.num_nodes * seq.num_frames)
+    # the energy is the sum of squared accelerations / velocities of g + t, per node over M
+    p = seq.positions()
+    acc = ((p[2:] - 2 * p[1:-1] + p[:-2]) ** 2).sum() * weights[0] / seq.num_nodes
+    vel = ((p[1:] - p[:-1]) ** 2).sum() * weights[1] / seq.num_nodes
+    r = term.residuals(seq)
+    assert float(r @ r) == pytest.approx(acc + vel, rel=1e-12)
+    assert term.per_frame_energy(seq).sum() == pytest.approx(acc + vel, rel=1e-12)
+
+
+def test_trajectory_hessian_is_block_banded_in_time():
+    _, seq = _random_sequence(2, frames=7, m=5)
+    hess = TrajectoryTerm(seq.num_frames, seq.num_nodes, 1.0, 0.1).hessian.tocoo()
+    block = 6 * seq.num_nodes
+    assert np.abs(hess.row // block - hess.col // block).max() == 2
+
+
+def test_translation_prior_and_stacked_frame_terms_jacobian():
+    rng, seq = _random_sequence(3, frames=3, m=6)
+    m = seq.num_nodes
+    per_frame = []
+    for t in range(seq.num_frames):
+        pts = rng.normal(size=(20, 3))
+        pn = np.stack([rng.choice(m, 3, replace=False) for _ in range(20)])
+        w = rng.random((20, 3))
+        w /= w.sum(1, keepdims=True)
+        normals = rng.normal(size=(20, 3))
+        normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+        edges = np.array([(i, j) for i in range(m) for j in range(m) if i != j and rng.random() < 0.5])
+        per_frame.append([PointPairTerm(pts, pn, w, np.arange(20), rng.normal(size=(20, 3)), normals,
+                                        rng.random(20), rng.random(20), m),
+                          ArapTerm(edges, 2.0, 0.5, m),
+                          TranslationPriorTerm(rng.normal(size=(m, 3)), 0.7)])
+    _fd_check(FramesTerm(per_frame), seq, rng, 6 * m * seq.num_frames)
+    prior = per_frame[0][2]
+    _fd_check(prior, seq.frames[0], rng, 6 * m)
+
+
+def test_pcg_matches_the_direct_solve():
+    rng, seq = _random_sequence(4, frames=6, m=8)
+    n = 6 * seq.num_nodes * seq.num_frames
+    a = sparse.random(n, n, density=0.02, random_state=5)
+    factors = [rng.normal(size=(48, 48)) * 0.3 for _ in range(seq.num_frames)]
+    block = sparse.block_diag([np.eye(6 * seq.num_nodes) * 5 + b @ b.T for b in factors])
+    matrix = (block + TrajectoryTerm(seq.num_frames, seq.num_nodes, 3.0, 0.1).hessian + 0.01 * (a @ a.T)).tocsr()
+    rhs = rng.normal(size=n)
+    direct, _ = solve_joint(matrix, rhs, 6 * seq.num_nodes, "direct")
+    iterative, iterations = pcg(matrix, rhs, 6 * seq.num_nodes)
+    np.testing.assert_allclose(iterative, direct, rtol=1e-6, atol=1e-8)
+    assert 0 < iterations < 100
+
+
+def test_extrapolation_continues_a_constant_motion():
+    rng, seq = _random_sequence(6, frames=1, m=4)
+    base = seq.frames[0]
+    turn = rodrigues(rng.normal(size=(4, 3)) * 0.1)
+    step = rng.normal(size=(4, 3)) * 0.1
+    one = NodeTransforms(base.nodes, turn @ base.rotations, base.translations + step)
+    two = extrapolate(one, base)
+    np.testing.assert_allclose(two.rotations, turn @ turn @ base.rotations, atol=1e-12)
+    np.testing.assert_allclose(two.translations, base.translations + 2 * step, atol=1e-12)
+
+
+# --- sequences ---------------------------------------------------------------------------------
+
+def test_tracks_a_bending_bar(bar, truth, clean_result):
+    result, records = clean_result
+    err = _errors(result, truth)
+    assert err.max() < 0.3, err
+    assert err[-1] < 0.3 and err[-1] < err[1] + 0.25, err    # no growth beyond the deformation's own
+    assert result.num_frames == FRAMES
+    assert all(f.vertices.shape == bar.vertices.shape for f in result.frames)
+    assert all(f.target_points.shape == bar.vertices.shape and f.weights.shape == (len(bar.vertices),)
+               for f in result.frames)
+    m = len(result.node_rest)
+    assert result.node_trajectories.shape == (FRAMES, m, 3)
+    assert all(np.isfinite(f.energies["total"]) for f in result.frames)
+    # progress counts frames: one "track" record per frame after the first, in order
+    tracked = [r.frame for r in records if r.stage == "track"]
+    assert tracked == list(range(1, FRAMES))
+    assert records[-1].stage == "finalize" and records[-1].fraction == 1.0
+    fractions = [r.fraction for r in records]
+    assert fractions == sorted(fractions)
+
+
+def test_node_trajectories_follow_the_deformation(bar, truth, clean_result):
+    result, _ = clean_result
+    # a node sits on a template vertex: its trajectory stays close to that vertex's true path
+    idx = np.array([int(np.argmin(np.linalg.norm(bar.vertices - g, axis=1))) for g in result.node_rest])
+    diag = np.linalg.norm(bar.vertices.max(0) - bar.vertices.min(0))
+    for t, g in enumerate(truth):
+        off = np.linalg.norm(result.node_trajectories[t] - g[idx], axis=1) / diag * 100
+        assert np.median(off) < 0.5
+
+
+def test_refinement_fills_in_cropped_frames(bar, truth):
+    frames = [crop(trimesh.Trimesh(v, bar.faces, process=False), 0.6) if t % 2 else
+              trimesh.Trimesh(v, bar.faces, process=False) for t, v in enumerate(truth)]
+    result = solver.register_sequence(bar, frames, solver.SequenceParams(keep_tracking=True))
+    refined, tracked = _errors(result, truth).mean(), _errors(result, truth, tracked=True).mean()
+    assert refined < 0.85 * tracked, (refined, tracked)
+    assert refined < 1.2
+
+
+def test_refinement_is_better_than_tracking_on_noisy_frames(bar, truth):
+    frames = [add_noise(resample(trimesh.Trimesh(v, bar.faces, process=False), 3 * len(v), seed=t), 0.01, seed=t)
+              for t, v in enumerate(truth)]
+    result = solver.register_sequence(bar, frames, solver.SequenceParams(keep_tracking=True))
+    refined, tracked = _errors(result, truth).mean(), _errors(result, truth, tracked=True).mean()
+    assert refined < tracked, (refined, tracked)
+    assert refined < 2.5
+
+
+def test_no_template_takes_the_first_frame_and_direct_equals_pcg(bar, truth):
+    frames = [trimesh.Trimesh(v, bar.faces, process=False) for v in truth[:3]]
+    results = [solver.register_sequence(None, frames, {"refine_iterations": 1, "refine_solver": method})
+               for method in ("direct", "pcg")]
+    np.testing.assert_allclose(results[0].template_vertices, bar.vertices)
+    for a, b in zip(results[0].frames, results[1].frames):
+        np.testing.assert_allclose(a.vertices, b.vertices, atol=1e-6 * 4)
+    assert max(_errors(results[1], truth[:3])) < 0.3
+
+
+def test_landmarks_and_input_checks(bar, truth):
+    frames = [trimesh.Trimesh(v, bar.faces, process=False) for v in truth[:3]]
+    idx = np.array([0, 10, 100, 200])
+    pts = np.stack([g[idx] for g in truth[:3]])
+    pts[1, 0] = np.nan                                              # a landmark missing in one frame
+    result = solver.register_sequence(bar, frames, {"refine_iterations": 1}, landmarks=(idx, pts))
+    assert "landmarks" in result.frames[0].energies
+    with pytest.raises(InvalidLandmarksError):
+        solver.register_sequence(bar, frames, landmarks=(idx, pts[:2]))
+    with pytest.raises(InvalidLandmarksError):
+        solver.register_sequence(bar, frames, landmarks=(np.array([0, 10, 100, 10**6]), pts))
+    with pytest.raises(InvalidGeometryError):
+        solver.register_sequence(bar, [])
+    with pytest.raises(InvalidGeometryError):
+        solver.register_sequence(bar, [frames[0], np.zeros((2, 3))])
+    with pytest.raises(pydantic.ValidationError):
+        solver.SequenceParams(unknown_field=1)
+
+
+def test_progress_may_cancel(bar, truth):
+    frames = [trimesh.Trimesh(v, bar.faces, process=False) for v in truth[:4]]
+
+    class Stop(Exception):
+        pass
+
+    def progress(record):
+        if record.stage == "track" and record.frame == 2:
+            raise Stop
+
+    with pytest.raises(Stop):
+        solver.register_sequence(bar, frames, progress=progress)
