@@ -13,45 +13,16 @@ from .errors import (
     UnsupportedFormatError,
 )
 from .geometry import Surface, as_surface, validate_surface
-from .io import (
-    SUPPORTED_FORMATS,
-    format_from_name,
-    load_landmarks,
-    load_surface,
-    sniff_format,
-)
+from .io import SUPPORTED_FORMATS, format_from_name, load_landmarks, load_surface, sniff_format
 from .params import RegistrationParams
 from .registration import register
 from .result import Progress, RegistrationResult
-from .sequence import (
-    FrameResult,
-    SequenceParams,
-    SequenceProgress,
-    SequenceResult,
-    register_sequence,
-)
+from .sequence import FrameResult, SequenceParams, SequenceProgress, SequenceResult, register_sequence
 
 __all__ = [
-    "SUPPORTED_FORMATS",
-    "DeformregError",
-    "FrameResult",
-    "InvalidGeometryError",
-    "InvalidLandmarksError",
-    "Progress",
-    "RegistrationCancelled",
-    "RegistrationParams",
-    "RegistrationResult",
-    "SequenceParams",
-    "SequenceProgress",
-    "SequenceResult",
-    "Surface",
-    "UnsupportedFormatError",
-    "as_surface",
-    "format_from_name",
-    "load_landmarks",
-    "load_surface",
-    "register",
-    "register_sequence",
-    "sniff_format",
-    "validate_surface",
+    "DeformregError", "InvalidGeometryError", "InvalidLandmarksError", "RegistrationCancelled",
+    "UnsupportedFormatError", "Surface", "as_surface", "validate_surface", "SUPPORTED_FORMATS",
+    "format_from_name", "load_landmarks", "load_surface", "sniff_format", "RegistrationParams",
+    "register", "Progress", "RegistrationResult",
+    "register_sequence", "SequenceParams", "SequenceResult", "FrameResult", "SequenceProgress",
 ]
