@@ -3,6 +3,7 @@
     python -m bench.sequences                          # all three sequences, clean / noise / crop
     python -m bench.sequences --sequences crane --variants noise --frames 8
     python -m bench.sequences --scaling                # joint-solve time against the frame count
+    python -m bench.sequences --urshape --sequences cow   # first frame cropped: first-frame template vs urshape
 
 Data (read at run time, never copied into the repository): vlasic-crane (16 frames, 10002 vertices),
 sumner-horse/gallop (12 frames, 8431), elastic-cow-pcow (10 frames, 2904). Every frame shares the
@@ -99,7 +100,7 @@ def run_case(root, name, variant, frames, pairwise, params):
     total = time.perf_counter() - t0
     refined = [errors(f.vertices, g) for f, g in zip(res.frames, truth)]
     tracked = [errors(f.tracked_vertices, g) for f, g in zip(res.frames, truth)]
-    after_first = total - res.timings.get("first_frame", 0.0)
+    after_first = total - res.timings.get("first_frame", 0.0) - res.timings.get("urshape", 0.0)
     row = {
         "sequence": name, "variant": variant, "frames": len(truth), "vertices": len(truth[0]),
         "nodes": int(res.node_trajectories.shape[1]),
@@ -152,6 +153,57 @@ def scaling(counts, methods):
     return rows
 
 
+def _crop_with_index(v, faces, fraction):
+    """crop_mesh, plus the original index of each kept vertex."""
+    cv, cf = crop_mesh(v, faces, fraction)
+    d = np.array([1.0, 0.35, 0.2]) / np.linalg.norm([1.0, 0.35, 0.2])
+    keep = (v @ d) <= np.quantile(v @ d, 1.0 - fraction)
+    used = np.zeros(len(v), dtype=bool)
+    used[faces[keep[faces].all(axis=1)].ravel()] = True
+    index = np.flatnonzero(used)
+    assert np.allclose(v[index], cv)
+    return cv, cf, index
+
+
+def run_urshape(root, name, frames, params):
+    """Frames 0, 3, 6, ... cropped by 30% (so the first frame is partial): the first frame as the template
+    against the urshape. Every template point has a ground truth (the vertex it came from), so the error
+    covers all template points; coverage = mean distance from each true vertex of a frame to the nearest
+    registered template point (a template missing a part leaves that part uncovered)."""
+    from scipy.spatial import cKDTree
+    truth, faces = load_sequence(root, name, frames)
+    data, index = [], []
+    for t, v in enumerate(truth):
+        if t % CROP_EVERY == 0:
+            cv, cf, idx = _crop_with_index(v, faces, CROP)
+        else:
+            cv, cf, idx = v, faces, np.arange(len(v))
+        data.append(trimesh.Trimesh(cv, cf, process=False))
+        index.append(idx)
+    rows = []
+    for mode in ("first-frame", "urshape"):
+        p = params.model_copy(update={"urshape": mode == "urshape", "keep_tracking": False})
+        t0 = time.perf_counter()
+        res = solver.register_sequence(None, data, p)
+        seconds = time.perf_counter() - t0
+        origin = res.template_origin if res.template_origin is not None else np.stack(
+            [np.zeros(len(index[0]), dtype=np.int64), np.arange(len(index[0]))], axis=1)
+        original = np.array([index[f][v] for f, v in origin])
+        errs, cover = [], []
+        for f, g in zip(res.frames, truth):
+            errs.append(errors(f.vertices, g[original]))
+            diag = float(np.linalg.norm(g.max(0) - g.min(0)))
+            d, _ = cKDTree(f.vertices).query(g)
+            cover.append(float(100.0 * d.mean() / diag))
+        rows.append({"sequence": name, "template": mode, "frames": len(truth), "template_points": len(original),
+                     "error_mean": float(np.mean(errs)), "drift": drift(errs), "coverage_mean": float(np.mean(cover)),
+                     "seconds": seconds, "urshape_seconds": res.timings.get("urshape", 0.0),
+                     "per_frame": errs, "per_frame_coverage": cover})
+        print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in rows[-1].items()
+                          if not k.startswith("per_frame")}), flush=True)
+    return rows
+
+
 def markdown(rows) -> str:
     out = [("| sequence | variant | frames | verts | nodes | mean err % | tracked % | first / last / worst frame % | "
             "drift %/frame | cropped frames: refined / tracked % | frames/s after 1st | pairwise % (frames) | "
@@ -181,6 +233,8 @@ def main(argv=None):
     ap.add_argument("--json", default=None, help="write the rows (with per-frame errors) here")
     ap.add_argument("--scaling", action="store_true", help="only the joint-solve time against the frame count")
     ap.add_argument("--scaling-frames", default="5,10,25,50,100")
+    ap.add_argument("--urshape", action="store_true",
+                    help="only the urshape study: first frame cropped; first-frame template against the urshape")
     args = ap.parse_args(argv)
     if args.scaling:
         rows = scaling([int(c) for c in args.scaling_frames.split(",")], ["pcg", "direct"])
@@ -193,6 +247,16 @@ def main(argv=None):
         return
     params = solver.SequenceParams(**json.loads(args.params)) if args.params else solver.SequenceParams()
     params = params.model_copy(update={"keep_tracking": True})
+    if args.urshape:
+        rows = [r for name in args.sequences.split(",") for r in run_urshape(root, name, args.frames, params)]
+        print("| sequence | template | frames | template points | mean err % | drift %/frame | coverage % | s |")
+        print("|---|---|---|---|---|---|---|---|")
+        for r in rows:
+            print(f"| {r['sequence']} | {r['template']} | {r['frames']} | {r['template_points']} | {r['error_mean']:.3f}"
+                  f" | {r['drift']:+.4f} | {r['coverage_mean']:.3f} | {r['seconds']:.1f} |")
+        if args.json:
+            Path(args.json).write_text(json.dumps(rows, indent=1))
+        return
     print(f"# bench.sequences  cpus={os.cpu_count()}  load={os.getloadavg()[0]:.2f}  params={params.model_dump_json()}",
           flush=True)
     rows = []

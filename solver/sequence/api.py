@@ -32,13 +32,15 @@ from .tracking import (
     frame_terms,
 )
 from .trajectory import FramesTerm, SequenceTransforms, TrajectoryTerm
+from .urshape import build_urshape
 
 
 def register_sequence(template, frames, params: SequenceParams | dict | None = None, landmarks=None,
                       progress=None) -> SequenceResult:
     """Deform `template` into every frame of `frames`.
 
-    template  : trimesh.Trimesh, trimesh.PointCloud, Surface or (N, 3) array; None takes the first frame
+    template  : trimesh.Trimesh, trimesh.PointCloud, Surface or (N, 3) array; None takes the first frame, or
+                with params.urshape builds an urshape from all frames (a point cloud in frame 0's pose)
     frames    : list of the same kinds (noisy, partial, any sizes), in time order
     params    : SequenceParams (or a dict of its fields); defaults when None
     landmarks : (template_vertex_indices (L,), points (T, L, 3)) with one row of target points per frame
@@ -54,7 +56,15 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
     if not frames:
         raise InvalidGeometryError("frames: a sequence needs at least one frame")
     surfaces = [as_surface(f, name=f"frames[{i}]") for i, f in enumerate(frames)]
-    tpl = surfaces[0] if template is None else as_surface(template, name="template")
+    origin = None
+    clock = _lap(timings, "validate", clock)
+    if template is not None:
+        tpl = as_surface(template, name="template")
+    elif params.urshape and len(surfaces) > 1:
+        tpl, origin = build_urshape(surfaces, reg)
+    else:
+        tpl = surfaces[0]
+    clock = _lap(timings, "urshape", clock)
     count = len(surfaces)
     lm_index, lm_points = _check_sequence_landmarks(landmarks, len(tpl.vertices), count)
 
@@ -176,6 +186,7 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
         timings=timings,
         energy_history=history,
         rigid_transform=rigid,
+        template_origin=origin,
     )
 
 

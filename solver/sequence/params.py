@@ -60,6 +60,10 @@ class SequenceParams(BaseModel):
         description="Linear solver of the joint system: one sparse Cholesky of the whole ('direct'), or conjugate "
                     "gradients preconditioned by the per-frame blocks ('pcg', linear in the frame count); 'auto' "
                     "takes 'direct' for small systems.")
+    urshape: bool = Field(
+        False,
+        description="With no template: build an urshape from all frames (hierarchical merging and alignment of "
+                    "frame pairs, see solver.sequence.urshape) instead of taking the first frame as the template.")
     keep_tracking: bool = Field(
         False, description="Also return each frame's vertices before the refinement (for comparisons).")
 

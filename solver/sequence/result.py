@@ -63,7 +63,8 @@ class FrameResult:
 class SequenceResult:
     """frames: one FrameResult per input frame; node_trajectories (T, M, 3) the deformation-graph node
     positions g_j + t_j(t) per frame; node_rest (M, 3) the nodes on the (rigidly pre-aligned) template;
-    template_vertices / template_faces: the template used (the given one, or the urshape); timings in seconds;
+    template_vertices / template_faces: the template used (the given one, the first frame, or the urshape,
+    whose points' provenance is template_origin); timings in seconds;
     energy_history: the total energy after each refinement step."""
 
     frames: list[FrameResult]
@@ -74,6 +75,8 @@ class SequenceResult:
     timings: dict[str, float]
     energy_history: list[float]
     rigid_transform: np.ndarray
+    template_origin: np.ndarray | None = field(default=None, repr=False)
+    """(N, 2) for an urshape: the frame and the vertex of that frame each template point came from."""
 
     @property
     def num_frames(self) -> int:

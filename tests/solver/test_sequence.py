@@ -239,3 +239,22 @@ def test_progress_may_cancel(bar, truth):
 
     with pytest.raises(Stop):
         solver.register_sequence(bar, frames, progress=progress)
+
+
+def test_urshape_fills_a_part_the_first_frame_lacks(bar, truth):
+    # frame 0 lacks the bar's far end (x > cut); frames 1 and 2 are whole
+    frames = [crop(trimesh.Trimesh(truth[0], bar.faces, process=False), 0.75)] + \
+             [trimesh.Trimesh(v, bar.faces, process=False) for v in truth[1:3]]
+    quick = {"stiffness_stages": 3, "max_iterations": 8}
+    result = solver.register_sequence(None, frames, {"urshape": True, "refine_iterations": 1, "registration": quick})
+    first = len(frames[0].vertices)
+    assert len(result.template_vertices) > first
+    np.testing.assert_allclose(result.template_vertices[:first], frames[0].vertices)   # frame 0 kept as it is
+    assert (result.template_origin[:first, 0] == 0).all() and (result.template_origin[first:, 0] > 0).all()
+    # the urshape, deformed into frame 2, covers the whole bar: every true vertex has a template point near it
+    from scipy.spatial import cKDTree
+    diag = np.linalg.norm(truth[2].max(0) - truth[2].min(0))
+    covered, _ = cKDTree(result.frames[2].vertices).query(truth[2])
+    assert covered.max() / diag < 0.05
+    alone, _ = cKDTree(frames[0].vertices).query(truth[0])     # the first frame alone leaves the end uncovered
+    assert alone.max() / diag > 0.1
