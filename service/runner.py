@@ -39,6 +39,9 @@ log = logging.getLogger("deformreg.runner")
 
 TICK_S = 0.5
 """How often the dispatcher checks deadlines even when nothing woke it."""
+RECONCILE_S = 10.0
+"""How often the dispatcher looks for jobs the store says are running but no slot runs (a store write
+that failed, e.g. on a full disk, after the job's outcome); they are queued again."""
 MAX_LOST_BEFORE_START = 3
 """Times a job is handed to a process that turns out dead (killed while idle) before that counts as an attempt."""
 
@@ -106,6 +109,7 @@ class Runner:
         self._loop_task: asyncio.Task | None = None
         self._sweep_task: asyncio.Task | None = None
         self._stopping = False
+        self._last_reconcile = time.monotonic()
         self.durations = Histogram()
         """Seconds from start to outcome of the jobs this process ran, by outcome (for /metrics)."""
 
@@ -170,6 +174,8 @@ class Runner:
             try:
                 await self._fill_slots()
                 await self._enforce_deadlines()
+                if time.monotonic() - self._last_reconcile > RECONCILE_S:
+                    await self.reconcile()
             except asyncio.CancelledError:
                 raise
             except Exception:  # keep dispatching; the failure is logged with its traceback
@@ -333,6 +339,17 @@ class Runner:
                                 job_id, self._settings.kill_grace_s, reason.value, pid)
                     running.killed_for = reason
                     kill(pid)
+
+    async def reconcile(self) -> list[str]:
+        """Queue again the jobs the store shows as running that no slot of this process runs."""
+        self._last_reconcile = time.monotonic()
+        orphans = sorted(await asyncio.to_thread(self._store.running_ids) - set(self._running))
+        for job_id in orphans:
+            log.warning("job %s is running in the store but in no slot; queued again", job_id,
+                        extra={"job_id": job_id, "event": "orphan_requeued"})
+            await asyncio.to_thread(self._store.requeue, job_id, JobError(
+                "interrupted", "the service lost track of this run (its outcome could not be stored); queued again"))
+        return orphans
 
     async def _sweep_loop(self) -> None:
         ttl = self._settings.result_ttl_s

@@ -271,6 +271,11 @@ class JobStore:
             rows = self._conn.execute("SELECT status, COUNT(*) FROM jobs GROUP BY status").fetchall()
         return {r[0]: r[1] for r in rows}
 
+    def running_ids(self) -> set[str]:
+        with self._lock:
+            rows = self._conn.execute("SELECT id FROM jobs WHERE status = ?", (JobStatus.RUNNING.value,)).fetchall()
+        return {r[0] for r in rows}
+
     def claim_next(self) -> JobRecord | None:
         """Move the oldest queued job to running (attempts + 1) and return it; None if none is queued."""
         with self._write() as c:

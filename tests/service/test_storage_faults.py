@@ -145,3 +145,34 @@ def test_readyz_is_503_when_the_data_directory_cannot_be_written(tmp_path, monke
         assert (await client.get("/readyz")).status_code == 200
 
     run_app(tmp_path, scenario)
+
+
+def test_a_job_whose_outcome_could_not_be_stored_is_queued_again(tmp_path, monkeypatch):
+    """The store refuses the write of a job's outcome (disk full): the job is not left 'running' forever;
+    the dispatcher's reconcile queues it again, and once the store takes writes it succeeds."""
+    from service import runner as runner_module
+
+    monkeypatch.setattr(runner_module, "RECONCILE_S", 0.2)
+    real_finish = JobStore.finish
+    failures = []
+
+    def finish_once_full(self, job_id, status, **kw):
+        if not failures:
+            failures.append(job_id)
+            raise sqlite3.OperationalError("database or disk is full")
+        return real_finish(self, job_id, status, **kw)
+
+    monkeypatch.setattr(JobStore, "finish", finish_once_full)
+
+    async def scenario(client: httpx.AsyncClient) -> None:
+        src = (await _upload(client)).json()["id"]
+        job = (await client.post("/v1/jobs", json={"source": src, "target": src, "params": FAST})).json()
+        for _ in range(600):
+            status = (await client.get(f"/v1/jobs/{job['id']}")).json()
+            if status["status"] == "succeeded":
+                break
+            await asyncio.sleep(0.05)
+        assert failures == [job["id"]]
+        assert status["status"] == "succeeded" and status["attempts"] == 2, status
+
+    run_app(tmp_path, scenario)
