@@ -1,0 +1,91 @@
+"""`deformreg register-sequence`: a sequence registered locally, no server.
+
+    deformreg register-sequence FRAME [FRAME ...] [--template T] [--urshape] [--params P.json]
+                                [-o OUT.json] [--npz OUT.npz]
+
+Frames are registered in the order given (sort your file names). Without --template the first frame is
+the template (or, with --urshape, an urshape built from all frames). OUT.json holds per frame the
+deformed template vertices (template order), the correspondences (target points, weights) and the
+energies, plus the node trajectories; --npz writes the same arrays compactly.
+
+Wire-up (one line in service/cli.py's _parser, after the other sub-commands):
+    from . import sequence_cli; sequence_cli.add_parser(sub)
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+EXIT_ERROR = 1
+
+
+def add_parser(sub) -> argparse.ArgumentParser:
+    p = sub.add_parser("register-sequence", help="register a template into every frame of a sequence, locally")
+    p.add_argument("frames", nargs="+", help="frame meshes or point clouds, in time order")
+    p.add_argument("--template", help="template mesh or point cloud (default: the first frame)")
+    p.add_argument("--urshape", action="store_true", help="without --template: build an urshape from the frames")
+    p.add_argument("--params", help="JSON file of SequenceParams fields (registration: RegistrationParams fields)")
+    p.add_argument("-o", "--output", default="sequence.json", help="result JSON to write")
+    p.add_argument("--npz", help="also write the arrays to this .npz")
+    p.set_defaults(run=run)
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    import solver
+    from solver import DeformregError
+
+    try:
+        params = (solver.SequenceParams.model_validate_json(Path(args.params).read_bytes()) if args.params
+                  else solver.SequenceParams())
+        if args.urshape:
+            params = params.model_copy(update={"urshape": True})
+        frames = [solver.load_surface(f, name=f) for f in args.frames]
+        template = solver.load_surface(args.template, name=args.template) if args.template else None
+    except (OSError, ValueError, DeformregError) as exc:
+        print(f"deformreg: {exc}", file=sys.stderr)
+        return EXIT_ERROR
+
+    def progress(p) -> None:
+        where = f"pass {p.iteration}" if p.stage == "refine" else f"frame {p.frame + 1}/{p.num_frames}"
+        print(f"\r{p.stage:8s} {where:12s} energy {p.energy:.3e}  {100 * p.fraction:5.1f}%",
+              end="", file=sys.stderr, flush=True)
+
+    try:
+        result = solver.register_sequence(template, frames, params, progress=progress)
+    except DeformregError as exc:
+        print(f"\ndeformreg: {exc}", file=sys.stderr)
+        return EXIT_ERROR
+    print(file=sys.stderr)
+    out = {
+        "frames": [{"vertices": f.vertices.tolist(),
+                    "correspondences": {"target_points": f.target_points.tolist(), "weights": f.weights.tolist()},
+                    "metrics": f.metrics()} for f in result.frames],
+        "node_trajectories": result.node_trajectories.tolist(),
+        "metrics": {k: v for k, v in result.metrics().items() if k != "frames"},
+    }
+    Path(args.output).write_text(json.dumps(out))
+    if args.npz:
+        np.savez_compressed(args.npz, vertices=np.stack([f.vertices for f in result.frames]),
+                            target_points=np.stack([f.target_points for f in result.frames]),
+                            weights=np.stack([f.weights for f in result.frames]),
+                            node_trajectories=result.node_trajectories,
+                            template_vertices=result.template_vertices)
+    print(f"wrote {args.output}" + (f" and {args.npz}" if args.npz else ""))
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="deformreg")
+    sub = parser.add_subparsers(dest="command")
+    add_parser(sub)
+    args = parser.parse_args(argv)
+    return args.run(args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
