@@ -20,7 +20,7 @@ class RegistrationParams(BaseModel):
 
     # --- deformation graph (the subspace) ------------------------------------
     node_spacing: float = Field(
-        0.04, gt=0.0, le=1.0,
+        0.03, gt=0.0, le=1.0,
         description="Distance between deformation-graph nodes, as a fraction of the source diagonal.")
     node_count: int | None = Field(
         None, ge=4, le=20000,
