@@ -125,6 +125,18 @@ def test_viewer_shows_a_finished_job(make_server, browser):
     page.screenshot(_artifact("viewer-page.png"))
     assert page.errors == [], page.errors
 
+    page.goto(f"{server.url}/viewer/jobs/{job['id']}")  # reloaded: the key was in memory only, so it asks again
+    page.wait_for("!document.getElementById('key-form').hidden")
+    page.evaluate(f"document.getElementById('key-input').value = {API_KEY!r}; "
+                  "document.getElementById('key-remember').checked = true; "
+                  "document.getElementById('key-form').requestSubmit()")
+    page.wait_for("document.body.dataset.state === 'ready'", timeout=30)
+    assert page.evaluate("sessionStorage.getItem('deformreg.apiKey')") == API_KEY  # kept for this tab, as asked
+    assert API_KEY not in page.evaluate("location.href")
+    page.click("#key-forget")
+    assert page.evaluate("sessionStorage.length") == 0
+    assert all("401" in e for e in page.errors), page.errors  # only the reload's first, keyless try
+
 
 def test_viewer_waits_for_a_running_job_then_shows_it(shared_server, browser):
     with shared_server.client() as c:

@@ -12,7 +12,7 @@ import pytest
 
 from service import preview
 
-from .helpers import ENDLESS, FAST, PROBLEM_JSON, load_glb, sphere, submit, upload_pair, wait_for
+from .helpers import ENDLESS, FAST, PROBLEM_JSON, REPO, load_glb, sphere, submit, upload_pair, wait_for
 
 
 class _Refs(HTMLParser):
@@ -161,3 +161,13 @@ def test_large_assets_are_sent_compressed(shared_server, url):
         assert int(packed.headers["content-length"]) < 0.5 * len(plain.content)
         assert packed.content == plain.content  # httpx decoded it
         assert c.get(url, headers={"If-None-Match": plain.headers["etag"]}).status_code == 304
+
+
+def test_viewer_and_preview_share_one_colour_scale():
+    """viewer/src/colormap.js and service/preview.py keep the same stops, grey for rejected matches."""
+    js = (REPO / "viewer" / "src" / "colormap.js").read_text()
+    stops = re.search(r"export const STOPS = \[(.*?)\];", js, re.S).group(1)
+    rows = [[float(x) for x in row.split(",")] for row in re.findall(r"\[([^\[\]]+)\]", stops)]
+    np.testing.assert_array_equal(np.array(rows), preview.STOPS)
+    rejected = re.search(r"export const REJECTED = \[([^\]]+)\]", js).group(1)
+    np.testing.assert_array_equal([float(x) for x in rejected.split(",")], preview.REJECTED)
