@@ -73,13 +73,14 @@ async def job_preview(
                            title="No result yet" if headers else "No result", headers=headers)
     if job.results_expired:
         raise ProblemError(410, "the results were deleted after the retention period", title="Result expired")
-    headers, hit = _cached(request, f'"preview-{PREVIEW_VERSION}-{job.result_etags["glb"][:32]}-{width}x{height}"')
+    diagonal = await _source_diagonal(job, services)  # the colour scale's unit: part of the picture's identity
+    headers, hit = _cached(request, f'"preview-{PREVIEW_VERSION}-{job.result_etags["glb"][:32]}-{width}x{height}'
+                                    f'-{diagonal:.9g}"')
     if hit:
         return Response(status_code=304, headers=headers)
     glb, doc = services.layout.result_path(job.id, "glb"), services.layout.result_path(job.id, "json")
     if not (await asyncio.to_thread(glb.exists) and await asyncio.to_thread(doc.exists)):
         raise ProblemError(410, "the result file is gone from the data directory", title="Result missing")
-    diagonal = await _source_diagonal(job, services)
     data = await _in_child(services, "rendering the preview", preview.job_preview, str(glb), str(doc), diagonal,
                            width, height)
     return Response(data, media_type="image/png", headers=headers)
