@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import io
 import json
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,6 +18,12 @@ import solver
 
 from .atomic import atomic_write_bytes
 from .precheck import check_declared_sizes
+
+
+PARSER_FAILURES = (ValueError, TypeError, IndexError, KeyError, AttributeError, AssertionError, OverflowError,
+                   ZeroDivisionError, struct.error, UnicodeError)
+"""What trimesh's loaders raise on malformed input (found by tests/service/test_hostile_files.py). Anything
+else (MemoryError, OSError) is not the file's fault and keeps its own meaning."""
 
 
 @dataclass(frozen=True)
@@ -45,7 +52,13 @@ def ingest(upload_path: str, file_type: str, out_path: str, max_vertices: int) -
     if file_type == "gltf":
         _refuse_external_references(data)
     check_declared_sizes(data, file_type, max_vertices)
-    surface = solver.load_surface(data, file_type=file_type, name="upload")
+    try:
+        surface = solver.load_surface(data, file_type=file_type, name="upload")
+    except solver.DeformregError:
+        raise
+    except PARSER_FAILURES as exc:  # the loader tripped on a malformed file outside its own guard
+        raise solver.InvalidGeometryError(
+            f"upload: could not read the {file_type.upper()} file ({type(exc).__name__}: {str(exc)[:160]})") from exc
     if len(surface.vertices) > max_vertices:
         raise solver.InvalidGeometryError(
             f"upload: {len(surface.vertices)} vertices exceed the limit of {max_vertices}")

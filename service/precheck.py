@@ -9,7 +9,8 @@ reads only the headers and raises solver.InvalidGeometryError when
 - OFF: the header's vertex count passes max_vertices, or vertices plus faces outnumber the lines;
 - glTF / GLB: a buffer claims more bytes than the file carries, a bufferView reaches past its
   buffer, an accessor reaches past its bufferView, or an accessor with no data (zero-filled or
-  sparse) declares more elements than MAX_ELEMENTS_PER_VERTEX * max_vertices;
+  sparse) declares more elements than MAX_ELEMENTS_PER_VERTEX * max_vertices; and (not a size,
+  but the loader trips on it) a POSITION accessor that is not VEC3 or indices that are not SCALAR;
 - XYZ: more non-comment lines than max_vertices.
 
 OBJ and STL need no check: their loaders allocate in proportion to the bytes actually present
@@ -186,7 +187,22 @@ def _check_gltf_doc(doc: dict, max_vertices: int, *, glb_bin_bytes: int | None) 
             raise _bad(f"glTF bufferView {i} reaches past its buffer")
         views.append((length, view.get("byteStride")))
     limit = MAX_ELEMENTS_PER_VERTEX * max_vertices
-    for i, acc in enumerate(_items(doc, "accessors")):
+    accessors = _items(doc, "accessors")
+    for m, mesh in enumerate(_items(doc, "meshes")):
+        prims = mesh.get("primitives", [])
+        for prim in prims if isinstance(prims, list) else []:
+            attributes = prim.get("attributes") if isinstance(prim, dict) else None
+            pairs = [("POSITION", attributes.get("POSITION") if isinstance(attributes, dict) else None, "VEC3"),
+                     ("indices", prim.get("indices") if isinstance(prim, dict) else None, "SCALAR")]
+            for role, index, kind in pairs:
+                if index is None:
+                    continue
+                if not isinstance(index, int) or isinstance(index, bool) or not 0 <= index < len(accessors):
+                    raise _bad(f"glTF mesh {m} names a {role} accessor that does not exist")
+                if accessors[index].get("type") != kind:
+                    raise _bad(f"glTF mesh {m}'s {role} accessor is {str(accessors[index].get('type'))[:16]}, "
+                               f"not {kind}")
+    for i, acc in enumerate(accessors):
         count = _nonneg_int(acc, "count", f"accessor {i}")
         comp = _GLTF_COMPONENT.get(acc.get("componentType"))
         width = _GLTF_TYPE.get(acc.get("type"))

@@ -12,7 +12,9 @@ in a child process, so a regression fails the test instead of exhausting the mac
 """
 from __future__ import annotations
 
+import base64
 import json
+import os
 import re
 import struct
 import subprocess
@@ -31,7 +33,8 @@ from service.ingest import ingest, load_stored
 from .helpers import PROBLEM_JSON, child_env, upload
 
 MAX_VERTICES = 5000
-EXAMPLES = 60
+EXAMPLES = int(os.environ.get("FUZZ_EXAMPLES", "60"))
+"""Examples per fuzz test; FUZZ_EXAMPLES=2000 for a long run."""
 FUZZ = settings(max_examples=EXAMPLES, deadline=2000, derandomize=True, database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture,
                                        HealthCheck.data_too_large])
@@ -117,7 +120,7 @@ def test_mutated_files_give_a_geometry_or_a_typed_error(tmp_path, seed, data):
 
 
 @pytest.mark.parametrize("file_type", FORMATS)
-@settings(FUZZ, max_examples=25)
+@settings(FUZZ, max_examples=max(1, EXAMPLES // 2))
 @given(blob=st.binary(max_size=2048))
 def test_random_bytes_give_a_typed_error(tmp_path, file_type, blob):
     _check_contract(tmp_path, blob, file_type)
@@ -189,7 +192,6 @@ def _glb_of(doc: dict, payload: bytes) -> bytes:
 def test_structured_gltf_and_glb(tmp_path, doc, payload):
     _check_contract(tmp_path, _glb_of(doc, payload), "glb")
     embedded = json.loads(json.dumps(doc))
-    import base64
     embedded["buffers"][0]["uri"] = "data:application/octet-stream;base64," + base64.b64encode(payload).decode()
     _check_contract(tmp_path, json.dumps(embedded).encode(), "gltf")
 
@@ -221,6 +223,27 @@ def _bombs() -> dict[str, tuple[str, bytes]]:
                                                            "values": {"bufferView": 0}}}]}, b"\0" * 64)),
         "xyz, more points than the limit": ("xyz", b"0 0 1\n" * (MAX_VERTICES + 10)),
     }
+
+
+def _position_of_type(kind: str) -> bytes:
+    doc = {"asset": {"version": "2.0"}, "meshes": [{"primitives": [{"attributes": {"POSITION": 0}, "mode": 0}]}],
+           "nodes": [{"mesh": 0}], "scenes": [{"nodes": [0]}], "scene": 0, "buffers": [{"byteLength": 64}],
+           "bufferViews": [{"buffer": 0, "byteLength": 64}],
+           "accessors": [{"bufferView": 0, "componentType": 5126, "count": 1, "type": kind}]}
+    return _glb_of(doc, b"\0" * 64)
+
+
+FOUND = {
+    # inputs the fuzzing found that once escaped the loader untyped (a 500 over HTTP); kept as regressions
+    "glb POSITION as MAT4": ("glb", _position_of_type("MAT4")),
+    "glb POSITION as SCALAR": ("glb", _position_of_type("SCALAR")),
+    "glb POSITION as VEC2": ("glb", _position_of_type("VEC2")),
+}
+
+
+@pytest.mark.parametrize("name", list(FOUND))
+def test_inputs_found_by_fuzzing(tmp_path, name):
+    _check_contract(tmp_path, FOUND[name][1], FOUND[name][0])
 
 
 BOMBS = _bombs()
@@ -256,7 +279,7 @@ def test_allocation_bombs_are_refused_before_allocating(tmp_path):
 def test_bombs_and_fuzz_through_the_upload_path(shared_server):
     """The same files over HTTP: a 4xx problem+json each, never a 500; the service stays up."""
     rng = np.random.default_rng(7)
-    cases = list(BOMBS.values())
+    cases = list(BOMBS.values()) + list(FOUND.values())
     for file_type, content in SEEDS.values():
         for _ in range(3):
             data = bytearray(content)
