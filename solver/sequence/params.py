@@ -46,9 +46,10 @@ class SequenceParams(BaseModel):
     velocity_weight: float = Field(
         0.0005, ge=0.0, le=1e8, description="Weight of the weak damping term Σ‖x(t+1) - x(t)‖² on the node positions.")
     causal_prior: bool = Field(
-        False, description="While tracking frame t, also apply the acceleration and velocity terms towards the "
-                          "already tracked frames t-1 and t-2 (the causal half of the trajectory energy). Off by default: "
-                          "it biases the weakly constrained tangential motion (measured worse on the bent bar).")
+        True, description="While tracking frame t, also apply the acceleration and velocity terms towards the "
+                          "already tracked frames t-1 and t-2 (the causal half of the trajectory energy). Measured "
+                          "with the default weights: gallop 1.02 -> 0.68 % mean error, cow 0.66 -> 0.60 %, cow with "
+                          "cropped frames 2.54 -> 1.77 % (tracking only).")
 
     # --- global refinement ------------------------------------------------------------
     refine_iterations: int = Field(

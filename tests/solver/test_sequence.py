@@ -2,8 +2,8 @@
 trajectory terms; the joint solvers against each other.
 
 Errors are in % of each frame's bounding-box diagonal (mean over template vertices). Bounds are set from
-measured values with a margin (measured: clean 0.01-0.05 % per frame; cropped frames 0.81 refined vs 1.14
-tracked; 1 % noise 1.72 refined vs 1.77 tracked).
+measured values with a margin (measured: clean 0.05-0.19 % per frame; cropped frames without the causal
+prior 0.81 refined vs 1.14 tracked, 0.17 with it; 1 % noise, refined below tracked).
 """
 import numpy as np
 import pydantic
@@ -183,10 +183,14 @@ def test_node_trajectories_follow_the_deformation(bar, truth, clean_result):
 def test_refinement_fills_in_cropped_frames(bar, truth):
     frames = [crop(trimesh.Trimesh(v, bar.faces, process=False), 0.6) if t % 2 else
               trimesh.Trimesh(v, bar.faces, process=False) for t, v in enumerate(truth)]
-    result = solver.register_sequence(bar, frames, solver.SequenceParams(keep_tracking=True))
+    # the joint refinement alone (no causal prior while tracking): measured 0.81 refined vs 1.14 tracked
+    result = solver.register_sequence(bar, frames, solver.SequenceParams(keep_tracking=True, causal_prior=False))
     refined, tracked = _errors(result, truth).mean(), _errors(result, truth, tracked=True).mean()
     assert refined < 0.85 * tracked, (refined, tracked)
     assert refined < 1.2
+    # the defaults (causal prior while tracking, then the refinement): measured 0.17 %
+    result = solver.register_sequence(bar, frames)
+    assert _errors(result, truth).mean() < 0.5
 
 
 def test_refinement_is_better_than_tracking_on_noisy_frames(bar, truth):
