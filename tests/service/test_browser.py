@@ -21,14 +21,14 @@ VIEWER_BACKGROUND = (244, 245, 247)
 """BACKGROUND in viewer/src/main.js."""
 API_KEY = "viewer-test-key-5f2c"
 
-if find_chromium() is None:
-    if os.environ.get("CI") == "true":
-        pytest.fail("CI=true but no chromium on PATH: .ci/run should have installed it", pytrace=False)
+if find_chromium() is None and os.environ.get("CI") != "true":
     pytest.skip("no chromium on PATH (apt-get install chromium)", allow_module_level=True)
 
 
 @pytest.fixture(scope="module")
 def browser(tmp_path_factory):
+    if find_chromium() is None:  # under CI=true: each test fails, the rest of the run goes on
+        pytest.fail("CI=true but no chromium on PATH: .ci/run should have installed it", pytrace=False)
     with Browser.launch(tmp_path_factory.mktemp("chromium-profile")) as b:
         yield b
 
