@@ -19,7 +19,6 @@ OBJ and STL need no check: their loaders allocate in proportion to the bytes act
 """
 from __future__ import annotations
 
-import base64
 import json
 import re
 import struct

@@ -294,8 +294,8 @@ class Runner:
             return
         self._lost_before_start.pop(job.id, None)
         cap = self._settings.worker_memory_mb
-        detail = ("the solver process running this job died unexpectedly "
-                  + (f"(killed, or over the memory cap of {cap} MiB per worker)" if cap else "(killed, or out of memory)"))
+        why = f"killed, or over the memory cap of {cap} MiB per worker" if cap else "killed, or out of memory"
+        detail = f"the solver process running this job died unexpectedly ({why})"
         if job.attempts < self._settings.max_attempts:
             log.warning("job %s: worker died on attempt %d; queued again", job.id, job.attempts,
                         extra={"job_id": job.id, "event": "worker_died", "attempt": job.attempts})
