@@ -14,7 +14,7 @@ import httpx
 import pytest
 
 from .browser import Browser, find_chromium
-from .helpers import FAST, MEDIUM, REPO, submit, upload_pair, wait_for
+from .helpers import ENDLESS, FAST, REPO, submit, upload_pair, wait_for
 
 ARTIFACTS = REPO / "tests" / "artifacts"
 VIEWER_BACKGROUND = (244, 245, 247)
@@ -138,14 +138,17 @@ def test_viewer_shows_a_finished_job(make_server, browser):
     assert all("401" in e for e in page.errors), page.errors  # only the reload's first, keyless try
 
 
-def test_viewer_waits_for_a_running_job_then_shows_it(shared_server, browser):
+def test_viewer_waits_for_a_queued_job_then_shows_it(shared_server, browser):
     with shared_server.client() as c:
         src_id, tgt_id = upload_pair(c)
-        job_id = submit(c, src_id, tgt_id, MEDIUM)["id"]
+        blockers = [submit(c, src_id, tgt_id, ENDLESS)["id"] for _ in range(2)]  # both workers busy
+        job_id = submit(c, src_id, tgt_id, FAST)["id"]
         page = browser.page(allowed_origin=shared_server.url)
         page.goto(f"{shared_server.url}/viewer/jobs/{job_id}")
         page.wait_for("document.getElementById('status').textContent.includes('waiting for its result')")
         assert page.evaluate("document.body.dataset.state") == "loading"
+        for blocker in blockers:
+            c.delete(f"/v1/jobs/{blocker}")
         assert wait_for(c, job_id)["status"] == "succeeded"
     page.wait_for("document.body.dataset.state === 'ready'", timeout=30)
     assert _canvas(page)["fraction"] > 0.05
