@@ -95,6 +95,13 @@ class RegistrationParams(BaseModel):
             raise ValueError("point_to_plane_weight and point_to_point_weight cannot both be 0")
         return self
 
+    @classmethod
+    def fast(cls, **overrides) -> "RegistrationParams":
+        """A quicker setting: three stages of at most five steps on 2000 data points, a coarser
+        graph, no symmetric term. On the benchmark's pairs it runs 5-8x faster than the defaults
+        at roughly twice their error (see bench/RESULTS.md, method `ours-fast`)."""
+        return cls(**{**FAST_SETTINGS, **overrides})
+
     def stiffness_schedule(self) -> list[float]:
         """ARAP weights per stage, geometric from stiffness_start to stiffness_end."""
         n = self.stiffness_stages
@@ -102,3 +109,13 @@ class RegistrationParams(BaseModel):
             return [self.stiffness_end]
         ratio = (self.stiffness_end / self.stiffness_start) ** (1.0 / (n - 1))
         return [self.stiffness_start * ratio**i for i in range(n)]
+
+
+FAST_SETTINGS = {
+    "stiffness_stages": 3,
+    "max_iterations": 5,
+    "max_data_points": 2000,
+    "symmetric_weight": 0.0,
+    "node_spacing": 0.04,
+}
+"""The fields RegistrationParams.fast() changes from the defaults."""

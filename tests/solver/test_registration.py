@@ -191,3 +191,12 @@ def test_disconnected_source_with_isolated_points():
     assert np.isfinite(result.vertices).all() and result.vertices.shape == verts.shape
     err = error_percent(result.vertices[: len(a.vertices) + len(b.vertices)], truth[: len(a.vertices) + len(b.vertices)])
     assert err.mean() < 0.5
+
+
+def test_fast_preset_is_quicker_and_still_registers(source):
+    truth = bend(source.vertices)
+    target = trimesh.Trimesh(truth, source.faces, process=False)
+    fast = solver.register(source, target, params=solver.RegistrationParams.fast())
+    default = solver.register(source, target)
+    assert fast.iterations < default.iterations
+    assert error_percent(fast.vertices, truth).mean() < 0.5
