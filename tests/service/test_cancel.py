@@ -54,10 +54,10 @@ def test_a_solver_that_does_not_reach_its_next_iteration_is_killed(make_server):
     """Timeout, then no progress callback within the grace period: the process is killed, the job fails
     with the timeout, and the slot's pool is rebuilt for the next job."""
     server = make_server(DEFORMREG_WORKERS=1, DEFORMREG_JOB_TIMEOUT_S=0.2, DEFORMREG_KILL_GRACE_S=0.2)
-    big = sphere(6)  # 40962 vertices: the solver's set-up before its first iteration takes seconds
+    big = sphere(6)  # 40962 vertices: without rigid steps, the set-up before the first callback takes seconds
     with server.client() as c:
         src, tgt = upload_pair(c, big, squashed(big))
-        job = wait_for(c, submit(c, src, tgt, {"node_spacing": 0.01})["id"], timeout=60)
+        job = wait_for(c, submit(c, src, tgt, {"node_spacing": 0.003, "rigid_prealign": False})["id"], timeout=60)
         assert job["status"] == "failed" and job["error"]["code"] == "timeout", job
         assert "killing pid" in server.log_path.read_text()
         small_src, small_tgt = upload_pair(c)
