@@ -35,6 +35,10 @@ from .trajectory import FramesTerm, SequenceTransforms, TrajectoryTerm
 from .urshape import build_urshape
 
 
+REFIT_ENERGY_RATIO = 3.0
+"""A tracked frame whose final energy exceeds this x the previous frame's is refit without extrapolation."""
+
+
 def register_sequence(template, frames, params: SequenceParams | dict | None = None, landmarks=None,
                       progress=None) -> SequenceResult:
     """Deform `template` into every frame of `frames`.
@@ -116,6 +120,8 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
     tracked = [transforms]
     final_terms = [frame_terms(transforms, sample, src, targets[0], graph, params, lm_of(0))]
     steps_per_frame = [first_steps]
+    last_energy = float("inf")
+    refits = 0
     for i in range(1, count):
         tgt = target(i)
         previous = tracked[-1]
@@ -124,8 +130,19 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
         moved = start.apply(src.points, graph.point_nodes, graph.point_weights)
         moved_n = start.rotate_normals(src.normals, graph.point_nodes, graph.point_weights)
         _orient_target_like_source(tgt, _Source(moved, src.faces, moved_n, src.boundary, src.spacing))
-        fitted, history, steps, last_terms = fit_frame(start, sample, src, tgt, graph, causal_priors(previous, before, params),
-                                           params, lm_of(i))
+        priors = causal_priors(previous, before, params)
+        fitted, history, steps, last_terms = fit_frame(start, sample, src, tgt, graph, priors, params, lm_of(i))
+        # safeguard: the velocity extrapolation can feed a bad fit forward (measured: a bar bent over 50 frames
+        # diverged at frame 40); when the fit ends well above the last frame's energy or uses every step,
+        # refit from frame t-1 itself and keep the lower energy
+        budget = params.tracking_iterations * params.tracking_stages
+        if (params.extrapolate and before is not None and history
+                and (history[-1] > REFIT_ENERGY_RATIO * last_energy or steps >= budget)):
+            alt = fit_frame(previous.copy(), sample, src, tgt, graph, priors, params, lm_of(i))
+            if alt[1] and alt[1][-1] < history[-1]:
+                fitted, history, steps, last_terms = alt
+            refits += 1
+        last_energy = history[-1] if history else last_energy
         targets.append(tgt)
         tracked.append(fitted)
         final_terms.append(last_terms[:3] if lm_of(i) is not None else last_terms[:2])
@@ -134,6 +151,7 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
             progress(SequenceProgress("track", i, count, steps, history[-1] if history else float("nan"),
                                       0.1 + 0.5 * i / max(count - 1, 1)))
     clock = _lap(timings, "tracking", clock)
+    timings["tracking_refits"] = refits
 
     # --- global refinement -----------------------------------------------------------------
     seq = SequenceTransforms(tracked)
