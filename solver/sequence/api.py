@@ -34,7 +34,6 @@ from .tracking import (
 from .trajectory import FramesTerm, SequenceTransforms, TrajectoryTerm
 from .urshape import build_urshape
 
-
 REFIT_ENERGY_RATIO = 3.0
 """A tracked frame whose final energy exceeds this x the previous frame's is refit without extrapolation."""
 
