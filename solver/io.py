@@ -75,24 +75,30 @@ def _load_stream(stream: BinaryIO, file_type: str, name: str) -> Surface:
         return _load_xyz(stream, name)
     try:
         loaded = trimesh.load(stream, file_type=file_type, process=False, maintain_order=True)
+        if isinstance(loaded, trimesh.Scene):
+            loaded = _flatten_scene(loaded, file_type, name)
+    except InvalidGeometryError:
+        raise
     except Exception as exc:  # trimesh raises many unrelated types on corrupt input
         raise InvalidGeometryError(f"{name}: could not parse the {file_type.upper()} file ({_short(exc)})") from exc
     return _to_surface(loaded, file_type, name)
 
 
+def _flatten_scene(scene: trimesh.Scene, file_type: str, name: str):
+    """One mesh or one point cloud from a scene (transforms applied; several meshes are concatenated)."""
+    parts = list(scene.dump()) if scene.geometry else []
+    if not parts:
+        raise InvalidGeometryError(f"{name}: the {file_type.upper()} file holds no geometry")
+    meshes = [p for p in parts if isinstance(p, trimesh.Trimesh)]
+    clouds = [p for p in parts if isinstance(p, trimesh.PointCloud)]
+    if meshes and not clouds:
+        return meshes[0] if len(meshes) == 1 else trimesh.util.concatenate(meshes)
+    if clouds and not meshes:
+        return trimesh.PointCloud(np.vstack([c.vertices for c in clouds]))
+    raise InvalidGeometryError(f"{name}: the file mixes meshes and point clouds; upload one kind")
+
+
 def _to_surface(loaded, file_type: str, name: str) -> Surface:
-    if isinstance(loaded, trimesh.Scene):
-        parts = list(loaded.dump()) if loaded.geometry else []
-        if not parts:
-            raise InvalidGeometryError(f"{name}: the {file_type.upper()} file holds no geometry")
-        meshes = [p for p in parts if isinstance(p, trimesh.Trimesh)]
-        clouds = [p for p in parts if isinstance(p, trimesh.PointCloud)]
-        if meshes and not clouds:
-            loaded = meshes[0] if len(meshes) == 1 else trimesh.util.concatenate(meshes)
-        elif clouds and not meshes:
-            loaded = trimesh.PointCloud(np.vstack([c.vertices for c in clouds]))
-        else:
-            raise InvalidGeometryError(f"{name}: the file mixes meshes and point clouds; upload one kind")
     if isinstance(loaded, trimesh.Trimesh):
         faces = loaded.faces if len(loaded.faces) else None
         return validate_surface(loaded.vertices, faces, name=name)
