@@ -41,18 +41,23 @@ class Output:
 
 # --- ours ---------------------------------------------------------------------------------------------
 
-def run_ours(case: Case, options: Options) -> Output:
+def run_ours(case: Case, options: Options, fast: bool = False) -> Output:
     import solver
 
     src = solver.validate_surface(case.source_vertices, case.source_faces, name="source")
     tgt = solver.validate_surface(case.target_vertices, case.target_faces, name="target")
-    res = solver.register(src, tgt, landmarks=case.landmarks)
+    params = solver.RegistrationParams.fast() if fast else None
+    res = solver.register(src, tgt, params=params, landmarks=case.landmarks)
     return Output(np.asarray(res.vertices), int(res.iterations), {
         "converged": bool(res.converged),
         "num_nodes": int(res.num_nodes),
         "timings": {k: float(v) for k, v in res.timings.items()},
         "solver_file": solver.__file__,
     })
+
+
+def run_ours_fast(case: Case, options: Options) -> Output:
+    return run_ours(case, options, fast=True)
 
 
 # --- trimesh ---------------------------------------------------------------------------------------------
@@ -177,6 +182,8 @@ class Method:
 
 METHODS: dict[str, Method] = {m.name: m for m in [
     Method("ours", run_ours, "deformreg solver.register, default parameters"),
+    Method("ours-fast", run_ours_fast,
+           "deformreg solver.register with RegistrationParams.fast(), the same for every case"),
     Method("amberg", run_amberg, "trimesh.registration.nricp_amberg, library defaults"),
     Method("sumner", run_sumner, "trimesh.registration.nricp_sumner, library defaults"),
     Method("cpd", run_cpd, "pycpd DeformableRegistration, defaults, subsampled (see notes)"),
