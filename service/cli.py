@@ -67,6 +67,9 @@ def _parser() -> argparse.ArgumentParser:
     oa = sub.add_parser("openapi", help="write the OpenAPI document of the service")
     oa.add_argument("-o", "--output", default="openapi/openapi.json")
     oa.set_defaults(run=_cmd_openapi)
+
+    from . import sequence_cli
+    sequence_cli.add_parser(sub)
     return p
 
 

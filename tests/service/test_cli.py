@@ -73,3 +73,36 @@ def test_submit_waits_and_downloads(make_server, tmp_path):
     assert r.returncode == 0, r.stderr
     assert "succeeded" in r.stdout
     _check_outputs(tmp_path / "r.glb", tmp_path / "r.json", source)
+
+
+def test_register_sequence_command(tmp_path):
+    """deformreg register-sequence on three frames of a bent bar writes per-frame results in template order."""
+    import json
+    import subprocess
+    import sys
+
+    import numpy as np
+    import trimesh
+
+    from service.demo import bend, bumpy_bar
+
+    bar = bumpy_bar(2)
+    paths = []
+    for i, radius in enumerate([50.0, 6.0, 3.5]):
+        frame = trimesh.Trimesh(bend(np.asarray(bar.vertices), radius), bar.faces, process=False)
+        path = tmp_path / f"frame{i}.ply"
+        frame.export(path)
+        paths.append(str(path))
+    out = tmp_path / "seq.json"
+    done = subprocess.run([sys.executable, "-m", "service.cli", "register-sequence", *paths, "-o", str(out)],
+                          capture_output=True, text=True, timeout=240)
+    assert done.returncode == 0, done.stderr
+    result = json.loads(out.read_text())
+    assert len(result["frames"]) == 3
+    for i, frame in enumerate(result["frames"]):
+        truth = bend(np.asarray(bar.vertices), [50.0, 6.0, 3.5][i])
+        vertices = np.asarray(frame["vertices"])
+        assert vertices.shape == truth.shape
+        diag = np.linalg.norm(np.ptp(truth, axis=0))
+        assert np.linalg.norm(vertices - truth, axis=1).mean() < 0.01 * diag
+    assert np.asarray(result["node_trajectories"]).shape[0] == 3
