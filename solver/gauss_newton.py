@@ -37,9 +37,11 @@ class LMState:
     timings: dict = field(default_factory=lambda: {"assembly": 0.0, "linear_solve": 0.0, "evaluate": 0.0})
 
 
-def lm_step(terms, transforms: NodeTransforms, state: LMState) -> tuple[NodeTransforms, float, float]:
+def lm_step(terms, transforms: NodeTransforms, state: LMState,
+            solve=solve_spd) -> tuple[NodeTransforms, float, float]:
     """Take one accepted LM step (or none, if no retry lowers the energy).
 
+    solve : callable(matrix (n, n) sparse SPD, rhs (n,)) -> (n,), the linear solver
     Returns (new transforms, energy before, energy after).
     """
     t0 = time.perf_counter()
@@ -51,7 +53,7 @@ def lm_step(terms, transforms: NodeTransforms, state: LMState) -> tuple[NodeTran
     for _ in range(MAX_RETRIES):
         damped = hess + sparse.diags(state.mu * (diag + floor), format="csr")
         t2 = time.perf_counter()
-        step = solve_spd(damped, -grad)
+        step = solve(damped, -grad)
         t3 = time.perf_counter()
         state.timings["linear_solve"] += t3 - t2
         candidate = transforms.updated(step)

@@ -14,21 +14,10 @@ The matrix A = JᵀJ + μ(diag + ε) is block-banded in time (frame-major unknow
 """
 from __future__ import annotations
 
-import time
-
 import numpy as np
 from scipy import sparse
 
-from ..energies import normal_equations_all, total_energy
-from ..gauss_newton import (
-    DIAG_FLOOR,
-    MAX_RETRIES,
-    MU_DOWN,
-    MU_MAX,
-    MU_MIN,
-    MU_UP,
-    LMState,
-)
+from ..gauss_newton import LMState, lm_step
 from ..linear import HAVE_CHOLESPY, solve_spd
 
 DIRECT_MAX_UNKNOWNS = 3000
@@ -114,24 +103,9 @@ def joint_lm_step(terms, transforms, state: LMState, block: int, method: str = "
 
     Returns (new transforms, energy before, energy after); state.timings also gets "cg_iterations".
     """
-    t0 = time.perf_counter()
-    hess, grad, energy0 = normal_equations_all(terms, transforms)
-    diag = hess.diagonal()
-    floor = DIAG_FLOOR * max(float(diag.mean()), 1e-300)
-    t1 = time.perf_counter()
-    state.timings["assembly"] += t1 - t0
-    for _ in range(MAX_RETRIES):
-        damped = (hess + sparse.diags(state.mu * (diag + floor), format="csr")).tocsr()
-        t2 = time.perf_counter()
-        step, iterations = solve_joint(damped, -grad, block, method)
-        t3 = time.perf_counter()
-        state.timings["linear_solve"] += t3 - t2
+    def solve(matrix, rhs):
+        step, iterations = solve_joint(matrix.tocsr(), rhs, block, method)
         state.timings["cg_iterations"] = state.timings.get("cg_iterations", 0) + iterations
-        candidate = transforms.updated(step)
-        energy1 = total_energy(terms, candidate)
-        state.timings["evaluate"] += time.perf_counter() - t3
-        if np.isfinite(energy1) and energy1 <= energy0:
-            state.mu = max(state.mu / MU_DOWN, MU_MIN)
-            return candidate, energy0, energy1
-        state.mu = min(state.mu * MU_UP, MU_MAX)
-    return transforms, energy0, energy0
+        return step
+
+    return lm_step(terms, transforms, state, solve=solve)
