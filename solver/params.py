@@ -4,9 +4,18 @@ Lengths are fractions of the source's bounding-box diagonal, so defaults work at
 """
 from __future__ import annotations
 
-from typing import Literal
-
 from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+def coerce_params(params, model: type[BaseModel]):
+    """`params` as an instance of `model`: None gives the defaults, a dict is validated, an instance passes."""
+    if params is None:
+        return model()
+    if isinstance(params, model):
+        return params
+    if isinstance(params, dict):
+        return model(**params)
+    raise TypeError(f"params must be a {model.__name__}, a dict or None")
 
 
 class RegistrationParams(BaseModel):

@@ -24,15 +24,14 @@ from .spatial import query_workers
 from .correspondence import Matches, backward_matches, forward_matches
 from .deformation import NodeTransforms
 from .energies import ArapTerm, PointPairTerm
-from .errors import InvalidGeometryError, InvalidLandmarksError
+from .errors import InvalidLandmarksError
 from .gauss_newton import LMState, lm_step
 from .geometry import Surface, as_surface
 from .graph import DeformationGraph, build_graph
 from .normals import mesh_boundary_vertices, mesh_vertex_normals, point_cloud_normals
-from .params import RegistrationParams
+from .params import RegistrationParams, coerce_params
 from .prealign import rigid_icp
 from .result import Progress, RegistrationResult
-from .rigid import to_homogeneous
 from .target import PreparedTarget, prepare_target, thin
 
 
@@ -74,7 +73,7 @@ def register(source, target, params: RegistrationParams | dict | None = None,
     landmarks      : (source_vertex_indices (L,), target_points (L, 3)) or None
     progress       : callable(Progress) after each step; an exception it raises stops the solve
     """
-    params = _as_params(params)
+    params = coerce_params(params, RegistrationParams)
     timings: dict[str, float] = {}
     clock = time.perf_counter()
     src_surface = as_surface(source, name="source")
@@ -102,14 +101,13 @@ def register(source, target, params: RegistrationParams | dict | None = None,
     graphs = _graph_levels(src, params)
     clock = _lap(timings, "graph", clock)
 
-    transforms = None
+    transforms = NodeTransforms.identity(graphs[0].nodes)
     history: list[float] = []
     iterations, converged = 0, False
     solve_times: dict[str, float] = {}
     for level, graph in enumerate(graphs):
-        if transforms is None:
-            transforms = NodeTransforms.identity(graph.nodes)
-        else:
+        if level > 0:  # carry the coarser level's deformation onto this graph's nodes
+            coarse = graphs[level - 1]
             transforms = transforms.resampled(graph.nodes, coarse.point_nodes[graph.node_index],
                                               coarse.point_weights[graph.node_index])
         transforms, level_history, steps, converged, level_times = _deform(
@@ -118,7 +116,6 @@ def register(source, target, params: RegistrationParams | dict | None = None,
         iterations += steps
         for key, value in level_times.items():
             solve_times[key] = solve_times.get(key, 0.0) + value
-        coarse = graph
     graph = graphs[-1]
     timings.update(solve_times)
     clock = _lap(timings, "deform", clock)
@@ -275,16 +272,6 @@ def _orient_target_like_source(tgt: PreparedTarget, src: _Source) -> None:
         tgt.flip_normals()
 
 
-def _as_params(params) -> RegistrationParams:
-    if params is None:
-        return RegistrationParams()
-    if isinstance(params, RegistrationParams):
-        return params
-    if isinstance(params, dict):
-        return RegistrationParams(**params)
-    raise TypeError("params must be a RegistrationParams, a dict or None")
-
-
 def _check_landmarks(landmarks, num_source: int):
     if landmarks is None:
         return None, None
@@ -320,5 +307,3 @@ def _lap(timings: dict, name: str, since: float) -> float:
     timings[name] = timings.get(name, 0.0) + now - since
     return now
 
-
-__all__ = ["register", "InvalidGeometryError"]

@@ -10,6 +10,7 @@ from ..correspondence import forward_matches
 from ..deformation import NodeTransforms
 from ..errors import InvalidGeometryError, InvalidLandmarksError
 from ..geometry import Surface, as_surface
+from ..params import coerce_params
 from ..prealign import rigid_icp
 from ..registration import (
     _check_landmarks,
@@ -51,7 +52,7 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
     progress  : callable(SequenceProgress) after the first frame's steps, each tracked frame and each
                 refinement pass; an exception it raises stops the solve
     """
-    params = _as_params(params)
+    params = coerce_params(params, SequenceParams)
     reg = params.registration
     timings: dict[str, float] = {}
     clock = time.perf_counter()
@@ -205,16 +206,6 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
         rigid_transform=rigid,
         template_origin=origin,
     )
-
-
-def _as_params(params) -> SequenceParams:
-    if params is None:
-        return SequenceParams()
-    if isinstance(params, SequenceParams):
-        return params
-    if isinstance(params, dict):
-        return SequenceParams(**params)
-    raise TypeError("params must be a SequenceParams, a dict or None")
 
 
 def _check_sequence_landmarks(landmarks, num_template: int, num_frames: int):
