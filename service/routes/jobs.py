@@ -2,11 +2,12 @@
 from __future__ import annotations
 
 import asyncio
+import os
 import hashlib
 from typing import Annotated
 
 from fastapi import APIRouter, Header, Query, Request, Response
-from fastapi.responses import FileResponse
+from fastapi.responses import StreamingResponse
 
 from ..deps import JobDep, OwnerDep, ServicesDep
 from ..layout import new_id
@@ -120,12 +121,34 @@ def _result(kind: str):
         headers = {"ETag": etag, "Cache-Control": "private, max-age=0, must-revalidate"}
         if _etag_matches(request.headers.get("if-none-match"), etag):
             return Response(status_code=304, headers=headers)
-        path = services.layout.result_path(job.id, kind)
-        if not await asyncio.to_thread(path.exists):
+        # Open first: an open file survives the retention sweep deleting it mid-download.
+        handle = await asyncio.to_thread(_open_or_none, services.layout.result_path(job.id, kind))
+        if handle is None:
             raise ProblemError(410, "the result file is gone from the data directory", title="Result missing")
-        return FileResponse(path, media_type=MEDIA_TYPES[kind], headers=headers,
-                            filename=f"deformreg-{job.id}.{kind}")
+        headers["Content-Length"] = str(os.fstat(handle.fileno()).st_size)
+        headers["Content-Disposition"] = f'attachment; filename="deformreg-{job.id}.{kind}"'
+        return StreamingResponse(_stream(handle), media_type=MEDIA_TYPES[kind], headers=headers)
     return download
+
+
+DOWNLOAD_CHUNK = 1 << 20
+"""Bytes read per step when streaming a result file."""
+
+
+def _open_or_none(path):
+    try:
+        return open(path, "rb")
+    except FileNotFoundError:
+        return None
+
+
+async def _stream(handle):
+    """The file's bytes in chunks, read off the event loop; the handle is closed at the end."""
+    try:
+        while chunk := await asyncio.to_thread(handle.read, DOWNLOAD_CHUNK):
+            yield chunk
+    finally:
+        handle.close()
 
 
 def _etag_matches(header: str | None, etag: str) -> bool:
