@@ -8,12 +8,12 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any
 
 import numpy as np
 import trimesh
 
-from .atomic import atomic_write, atomic_write_bytes
+from .atomic import atomic_write_bytes
 
 
 def glb_bytes(vertices: np.ndarray, faces: np.ndarray | None) -> bytes:
@@ -46,15 +46,17 @@ def result_document(vertices: np.ndarray, target_points: np.ndarray, weights: np
     }
 
 
+def result_json_bytes(vertices: np.ndarray, target_points: np.ndarray, weights: np.ndarray,
+                      metrics: dict[str, Any]) -> bytes:
+    """`{"vertices", "correspondences": {"target_points", "weights"}, "metrics"}` as compact UTF-8 JSON."""
+    doc = result_document(vertices, target_points, weights, metrics)
+    return json.dumps(doc, allow_nan=False, separators=(",", ":")).encode("utf-8")
+
+
 def write_result_json(path: Path, vertices: np.ndarray, target_points: np.ndarray, weights: np.ndarray,
                       metrics: dict[str, Any]) -> str:
-    """Atomically write `{"vertices", "correspondences": {"target_points", "weights"}, "metrics"}`."""
-    doc = result_document(vertices, target_points, weights, metrics)
-
-    def write(fh: BinaryIO) -> None:
-        fh.write(json.dumps(doc, allow_nan=False, separators=(",", ":")).encode("utf-8"))
-
-    return atomic_write(Path(path), write)
+    """Atomically write the result JSON (see result_json_bytes); returns its SHA-256 hex digest."""
+    return atomic_write_bytes(Path(path), result_json_bytes(vertices, target_points, weights, metrics))
 
 
 def json_safe(value: Any) -> Any:

@@ -11,6 +11,7 @@ import json
 import struct
 from dataclasses import dataclass
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
@@ -88,8 +89,9 @@ def _refuse_external_references(data: bytes) -> None:
                     "or upload it as GLB")
 
 
-def load_stored(path: Path) -> solver.Surface:
-    """Read a geometry written by `ingest` back as a Surface (no re-validation needed)."""
+def load_stored(path: Path | BinaryIO) -> solver.Surface:
+    """Read a geometry written by `ingest` (its path, or its bytes as a file) back as a Surface (no
+    re-validation needed)."""
     with np.load(path, allow_pickle=False) as npz:
         vertices, faces = npz["vertices"], npz["faces"]
     return solver.Surface(vertices=vertices, faces=faces if len(faces) else None)

@@ -12,7 +12,7 @@ import threading
 import time
 from concurrent.futures import ProcessPoolExecutor
 
-PRELOAD = ["solver", "service.worker", "service.ingest"]
+PRELOAD = ["solver", "service.worker", "service.ingest", "service.executors.local"]
 
 
 def mp_context() -> multiprocessing.context.BaseContext:

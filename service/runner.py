@@ -1,36 +1,33 @@
-"""The runner: a dispatcher that hands queued jobs to solver processes and records what happened.
+"""The runner: a dispatcher that hands queued jobs to an executor and records what happened.
 
-Each of the WORKERS slots owns a ProcessPoolExecutor with one process (forkserver start
-method where available, else spawn). One pool per slot means a process that dies breaks
-only its own pool (BrokenProcessPool): that one job is retried or failed, that pool alone
-is rebuilt, and the jobs in the other slots keep running.
+Where jobs run is the executor's business (service/executors/: `local` solver processes, or a Dask
+cluster, chosen by DEFORMREG_EXECUTOR); the runner only submits `worker.run_job(spec, channel)`, awaits the
+handle, writes the returned result files atomically into the data directory, and maps outcomes and
+exceptions to job states:
 
     queued --claim--> running --outcome--> succeeded | failed | cancelled
-                        |  worker died, attempts left --> queued (error notes why)
-                        |  cancel / timeout flag -> the solver stops at its next iteration;
-                        |  still running kill_grace_s later -> its process is killed
+                        |  worker lost (WorkerLost), attempts left --> queued (error notes why)
+                        |  cancel / timeout flag -> forwarded to the job's channel; the solver stops at its
+                        |  next iteration; still running kill_grace_s later -> handle.kill()
 
 The dispatcher wakes on `notify()` (a new job, a cancel) and every TICK_S to enforce timeouts.
-All store calls run in threads; the event loop only awaits.
+All store calls and file writes run in threads; the event loop only awaits.
 """
 from __future__ import annotations
 
 import asyncio
 import logging
-import os
-import multiprocessing.context
 import time
-from concurrent.futures import ProcessPoolExecutor
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 
 import solver
 
 from . import worker
+from .executors import Executor, JobHandle, WorkerLost, make_executor
 from .layout import DataLayout
 from .metrics import Histogram
-from .processes import child_init, kill, mp_context, shutdown_pool
 from .records import JobError, JobRecord, JobStatus, StopReason
+from .results import write_results
 from .settings import Settings
 from .storage_errors import classify
 from .store import JobStore
@@ -46,62 +43,24 @@ MAX_LOST_BEFORE_START = 3
 """Times a job is handed to a process that turns out dead (killed while idle) before that counts as an attempt."""
 
 
-class _Slot:
-    """One solver process behind its own single-worker ProcessPoolExecutor."""
-
-    def __init__(self, index: int, ctx: multiprocessing.context.BaseContext, memory_mb: int = 0):
-        self.index = index
-        self._ctx = ctx
-        self._memory_mb = memory_mb
-        self.executor: ProcessPoolExecutor | None = None
-        self.pid_future: asyncio.Future[int] | None = None
-        self.job_id: str | None = None
-
-    def start(self) -> None:
-        self.executor = ProcessPoolExecutor(max_workers=1, mp_context=self._ctx,
-                                            initializer=child_init, initargs=(os.getpid(), self._memory_mb))
-        self.pid_future = asyncio.wrap_future(self.executor.submit(worker.warm_up))
-        self.pid_future.add_done_callback(lambda f: f.exception())  # a dead warm-up is seen at submit
-
-    def rebuild(self) -> None:
-        """Replace a broken pool (called on the event loop: does not wait for the old one)."""
-        if self.executor is not None:
-            shutdown_pool(self.executor, wait=False)
-        self.start()
-
-    def shutdown(self) -> None:
-        """Blocking: call from a thread."""
-        if self.executor is None:
-            return
-        shutdown_pool(self.executor, wait=True)
-        self.executor = None
-
-    async def pid(self) -> int | None:
-        if self.pid_future is None:
-            return None
-        try:
-            return await asyncio.wait_for(asyncio.shield(self.pid_future), timeout=5)
-        except (BrokenProcessPool, asyncio.TimeoutError, asyncio.CancelledError):
-            return None
-
-
 @dataclass
 class _Running:
     job: JobRecord
-    slot: _Slot
+    handle: JobHandle
     started: float = field(default_factory=time.monotonic)
     stop_seen: float | None = None
+    stop_sent: StopReason | None = None
     killed_for: StopReason | None = None
 
 
 class Runner:
     """Owns the solver processes and moves jobs through their states."""
 
-    def __init__(self, store: JobStore, layout: DataLayout, settings: Settings):
+    def __init__(self, store: JobStore, layout: DataLayout, settings: Settings, executor: Executor | None = None):
         self._store = store
         self._layout = layout
         self._settings = settings
-        self._slots: list[_Slot] = []
+        self._executor = executor if executor is not None else make_executor(settings, store, layout)
         self._running: dict[str, _Running] = {}
         self._lost_before_start: dict[str, int] = {}
         self._tasks: set[asyncio.Task] = set()
@@ -118,10 +77,8 @@ class Runner:
         requeued, cancelled = await asyncio.to_thread(self._store.recover_interrupted)
         if requeued or cancelled:
             log.warning("after restart: %d jobs queued again, %d cancelled", len(requeued), len(cancelled))
-        ctx = mp_context()
-        self._slots = [_Slot(i, ctx, self._settings.worker_memory_mb) for i in range(self._settings.workers)]
-        for slot in self._slots:
-            slot.start()
+        await self._executor.start()
+        log.info("jobs run on %s", self._executor.describe())
         self._loop_task = asyncio.create_task(self._dispatch_loop(), name="deformreg-dispatcher")
         if self._settings.result_ttl_s > 0:
             self._sweep_task = asyncio.create_task(self._sweep_loop(), name="deformreg-ttl-sweeper")
@@ -148,13 +105,13 @@ class Runner:
             await asyncio.to_thread(self._store.requeue, job_id, JobError(
                 "interrupted", "the service stopped while this job ran; it was queued again"))
             log.info("job queued again at shutdown", extra={"job_id": job_id, "event": "requeued"})
-        await asyncio.gather(*(asyncio.to_thread(slot.shutdown) for slot in self._slots))
+        await self._executor.stop()
 
     @property
     def ready(self) -> bool:
-        """Dispatching, with a process pool in every slot (for /readyz)."""
+        """Dispatching, with an executor able to take jobs (for /readyz)."""
         return (not self._stopping and self._loop_task is not None and not self._loop_task.done()
-                and all(slot.executor is not None for slot in self._slots))
+                and self._executor.ready)
 
     def notify(self) -> None:
         """Something changed (a job was queued or cancelled): look at the queue now."""
@@ -166,13 +123,13 @@ class Runner:
 
     @property
     def num_workers(self) -> int:
-        return len(self._slots)
+        return self._executor.capacity()
 
     # --------------------------------------------------------------- dispatching
     async def _dispatch_loop(self) -> None:
         while not self._stopping:
             try:
-                await self._fill_slots()
+                await self._fill()
                 await self._enforce_deadlines()
                 if time.monotonic() - self._last_reconcile > RECONCILE_S:
                     await self.reconcile()
@@ -186,12 +143,8 @@ class Runner:
                 pass
             self._wake.clear()
 
-    async def _fill_slots(self) -> None:
-        for slot in self._slots:
-            if self._stopping:
-                return
-            if slot.job_id is not None:
-                continue
+    async def _fill(self) -> None:
+        while not self._stopping and len(self._running) < self._executor.capacity():
             job = await asyncio.to_thread(self._store.claim_next)
             if job is None:
                 return
@@ -199,45 +152,51 @@ class Runner:
                 await asyncio.to_thread(self._store.requeue, job.id, JobError(
                     "interrupted", "the service stopped before this job started; queued again"), refund_attempt=True)
                 return
-            self._submit(slot, job)
+            if not await self._submit(job):
+                return
 
-    def _submit(self, slot: _Slot, job: JobRecord) -> None:
-        spec = self._spec(job)
+    async def _submit(self, job: JobRecord) -> bool:
+        """Hand the claimed job to the executor; False when it could not take it (the job is queued again)."""
         try:
-            future = slot.executor.submit(worker.run_job, spec)
-        except BrokenProcessPool:
-            log.warning("solver slot %d: its process died while idle; pool rebuilt", slot.index)
-            slot.rebuild()
-            future = slot.executor.submit(worker.run_job, spec)
-        slot.job_id = job.id
-        self._running[job.id] = _Running(job=job, slot=slot)
-        log.info("job started on slot %d (attempt %d)", slot.index, job.attempts,
+            spec = await asyncio.to_thread(self._spec, job)
+            handle = await self._executor.submit(job.id, worker.run_job, spec)
+        except FileNotFoundError as exc:  # an input vanished (it cannot while a job needs it; say so if it did)
+            await self._finish(job.id, JobStatus.FAILED, error=JobError(
+                "invalid_input", f"an input geometry of this job is missing from the data directory ({exc})"))
+            return True
+        except Exception as exc:  # the executor could not take it now (e.g. the cluster went away): later
+            log.warning("job %s could not be submitted (%s); queued again", job.id, exc)
+            await asyncio.to_thread(self._store.requeue, job.id, JobError(
+                "interrupted", f"the job could not be handed to the executor ({type(exc).__name__}: {exc}); "
+                               "queued again"), refund_attempt=True)
+            return False
+        self._running[job.id] = _Running(job=job, handle=handle)
+        log.info("job started (attempt %d)", job.attempts,
                  extra={"job_id": job.id, "event": "started", "attempt": job.attempts})
-        task = asyncio.create_task(self._await_job(job, slot, asyncio.wrap_future(future)))
+        task = asyncio.create_task(self._await_job(job, handle))
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
+        return True
 
     def _spec(self, job: JobRecord) -> worker.JobSpec:
+        """The job's payload, inputs by value (blocking: reads the stored geometries)."""
         return worker.JobSpec(
-            job_id=job.id, db_path=str(self._layout.db_path),
-            source_path=str(self._layout.geometry_path(job.source_id)),
-            target_path=str(self._layout.geometry_path(job.target_id)),
+            job_id=job.id,
+            source_npz=self._layout.geometry_path(job.source_id).read_bytes(),
+            target_npz=self._layout.geometry_path(job.target_id).read_bytes(),
             params=job.params, landmarks=job.landmarks,
-            glb_path=str(self._layout.result_path(job.id, "glb")),
-            json_path=str(self._layout.result_path(job.id, "json")),
             progress_interval_s=self._settings.progress_interval_s,
         )
 
-    async def _await_job(self, job: JobRecord, slot: _Slot, future: asyncio.Future) -> None:
+    async def _await_job(self, job: JobRecord, handle: JobHandle) -> None:
         try:
-            outcome: worker.JobOutcome = await future
+            output: worker.JobOutput = await handle.result()
         except worker.JobStopped as exc:
             await self._stopped(job, exc.reason)
         except solver.RegistrationCancelled:
             await self._stopped(job, StopReason.CANCEL)
-        except BrokenProcessPool:
-            slot.rebuild()
-            await self._worker_died(job)
+        except WorkerLost as exc:
+            await self._worker_died(job, exc.detail)
         except (solver.InvalidGeometryError, solver.InvalidLandmarksError) as exc:
             await self._finish(job.id, JobStatus.FAILED, error=JobError("invalid_input", str(exc)))
         except MemoryError:
@@ -246,12 +205,6 @@ class Runner:
                 "out_of_memory", "the job needed more memory than a solver process may use"
                                  + (f" (worker_memory_mb = {limit})" if limit else "")
                                  + "; use fewer points (max_data_points), fewer nodes, or a smaller upload"))
-        except OSError as exc:  # results could not be written: say so, rather than "solver_error"
-            failure = classify(exc)
-            log.error("job %s: %s", job.id, exc)
-            await self._finish(job.id, JobStatus.FAILED, error=JobError(
-                failure.code if failure else "storage_error",
-                f"the results could not be written ({exc.strerror or exc}); the data directory needs attention"))
         except asyncio.CancelledError:
             raise
         except Exception as exc:  # the solver's own error: recorded with its type, message and traceback
@@ -259,13 +212,23 @@ class Runner:
             await self._finish(job.id, JobStatus.FAILED,
                                error=JobError("solver_error", f"{type(exc).__name__}: {exc}"))
         else:
-            await self._finish(job.id, JobStatus.SUCCEEDED, metrics=outcome.metrics, result_etags=outcome.etags,
-                               result_bytes=outcome.result_bytes)
+            await self._store_results(job, output)
         finally:
             self._running.pop(job.id, None)
-            if slot.job_id == job.id:
-                slot.job_id = None
             self._wake.set()
+
+    async def _store_results(self, job: JobRecord, output: worker.JobOutput) -> None:
+        try:
+            etags, size = await asyncio.to_thread(write_results, self._layout, job.id, output.files)
+        except OSError as exc:  # results could not be written: say so, rather than "solver_error"
+            failure = classify(exc)
+            log.error("job %s: %s", job.id, exc)
+            await self._finish(job.id, JobStatus.FAILED, error=JobError(
+                failure.code if failure else "storage_error",
+                f"the results could not be written ({exc.strerror or exc}); the data directory needs attention"))
+        else:
+            await self._finish(job.id, JobStatus.SUCCEEDED, metrics=output.metrics, result_etags=etags,
+                               result_bytes=size)
 
     async def _stopped(self, job: JobRecord, reason: StopReason) -> None:
         if reason is StopReason.TIMEOUT:
@@ -274,7 +237,7 @@ class Runner:
         else:
             await self._finish(job.id, JobStatus.CANCELLED)
 
-    async def _worker_died(self, job: JobRecord) -> None:
+    async def _worker_died(self, job: JobRecord, lost: str) -> None:
         running = self._running.get(job.id)
         if running is not None and running.killed_for is not None:
             await self._stopped(job, running.killed_for)
@@ -287,7 +250,7 @@ class Runner:
         lost = self._lost_before_start.get(job.id, 0)
         if not started and lost < MAX_LOST_BEFORE_START:
             self._lost_before_start[job.id] = lost + 1
-            log.warning("job %s: its solver process was gone before the job started; queued again", job.id)
+            log.warning("job %s: its solver process was gone before the job started (%s); queued again", job.id, lost)
             await asyncio.to_thread(self._store.requeue, job.id, JobError(
                 "worker_died", "the solver process was gone before this job started; queued again"),
                 refund_attempt=True)
@@ -295,7 +258,7 @@ class Runner:
         self._lost_before_start.pop(job.id, None)
         cap = self._settings.worker_memory_mb
         why = f"killed, or over the memory cap of {cap} MiB per worker" if cap else "killed, or out of memory"
-        detail = f"the solver process running this job died unexpectedly ({why})"
+        detail = f"the solver process running this job died unexpectedly ({why}: {lost})"
         if job.attempts < self._settings.max_attempts:
             log.warning("job %s: worker died on attempt %d; queued again", job.id, job.attempts,
                         extra={"job_id": job.id, "event": "worker_died", "attempt": job.attempts})
@@ -330,22 +293,26 @@ class Runner:
             reason = await asyncio.to_thread(self._store.stop_reason, job_id)
             if reason is None:
                 continue
+            if running.stop_sent is None:
+                running.stop_sent = reason
+                await running.handle.request_stop(reason)
             if running.stop_seen is None:
                 running.stop_seen = now
             elif now - running.stop_seen > self._settings.kill_grace_s:
-                pid = await asyncio.to_thread(self._store.worker_pid, job_id) or await running.slot.pid()
-                if pid is not None and running.slot.job_id == job_id:
-                    log.warning("job %s did not stop within %g s (%s); killing pid %d",
-                                job_id, self._settings.kill_grace_s, reason.value, pid)
-                    running.killed_for = reason
-                    kill(pid)
+                running.killed_for = reason
+                what = await running.handle.kill()
+                if what is None:
+                    running.killed_for = None  # nothing to kill (yet): try again at the next tick
+                else:
+                    log.warning("job %s did not stop within %g s (%s); killing %s",
+                                job_id, self._settings.kill_grace_s, reason.value, what)
 
     async def reconcile(self) -> list[str]:
-        """Queue again the jobs the store shows as running that no slot of this process runs."""
+        """Queue again the jobs the store shows as running that this process does not run."""
         self._last_reconcile = time.monotonic()
         orphans = sorted(await asyncio.to_thread(self._store.running_ids) - set(self._running))
         for job_id in orphans:
-            log.warning("job %s is running in the store but in no slot; queued again", job_id,
+            log.warning("job %s is running in the store but not here; queued again", job_id,
                         extra={"job_id": job_id, "event": "orphan_requeued"})
             await asyncio.to_thread(self._store.requeue, job_id, JobError(
                 "interrupted", "the service lost track of this run (its outcome could not be stored); queued again"))

@@ -57,6 +57,12 @@ class Settings(BaseSettings):
                                                        "process, in MiB; a job over it fails (0 = no cap).")
     shutdown_grace_s: float = Field(0.0, ge=0, description="On SIGTERM, seconds to let running jobs finish before "
                                                            "they are stopped and queued again.")
+    executor: str = Field("local", description="Where jobs run: `local` (WORKERS solver processes on this machine) "
+                                               "or `dask://HOST:PORT` (a Dask distributed scheduler; needs the "
+                                               "`dask` extra; the cluster's worker threads are the slots).")
+    dask_connect_timeout_s: float = Field(10.0, gt=0, description="With a Dask executor: seconds one attempt to "
+                                                                  "reach the scheduler may take (retried until "
+                                                                  "it answers; /readyz is 503 meanwhile).")
     log_format: Literal["text", "json"] = Field("text", description="Service log lines: text, or one JSON "
                                                                     "object per line (with job_id where known).")
 
@@ -66,6 +72,26 @@ class Settings(BaseSettings):
         if any(not k for k in keys):
             raise ValueError("API keys must not be empty strings")
         return keys
+
+    @field_validator("executor")
+    @classmethod
+    def _known_executor(cls, value: str) -> str:
+        value = value.strip()
+        if value == "local":
+            return value
+        scheme, sep, rest = value.partition("://")
+        host, colon, port = rest.rpartition(":")
+        if scheme != "dask" or not sep or not colon or not host or "/" in rest or not port.isdigit() \
+                or not 0 < int(port) < 65536:
+            raise ValueError(f"expected `local` or `dask://HOST:PORT`, got {value!r}")
+        return value
+
+    @property
+    def dask_scheduler_address(self) -> str | None:
+        """The scheduler's address as Dask spells it (tcp://HOST:PORT), or None for the local executor."""
+        if self.executor == "local":
+            return None
+        return "tcp://" + self.executor.removeprefix("dask://")
 
     @property
     def api_key_hashes(self) -> tuple[str, ...]:

@@ -1,16 +1,17 @@
-"""The job function that runs in a solver process (never in the service's event loop).
+"""The job function, run by an executor in a solver process or on a Dask worker (never in the event loop).
 
-run_job(spec) loads the stored geometries, calls solver.register with a progress callback
-that writes throttled progress to the store and stops the solve when the service has
-flagged the job (cancel or timeout), then writes result.glb and result.json atomically
-and returns their ETags and the metrics. The service changes the job's status.
+run_job(spec, channel) reads the geometries from the spec (they travel by value, as the .npz bytes the
+service stored), calls solver.register with a progress callback that reports throttled progress to the
+channel and stops the solve once the channel says the service flagged the job (cancel or timeout), and
+returns the metrics and the result files as bytes. The service writes the files (atomically) and changes
+the job's status; the function itself touches no file, so it runs the same on any machine.
 """
 from __future__ import annotations
 
+import io
 import os
 import time
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -18,32 +19,29 @@ import numpy as np
 import solver
 
 from . import export
+from .executors.base import JobChannel
 from .ingest import load_stored
 from .records import StopReason
-from .store import JobStore
 
 
 @dataclass(frozen=True)
 class JobSpec:
-    """Everything a solver process needs for one job (picklable, paths as strings)."""
+    """Everything one registration job needs (picklable; the geometries as the stored .npz bytes)."""
 
     job_id: str
-    db_path: str
-    source_path: str
-    target_path: str
+    source_npz: bytes
+    target_npz: bytes
     params: dict[str, Any]
     landmarks: dict[str, Any] | None
-    glb_path: str
-    json_path: str
     progress_interval_s: float
 
 
 @dataclass(frozen=True)
-class JobOutcome:
+class JobOutput:
+    """What a job returns: its metrics, and its result files by kind ("glb", "json") as bytes."""
+
     metrics: dict[str, Any]
-    etags: dict[str, str]
-    result_bytes: int = 0
-    """Size of result.glb plus result.json (counted against the owner's storage quota)."""
+    files: dict[str, bytes]
 
 
 class JobStopped(solver.RegistrationCancelled):
@@ -59,43 +57,36 @@ def warm_up() -> int:
     return os.getpid()
 
 
-def run_job(spec: JobSpec) -> JobOutcome:
-    store = JobStore(Path(spec.db_path), create=False)
-    try:
-        store.set_worker_pid(spec.job_id, os.getpid())
-        _remove_stale_temp_files(Path(spec.glb_path).parent)
-        source = load_stored(Path(spec.source_path))
-        target = load_stored(Path(spec.target_path))
-        params = solver.RegistrationParams.model_validate(spec.params)
-        landmarks = None
-        if spec.landmarks is not None:
-            landmarks = (np.asarray(spec.landmarks["source_indices"], dtype=np.int64),
-                         np.asarray(spec.landmarks["target_points"], dtype=np.float64))
-        reporter = _ProgressReporter(store, spec.job_id, spec.progress_interval_s)
-        result = solver.register(source, target, params=params, landmarks=landmarks, progress=reporter)
-        reporter.final()
-        metrics = export.json_safe(result.metrics())
-        glb_etag = export.write_glb(Path(spec.glb_path), result.vertices, source.faces)
-        json_etag = export.write_result_json(Path(spec.json_path), result.vertices, result.target_points,
-                                             result.weights, metrics)
-        size = Path(spec.glb_path).stat().st_size + Path(spec.json_path).stat().st_size
-        return JobOutcome(metrics=metrics, etags={"glb": glb_etag, "json": json_etag}, result_bytes=size)
-    finally:
-        store.close()
+def run_job(spec: JobSpec, channel: JobChannel) -> JobOutput:
+    channel.started()
+    source = load_stored(io.BytesIO(spec.source_npz))
+    target = load_stored(io.BytesIO(spec.target_npz))
+    params = solver.RegistrationParams.model_validate(spec.params)
+    landmarks = None
+    if spec.landmarks is not None:
+        landmarks = (np.asarray(spec.landmarks["source_indices"], dtype=np.int64),
+                     np.asarray(spec.landmarks["target_points"], dtype=np.float64))
+    reporter = ProgressReporter(channel, spec.progress_interval_s)
+    result = solver.register(source, target, params=params, landmarks=landmarks, progress=reporter)
+    reporter.final()
+    metrics = export.json_safe(result.metrics())
+    return JobOutput(metrics=metrics, files={
+        "glb": export.glb_bytes(result.vertices, source.faces),
+        "json": export.result_json_bytes(result.vertices, result.target_points, result.weights, metrics),
+    })
 
 
-class _ProgressReporter:
-    """solver's progress callback: checks for a stop request every step, writes progress at most every interval."""
+class ProgressReporter:
+    """solver's progress callback: checks for a stop request every step, reports progress at most every interval."""
 
-    def __init__(self, store: JobStore, job_id: str, interval_s: float):
-        self._store = store
-        self._job_id = job_id
+    def __init__(self, channel: JobChannel, interval_s: float):
+        self._channel = channel
         self._interval = interval_s
         self._last_write = -float("inf")
         self._latest: dict[str, Any] | None = None
 
     def __call__(self, p: solver.Progress) -> None:
-        reason = self._store.stop_reason(self._job_id)
+        reason = self._channel.stop_reason()
         if reason is not None:
             raise JobStopped(reason.value)
         self._latest = {
@@ -105,16 +96,9 @@ class _ProgressReporter:
         }
         now = time.monotonic()
         if now - self._last_write >= self._interval:
-            self._store.set_progress(self._job_id, self._latest)
+            self._channel.progress(self._latest)
             self._last_write = now
 
     def final(self) -> None:
         if self._latest is not None:
-            self._store.set_progress(self._job_id, {**self._latest, "fraction": 1.0})
-
-
-def _remove_stale_temp_files(job_dir: Path) -> None:
-    """Temp files of an earlier run of this job that died mid-write (see service.atomic)."""
-    if job_dir.is_dir():
-        for stale in job_dir.glob(".result.*.tmp"):
-            stale.unlink(missing_ok=True)
+            self._channel.progress({**self._latest, "fraction": 1.0})

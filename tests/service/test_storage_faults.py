@@ -97,14 +97,16 @@ def test_job_submission_storage_faults(tmp_path, monkeypatch, message, status):
 
 @pytest.mark.parametrize("code,expected", [(errno.ENOSPC, "storage_full"), (errno.EROFS, "storage_unwritable"),
                                            (errno.EISDIR, "storage_error")])
-def test_results_that_cannot_be_written_fail_the_job_clearly(tmp_path, code, expected):
-    """The solver process's write of its results raises (pickled back as OSError): the job fails with a
-    storage error code, not as a solver error, and the runner carries on."""
+def test_results_that_cannot_be_written_fail_the_job_clearly(tmp_path, monkeypatch, code, expected):
+    """The service's write of a finished job's result files raises: the job fails with a storage error code,
+    not as a solver error, and the runner carries on."""
     from types import SimpleNamespace
 
+    from service import results
     from service.layout import DataLayout
     from service.records import GeometryRecord, JobStatus
     from service.runner import Runner
+    from service.worker import JobOutput
 
     layout = DataLayout(tmp_path / "data")
     layout.create()
@@ -116,13 +118,12 @@ def test_results_that_cannot_be_written_fail_the_job_clearly(tmp_path, code, exp
                      idempotency_key=None, request_hash="h", max_queued=10)
     job = store.claim_next()
     runner = Runner(store, layout, Settings(_env_file=None, data_dir=layout.root, workers=1))
+    monkeypatch.setattr(results, "atomic_write_bytes", _oserror(code))
 
-    async def main() -> None:
-        future = asyncio.get_running_loop().create_future()
-        future.set_exception(OSError(code, errno.errorcode[code]))
-        await runner._await_job(job, SimpleNamespace(job_id=job.id), future)
+    async def finished() -> JobOutput:
+        return JobOutput(metrics={}, files={"glb": b"glTF", "json": b"{}"})
 
-    asyncio.run(main())
+    asyncio.run(runner._await_job(job, SimpleNamespace(job_id=job.id, result=finished)))
     done = store.get_job(job.id)
     assert done.status is JobStatus.FAILED and done.error["code"] == expected, done.error
     assert "could not be written" in done.error["detail"]
