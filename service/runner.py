@@ -237,7 +237,8 @@ class Runner:
         else:
             await self._finish(job.id, JobStatus.CANCELLED)
 
-    async def _worker_died(self, job: JobRecord, lost: str) -> None:
+    async def _worker_died(self, job: JobRecord, how: str) -> None:
+        """The run ended without an outcome (`how`: what the executor saw): retry it, or fail the job."""
         running = self._running.get(job.id)
         if running is not None and running.killed_for is not None:
             await self._stopped(job, running.killed_for)
@@ -250,7 +251,8 @@ class Runner:
         lost = self._lost_before_start.get(job.id, 0)
         if not started and lost < MAX_LOST_BEFORE_START:
             self._lost_before_start[job.id] = lost + 1
-            log.warning("job %s: its solver process was gone before the job started (%s); queued again", job.id, lost)
+            log.warning("job %s: its solver process was gone before the job started (%s); queued again",
+                        job.id, how)
             await asyncio.to_thread(self._store.requeue, job.id, JobError(
                 "worker_died", "the solver process was gone before this job started; queued again"),
                 refund_attempt=True)
@@ -258,15 +260,15 @@ class Runner:
         self._lost_before_start.pop(job.id, None)
         cap = self._settings.worker_memory_mb
         why = f"killed, or over the memory cap of {cap} MiB per worker" if cap else "killed, or out of memory"
-        detail = f"the solver process running this job died unexpectedly ({why}: {lost})"
+        detail = f"the solver process running this job died unexpectedly ({why}: {how})"
         if job.attempts < self._settings.max_attempts:
-            log.warning("job %s: worker died on attempt %d; queued again", job.id, job.attempts,
+            log.warning("job %s: worker died on attempt %d (%s); queued again", job.id, job.attempts, how,
                         extra={"job_id": job.id, "event": "worker_died", "attempt": job.attempts})
             await asyncio.to_thread(self._store.requeue, job.id, JobError(
                 "worker_died", f"{detail} on attempt {job.attempts} of {self._settings.max_attempts}; "
                                "queued again"))
         else:
-            log.warning("job %s: worker died on attempt %d; failed", job.id, job.attempts)
+            log.warning("job %s: worker died on attempt %d (%s); failed", job.id, job.attempts, how)
             await self._finish(job.id, JobStatus.FAILED, error=JobError(
                 "worker_died", f"{detail}; gave up after {job.attempts} attempt(s)"))
 

@@ -1,0 +1,287 @@
+"""DEFORMREG_EXECUTOR=dask://HOST:PORT: jobs run on the workers of a Dask distributed cluster.
+
+The same job function as the local executor (service.worker.run_job) is submitted as a Dask task; its
+inputs travel in the task by value and its outputs come back as its return value, which the runner writes
+into the data directory. The worker cannot reach the service's SQLite store, so the job's channel
+(DaskChannel) goes through Dask:
+
+- progress and "started" (worker address, pid): `Worker.log_event` on the topic TOPIC; the service
+  subscribes to it (`Client.subscribe_topic`) and writes the latest progress of each job to the store;
+- stop requests: the service sets a `distributed.Variable` to the reason, then a `distributed.Event`; the
+  job polls the event at most every STOP_POLL_S (one scheduler round trip). It also stops at once when its
+  task is no longer wanted (the worker marks it cancelled: the service cancelled it, or the service's
+  client went away), so a crashed service leaves no solve running on the cluster;
+- a worker lost mid-job: with the scheduler's `allowed-failures` at 0 the task errs with KilledWorker;
+  with a higher value the scheduler starts the task again elsewhere, which the second "started" event
+  reveals; either way the handle raises WorkerLost and the runner retries or fails the job against its
+  own max_attempts;
+- a job that ignores its stop request past kill_grace_s: its task is cancelled and its worker restarted
+  (through the worker's nanny).
+
+The cluster's worker threads are the slots: capacity() is their total, refreshed every MONITOR_S.
+"""
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import os
+import time
+import uuid
+from collections.abc import Callable
+from typing import Any
+
+from distributed import Client, Event, Variable, WorkerPlugin, get_client, get_worker
+from distributed.client import FutureCancelledError
+from distributed.scheduler import KilledWorker
+
+from ..records import StopReason
+from ..store import JobStore
+from .base import Executor, JobChannel, JobHandle, WorkerLost
+
+log = logging.getLogger("deformreg.runner")
+
+TOPIC = "deformreg-jobs"
+"""The event topic the jobs' channels log to."""
+STOP_POLL_S = 0.1
+"""Shortest interval between two looks of a running job at its stop event (each is a scheduler round trip)."""
+MONITOR_S = 1.0
+"""How often the service reconnects to a lost scheduler and refreshes the cluster's thread count."""
+CLEANUP_TIMEOUT_S = 5.0
+
+
+def _stop_event(key: str) -> str:
+    return f"{key}-stop"
+
+
+def _stop_reason_variable(key: str) -> str:
+    return f"{key}-stop-reason"
+
+
+# ---------------------------------------------------------------------------- on the worker
+class DaskChannel:
+    """The channel of a job running as the Dask task `key`."""
+
+    def __init__(self, job_id: str, key: str):
+        self._worker = get_worker()
+        self._job_id = job_id
+        self._key = key
+        self._last_poll = -float("inf")
+        self._reason: StopReason | None = None
+
+    def _send(self, kind: str, **fields: Any) -> None:
+        self._worker.log_event(TOPIC, {"job_id": self._job_id, "key": self._key, "kind": kind, **fields})
+
+    def started(self) -> None:
+        self._send("started", worker=self._worker.address, pid=os.getpid())
+
+    def progress(self, progress: dict[str, Any]) -> None:
+        self._send("progress", progress=progress)
+
+    def stop_reason(self) -> StopReason | None:
+        if self._reason is None and self._released():
+            self._reason = StopReason.CANCEL
+        now = time.monotonic()
+        if self._reason is None and now - self._last_poll >= STOP_POLL_S:
+            self._last_poll = now
+            client = get_client()
+            if Event(_stop_event(self._key), client=client).is_set():
+                value = Variable(_stop_reason_variable(self._key), client=client).get(timeout=CLEANUP_TIMEOUT_S)
+                self._reason = StopReason(value)
+        return self._reason
+
+    def _released(self) -> bool:
+        """The scheduler no longer wants this task (cancelled, or its client is gone): the worker's own state,
+        no round trip."""
+        task = self._worker.state.tasks.get(self._key)
+        return task is None or task.state == "cancelled"
+
+
+def run_on_worker(fn: Callable[[Any, JobChannel], Any], job_id: str, key: str, payload: Any) -> Any:
+    """What a Dask task runs: `fn(payload, channel)` with DaskChannel as the channel."""
+    return fn(payload, DaskChannel(job_id, key))
+
+
+class WarmUp(WorkerPlugin):
+    """Import the solver on every worker (those that join later too), so a first job does not pay for it."""
+
+    name = "deformreg-warm-up"
+
+    def setup(self, worker) -> None:
+        import service.worker  # noqa: F401  (imports solver)
+
+
+# ---------------------------------------------------------------------------- in the service
+class _DaskHandle(JobHandle):
+    def __init__(self, executor: "DaskExecutor", job_id: str, key: str, future):
+        self.job_id = job_id
+        self.key = key
+        self._executor = executor
+        self._future = future
+        self.worker_address: str | None = None
+        self.starts = 0
+        self._lost: str | None = None
+        self._stop_sent = False
+
+    async def result(self) -> Any:
+        try:
+            return await self._future
+        except KilledWorker as exc:
+            where = getattr(getattr(exc, "last_worker", None), "address", None) or self.worker_address or "?"
+            raise WorkerLost(f"the Dask worker {where} running this job died") from None
+        except FutureCancelledError as exc:
+            raise WorkerLost(self._lost or f"the Dask scheduler dropped this job ({exc.reason})") from None
+        finally:
+            self._executor.forget(self)
+            await self._cleanup()
+
+    async def lose(self, detail: str) -> None:
+        """The run is over as far as the service is concerned: cancel its task (result() raises WorkerLost)."""
+        if self._lost is None:
+            self._lost = detail
+        with contextlib.suppress(Exception):
+            await asyncio.wait_for(self._future.cancel(reason="deformreg"), CLEANUP_TIMEOUT_S)
+
+    async def request_stop(self, reason: StopReason) -> None:
+        client = self._executor.client
+        if client is None:
+            return
+        await Variable(_stop_reason_variable(self.key), client=client).set(reason.value)
+        await client.scheduler.event_set(name=_stop_event(self.key))
+        self._stop_sent = True
+
+    async def kill(self) -> str | None:
+        address = self.worker_address
+        await self.lose("the job did not stop when asked; its Dask task was cancelled")
+        if address is None:
+            return "its Dask task (not started on a worker yet)"
+        client = self._executor.client
+        if client is not None:
+            with contextlib.suppress(Exception):
+                await client.restart_workers([address], timeout=30, raise_for_error=False)
+        return f"Dask worker {address} (restarted)"
+
+    async def _cleanup(self) -> None:
+        client = self._executor.client
+        if not self._stop_sent or client is None or client.status != "running":
+            return
+        with contextlib.suppress(Exception):
+            await asyncio.wait_for(client.scheduler.event_clear(name=_stop_event(self.key)), CLEANUP_TIMEOUT_S)
+            Variable(_stop_reason_variable(self.key), client=client).delete()
+
+
+class DaskExecutor(Executor):
+    """Submits jobs to the Dask scheduler at `address` (tcp://HOST:PORT)."""
+
+    def __init__(self, store: JobStore, address: str, connect_timeout_s: float = 10.0):
+        self._store = store
+        self._address = address
+        self._connect_timeout_s = connect_timeout_s
+        self.client: Client | None = None
+        self._handles: dict[str, _DaskHandle] = {}
+        self._threads = 0
+        self._monitor: asyncio.Task | None = None
+        self._writer: asyncio.Task | None = None
+        self._progress: dict[str, dict] = {}
+        self._pids: dict[str, int] = {}
+        self._dirty = asyncio.Event()
+
+    async def start(self) -> None:
+        self._monitor = asyncio.create_task(self._monitor_loop(), name="deformreg-dask-monitor")
+        self._writer = asyncio.create_task(self._write_loop(), name="deformreg-dask-progress")
+
+    async def stop(self) -> None:
+        for handle in list(self._handles.values()):
+            await handle.lose("the service stopped")
+        for task in (self._monitor, self._writer):
+            if task is not None:
+                task.cancel()
+        await asyncio.gather(*(t for t in (self._monitor, self._writer) if t), return_exceptions=True)
+        if self.client is not None:
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(self.client.close(), CLEANUP_TIMEOUT_S)
+            self.client = None
+
+    def capacity(self) -> int:
+        return self._threads if self.ready else 0
+
+    @property
+    def ready(self) -> bool:
+        return self.client is not None and self.client.status == "running"
+
+    def describe(self) -> str:
+        return f"the Dask scheduler at {self._address}"
+
+    async def submit(self, job_id: str, fn: Callable[[Any, JobChannel], Any], payload: Any) -> JobHandle:
+        if not self.ready:
+            raise ConnectionError(f"not connected to the Dask scheduler at {self._address}")
+        key = f"deformreg-{job_id}-{uuid.uuid4().hex[:8]}"
+        future = self.client.submit(run_on_worker, fn, job_id, key, payload, key=key, retries=0)
+        handle = _DaskHandle(self, job_id, key, future)
+        self._handles[key] = handle
+        return handle
+
+    def forget(self, handle: _DaskHandle) -> None:
+        self._handles.pop(handle.key, None)
+
+    # -------------------------------------------------------------- connection
+    async def _monitor_loop(self) -> None:
+        while True:
+            try:
+                if self.client is None:
+                    await self._connect()
+                elif self.client.status == "running":
+                    self._threads = sum((await self.client.nthreads()).values())
+            except asyncio.CancelledError:
+                raise
+            except Exception as exc:  # the scheduler is not there (yet): try again
+                log.warning("Dask scheduler at %s: %s: %s", self._address, type(exc).__name__, exc)
+            await asyncio.sleep(MONITOR_S)
+
+    async def _connect(self) -> None:
+        client = await Client(self._address, asynchronous=True, timeout=self._connect_timeout_s,
+                              set_as_default=False, name="deformreg-service")
+        client.subscribe_topic(TOPIC, self._on_event)
+        await client.register_plugin(WarmUp(), name=WarmUp.name)
+        self._threads = sum((await client.nthreads()).values())
+        self.client = client
+        log.info("connected to the Dask scheduler at %s (%d worker threads)", self._address, self._threads)
+
+    # ------------------------------------------------------------ job events
+    async def _on_event(self, event: tuple[float, dict]) -> None:
+        _, msg = event
+        handle = self._handles.get(msg.get("key")) if isinstance(msg, dict) else None
+        if handle is None:  # another service's job, or a run this service already gave up
+            return
+        if msg["kind"] == "started":
+            handle.starts += 1
+            if handle.starts > 1:
+                await handle.lose(f"the Dask worker {handle.worker_address} running this job was lost (the "
+                                  f"scheduler started the job again on {msg['worker']})")
+                return
+            handle.worker_address = msg["worker"]
+            self._pids[handle.job_id] = int(msg["pid"])
+            log.info("job %s runs on Dask worker %s", handle.job_id, msg["worker"], extra={"job_id": handle.job_id})
+        elif msg["kind"] == "progress":
+            self._progress[handle.job_id] = msg["progress"]
+        self._dirty.set()
+
+    async def _write_loop(self) -> None:
+        """Write the latest progress (and pid) of each job to the store, one batch at a time, in a thread."""
+        while True:
+            await self._dirty.wait()
+            self._dirty.clear()
+            pids, self._pids = self._pids, {}
+            progress, self._progress = self._progress, {}
+            try:
+                await asyncio.to_thread(self._write, pids, progress)
+            except asyncio.CancelledError:
+                raise
+            except Exception:  # a busy store: this batch's progress is dropped, the next one comes soon
+                log.exception("progress of Dask jobs could not be stored")
+
+    def _write(self, pids: dict[str, int], progress: dict[str, dict]) -> None:
+        for job_id, pid in pids.items():
+            self._store.set_worker_pid(job_id, pid)
+        for job_id, p in progress.items():
+            self._store.set_progress(job_id, p)
