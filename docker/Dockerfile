@@ -1,4 +1,5 @@
-# deformreg's service: the same two commands as the README, `pip install .` then
+# deformreg's service: the same two commands as the README, `pip install .` (with the `dask` extra, so
+# the one image also runs the Dask scheduler and workers of compose.yaml's `dask` profile) then
 # `deformreg serve --host 0.0.0.0`, with the data directory on a volume.
 #
 #   docker compose -f docker/compose.yaml up --build        (from the repository root)
@@ -13,7 +14,7 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
 
 WORKDIR /src
 COPY . .
-RUN pip install .
+RUN pip install ".[dask]"
 
 RUN useradd --create-home --uid 1000 deformreg \
     && mkdir -p /data \

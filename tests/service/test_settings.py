@@ -4,6 +4,8 @@ from __future__ import annotations
 import time
 
 import httpx
+import pytest
+from pydantic import ValidationError
 
 from service.settings import Settings
 
@@ -39,3 +41,14 @@ def test_api_keys_and_result_expiry(make_server):
             time.sleep(0.2)
         assert c.get(job["links"]["self"]).json()["results_expired"] is True
         assert not (server.data_dir / "jobs" / job["id"] / "result.glb").exists()
+
+
+def test_executor_setting(monkeypatch):
+    assert Settings(_env_file=None).executor == "local" and Settings(_env_file=None).dask_scheduler_address is None
+    monkeypatch.setenv("DEFORMREG_EXECUTOR", "dask://scheduler:8786")
+    assert Settings().dask_scheduler_address == "tcp://scheduler:8786"
+    for bad in ("dask", "dask://host", "dask://host:port", "dask://:8786", "tcp://host:8786", "dask://h:99999",
+                "dask://h:1/x", "local2"):
+        monkeypatch.setenv("DEFORMREG_EXECUTOR", bad)
+        with pytest.raises(ValidationError, match="dask://HOST:PORT"):
+            Settings()
