@@ -183,3 +183,31 @@ def test_a_killed_dask_worker_fails_the_job_when_no_attempt_is_left(cluster, das
             assert wait_for(c, submit(c, src, tgt, FAST)["id"], timeout=60)["status"] == "succeeded"
     finally:
         cluster.scheduler.allowed_failures = before
+
+
+def _busy(dask_worker) -> int:
+    return sum(ts.state in ("executing", "cancelled", "long-running") for ts in dask_worker.state.tasks.values())
+
+
+def _executing(cluster) -> dict[str, int]:
+    """Tasks each worker process is running right now, by its own state: a task the scheduler released
+    ("cancelled") keeps its thread until the function returns."""
+    with distributed.Client(cluster, set_as_default=False) as client:
+        return client.run(_busy)
+
+
+def test_a_crashed_service_leaves_no_solve_running_on_the_cluster(cluster, dask_server):
+    """SIGKILL the service mid-job: the scheduler drops its client's tasks, and the solve on the worker sees
+    its task released at its next iteration and ends, rather than running on for minutes."""
+    _wait_for_workers(cluster)
+    server = dask_server()
+    with server.client() as c:
+        src, tgt = upload_pair(c)
+        job = submit(c, src, tgt, ENDLESS)
+        wait_running_with_progress(c, job["id"])
+    assert sum(_executing(cluster).values()) == 1
+    t0 = time.monotonic()
+    server.kill_hard()
+    while sum(_executing(cluster).values()):
+        assert time.monotonic() - t0 < 3, f"still solving on the cluster: {_executing(cluster)}"
+        time.sleep(0.1)
