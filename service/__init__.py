@@ -11,10 +11,14 @@
     ingest.py       parse + validate an upload (runs in parser_pool.py's child process), store as .npz;
                     precheck.py: refuse allocation bombs by their headers before any parser runs
     records.py      JobStatus and the rows; store.py: SQLite (WAL) store; layout.py: paths in the data dir
-    runner.py       dispatcher + one single-process pool per worker slot, timeouts, crash recovery,
-                    graceful stop, retention sweep; metrics.py: Prometheus text; logs.py: text/JSON log lines
+    runner.py       dispatcher: claims jobs, hands them to the executor, timeouts, crash recovery, graceful stop,
+                    retention sweep; results.py: writes returned result files; metrics.py: Prometheus text;
+                    logs.py: text/JSON log lines
+    executors/      where jobs run (DEFORMREG_EXECUTOR): local.py, one single-process pool per slot;
+                    dask_cluster.py, a Dask distributed scheduler; base.py: the interface and the job channel
     storage_errors.py  disk full -> 507, unwritable data directory -> 503
-    worker.py       run_job: what a solver process runs; processes.py: start method, watchdog, kills
+    worker.py       run_job(spec, channel): the job function, inputs by value, result files returned as bytes;
+                    processes.py: start method, watchdog, kills
     export.py       result.glb / result.json writers; atomic.py: temp file, fsync, rename
     preview.py      preview.png: a numpy rasterizer coloured by residual, and a PNG writer
     static/viewer/  the built result viewer (source in viewer/, `npm ci && npm run build`)

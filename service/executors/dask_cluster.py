@@ -48,6 +48,7 @@ STOP_POLL_S = 0.1
 MONITOR_S = 1.0
 """How often the service reconnects to a lost scheduler and refreshes the cluster's thread count."""
 CLEANUP_TIMEOUT_S = 5.0
+RESTART_TIMEOUT_S = 60.0
 
 
 def _stop_event(key: str) -> str:
@@ -155,11 +156,8 @@ class _DaskHandle(JobHandle):
         await self.lose("the job did not stop when asked; its Dask task was cancelled")
         if address is None:
             return "its Dask task (not started on a worker yet)"
-        client = self._executor.client
-        if client is not None:
-            with contextlib.suppress(Exception):
-                await client.restart_workers([address], timeout=30, raise_for_error=False)
-        return f"Dask worker {address} (restarted)"
+        self._executor.restart_worker(address)
+        return f"Dask worker {address} (restarted by its nanny)"
 
     async def _cleanup(self) -> None:
         client = self._executor.client
@@ -185,6 +183,7 @@ class DaskExecutor(Executor):
         self._progress: dict[str, dict] = {}
         self._pids: dict[str, int] = {}
         self._dirty = asyncio.Event()
+        self._background: set[asyncio.Task] = set()
 
     async def start(self) -> None:
         self._monitor = asyncio.create_task(self._monitor_loop(), name="deformreg-dask-monitor")
@@ -193,10 +192,10 @@ class DaskExecutor(Executor):
     async def stop(self) -> None:
         for handle in list(self._handles.values()):
             await handle.lose("the service stopped")
-        for task in (self._monitor, self._writer):
-            if task is not None:
-                task.cancel()
-        await asyncio.gather(*(t for t in (self._monitor, self._writer) if t), return_exceptions=True)
+        tasks = [t for t in (self._monitor, self._writer, *self._background) if t is not None]
+        for task in tasks:
+            task.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
         if self.client is not None:
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(self.client.close(), CLEANUP_TIMEOUT_S)
@@ -220,6 +219,19 @@ class DaskExecutor(Executor):
         handle = _DaskHandle(self, job_id, key, future)
         self._handles[key] = handle
         return handle
+
+    def restart_worker(self, address: str) -> None:
+        """Restart a worker through its nanny, in the background (the dispatcher does not wait for it)."""
+        async def restart() -> None:
+            try:
+                await self.client.restart_workers([address], timeout=RESTART_TIMEOUT_S, raise_for_error=True)
+            except Exception as exc:  # no nanny, or it did not answer: the worker runs on until the solve ends
+                log.warning("Dask worker %s could not be restarted (%s: %s)", address, type(exc).__name__, exc)
+
+        if self.client is not None:
+            task = asyncio.create_task(restart())
+            self._background.add(task)
+            task.add_done_callback(self._background.discard)
 
     def forget(self, handle: _DaskHandle) -> None:
         self._handles.pop(handle.key, None)

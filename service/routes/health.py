@@ -34,7 +34,7 @@ def _probe_storage(services) -> None:
 
 
 @router.get("/readyz", response_model=Ready, summary="Readiness: the store answers, the data directory "
-            "takes writes and every solver slot has its process pool",
+            "takes writes and the executor can take jobs (every solver process, or the Dask scheduler)",
             responses={503: {"model": Problem, "content": {"application/problem+json": {}}}})
 async def readyz(services: ServicesDep) -> Ready:
     try:

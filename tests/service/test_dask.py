@@ -211,3 +211,28 @@ def test_a_crashed_service_leaves_no_solve_running_on_the_cluster(cluster, dask_
     while sum(_executing(cluster).values()):
         assert time.monotonic() - t0 < 3, f"still solving on the cluster: {_executing(cluster)}"
         time.sleep(0.1)
+
+
+def test_a_job_that_ignores_its_timeout_gets_its_dask_worker_restarted(cluster, dask_server):
+    """Timeout, then no progress callback within the grace period (a long set-up): the job's task is cancelled
+    and its worker restarted through its nanny; the job fails with the timeout and the cluster runs the next."""
+    from .helpers import sphere, squashed
+
+    _wait_for_workers(cluster)
+    server = dask_server(DEFORMREG_JOB_TIMEOUT_S=0.2, DEFORMREG_KILL_GRACE_S=0.2)
+    big = sphere(6)  # 40962 vertices: without rigid steps, the set-up before the first callback takes seconds
+    with server.client() as c:
+        src, tgt = upload_pair(c, big, squashed(big))
+        job = submit(c, src, tgt, {"node_spacing": 0.003, "rigid_prealign": False})
+        pid = _dask_worker_pid(server, job["id"])
+        done = wait_for(c, job["id"], timeout=60)
+        assert done["status"] == "failed" and done["error"]["code"] == "timeout", done
+        assert "(restarted by its nanny)" in server.log_path.read_text()
+        deadline = time.monotonic() + 30
+        while pid in _worker_pids(cluster) or len(cluster.scheduler.workers) < WORKERS:
+            assert time.monotonic() < deadline, "the worker was not restarted"
+            time.sleep(0.1)
+        small_src, small_tgt = upload_pair(c)
+        nxt = wait_for(c, submit(c, small_src, small_tgt, FAST)["id"])  # a restarted worker runs it
+        assert nxt["status"] == "succeeded" or nxt["error"]["code"] == "timeout", nxt  # 0.2 s, under load
+        assert c.get("/healthz").json()["busy_workers"] == 0
