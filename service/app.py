@@ -19,7 +19,7 @@ from .body_limit import BodyLimitMiddleware
 from .deps import Services, require_api_key
 from .layout import DataLayout
 from .parser_pool import ParserPool
-from .routes import docs, files, geometries, health, jobs, viewer
+from .routes import docs, files, geometries, health, jobs, sequences, viewer
 from .runner import Runner
 from .settings import Settings
 from .store import JobStore
@@ -31,6 +31,10 @@ DESCRIPTION = """Non-rigid 3D registration as a service.
 Upload the source and the target (`POST /v1/geometries`), submit a job (`POST /v1/jobs`), poll it
 (`GET /v1/jobs/{id}`), then download `result.glb` (the deformed source, same vertices in the same order)
 and `result.json` (vertices, correspondences, metrics). Errors are `application/problem+json`.
+
+A whole animation: upload its frames, submit `POST /v1/sequence-jobs` (a template, or none, and the
+frame ids in time order), poll `GET /v1/sequence-jobs/{id}` (progress counts frames), then download
+`result.glb` (the template with a morph target per frame and an animation) and `result.json`.
 
 See a result in the browser at `/viewer/jobs/{id}` (source, target, deformed result, residual heat map,
 metrics; an API key is typed into the page), or as a picture at `GET /v1/jobs/{id}/preview.png`.
@@ -76,6 +80,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     secured = [Depends(require_api_key)]
     app.include_router(geometries.router, prefix="/v1", dependencies=secured)
     app.include_router(jobs.router, prefix="/v1", dependencies=secured)
+    app.include_router(sequences.router, prefix="/v1", dependencies=secured)
     app.include_router(files.geometry_router, prefix="/v1", dependencies=secured)
     app.include_router(files.job_router, prefix="/v1", dependencies=secured)
     docs.install(app)

@@ -52,11 +52,17 @@ def _parser() -> argparse.ArgumentParser:
     srv.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
     srv.set_defaults(run=_cmd_serve)
 
-    sbm = sub.add_parser("submit", help="upload SOURCE and TARGET to a server and run a job there")
-    sbm.add_argument("source")
-    sbm.add_argument("target")
+    sbm = sub.add_parser("submit", help="upload SOURCE and TARGET to a server and run a job there "
+                                        "(with --sequence: frames, for a sequence job)")
+    sbm.add_argument("inputs", nargs="+", metavar="FILE",
+                     help="SOURCE TARGET; with --sequence, the frames in time order")
+    sbm.add_argument("--sequence", action="store_true",
+                     help="a sequence job: a template deformed into every frame (params: SequenceParams fields)")
+    sbm.add_argument("--template", help="with --sequence: the template (default: the first frame)")
+    sbm.add_argument("--urshape", action="store_true", help="with --sequence and no --template: build an urshape")
+    sbm.add_argument("--frame-rate", type=float, default=10.0, help="with --sequence: the animation's frames/s")
     sbm.add_argument("--server", default=os.environ.get("DEFORMREG_SERVER", "http://127.0.0.1:8000"))
-    sbm.add_argument("--params", help="JSON file of RegistrationParams fields")
+    sbm.add_argument("--params", help="JSON file of RegistrationParams (with --sequence: SequenceParams) fields")
     sbm.add_argument("--landmarks", help="landmark file (as for register)")
     sbm.add_argument("--api-key", default=os.environ.get("DEFORMREG_API_KEY"))
     sbm.add_argument("--wait", action="store_true", help="wait for the job, showing progress, then download")
@@ -207,6 +213,12 @@ def _cmd_submit(args: argparse.Namespace) -> int:
     from .client import Client, ServiceError
     from .terminal import ProgressLine
 
+    if args.sequence:
+        from . import sequence_cli
+        return sequence_cli.submit(args)
+    if len(args.inputs) != 2 or args.template or args.urshape:
+        return _fail("submit takes SOURCE and TARGET (--template and --urshape need --sequence)", EXIT_USAGE)
+    args.source, args.target = args.inputs
     try:
         params = json.loads(Path(args.params).read_text()) if args.params else {}
         landmarks = _landmarks_body(args.landmarks, args.target) if args.landmarks else None

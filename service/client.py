@@ -7,6 +7,10 @@
         job = client.wait(client.submit(source, target).id, on_progress=lambda j: print(j.status.value, j.progress))
         client.download(job.id, "glb", "result.glb"), client.download(job.id, "json", "result.json")
 
+        frames = [client.upload(f) for f in ("frame0.ply", "frame1.ply", "frame2.ply")]   # a sequence
+        seq = client.wait_sequence(client.submit_sequence(frames).id)
+        client.download_sequence(seq.id, "glb", "animation.glb")
+
 Every error the server answers is application/problem+json; it is raised as the
 ProblemError subclass of its status, carrying the problem's fields. The tree:
 
@@ -233,6 +237,61 @@ class Job:
             links=dict(d.get("links") or {}), retry_after=retry_after)
 
 
+@dataclass(frozen=True)
+class SequenceProgress:
+    stage: str
+    frames_done: int
+    num_frames: int
+    refine_pass: int | None
+    iteration: int
+    energy: float | None
+    fraction: float
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> "SequenceProgress":
+        return cls(stage=d["stage"], frames_done=d["frames_done"], num_frames=d["num_frames"],
+                   refine_pass=d.get("refine_pass"), iteration=d["iteration"], energy=d.get("energy"),
+                   fraction=d["fraction"])
+
+
+@dataclass(frozen=True)
+class SequenceJob:
+    id: str
+    status: JobStatus
+    template: str | None
+    frames: list[str]
+    params: dict[str, Any]
+    frame_rate: float
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+    attempts: int
+    cancel_requested: bool
+    progress: SequenceProgress | None
+    error: JobError | None
+    metrics: dict[str, Any] | None
+    results_expired: bool
+    links: dict[str, str] = field(default_factory=dict)
+    retry_after: float = 1.0
+
+    @property
+    def done(self) -> bool:
+        return self.status.is_terminal
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any], retry_after: float = 1.0) -> "SequenceJob":
+        return cls(
+            id=d["id"], status=JobStatus(d["status"]), template=d.get("template"), frames=list(d["frames"]),
+            params=d.get("params") or {}, frame_rate=d.get("frame_rate", 10.0),
+            created_at=_datetime(d["created_at"]), started_at=_datetime(d.get("started_at")),
+            finished_at=_datetime(d.get("finished_at")), attempts=d.get("attempts", 0),
+            cancel_requested=bool(d.get("cancel_requested")),
+            progress=SequenceProgress.from_json(d["progress"]) if d.get("progress") else None,
+            error=JobError(d["error"]["code"], d["error"]["detail"]) if d.get("error") else None,
+            metrics=d.get("metrics"), results_expired=bool(d.get("results_expired")),
+            links=dict(d.get("links") or {}), retry_after=retry_after)
+
+
 def _datetime(text: str | None) -> datetime | None:
     return None if text is None else datetime.fromisoformat(text.replace("Z", "+00:00"))
 
@@ -306,19 +365,38 @@ class Client:
         """Poll until the job is terminal (at most every `poll_s`, or the server's Retry-After if shorter);
         `on_progress` sees every state read. TimeoutError after `timeout` seconds; JobFailed with
         `raise_on_failure` when it ends without a result."""
-        deadline = None if timeout is None else time.monotonic() + timeout
-        while True:
-            job = self.job(job_id)
-            if on_progress is not None:
-                on_progress(job)
-            if job.done:
-                if raise_on_failure and job.status is not JobStatus.SUCCEEDED:
-                    raise JobFailed(job)
-                return job
-            pause = min(poll_s, job.retry_after)
-            if deadline is not None and time.monotonic() + pause > deadline:
-                raise TimeoutError(f"job {job_id} still {job.status.value} after {timeout} s")
-            time.sleep(pause)
+        return _poll(self.job, job_id, on_progress, poll_s, timeout, raise_on_failure)
+
+    # -------------------------------------------------------------- sequence jobs
+    def submit_sequence(self, frames: list[str | Geometry], template: str | Geometry | None = None,
+                        params: dict[str, Any] | None = None, *, frame_rate: float = 10.0,
+                        idempotency_key: str | None = None) -> SequenceJob:
+        """Queue a sequence job: `template` (None: the first frame, or an urshape with params["urshape"])
+        deformed into every frame, in the order given; `params` holds SequenceParams fields."""
+        body: dict[str, Any] = {"template": None if template is None else getattr(template, "id", template),
+                                "frames": [getattr(f, "id", f) for f in frames], "params": params or {},
+                                "frame_rate": frame_rate}
+        headers = {"Idempotency-Key": idempotency_key} if idempotency_key else {}
+        response = self._call("POST", "/v1/sequence-jobs", json=body, headers=headers)
+        return SequenceJob.from_json(response.json(), _retry_after(response, 1.0))
+
+    def sequence_job(self, job_id: str) -> SequenceJob:
+        response = self._call("GET", f"/v1/sequence-jobs/{job_id}")
+        return SequenceJob.from_json(response.json(), _retry_after(response, 1.0))
+
+    def cancel_sequence(self, job_id: str) -> SequenceJob:
+        response = self._call("DELETE", f"/v1/sequence-jobs/{job_id}")
+        return SequenceJob.from_json(response.json(), _retry_after(response, 1.0))
+
+    def wait_sequence(self, job_id: str, on_progress: Callable[[SequenceJob], None] | None = None, *,
+                      poll_s: float = 0.5, timeout: float | None = None,
+                      raise_on_failure: bool = False) -> SequenceJob:
+        """wait() for a sequence job; its progress counts frames (progress.frames_done of num_frames)."""
+        return _poll(self.sequence_job, job_id, on_progress, poll_s, timeout, raise_on_failure)
+
+    def download_sequence(self, job_id: str, kind: ResultKind, out: str | Path) -> Path:
+        """A sequence job's result.glb (animated: a morph target per frame) or result.json."""
+        return self._stream(f"/v1/sequence-jobs/{job_id}/result.{kind}", Path(out))
 
     # ------------------------------------------------------------------ downloads
     def download(self, job_id: str, kind: ResultKind, out: str | Path) -> Path:
@@ -349,3 +427,19 @@ class Client:
         finally:
             tmp.unlink(missing_ok=True)
         return out
+
+
+def _poll(fetch, job_id: str, on_progress, poll_s: float, timeout: float | None, raise_on_failure: bool):
+    deadline = None if timeout is None else time.monotonic() + timeout
+    while True:
+        job = fetch(job_id)
+        if on_progress is not None:
+            on_progress(job)
+        if job.done:
+            if raise_on_failure and job.status is not JobStatus.SUCCEEDED:
+                raise JobFailed(job)
+            return job
+        pause = min(poll_s, job.retry_after)
+        if deadline is not None and time.monotonic() + pause > deadline:
+            raise TimeoutError(f"job {job_id} still {job.status.value} after {timeout} s")
+        time.sleep(pause)

@@ -74,12 +74,21 @@ OwnerDep = Annotated[str, Depends(require_api_key)]
 """Who is calling: rows of another owner are answered as if they did not exist (404)."""
 
 
+async def _job_of_kind(kind: str, job_id: str, services: Services, owner: str) -> JobRecord:
+    job = await asyncio.to_thread(services.store.get_job, job_id, owner=owner, kind=kind) if is_id(job_id) else None
+    if job is None:
+        raise not_found("job" if kind == "registration" else "sequence job", job_id)
+    return job
+
+
 async def valid_job(job_id: Annotated[str, Path(description="A job id.")], services: ServicesDep,
                     owner: OwnerDep) -> JobRecord:
-    job = await asyncio.to_thread(services.store.get_job, job_id, owner=owner) if is_id(job_id) else None
-    if job is None:
-        raise not_found("job", job_id)
-    return job
+    return await _job_of_kind("registration", job_id, services, owner)
+
+
+async def valid_sequence_job(job_id: Annotated[str, Path(description="A sequence job id.")], services: ServicesDep,
+                             owner: OwnerDep) -> JobRecord:
+    return await _job_of_kind("sequence", job_id, services, owner)
 
 
 async def valid_geometry(geometry_id: Annotated[str, Path(description="A geometry id.")],
@@ -92,4 +101,5 @@ async def valid_geometry(geometry_id: Annotated[str, Path(description="A geometr
 
 
 JobDep = Annotated[JobRecord, Depends(valid_job)]
+SequenceJobDep = Annotated[JobRecord, Depends(valid_sequence_job)]
 GeometryDep = Annotated[GeometryRecord, Depends(valid_geometry)]

@@ -1,4 +1,5 @@
-"""Result writers: the deformed source as binary glTF, and the result JSON.
+"""Result writers: the deformed source as binary glTF, and the result JSON; for a sequence job the
+animated GLB (service.gltf_animation) and the per-frame JSON.
 
 The GLB keeps the source's vertex count and order exactly: one primitive, no merging,
 no reordering (trimesh with process=False); triangles when the source had faces, a glTF
@@ -14,6 +15,7 @@ import numpy as np
 import trimesh
 
 from .atomic import atomic_write, atomic_write_bytes
+from .gltf_animation import animated_glb_bytes
 
 
 def glb_bytes(vertices: np.ndarray, faces: np.ndarray | None) -> bytes:
@@ -72,3 +74,35 @@ def json_safe(value: Any) -> Any:
     if isinstance(value, (np.floating, float)):
         return float(value) if np.isfinite(value) else None
     return value
+
+
+def sequence_document(result, metrics: dict[str, Any]) -> dict[str, Any]:
+    """A solver.SequenceResult as the sequence job's result.json (per frame, then the trajectories)."""
+    doc: dict[str, Any] = {
+        "template": {"vertices": np.asarray(result.template_vertices, dtype=np.float64).tolist()},
+        "frames": [{
+            "vertices": np.asarray(f.vertices, dtype=np.float64).tolist(),
+            "correspondences": {"target_points": np.asarray(f.target_points, dtype=np.float64).tolist(),
+                                "weights": np.asarray(f.weights, dtype=np.float64).tolist()},
+            "metrics": json_safe(m),
+        } for f, m in zip(result.frames, metrics["frames"])],
+        "node_trajectories": np.asarray(result.node_trajectories, dtype=np.float64).tolist(),
+        "node_rest": np.asarray(result.node_rest, dtype=np.float64).tolist(),
+        "metrics": json_safe({k: v for k, v in metrics.items() if k != "frames"}),
+    }
+    if result.template_origin is not None:  # an urshape: where each template point came from
+        doc["template"]["origin"] = np.asarray(result.template_origin, dtype=np.int64).tolist()
+    return doc
+
+
+def write_sequence_results(glb_path: Path, json_path: Path, result, metrics: dict[str, Any],
+                           frame_rate: float) -> dict[str, str]:
+    """Atomically write the animated GLB and result.json of a sequence; returns their SHA-256 digests."""
+    frames = np.stack([f.vertices for f in result.frames])
+    glb = animated_glb_bytes(result.template_vertices, result.template_faces, frames, frame_rate)
+    doc = sequence_document(result, metrics)
+
+    def write(fh: BinaryIO) -> None:
+        fh.write(json.dumps(doc, allow_nan=False, separators=(",", ":")).encode("utf-8"))
+
+    return {"glb": atomic_write_bytes(Path(glb_path), glb), "json": atomic_write(Path(json_path), write)}

@@ -70,6 +70,12 @@ class JobRecord:
     results_expired: bool
     owner: str = ""
     """The SHA-256 of the API key that submitted it ('' when the service runs without keys)."""
+    kind: str = "registration"
+    """"registration" (a source onto a target) or "sequence" (a template through frames)."""
+    frame_ids: list[str] | None = None
+    """A sequence job's frame geometries, in time order; its template is `source_id` ('' for none)."""
+    frame_rate: float | None = None
+    """A sequence job's animation speed in the result GLB, frames per second."""
 
 
 @dataclass(frozen=True)

@@ -217,7 +217,17 @@ class Runner:
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
 
-    def _spec(self, job: JobRecord) -> worker.JobSpec:
+    def _spec(self, job: JobRecord) -> worker.JobSpec | worker.SequenceJobSpec:
+        if job.kind == "sequence":
+            return worker.SequenceJobSpec(
+                job_id=job.id, db_path=str(self._layout.db_path),
+                template_path=str(self._layout.geometry_path(job.source_id)) if job.source_id else None,
+                frame_paths=tuple(str(self._layout.geometry_path(g)) for g in job.frame_ids or ()),
+                params=job.params, frame_rate=job.frame_rate or 10.0,
+                glb_path=str(self._layout.result_path(job.id, "glb")),
+                json_path=str(self._layout.result_path(job.id, "json")),
+                progress_interval_s=self._settings.progress_interval_s,
+            )
         return worker.JobSpec(
             job_id=job.id, db_path=str(self._layout.db_path),
             source_path=str(self._layout.geometry_path(job.source_id)),

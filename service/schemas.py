@@ -7,7 +7,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from solver import RegistrationParams
+from solver import RegistrationParams, SequenceParams
 
 from .records import GeometryRecord, JobRecord, JobStatus
 
@@ -42,6 +42,17 @@ class JobCreate(_Request):
     target: str = Field(description="Geometry id of the surface to deform onto.")
     params: RegistrationParams = Field(default_factory=RegistrationParams)
     landmarks: LandmarksIn | None = None
+
+
+class SequenceJobCreate(_Request):
+    """A template tracked through an ordered list of frames (solver.register_sequence)."""
+
+    template: str | None = Field(None, description=(
+        "Geometry id of the template to deform into every frame; null takes the first frame, or, with "
+        "params.urshape, builds an urshape (a point cloud) from all frames."))
+    frames: list[str] = Field(min_length=1, description="Geometry ids of the frames, in time order (ids may repeat).")
+    params: SequenceParams = Field(default_factory=SequenceParams)
+    frame_rate: float = Field(10.0, gt=0, le=1000, description="Frames per second of the animation in result.glb.")
 
 
 class GeometryOut(BaseModel):
@@ -121,6 +132,65 @@ class JobOut(BaseModel):
         )
 
 
+class SequenceProgressOut(BaseModel):
+    stage: str = Field(description='"first" (the full registration of the first frame), "track", "refine" or '
+                                   '"finalize"')
+    frames_done: int = Field(description="Frames tracked so far (all of them once the refinement runs).")
+    num_frames: int
+    refine_pass: int | None = Field(description='The refinement pass, during stage "refine".')
+    iteration: int
+    energy: float | None
+    fraction: float = Field(ge=0, le=1)
+
+
+class SequenceJobLinks(BaseModel):
+    self: str
+    result_glb: str = Field(description="The template with a morph target per frame and an animation over them.")
+    result_json: str = Field(description="Per frame: vertices, correspondences, metrics; the node trajectories.")
+    viewer: str = Field(description="A page that plays the result in the browser (enter the API key there).")
+
+
+class SequenceJobOut(BaseModel):
+    id: str
+    status: JobStatus
+    template: str | None
+    frames: list[str]
+    params: SequenceParams
+    frame_rate: float
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+    attempts: int = Field(description="Runs started so far (a run is repeated when its worker dies).")
+    cancel_requested: bool
+    progress: SequenceProgressOut | None
+    error: JobErrorOut | None = Field(description="Why the job failed, or why an earlier run was repeated.")
+    metrics: dict[str, Any] | None = Field(description="num_frames, num_nodes, timings, energy_history, and per "
+                                                       "frame: residuals, matched fraction, energies.")
+    results_expired: bool
+    links: SequenceJobLinks
+
+    @classmethod
+    def of(cls, rec: JobRecord) -> "SequenceJobOut":
+        base = f"/v1/sequence-jobs/{rec.id}"
+        return cls(
+            id=rec.id, status=rec.status, template=rec.source_id or None, frames=list(rec.frame_ids or []),
+            params=stored_params(rec.params, SequenceParams), frame_rate=rec.frame_rate or 10.0,
+            created_at=_time(rec.created_at), started_at=_time(rec.started_at),
+            finished_at=_time(rec.finished_at), attempts=rec.attempts,
+            cancel_requested=rec.stop_requested is not None and not rec.status.is_terminal,
+            progress=SequenceProgressOut.model_validate(rec.progress) if rec.progress else None,
+            error=JobErrorOut.model_validate(rec.error) if rec.error else None,
+            metrics=rec.metrics, results_expired=rec.results_expired,
+            links=SequenceJobLinks(self=base, result_glb=f"{base}/result.glb", result_json=f"{base}/result.json",
+                                   viewer=f"/viewer/sequence-jobs/{rec.id}"),
+        )
+
+
+class SequenceJobList(BaseModel):
+    items: list[SequenceJobOut]
+    next_cursor: str | None = Field(description="Pass as ?cursor= for the next (older) page; null on the last.")
+
+
 class JobList(BaseModel):
     items: list[JobOut]
     next_cursor: str | None = Field(description="Pass as ?cursor= for the next (older) page; null on the last.")
@@ -147,14 +217,14 @@ class Problem(BaseModel):
     errors: list[dict[str, Any]] | None = None
 
 
-def stored_params(params: dict[str, Any]) -> RegistrationParams:
+def stored_params(params: dict[str, Any], model: type[BaseModel] = RegistrationParams):
     """A job's params as stored at submission; a job stored by an older solver version still shows
     (fields the solver no longer has are dropped rather than failing the whole response)."""
     try:
-        return RegistrationParams.model_validate(params)
+        return model.model_validate(params)
     except ValidationError:
-        known = {k: v for k, v in params.items() if k in RegistrationParams.model_fields}
-        return RegistrationParams.model_construct(**known)
+        known = {k: v for k, v in params.items() if k in model.model_fields}
+        return model.model_construct(**known)
 
 
 def _time(ts: float | None) -> datetime | None:

@@ -1,4 +1,5 @@
-"""`deformreg register-sequence`: a sequence registered locally, no server.
+"""`deformreg register-sequence`: a sequence registered locally, no server; and `deformreg submit
+--sequence`, the same on a server (a sequence job).
 
     deformreg register-sequence FRAME [FRAME ...] [--template T] [--urshape] [--params P.json]
                                 [-o OUT.json] [--npz OUT.npz]
@@ -19,6 +20,7 @@ import sys
 from pathlib import Path
 
 EXIT_ERROR = 1
+EXIT_USAGE = 2
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
@@ -76,6 +78,70 @@ def run(args: argparse.Namespace) -> int:
                             node_trajectories=result.node_trajectories,
                             template_vertices=result.template_vertices)
     print(f"wrote {args.output}" + (f" and {args.npz}" if args.npz else ""))
+    return 0
+
+
+def submit(args: argparse.Namespace) -> int:
+    """`deformreg submit --sequence FRAME ... [--template T] [--urshape] [--wait]`: a sequence job on a server."""
+    from .client import Client, ServiceError
+    from .terminal import ProgressLine
+
+    try:
+        params = json.loads(Path(args.params).read_text()) if args.params else {}
+    except (OSError, ValueError) as exc:
+        print(f"deformreg: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    if args.urshape:
+        params["urshape"] = True
+    line = ProgressLine()
+    job_id = None
+    with Client(args.server, api_key=args.api_key) as client:
+        try:
+            template = client.upload(Path(args.template)) if args.template else None
+            frames = [client.upload(Path(f)) for f in args.inputs]
+            print(f"uploaded {len(frames)} frames" + (f" and the template {args.template}" if template else ""),
+                  file=sys.stderr)
+            job = client.submit_sequence(frames, template, params, frame_rate=args.frame_rate)
+            job_id = job.id
+            print(f"sequence job {job_id}: {job.status.value}", file=sys.stderr)
+            if not args.wait:
+                print(job_id)
+                return 0
+
+            def show(j) -> None:
+                p = j.progress
+                if p:
+                    line.update(f"{p.stage} {p.frames_done}/{p.num_frames}", 0, 1, p.iteration, p.energy, p.fraction)
+
+            job = client.wait_sequence(job_id, on_progress=show)
+            line.close()
+            if job.status.value != "succeeded":
+                detail = f": {job.error.detail}" if job.error else ""
+                print(f"deformreg: sequence job {job_id} {job.status.value}{detail}", file=sys.stderr)
+                return EXIT_ERROR
+            stem = Path(args.inputs[0]).stem
+            glb = Path(args.output or f"{stem}-sequence.glb")
+            doc = Path(args.json_out or glb.with_suffix(".json"))
+            client.download_sequence(job_id, "glb", glb)
+            client.download_sequence(job_id, "json", doc)
+        except ServiceError as exc:
+            line.close()
+            print(f"deformreg: {exc}", file=sys.stderr)
+            return EXIT_ERROR
+        except KeyboardInterrupt:
+            line.close()
+            if job_id is not None:
+                try:
+                    client.cancel_sequence(job_id)
+                    print(f"cancelled sequence job {job_id}", file=sys.stderr)
+                except ServiceError as exc:
+                    print(f"could not cancel sequence job {job_id}: {exc}", file=sys.stderr)
+            return 130
+    frames_metrics = (job.metrics or {}).get("frames") or []
+    means = [f.get("residual_mean") for f in frames_metrics if f.get("residual_mean") is not None]
+    print(f"sequence job {job_id} succeeded: {len(frames_metrics)} frames, mean residual "
+          f"{sum(means) / len(means) if means else float('nan'):.4g}; wrote {glb} (animated) and {doc}")
+    print(f"view it at {args.server.rstrip('/')}{job.links.get('viewer', '')}", file=sys.stderr)
     return 0
 
 

@@ -57,7 +57,10 @@ CREATE TABLE IF NOT EXISTS jobs (
     results_expired INTEGER NOT NULL DEFAULT 0,
     worker_pid      INTEGER,
     owner           TEXT NOT NULL DEFAULT '',
-    result_bytes    INTEGER NOT NULL DEFAULT 0
+    result_bytes    INTEGER NOT NULL DEFAULT 0,
+    kind            TEXT NOT NULL DEFAULT 'registration',
+    frame_ids       TEXT,
+    frame_rate      REAL
 );
 CREATE INDEX IF NOT EXISTS jobs_status ON jobs (status, seq);
 """
@@ -70,10 +73,15 @@ CREATE INDEX IF NOT EXISTS geometries_owner ON geometries (owner);
 ADDED_COLUMNS = {
     # table: [(column, declaration)] added after the first release; old databases get them on open
     "geometries": [("owner", "TEXT NOT NULL DEFAULT ''")],
-    "jobs": [("owner", "TEXT NOT NULL DEFAULT ''"), ("result_bytes", "INTEGER NOT NULL DEFAULT 0")],
+    "jobs": [("owner", "TEXT NOT NULL DEFAULT ''"), ("result_bytes", "INTEGER NOT NULL DEFAULT 0"),
+             ("kind", "TEXT NOT NULL DEFAULT 'registration'"), ("frame_ids", "TEXT"), ("frame_rate", "REAL")],
 }
 
 _UNFINISHED = (JobStatus.QUEUED.value, JobStatus.RUNNING.value)
+
+_USES = ("(j.source_id = {g} OR j.target_id = {g}"
+         " OR EXISTS (SELECT 1 FROM json_each(COALESCE(j.frame_ids, '[]')) WHERE value = {g}))")
+"""SQL: job row `j` uses geometry {g} as its source, target or one of its frames (a sequence job)."""
 
 
 class IdempotencyConflict(Exception):
@@ -186,7 +194,7 @@ class JobStore:
         with self._write() as c:
             rows = c.execute(
                 "SELECT g.id FROM geometries g WHERE g.created_at < ? AND NOT EXISTS ("
-                " SELECT 1 FROM jobs j WHERE j.status IN (?, ?) AND (j.source_id = g.id OR j.target_id = g.id))",
+                " SELECT 1 FROM jobs j WHERE j.status IN (?, ?) AND " + _USES.format(g="g.id") + ")",
                 (created_before, *_UNFINISHED)).fetchall()
             ids = [r["id"] for r in rows]
             c.executemany("DELETE FROM geometries WHERE id = ?", [(i,) for i in ids])
@@ -199,8 +207,8 @@ class JobStore:
         """
         with self._write() as c:
             busy = c.execute(
-                "SELECT id FROM jobs WHERE status IN (?, ?) AND (source_id = ? OR target_id = ?) LIMIT 1",
-                (*_UNFINISHED, geometry_id, geometry_id)).fetchone()
+                "SELECT j.id FROM jobs j WHERE j.status IN (:queued, :running) AND " + _USES.format(g=":gid")
+                + " LIMIT 1", {"gid": geometry_id, "queued": _UNFINISHED[0], "running": _UNFINISHED[1]}).fetchone()
             if busy is not None:
                 raise GeometryInUse(busy["id"])
             return c.execute("DELETE FROM geometries WHERE id = ?", (geometry_id,)).rowcount > 0
@@ -208,8 +216,13 @@ class JobStore:
     # ----------------------------------------------------------------------- jobs
     def create_job(self, *, job_id: str, source_id: str, target_id: str, params: dict,
                    landmarks: dict | None, idempotency_key: str | None, request_hash: str,
-                   max_queued: int, owner: str = "", max_active: int | None = None) -> tuple[JobRecord, bool]:
+                   max_queued: int, owner: str = "", max_active: int | None = None,
+                   kind: str = "registration", frame_ids: list[str] | None = None,
+                   frame_rate: float | None = None) -> tuple[JobRecord, bool]:
         """Insert a queued job for `owner`; returns (job, created). With a known Idempotency-Key, the earlier job.
+
+        A sequence job (kind "sequence") has its template as `source_id` ('' for none), no target ('')
+        and its frames, in order, in `frame_ids`; `frame_rate` is its animation's frames per second.
 
         Idempotency keys are per owner (stored prefixed with the owner), so one key's jobs are
         never found through another's. The geometries must exist and be the owner's (GeometryGone).
@@ -223,7 +236,7 @@ class JobStore:
                     if row["request_hash"] != request_hash:
                         raise IdempotencyConflict(row["id"])
                     return _job(row), False
-            for gid in (source_id, target_id):
+            for gid in dict.fromkeys(g for g in (source_id, target_id, *(frame_ids or ())) if g):
                 if c.execute("SELECT 1 FROM geometries WHERE id = ? AND owner = ?", (gid, owner)).fetchone() is None:
                     raise GeometryGone(gid)
             queued = c.execute("SELECT COUNT(*) FROM jobs WHERE status = ?", (JobStatus.QUEUED.value,)).fetchone()[0]
@@ -236,22 +249,27 @@ class JobStore:
                     raise TooManyJobs(max_active)
             c.execute(
                 "INSERT INTO jobs (id, status, source_id, target_id, params, landmarks, idempotency_key,"
-                " request_hash, created_at, owner) VALUES (?,?,?,?,?,?,?,?,?,?)",
+                " request_hash, created_at, owner, kind, frame_ids, frame_rate) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?)",
                 (job_id, JobStatus.QUEUED.value, source_id, target_id, json.dumps(params),
-                 _dumps(landmarks), scoped_key, request_hash, time.time(), owner))
+                 _dumps(landmarks), scoped_key, request_hash, time.time(), owner, kind, _dumps(frame_ids),
+                 frame_rate))
             return _job(c.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()), True
 
-    def get_job(self, job_id: str, *, owner: str | None = None) -> JobRecord | None:
-        """The job, or None when there is none (or, given an owner, when it is someone else's)."""
+    def get_job(self, job_id: str, *, owner: str | None = None, kind: str | None = None) -> JobRecord | None:
+        """The job, or None when there is none (or, given an owner, when it is someone else's; given a
+        kind, when it is of another kind)."""
         row = self._one("SELECT * FROM jobs WHERE id = ?", (job_id,))
-        if row is None or (owner is not None and row["owner"] != owner):
+        if row is None or (owner is not None and row["owner"] != owner) or (kind is not None and row["kind"] != kind):
             return None
         return _job(row)
 
-    def list_jobs(self, *, limit: int, before_seq: int | None = None,
-                  status: JobStatus | None = None, owner: str | None = None) -> list[JobRecord]:
+    def list_jobs(self, *, limit: int, before_seq: int | None = None, status: JobStatus | None = None,
+                  owner: str | None = None, kind: str | None = None) -> list[JobRecord]:
         """Newest first; `before_seq` is the cursor (the seq of the last job of the previous page)."""
         sql, args = "SELECT * FROM jobs WHERE 1=1", []
+        if kind is not None:
+            sql += " AND kind = ?"
+            args.append(kind)
         if owner is not None:
             sql += " AND owner = ?"
             args.append(owner)
@@ -417,5 +435,5 @@ def _job(row: sqlite3.Row) -> JobRecord:
         attempts=row["attempts"], progress=_loads(row["progress"]), error=_loads(row["error"]),
         metrics=_loads(row["metrics"]), stop_requested=StopReason(stop) if stop else None,
         result_etags=_loads(row["result_etags"]), results_expired=bool(row["results_expired"]),
-        owner=row["owner"],
+        owner=row["owner"], kind=row["kind"], frame_ids=_loads(row["frame_ids"]), frame_rate=row["frame_rate"],
     )

@@ -1,6 +1,7 @@
 """The job function that runs in a solver process (never in the service's event loop).
 
-run_job(spec) loads the stored geometries, calls solver.register with a progress callback
+run_job(spec) loads the stored geometries, calls solver.register (or, for a SequenceJobSpec,
+solver.register_sequence) with a progress callback
 that writes throttled progress to the store and stops the solve when the service has
 flagged the job (cancel or timeout), then writes result.glb and result.json atomically
 and returns their ETags and the metrics. The service changes the job's status.
@@ -39,6 +40,21 @@ class JobSpec:
 
 
 @dataclass(frozen=True)
+class SequenceJobSpec:
+    """A sequence job: the template (None: from the frames) and the frames, in time order."""
+
+    job_id: str
+    db_path: str
+    template_path: str | None
+    frame_paths: tuple[str, ...]
+    params: dict[str, Any]
+    frame_rate: float
+    glb_path: str
+    json_path: str
+    progress_interval_s: float
+
+
+@dataclass(frozen=True)
 class JobOutcome:
     metrics: dict[str, Any]
     etags: dict[str, str]
@@ -59,29 +75,50 @@ def warm_up() -> int:
     return os.getpid()
 
 
-def run_job(spec: JobSpec) -> JobOutcome:
+def run_job(spec: JobSpec | SequenceJobSpec) -> JobOutcome:
+    """Run one job of either kind in this process; its outcome, or the solver's typed exception."""
     store = JobStore(Path(spec.db_path), create=False)
     try:
         store.set_worker_pid(spec.job_id, os.getpid())
         _remove_stale_temp_files(Path(spec.glb_path).parent)
-        source = load_stored(Path(spec.source_path))
-        target = load_stored(Path(spec.target_path))
-        params = solver.RegistrationParams.model_validate(spec.params)
-        landmarks = None
-        if spec.landmarks is not None:
-            landmarks = (np.asarray(spec.landmarks["source_indices"], dtype=np.int64),
-                         np.asarray(spec.landmarks["target_points"], dtype=np.float64))
-        reporter = _ProgressReporter(store, spec.job_id, spec.progress_interval_s)
-        result = solver.register(source, target, params=params, landmarks=landmarks, progress=reporter)
-        reporter.final()
-        metrics = export.json_safe(result.metrics())
-        glb_etag = export.write_glb(Path(spec.glb_path), result.vertices, source.faces)
-        json_etag = export.write_result_json(Path(spec.json_path), result.vertices, result.target_points,
-                                             result.weights, metrics)
-        size = Path(spec.glb_path).stat().st_size + Path(spec.json_path).stat().st_size
-        return JobOutcome(metrics=metrics, etags={"glb": glb_etag, "json": json_etag}, result_bytes=size)
+        if isinstance(spec, SequenceJobSpec):
+            return _run_sequence(spec, store)
+        return _run_registration(spec, store)
     finally:
         store.close()
+
+
+def _run_sequence(spec: SequenceJobSpec, store: JobStore) -> JobOutcome:
+    template = load_stored(Path(spec.template_path)) if spec.template_path else None
+    frames = [load_stored(Path(p)) for p in spec.frame_paths]
+    params = solver.SequenceParams.model_validate(spec.params)
+    reporter = _SequenceProgressReporter(store, spec.job_id, spec.progress_interval_s)
+    result = solver.register_sequence(template, frames, params, progress=reporter)
+    reporter.final()
+    metrics = export.json_safe(result.metrics())
+    etags = export.write_sequence_results(Path(spec.glb_path), Path(spec.json_path), result, metrics,
+                                          spec.frame_rate)
+    size = Path(spec.glb_path).stat().st_size + Path(spec.json_path).stat().st_size
+    return JobOutcome(metrics=metrics, etags=etags, result_bytes=size)
+
+
+def _run_registration(spec: JobSpec, store: JobStore) -> JobOutcome:
+    source = load_stored(Path(spec.source_path))
+    target = load_stored(Path(spec.target_path))
+    params = solver.RegistrationParams.model_validate(spec.params)
+    landmarks = None
+    if spec.landmarks is not None:
+        landmarks = (np.asarray(spec.landmarks["source_indices"], dtype=np.int64),
+                     np.asarray(spec.landmarks["target_points"], dtype=np.float64))
+    reporter = _ProgressReporter(store, spec.job_id, spec.progress_interval_s)
+    result = solver.register(source, target, params=params, landmarks=landmarks, progress=reporter)
+    reporter.final()
+    metrics = export.json_safe(result.metrics())
+    glb_etag = export.write_glb(Path(spec.glb_path), result.vertices, source.faces)
+    json_etag = export.write_result_json(Path(spec.json_path), result.vertices, result.target_points,
+                                         result.weights, metrics)
+    size = Path(spec.glb_path).stat().st_size + Path(spec.json_path).stat().st_size
+    return JobOutcome(metrics=metrics, etags={"glb": glb_etag, "json": json_etag}, result_bytes=size)
 
 
 class _ProgressReporter:
@@ -103,6 +140,9 @@ class _ProgressReporter:
             "iteration": int(p.iteration), "energy": export.json_safe(float(p.energy)),
             "fraction": float(min(max(p.fraction, 0.0), 1.0)),
         }
+        self._write_throttled()
+
+    def _write_throttled(self) -> None:
         now = time.monotonic()
         if now - self._last_write >= self._interval:
             self._store.set_progress(self._job_id, self._latest)
@@ -111,6 +151,24 @@ class _ProgressReporter:
     def final(self) -> None:
         if self._latest is not None:
             self._store.set_progress(self._job_id, {**self._latest, "fraction": 1.0})
+
+
+class _SequenceProgressReporter(_ProgressReporter):
+    """register_sequence's progress callback: the same stop check and throttling, progress counted in frames."""
+
+    def __call__(self, p: solver.SequenceProgress) -> None:
+        reason = self._store.stop_reason(self._job_id)
+        if reason is not None:
+            raise JobStopped(reason.value)
+        tracking = p.stage in ("first", "track")
+        self._latest = {
+            "stage": p.stage, "num_frames": int(p.num_frames),
+            "frames_done": int(p.frame) + 1 if tracking else int(p.num_frames),
+            "refine_pass": int(p.frame) if p.stage == "refine" else None,
+            "iteration": int(p.iteration), "energy": export.json_safe(float(p.energy)),
+            "fraction": float(min(max(p.fraction, 0.0), 1.0)),
+        }
+        self._write_throttled()
 
 
 def _remove_stale_temp_files(job_dir: Path) -> None:

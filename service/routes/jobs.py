@@ -44,11 +44,25 @@ async def create_job(
     landmarks = checked_landmarks(body.landmarks, source, settings.max_landmarks)
     params = body.params.model_dump(mode="json")
     request_hash = hashlib.sha256(body.model_dump_json().encode()).hexdigest()
+    job, created = await queue_job(services, owner, idempotency_key, job_id=new_id(), source_id=source.id,
+                                   target_id=target.id, params=params, landmarks=landmarks,
+                                   request_hash=request_hash)
+    if not created:
+        response.headers["Idempotent-Replayed"] = "true"
+    out = JobOut.of(job)
+    response.headers["Location"] = out.links.self
+    _status_headers(response, out, settings.retry_after_s)
+    return out
+
+
+async def queue_job(services, owner: str, idempotency_key: str | None, **job):
+    """Insert a queued job (any kind) under the service's limits; the store's refusals as problems.
+    Returns (job record, created); wakes the runner for a new job."""
+    settings = services.settings
     try:
-        job, created = await asyncio.to_thread(
-            store.create_job, job_id=new_id(), source_id=source.id, target_id=target.id, params=params,
-            landmarks=landmarks, idempotency_key=idempotency_key, request_hash=request_hash,
-            max_queued=settings.max_queued_jobs, owner=owner, max_active=settings.max_active_jobs_per_key)
+        record, created = await asyncio.to_thread(
+            services.store.create_job, **job, idempotency_key=idempotency_key, max_queued=settings.max_queued_jobs,
+            owner=owner, max_active=settings.max_active_jobs_per_key)
     except IdempotencyConflict as exc:
         raise ProblemError(409, f"Idempotency-Key was already used for job {exc.job_id} with a different "
                                 "request body", title="Idempotency key reused") from None
@@ -62,12 +76,7 @@ async def create_job(
                                 "to finish", title="Too many jobs", headers={"Retry-After": "30"}) from None
     if created:
         services.runner.notify()
-    else:
-        response.headers["Idempotent-Replayed"] = "true"
-    out = JobOut.of(job)
-    response.headers["Location"] = out.links.self
-    _status_headers(response, out, settings.retry_after_s)
-    return out
+    return record, created
 
 
 @router.get("", response_model=JobList, responses=_PROBLEMS, summary="List jobs, newest first")
@@ -77,7 +86,7 @@ async def list_jobs(
     cursor: Annotated[str | None, Query(pattern=r"^[0-9]{1,18}$", description="next_cursor of the previous page")] = None,
     status: JobStatus | None = None,
 ) -> JobList:
-    jobs = await asyncio.to_thread(services.store.list_jobs, limit=limit + 1,
+    jobs = await asyncio.to_thread(services.store.list_jobs, limit=limit + 1, kind="registration",
                                    before_seq=int(cursor) if cursor else None, status=status, owner=owner)
     page = jobs[:limit]
     next_cursor = str(page[-1].seq) if len(jobs) > limit else None
@@ -94,41 +103,52 @@ async def get_job(job: JobDep, response: Response, services: ServicesDep) -> Job
 @router.delete("/{job_id}", response_model=JobOut, responses={**_PROBLEMS, 202: {"model": JobOut}},
                summary="Cancel a job: a queued one at once (200), a running one at its next iteration (202)")
 async def cancel_job(job: JobDep, response: Response, services: ServicesDep) -> JobOut:
+    return JobOut.of(await stop_job(job, response, services))
+
+
+async def stop_job(job, response: Response, services):
+    """DELETE of any job kind: 200 when a queued job is cancelled at once, 202 when a running one is flagged
+    (it stops at its next iteration); 409 when it has already finished. Returns the updated record."""
     if job.status.is_terminal:
         raise ProblemError(409, f"the job has already {job.status.value}; nothing to cancel", title="Job finished")
     updated = await asyncio.to_thread(services.store.request_stop, job.id, StopReason.CANCEL)
     services.runner.notify()
-    out = JobOut.of(updated)
-    if out.status is JobStatus.CANCELLED:
+    if updated.status is JobStatus.CANCELLED:
         response.status_code = 200
-    elif out.status.is_terminal:
-        raise ProblemError(409, f"the job has already {out.status.value}; nothing to cancel", title="Job finished")
+    elif updated.status.is_terminal:
+        raise ProblemError(409, f"the job has already {updated.status.value}; nothing to cancel",
+                           title="Job finished")
     else:
         response.status_code = 202
-        _status_headers(response, out, services.settings.retry_after_s)
-    return out
+        response.headers["Retry-After"] = str(services.settings.retry_after_s)
+    return updated
 
 
 def _result(kind: str):
     async def download(job: JobDep, request: Request, services: ServicesDep) -> Response:
-        if job.status is not JobStatus.SUCCEEDED:
-            headers = {"Retry-After": str(services.settings.retry_after_s)} if not job.status.is_terminal else None
-            raise ProblemError(409, f"the job is {job.status.value}; results exist once it has succeeded",
-                               title="No result yet" if headers else "No result", headers=headers)
-        if job.results_expired:
-            raise ProblemError(410, "the results were deleted after the retention period", title="Result expired")
-        etag = f'"{job.result_etags[kind]}"'
-        headers = {"ETag": etag, "Cache-Control": "private, max-age=0, must-revalidate"}
-        if _etag_matches(request.headers.get("if-none-match"), etag):
-            return Response(status_code=304, headers=headers)
-        # Open first: an open file survives the retention sweep deleting it mid-download.
-        handle = await asyncio.to_thread(_open_or_none, services.layout.result_path(job.id, kind))
-        if handle is None:
-            raise ProblemError(410, "the result file is gone from the data directory", title="Result missing")
-        headers["Content-Length"] = str(os.fstat(handle.fileno()).st_size)
-        headers["Content-Disposition"] = f'attachment; filename="deformreg-{job.id}.{kind}"'
-        return StreamingResponse(_stream(handle), media_type=MEDIA_TYPES[kind], headers=headers)
+        return await result_response(job, kind, request, services)
     return download
+
+
+async def result_response(job, kind: str, request: Request, services) -> Response:
+    """A finished job's result file (any job kind), streamed, with its ETag; 409 before success, 410 when gone."""
+    if job.status is not JobStatus.SUCCEEDED:
+        headers = {"Retry-After": str(services.settings.retry_after_s)} if not job.status.is_terminal else None
+        raise ProblemError(409, f"the job is {job.status.value}; results exist once it has succeeded",
+                           title="No result yet" if headers else "No result", headers=headers)
+    if job.results_expired:
+        raise ProblemError(410, "the results were deleted after the retention period", title="Result expired")
+    etag = f'"{job.result_etags[kind]}"'
+    headers = {"ETag": etag, "Cache-Control": "private, max-age=0, must-revalidate"}
+    if _etag_matches(request.headers.get("if-none-match"), etag):
+        return Response(status_code=304, headers=headers)
+    # Open first: an open file survives the retention sweep deleting it mid-download.
+    handle = await asyncio.to_thread(_open_or_none, services.layout.result_path(job.id, kind))
+    if handle is None:
+        raise ProblemError(410, "the result file is gone from the data directory", title="Result missing")
+    headers["Content-Length"] = str(os.fstat(handle.fileno()).st_size)
+    headers["Content-Disposition"] = f'attachment; filename="deformreg-{job.id}.{kind}"'
+    return StreamingResponse(_stream(handle), media_type=MEDIA_TYPES[kind], headers=headers)
 
 
 DOWNLOAD_CHUNK = 1 << 20

@@ -1,4 +1,4 @@
-"""GET /viewer/jobs/{id}: the result viewer, a static page (viewer/ in the repository, built into
+"""GET /viewer/jobs/{id} and /viewer/sequence-jobs/{id}: the result viewer, a static page (viewer/ in the repository, built into
 service/static/viewer/). The page holds no data and needs no key: it reads the job through the
 public API with the key typed into it. Its assets are at /static/viewer/.
 """
@@ -32,6 +32,18 @@ router = APIRouter(include_in_schema=False)
 async def viewer_page(job_id: str) -> HTMLResponse:
     if not is_id(job_id):
         raise not_found("job", job_id)
+    return _page()
+
+
+@router.get("/viewer/sequence-jobs/{job_id}", response_class=HTMLResponse)
+async def sequence_viewer_page(job_id: str) -> HTMLResponse:
+    """The same page; from its path it reads the sequence job and shows the frame slider."""
+    if not is_id(job_id):
+        raise not_found("sequence job", job_id)
+    return _page()
+
+
+def _page() -> HTMLResponse:
     return HTMLResponse((VIEWER_DIR / "index.html").read_text(encoding="utf-8"), headers=SECURITY_HEADERS)
 
 

@@ -273,7 +273,8 @@ class Page:
 
     def pixel_stats(self, png: bytes, background: tuple[int, int, int], tolerance: int = 24) -> dict[str, Any]:
         """Decode a PNG in the page (its own decoder) and count the pixels unlike `background`:
-        {"width", "height", "fraction", "mean": [r, g, b] of those pixels or None}."""
+        {"width", "height", "fraction", "mean": [r, g, b] of those pixels or None, "centroid": [x, y] of
+        those pixels (in image pixels) or None}."""
         r, g, b = background
         script = f"""new Promise((resolve, reject) => {{
           const img = new Image();
@@ -283,14 +284,15 @@ class Page:
             const ctx = c.getContext('2d');
             ctx.drawImage(img, 0, 0);
             const d = ctx.getImageData(0, 0, c.width, c.height).data;
-            let n = 0, sr = 0, sg = 0, sb = 0;
+            let n = 0, sr = 0, sg = 0, sb = 0, sx = 0, sy = 0;
             for (let i = 0; i < d.length; i += 4) {{
               if (Math.abs(d[i] - {r}) + Math.abs(d[i + 1] - {g}) + Math.abs(d[i + 2] - {b}) > {tolerance}) {{
                 n++; sr += d[i]; sg += d[i + 1]; sb += d[i + 2];
+                const p = i / 4; sx += p % c.width; sy += Math.floor(p / c.width);
               }}
             }}
             resolve({{width: c.width, height: c.height, fraction: n / (c.width * c.height),
-                      mean: n ? [sr / n, sg / n, sb / n] : null}});
+                      mean: n ? [sr / n, sg / n, sb / n] : null, centroid: n ? [sx / n, sy / n] : null}});
           }};
           img.onerror = () => reject(new Error('not a PNG'));
           img.src = 'data:image/png;base64,{base64.b64encode(png).decode()}';

@@ -8,13 +8,16 @@ missing browser fails instead of hiding the tests.
 from __future__ import annotations
 
 import os
+import time
 from pathlib import Path
 
 import httpx
+import numpy as np
 import pytest
+import trimesh
 
 from .browser import Browser, find_chromium
-from .helpers import ENDLESS, FAST, REPO, submit, upload_pair, wait_for
+from .helpers import ENDLESS, FAST, REPO, ply_bytes, sphere, submit, upload, upload_pair, wait_for
 
 ARTIFACTS = REPO / "tests" / "artifacts"
 VIEWER_BACKGROUND = (244, 245, 247)
@@ -153,3 +156,57 @@ def test_viewer_waits_for_a_queued_job_then_shows_it(shared_server, browser):
     page.wait_for("document.body.dataset.state === 'ready'", timeout=30)
     assert _canvas(page)["fraction"] > 0.05
     assert page.errors == [] and page.blocked == []
+
+
+def test_viewer_plays_a_sequence_job(shared_server, browser):
+    """/viewer/sequence-jobs/{id}: the slider shows each frame (the deformed template moves and the frame's
+    geometry comes in), play steps through the frames, pause stops, and nothing logs an error."""
+    template = sphere(2)
+    frame_ids = []
+    with shared_server.client() as c:
+        for k in range(4):
+            v = np.asarray(template.vertices).copy()
+            v[:, 0] += 0.3 * k  # each frame further along x: the result visibly moves
+            v[:, 2] *= 1.0 + 0.1 * k
+            r = upload(c, ply_bytes(trimesh.Trimesh(v, template.faces, process=False)), f"frame{k}.ply")
+            frame_ids.append(r.json()["id"])
+        r = c.post("/v1/sequence-jobs", json={"frames": frame_ids, "frame_rate": 8,
+                                              "params": {"registration": FAST}})
+        assert r.status_code == 202, r.text
+        job_id = r.json()["id"]
+        deadline = time.monotonic() + 90
+        while (job := c.get(f"/v1/sequence-jobs/{job_id}").json())["status"] not in ("succeeded", "failed"):
+            assert time.monotonic() < deadline
+            time.sleep(0.1)
+        assert job["status"] == "succeeded", job
+    page = browser.page(allowed_origin=shared_server.url)
+    page.goto(f"{shared_server.url}{job['links']['viewer']}")
+    page.wait_for("document.body.dataset.state === 'ready'", timeout=30)
+    page.wait_for("document.body.dataset.targetFrame === '0'")
+    assert not page.evaluate("document.getElementById('frames-panel').hidden")
+    assert page.evaluate("document.getElementById('frame-slider').max") == "3"
+    assert page.evaluate("document.getElementById('label-source').textContent") == "template"
+    first = _set_layers(page, source=False, target=False, lines=False)
+    assert first["fraction"] > 0.02, first  # geometry, not a blank frame
+    page.screenshot(_artifact("viewer-sequence-0.png"))
+
+    page.evaluate("const s = document.getElementById('frame-slider'); s.value = '3'; "
+                  "s.dispatchEvent(new Event('input'))")
+    page.wait_for("document.body.dataset.targetFrame === '3'")
+    assert page.evaluate("document.getElementById('frame-label').textContent") == "4 of 4"
+    last = _canvas(page, "viewer-sequence-3.png")
+    assert last["fraction"] > 0.02, last
+    assert abs(last["centroid"][0] - first["centroid"][0]) > 5, (first, last)  # the result moved along x
+    with_target = _set_layers(page, target=True)
+    assert with_target["fraction"] >= last["fraction"], with_target
+
+    page.click("#play")
+    assert page.evaluate("document.body.dataset.playing") == "true"
+    page.wait_for("document.body.dataset.frameIndex === '1'", timeout=10)  # 3 -> 0 -> 1 at 8 frames/s
+    page.click("#play")
+    assert page.evaluate("document.body.dataset.playing") == "false"
+    held = page.evaluate("document.body.dataset.frameIndex")
+    time.sleep(0.5)
+    assert page.evaluate("document.body.dataset.frameIndex") == held  # paused
+    assert page.errors == [], page.errors
+    assert page.blocked == []

@@ -106,3 +106,32 @@ def test_register_sequence_command(tmp_path):
         diag = np.linalg.norm(np.ptp(truth, axis=0))
         assert np.linalg.norm(vertices - truth, axis=1).mean() < 0.01 * diag
     assert np.asarray(result["node_trajectories"]).shape[0] == 3
+
+
+def test_submit_sequence_waits_and_downloads_the_animation(make_server, tmp_path):
+    """deformreg submit --sequence: frames uploaded, a sequence job run on the server, the animated GLB
+    (a morph target per frame) and the per-frame JSON downloaded."""
+    import trimesh
+
+    from service.gltf_animation import read_glb
+
+    server = make_server(DEFORMREG_WORKERS=1)
+    template = sphere(2)
+    names = []
+    for k in range(3):
+        v = np.asarray(template.vertices) * [1.0 + 0.05 * k, 1.0, 1.0]
+        name = f"frame{k}.ply"
+        (tmp_path / name).write_bytes(ply_bytes(trimesh.Trimesh(v, template.faces, process=False)))
+        names.append(name)
+    (tmp_path / "seq.json").write_text(json.dumps({"registration": FAST}))
+    wrong = _run(["submit", "frame0.ply", "--server", server.url], tmp_path)
+    assert wrong.returncode == 2 and "--sequence" in wrong.stderr
+    r = _run(["submit", "--sequence", *names, "--server", server.url, "--params", "seq.json", "--wait",
+              "--frame-rate", "5", "-o", "anim.glb"], tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "3 frames" in r.stdout
+    gltf, _ = read_glb((tmp_path / "anim.glb").read_bytes())
+    assert len(gltf["meshes"][0]["primitives"][0]["targets"]) == 3
+    assert gltf["animations"][0]["channels"][0]["target"]["path"] == "weights"
+    doc = json.loads((tmp_path / "anim.json").read_text())
+    assert len(doc["frames"]) == 3 and len(doc["frames"][2]["vertices"]) == len(template.vertices)

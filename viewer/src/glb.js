@@ -1,6 +1,6 @@
-// A minimal reader for the GLB files this service writes (service/export.py): one mesh with one
-// primitive, float32 POSITION, optional indices; mode 4 (triangles) or 0 (points). Node
-// transforms are not applied: the service writes none.
+// A minimal reader for the GLB files this service writes (service/export.py, service/gltf_animation.py):
+// one mesh with one primitive, float32 POSITION, optional indices; mode 4 (triangles) or 0 (points);
+// for sequence results one morph target per frame. Node transforms are not applied: the service writes none.
 
 const GLB_MAGIC = 0x46546c67; // "glTF"
 const CHUNK_JSON = 0x4e4f534a;
@@ -27,7 +27,17 @@ export function parseGlb(buffer) {
   const positions = readAccessor(json, bin, primitive.attributes.POSITION);
   const indices = primitive.indices === undefined ? null : readAccessor(json, bin, primitive.indices);
   const mode = primitive.mode === undefined ? 4 : primitive.mode;
-  return { positions: Float32Array.from(positions), indices: indices ? Uint32Array.from(indices) : null, mode };
+  // a sequence result: one morph target (POSITION displacement) per frame
+  const targets = (primitive.targets || []).map((target) => readAccessor(json, bin, target.POSITION));
+  return { positions: Float32Array.from(positions), indices: indices ? Uint32Array.from(indices) : null, mode, targets };
+}
+
+// The positions of morph target `index` applied with weight 1: base + displacement.
+export function morphed(glb, index) {
+  const out = Float32Array.from(glb.positions);
+  const displacement = glb.targets[index];
+  for (let i = 0; i < out.length; i++) out[i] += displacement[i];
+  return out;
 }
 
 function readAccessor(json, bin, index) {

@@ -2,6 +2,8 @@
 //   GET /v1/jobs/{id}                      parameters, metrics (energy history), status
 //   GET /v1/jobs/{id}/result.glb, .json    deformed source; correspondences and weights
 //   GET /v1/geometries/{id}, /file.glb     source and target (bounds: the diagonal for the scale)
+// At /viewer/sequence-jobs/{id} it plays a sequence job (sequence.js): the template's result in every
+// frame from the animated GLB's morph targets, with a frame slider and play/pause.
 // An API key, when the server wants one, is typed into the page and sent as X-API-Key; it is
 // kept in this tab's memory, or in sessionStorage if asked, and never put in a URL.
 
@@ -15,6 +17,7 @@ import { OrbitControls } from 'three/examples/jsm/controls/OrbitControls.js';
 import { colour, cssGradient, niceCeil, REJECTED } from './colormap.js';
 import { parseGlb } from './glb.js';
 import { energyPlot, fmt } from './plot.js';
+import { showSequence } from './sequence.js';
 
 const KEY_STORAGE = 'deformreg.apiKey';
 const MAX_LINES = 400;
@@ -23,6 +26,8 @@ const TERMINAL = ['succeeded', 'failed', 'cancelled'];
 
 const $ = (id) => document.getElementById(id);
 const jobId = decodeURIComponent(location.pathname.replace(/\/+$/, '').split('/').pop());
+const isSequence = location.pathname.startsWith('/viewer/sequence-jobs/');
+const jobPath = `/v1/${isSequence ? 'sequence-jobs' : 'jobs'}/${encodeURIComponent(jobId)}`;
 let apiKey = sessionStorage.getItem(KEY_STORAGE) || '';
 
 class AuthError extends Error {}
@@ -134,7 +139,7 @@ function addLayer(name, object, visible) {
 // --------------------------------------------------------------------------- residuals
 // Per vertex: distance from the deformed vertex to its matched target point, in % of the
 // source's bounding-box diagonal (the solver's unit). Rejected matches (weight 0) are grey.
-function residualColours(doc, diagonal) {
+function residualColours(doc, diagonal, fixedScale = null) {
   const v = doc.vertices;
   const t = doc.correspondences.target_points;
   const w = doc.correspondences.weights;
@@ -147,13 +152,13 @@ function residualColours(doc, diagonal) {
   }
   matched.sort((a, b) => a - b);
   const p95 = matched.length ? matched[Math.min(matched.length - 1, Math.floor(0.95 * matched.length))] : 0;
-  const scale = niceCeil(p95);
+  const scale = fixedScale || niceCeil(p95);
   const colours = new Float32Array(3 * v.length);
   for (let i = 0; i < v.length; i++) {
     const c = w[i] > 0 ? colour(percent[i] / scale) : REJECTED;
     colours.set(c, 3 * i);
   }
-  return { colours, scale, matched: matched.length };
+  return { colours, scale, matched: matched.length, p95 };
 }
 
 function correspondenceLines(doc) {
@@ -216,11 +221,19 @@ function table(node, rows) {
 }
 
 function showJob(job, diagonal) {
-  $('job-title').textContent = `job ${job.id}`;
+  $('job-title').textContent = `${isSequence ? 'sequence job' : 'job'} ${job.id}`;
   $('job-status').textContent = job.status;
   $('job-status').dataset.status = job.status;
   table($('params'), Object.entries(job.params || {}));
   const m = job.metrics || {};
+  if (isSequence) {  // the per-frame table and the slider come with the result (sequence.js)
+    table($('metrics'), [
+      ['frames', m.num_frames ?? job.frames.length], ['graph nodes', m.num_nodes], ['frame rate', job.frame_rate],
+      ...Object.entries(m.timings || {}).map(([k, v]) => [`${k} (s)`, v]),
+    ].filter(([, v]) => v !== undefined));
+    $('plot').replaceChildren(energyPlot(m.energy_history || []));
+    return;
+  }
   const pct = (x) => (x === null || x === undefined || !diagonal ? null : `${fmt((100 * x) / diagonal)} %`);
   table($('metrics'), [
     ['iterations', m.iterations], ['converged', String(m.converged)],
@@ -249,7 +262,7 @@ async function load() {
   if (loaded) return;
   try {
     setStatus('loading the job…');
-    const job = await api(`/v1/jobs/${encodeURIComponent(jobId)}`);
+    const job = await api(jobPath);
     showJob(job, null);
     if (job.status !== 'succeeded') {
       if (TERMINAL.includes(job.status)) {
@@ -257,7 +270,8 @@ async function load() {
         document.body.dataset.state = 'no-result';
       } else {
         const p = job.progress;
-        setStatus(`the job is ${job.status}${p ? ` (${Math.round(100 * p.fraction)} %)` : ''}; waiting for its result…`);
+        const frames = p && p.num_frames ? `, ${p.frames_done} of ${p.num_frames} frames` : '';
+        setStatus(`the job is ${job.status}${p ? ` (${Math.round(100 * p.fraction)} %${frames})` : ''}; waiting for its result…`);
         setTimeout(load, 2000);
       }
       return;
@@ -265,6 +279,16 @@ async function load() {
     setStatus('loading geometry…');
     // the source and target may have been deleted since the job ran: show the result without them
     const optional = (promise) => promise.catch((error) => { if (error instanceof AuthError) throw error; return null; });
+    if (isSequence) {
+      await showSequence(job, {
+        api, optional, surface, addLayer, residualColours, correspondenceLines, boundsOf, frameCamera, table,
+        showLegend, requestRender, setStatus, fmt,
+      });
+      loaded = true;
+      document.body.dataset.state = 'ready';
+      requestRender();
+      return;
+    }
     const [source, result, doc, sourceFile, targetFile] = await Promise.all([
       optional(api(`/v1/geometries/${job.source}`)), api(job.links.result_glb, 'binary'), api(job.links.result_json),
       optional(api(`/v1/geometries/${job.source}/file.glb`, 'binary')),

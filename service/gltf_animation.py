@@ -1,0 +1,146 @@
+"""An animated binary glTF: one mesh (or point cloud) with a morph target per frame.
+
+    base       (N, 3)    the template's vertices (the mesh's POSITION)
+    frames     (T, N, 3) the template deformed into every frame
+    morph target t: POSITION displacement frames[t] - base
+    animation "sequence": node weights keyed at t / frame_rate seconds, one-hot e_t, LINEAR, so a
+    player shows frames[t] at time t / frame_rate and blends linearly in between
+
+The mesh's default weights are e_0 (a viewer without animation support shows the first frame), and
+`mesh.extras.targetNames` names the targets "frame_000", ... (read by three.js and Blender).
+Vertex count and order are the template's, exactly. trimesh cannot write morph targets, so the
+document is assembled here from the glTF 2.0 specification.
+"""
+from __future__ import annotations
+
+import json
+import struct
+
+import numpy as np
+
+GLB_MAGIC = 0x46546C67  # "glTF"
+CHUNK_JSON = 0x4E4F534A
+CHUNK_BIN = 0x004E4942
+FLOAT, UNSIGNED_INT = 5126, 5125
+ARRAY_BUFFER, ELEMENT_ARRAY_BUFFER = 34962, 34963
+MODE_POINTS, MODE_TRIANGLES = 0, 4
+
+
+def animated_glb_bytes(base: np.ndarray, faces: np.ndarray | None, frames: np.ndarray,
+                       frame_rate: float = 10.0, name: str = "sequence") -> bytes:
+    """base (N, 3), faces (F, 3) or None (a point cloud), frames (T, N, 3) -> GLB bytes."""
+    base = np.ascontiguousarray(base, dtype=np.float32)
+    frames = np.asarray(frames, dtype=np.float32)
+    if base.ndim != 2 or base.shape[1] != 3 or frames.ndim != 3 or frames.shape[1:] != base.shape:
+        raise ValueError(f"base must be (N, 3) and frames (T, N, 3); got {base.shape} and {frames.shape}")
+    if not frame_rate > 0:
+        raise ValueError("frame_rate must be positive")
+    count, num_frames = len(base), len(frames)
+    blob = _Blob()
+    accessors: list[dict] = []
+
+    def accessor(view: int, component: int, kind: str, n: int, offset: int = 0, lo=None, hi=None) -> int:
+        acc = {"bufferView": view, "byteOffset": offset, "componentType": component, "count": n, "type": kind}
+        if lo is not None:
+            acc["min"], acc["max"] = [float(v) for v in np.atleast_1d(lo)], [float(v) for v in np.atleast_1d(hi)]
+        accessors.append(acc)
+        return len(accessors) - 1
+
+    position = accessor(blob.add(base, ARRAY_BUFFER), FLOAT, "VEC3", count, lo=base.min(0), hi=base.max(0))
+    primitive: dict = {"attributes": {"POSITION": position}, "mode": MODE_POINTS}
+    if faces is not None and len(faces):
+        indices = np.ascontiguousarray(faces, dtype=np.uint32).reshape(-1)
+        primitive["indices"] = accessor(blob.add(indices, ELEMENT_ARRAY_BUFFER), UNSIGNED_INT, "SCALAR", len(indices))
+        primitive["mode"] = MODE_TRIANGLES
+    displacement = np.ascontiguousarray(frames - base[None])
+    view = blob.add(displacement, ARRAY_BUFFER, stride=12)
+    stride = count * 12
+    primitive["targets"] = [
+        {"POSITION": accessor(view, FLOAT, "VEC3", count, offset=t * stride,
+                              lo=displacement[t].min(0), hi=displacement[t].max(0))}
+        for t in range(num_frames)]
+    times = (np.arange(num_frames, dtype=np.float32) / np.float32(frame_rate))
+    time_accessor = accessor(blob.add(times), FLOAT, "SCALAR", num_frames, lo=times.min(), hi=times.max())
+    weights = np.eye(num_frames, dtype=np.float32).reshape(-1)  # keyframe k: one-hot e_k, T weights each
+    weight_accessor = accessor(blob.add(weights), FLOAT, "SCALAR", len(weights))
+    names = [f"frame_{t:03d}" for t in range(num_frames)]
+    document = {
+        "asset": {"version": "2.0", "generator": "deformreg"},
+        "scene": 0,
+        "scenes": [{"nodes": [0]}],
+        "nodes": [{"mesh": 0, "name": name}],
+        "meshes": [{"name": name, "primitives": [primitive], "weights": [1.0] + [0.0] * (num_frames - 1),
+                    "extras": {"targetNames": names}}],
+        "animations": [{"name": name, "channels": [{"sampler": 0, "target": {"node": 0, "path": "weights"}}],
+                        "samplers": [{"input": time_accessor, "output": weight_accessor,
+                                      "interpolation": "LINEAR"}]}],
+        "accessors": accessors,
+        "bufferViews": blob.views,
+        "buffers": [{"byteLength": blob.size}],
+    }
+    return _glb(document, blob.bytes())
+
+
+class _Blob:
+    """The binary chunk, built as 4-byte aligned buffer views."""
+
+    def __init__(self) -> None:
+        self._parts: list[bytes] = []
+        self.size = 0
+        self.views: list[dict] = []
+
+    def add(self, array: np.ndarray, target: int | None = None, stride: int | None = None) -> int:
+        data = np.ascontiguousarray(array).tobytes()
+        view = {"buffer": 0, "byteOffset": self.size, "byteLength": len(data)}
+        if target is not None:
+            view["target"] = target
+        if stride is not None:  # required when several vertex accessors share the view
+            view["byteStride"] = stride
+        self.views.append(view)
+        pad = -len(data) % 4
+        self._parts.append(data + b"\0" * pad)
+        self.size += len(data) + pad
+        return len(self.views) - 1
+
+    def bytes(self) -> bytes:
+        return b"".join(self._parts)
+
+
+def _glb(document: dict, binary: bytes) -> bytes:
+    text = json.dumps(document, separators=(",", ":"), allow_nan=False).encode("utf-8")
+    text += b" " * (-len(text) % 4)
+    binary += b"\0" * (-len(binary) % 4)
+    total = 12 + 8 + len(text) + 8 + len(binary)
+    return b"".join([struct.pack("<III", GLB_MAGIC, 2, total), struct.pack("<II", len(text), CHUNK_JSON), text,
+                     struct.pack("<II", len(binary), CHUNK_BIN), binary])
+
+
+def read_glb(data: bytes) -> tuple[dict, bytes]:
+    """(document, binary chunk) of GLB bytes; raises ValueError on anything but a well-formed GLB 2.0."""
+    if len(data) < 20:
+        raise ValueError("too short for a GLB")
+    magic, version, total = struct.unpack_from("<III", data, 0)
+    if magic != GLB_MAGIC or version != 2 or total != len(data):
+        raise ValueError("not a GLB 2.0 file (magic, version or length)")
+    length, kind = struct.unpack_from("<II", data, 12)
+    if kind != CHUNK_JSON:
+        raise ValueError("the first chunk is not JSON")
+    document = json.loads(data[20:20 + length])
+    binary = b""
+    offset = 20 + length
+    if offset + 8 <= len(data):
+        blen, bkind = struct.unpack_from("<II", data, offset)
+        if bkind == CHUNK_BIN:
+            binary = data[offset + 8: offset + 8 + blen]
+    return document, binary
+
+
+def accessor_array(document: dict, binary: bytes, index: int) -> np.ndarray:
+    """An accessor's data as an array ((count, k) for VECk, (count,) for SCALAR); tightly packed views only."""
+    acc = document["accessors"][index]
+    view = document["bufferViews"][acc["bufferView"]]
+    dtype = {FLOAT: np.float32, UNSIGNED_INT: np.uint32}[acc["componentType"]]
+    width = {"SCALAR": 1, "VEC3": 3}[acc["type"]]
+    start = view.get("byteOffset", 0) + acc.get("byteOffset", 0)
+    values = np.frombuffer(binary, dtype=dtype, count=acc["count"] * width, offset=start)
+    return values.reshape(acc["count"], width) if width > 1 else values

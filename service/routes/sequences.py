@@ -1,0 +1,113 @@
+"""/v1/sequence-jobs: a template tracked through an ordered list of frames (solver.register_sequence).
+
+Sequence jobs share the job queue, the solver processes, cancellation, retries, quotas and retention
+with registration jobs (one `jobs` table, kind "sequence"); this router only speaks their shape:
+a template (or none) and frames in, per-frame progress, and results as an animated GLB (a morph
+target per frame) and JSON (per frame, plus the node trajectories).
+"""
+from __future__ import annotations
+
+import asyncio
+import hashlib
+from typing import Annotated
+
+from fastapi import APIRouter, Header, Query, Request, Response
+
+from ..deps import OwnerDep, SequenceJobDep, ServicesDep
+from ..layout import new_id
+from ..problems import ProblemError
+from ..records import JobStatus
+from ..schemas import Problem, SequenceJobCreate, SequenceJobList, SequenceJobOut
+from ..validation import existing
+from .jobs import queue_job, result_response, stop_job
+
+router = APIRouter(prefix="/sequence-jobs", tags=["sequence jobs"])
+
+_PROBLEMS = {code: {"model": Problem, "content": {"application/problem+json": {}}}
+             for code in (401, 404, 409, 410, 413, 422, 429, 503, 507)}
+
+
+def _retry_header(response: Response, job: SequenceJobOut, retry_after: int) -> None:
+    if not job.status.is_terminal:
+        response.headers["Retry-After"] = str(retry_after)
+
+
+@router.post("", status_code=202, response_model=SequenceJobOut, responses=_PROBLEMS,
+             summary="Submit a sequence job: a template deformed into every frame")
+async def create_sequence_job(
+    body: SequenceJobCreate, response: Response, services: ServicesDep, owner: OwnerDep,
+    idempotency_key: Annotated[str | None, Header(max_length=200, description=(
+        "Resubmitting with the same key returns the first job instead of a new one."))] = None,
+) -> SequenceJobOut:
+    store, settings = services.store, services.settings
+    if len(body.frames) > settings.max_frames:
+        raise ProblemError(422, f"frames: {len(body.frames)} frames exceed the limit of {settings.max_frames}",
+                           title="Too many frames")
+    wanted = list(dict.fromkeys([*([body.template] if body.template else []), *body.frames]))
+    found = await asyncio.gather(*(asyncio.to_thread(store.get_geometry, g, owner=owner) for g in wanted))
+    geometries = {g: existing("template" if g == body.template else "frame", g, rec) for g, rec in zip(wanted, found)}
+    template_vertices = geometries[body.template or body.frames[0]].num_vertices
+    if body.template is None and body.params.urshape:
+        template_vertices = sum(geometries[g].num_vertices for g in dict.fromkeys(body.frames))
+    values = template_vertices * len(body.frames)
+    if values > settings.max_sequence_values:
+        raise ProblemError(422, f"{template_vertices} template vertices x {len(body.frames)} frames = {values} "
+                                f"exceeds the limit of {settings.max_sequence_values} (the result's size); use "
+                                "fewer frames or a smaller template", title="Sequence too large")
+    request_hash = hashlib.sha256(body.model_dump_json().encode()).hexdigest()
+    job, created = await queue_job(
+        services, owner, idempotency_key, job_id=new_id(), source_id=body.template or "", target_id="",
+        params=body.params.model_dump(mode="json"), landmarks=None, request_hash=request_hash,
+        kind="sequence", frame_ids=list(body.frames), frame_rate=body.frame_rate)
+    if not created:
+        response.headers["Idempotent-Replayed"] = "true"
+    out = SequenceJobOut.of(job)
+    response.headers["Location"] = out.links.self
+    _retry_header(response, out, settings.retry_after_s)
+    return out
+
+
+@router.get("", response_model=SequenceJobList, responses=_PROBLEMS, summary="List sequence jobs, newest first")
+async def list_sequence_jobs(
+    services: ServicesDep, owner: OwnerDep,
+    limit: Annotated[int, Query(ge=1, le=200)] = 50,
+    cursor: Annotated[str | None, Query(pattern=r"^[0-9]{1,18}$", description="next_cursor of the previous page")] = None,
+    status: JobStatus | None = None,
+) -> SequenceJobList:
+    jobs = await asyncio.to_thread(services.store.list_jobs, limit=limit + 1, kind="sequence",
+                                   before_seq=int(cursor) if cursor else None, status=status, owner=owner)
+    page = jobs[:limit]
+    return SequenceJobList(items=[SequenceJobOut.of(j) for j in page],
+                           next_cursor=str(page[-1].seq) if len(jobs) > limit else None)
+
+
+@router.get("/{job_id}", response_model=SequenceJobOut, responses=_PROBLEMS,
+            summary="A sequence job's status and progress (frames done)")
+async def get_sequence_job(job: SequenceJobDep, response: Response, services: ServicesDep) -> SequenceJobOut:
+    out = SequenceJobOut.of(job)
+    _retry_header(response, out, services.settings.retry_after_s)
+    return out
+
+
+@router.delete("/{job_id}", response_model=SequenceJobOut, responses={**_PROBLEMS, 202: {"model": SequenceJobOut}},
+               summary="Cancel a sequence job: a queued one at once (200), a running one at its next step (202)")
+async def cancel_sequence_job(job: SequenceJobDep, response: Response, services: ServicesDep) -> SequenceJobOut:
+    return SequenceJobOut.of(await stop_job(job, response, services))
+
+
+@router.get("/{job_id}/result.glb", response_class=Response, responses={
+    **_PROBLEMS, 200: {"content": {"model/gltf-binary": {}}, "description": (
+        "The template (its vertices in their order) with one morph target per frame and an animation "
+        "'sequence' that plays the frames at frame_rate; plays in any glTF 2.0 viewer.")},
+    304: {"description": "Not modified (If-None-Match)"}}, summary="The animated result as GLB")
+async def sequence_result_glb(job: SequenceJobDep, request: Request, services: ServicesDep) -> Response:
+    return await result_response(job, "glb", request, services)
+
+
+@router.get("/{job_id}/result.json", response_class=Response, responses={
+    **_PROBLEMS, 200: {"content": {"application/json": {}}, "description": (
+        '{"template": {"vertices"}, "frames": [{"vertices", "correspondences": {"target_points", "weights"}, '
+        '"metrics"}], "node_trajectories" (T, M, 3), "node_rest" (M, 3), "metrics"}')},
+    304: {"description": "Not modified (If-None-Match)"}}, summary="Per-frame results and node trajectories")
+async def sequence_result_json(job: SequenceJobDep, request: Request, services: ServicesDep) -> Response:
+    return await result_response(job, "json", request, services)
