@@ -198,20 +198,18 @@ class JobError:
     detail: str
 
 
-@dataclass(frozen=True)
-class Job:
+@dataclass(frozen=True, kw_only=True)
+class _JobState:
+    """What every job kind shows."""
+
     id: str
     status: JobStatus
-    source: str
-    target: str
     params: dict[str, Any]
-    num_landmarks: int
     created_at: datetime
     started_at: datetime | None
     finished_at: datetime | None
     attempts: int
     cancel_requested: bool
-    progress: Progress | None
     error: JobError | None
     metrics: dict[str, Any] | None
     results_expired: bool
@@ -223,18 +221,21 @@ class Job:
     def done(self) -> bool:
         return self.status.is_terminal
 
+
+@dataclass(frozen=True, kw_only=True)
+class Job(_JobState):
+    """A registration job (a source onto a target)."""
+
+    source: str
+    target: str
+    num_landmarks: int
+    progress: Progress | None
+
     @classmethod
     def from_json(cls, d: dict[str, Any], retry_after: float = 1.0) -> "Job":
-        return cls(
-            id=d["id"], status=JobStatus(d["status"]), source=d["source"], target=d["target"],
-            params=d.get("params") or {}, num_landmarks=d.get("num_landmarks", 0),
-            created_at=_datetime(d["created_at"]), started_at=_datetime(d.get("started_at")),
-            finished_at=_datetime(d.get("finished_at")), attempts=d.get("attempts", 0),
-            cancel_requested=bool(d.get("cancel_requested")),
-            progress=Progress.from_json(d["progress"]) if d.get("progress") else None,
-            error=JobError(d["error"]["code"], d["error"]["detail"]) if d.get("error") else None,
-            metrics=d.get("metrics"), results_expired=bool(d.get("results_expired")),
-            links=dict(d.get("links") or {}), retry_after=retry_after)
+        return cls(source=d["source"], target=d["target"], num_landmarks=d.get("num_landmarks", 0),
+                   progress=Progress.from_json(d["progress"]) if d.get("progress") else None,
+                   **_job_fields(d, retry_after))
 
 
 @dataclass(frozen=True)
@@ -254,42 +255,32 @@ class SequenceProgress:
                    fraction=d["fraction"])
 
 
-@dataclass(frozen=True)
-class SequenceJob:
-    id: str
-    status: JobStatus
+@dataclass(frozen=True, kw_only=True)
+class SequenceJob(_JobState):
+    """A sequence job (a template through frames); progress counts frames."""
+
     template: str | None
     frames: list[str]
-    params: dict[str, Any]
     frame_rate: float
-    created_at: datetime
-    started_at: datetime | None
-    finished_at: datetime | None
-    attempts: int
-    cancel_requested: bool
     progress: SequenceProgress | None
-    error: JobError | None
-    metrics: dict[str, Any] | None
-    results_expired: bool
-    links: dict[str, str] = field(default_factory=dict)
-    retry_after: float = 1.0
-
-    @property
-    def done(self) -> bool:
-        return self.status.is_terminal
 
     @classmethod
     def from_json(cls, d: dict[str, Any], retry_after: float = 1.0) -> "SequenceJob":
-        return cls(
-            id=d["id"], status=JobStatus(d["status"]), template=d.get("template"), frames=list(d["frames"]),
-            params=d.get("params") or {}, frame_rate=d.get("frame_rate", 10.0),
-            created_at=_datetime(d["created_at"]), started_at=_datetime(d.get("started_at")),
-            finished_at=_datetime(d.get("finished_at")), attempts=d.get("attempts", 0),
-            cancel_requested=bool(d.get("cancel_requested")),
-            progress=SequenceProgress.from_json(d["progress"]) if d.get("progress") else None,
-            error=JobError(d["error"]["code"], d["error"]["detail"]) if d.get("error") else None,
-            metrics=d.get("metrics"), results_expired=bool(d.get("results_expired")),
-            links=dict(d.get("links") or {}), retry_after=retry_after)
+        return cls(template=d.get("template"), frames=list(d["frames"]), frame_rate=d.get("frame_rate", 10.0),
+                   progress=SequenceProgress.from_json(d["progress"]) if d.get("progress") else None,
+                   **_job_fields(d, retry_after))
+
+
+def _job_fields(d: dict[str, Any], retry_after: float) -> dict[str, Any]:
+    """The fields every job kind has, from its JSON."""
+    return dict(
+        id=d["id"], status=JobStatus(d["status"]), params=d.get("params") or {},
+        created_at=_datetime(d["created_at"]), started_at=_datetime(d.get("started_at")),
+        finished_at=_datetime(d.get("finished_at")), attempts=d.get("attempts", 0),
+        cancel_requested=bool(d.get("cancel_requested")),
+        error=JobError(d["error"]["code"], d["error"]["detail"]) if d.get("error") else None,
+        metrics=d.get("metrics"), results_expired=bool(d.get("results_expired")),
+        links=dict(d.get("links") or {}), retry_after=retry_after)
 
 
 def _datetime(text: str | None) -> datetime | None:

@@ -118,15 +118,9 @@ class JobOut(BaseModel):
     def of(cls, rec: JobRecord) -> "JobOut":
         base = f"/v1/jobs/{rec.id}"
         return cls(
-            id=rec.id, status=rec.status, source=rec.source_id, target=rec.target_id,
-            params=stored_params(rec.params),
+            source=rec.source_id, target=rec.target_id, params=stored_params(rec.params),
             num_landmarks=len(rec.landmarks["source_indices"]) if rec.landmarks else 0,
-            created_at=_time(rec.created_at), started_at=_time(rec.started_at),
-            finished_at=_time(rec.finished_at), attempts=rec.attempts,
-            cancel_requested=rec.stop_requested is not None and not rec.status.is_terminal,
-            progress=ProgressOut.model_validate(rec.progress) if rec.progress else None,
-            error=JobErrorOut.model_validate(rec.error) if rec.error else None,
-            metrics=rec.metrics, results_expired=rec.results_expired,
+            progress=ProgressOut.model_validate(rec.progress) if rec.progress else None, **_record_fields(rec),
             links=JobLinks(self=base, result_glb=f"{base}/result.glb", result_json=f"{base}/result.json",
                            preview_png=f"{base}/preview.png", viewer=f"/viewer/jobs/{rec.id}"),
         )
@@ -173,14 +167,9 @@ class SequenceJobOut(BaseModel):
     def of(cls, rec: JobRecord) -> "SequenceJobOut":
         base = f"/v1/sequence-jobs/{rec.id}"
         return cls(
-            id=rec.id, status=rec.status, template=rec.source_id or None, frames=list(rec.frame_ids or []),
+            template=rec.source_id or None, frames=list(rec.frame_ids or []),
             params=stored_params(rec.params, SequenceParams), frame_rate=rec.frame_rate or 10.0,
-            created_at=_time(rec.created_at), started_at=_time(rec.started_at),
-            finished_at=_time(rec.finished_at), attempts=rec.attempts,
-            cancel_requested=rec.stop_requested is not None and not rec.status.is_terminal,
-            progress=SequenceProgressOut.model_validate(rec.progress) if rec.progress else None,
-            error=JobErrorOut.model_validate(rec.error) if rec.error else None,
-            metrics=rec.metrics, results_expired=rec.results_expired,
+            progress=SequenceProgressOut.model_validate(rec.progress) if rec.progress else None, **_record_fields(rec),
             links=SequenceJobLinks(self=base, result_glb=f"{base}/result.glb", result_json=f"{base}/result.json",
                                    viewer=f"/viewer/sequence-jobs/{rec.id}"),
         )
@@ -225,6 +214,15 @@ def stored_params(params: dict[str, Any], model: type[BaseModel] = RegistrationP
     except ValidationError:
         known = {k: v for k, v in params.items() if k in model.model_fields}
         return model.model_construct(**known)
+
+
+def _record_fields(rec: JobRecord) -> dict[str, Any]:
+    """The fields every job kind shows, from its stored row."""
+    return dict(id=rec.id, status=rec.status, created_at=_time(rec.created_at), started_at=_time(rec.started_at),
+                finished_at=_time(rec.finished_at), attempts=rec.attempts,
+                cancel_requested=rec.stop_requested is not None and not rec.status.is_terminal,
+                error=JobErrorOut.model_validate(rec.error) if rec.error else None,
+                metrics=rec.metrics, results_expired=rec.results_expired)
 
 
 def _time(ts: float | None) -> datetime | None:

@@ -18,8 +18,8 @@ from fastapi import APIRouter, Query, Request, Response
 from .. import export, ingest, preview
 from ..deps import GeometryDep, JobDep, ServicesDep
 from ..problems import ProblemError
-from ..records import JobStatus
 from ..schemas import Problem
+from .jobs import require_results
 
 geometry_router = APIRouter(prefix="/geometries", tags=["geometries"])
 job_router = APIRouter(prefix="/jobs", tags=["jobs"])
@@ -67,12 +67,7 @@ async def job_preview(
     width: Annotated[int, Query(ge=preview.MIN_SIZE, le=preview.MAX_SIZE)] = 640,
     height: Annotated[int, Query(ge=preview.MIN_SIZE, le=preview.MAX_SIZE)] = 480,
 ) -> Response:
-    if job.status is not JobStatus.SUCCEEDED:
-        headers = {"Retry-After": str(services.settings.retry_after_s)} if not job.status.is_terminal else None
-        raise ProblemError(409, f"the job is {job.status.value}; a preview exists once it has succeeded",
-                           title="No result yet" if headers else "No result", headers=headers)
-    if job.results_expired:
-        raise ProblemError(410, "the results were deleted after the retention period", title="Result expired")
+    require_results(job, services, "a preview exists")
     diagonal = await _source_diagonal(job, services)  # the colour scale's unit: part of the picture's identity
     headers, hit = _cached(request, f'"preview-{PREVIEW_VERSION}-{job.result_etags["glb"][:32]}-{width}x{height}'
                                     f'-{diagonal:.9g}"')

@@ -86,11 +86,16 @@ async def list_jobs(
     cursor: Annotated[str | None, Query(pattern=r"^[0-9]{1,18}$", description="next_cursor of the previous page")] = None,
     status: JobStatus | None = None,
 ) -> JobList:
-    jobs = await asyncio.to_thread(services.store.list_jobs, limit=limit + 1, kind="registration",
+    page, next_cursor = await list_page(services, owner, "registration", limit, cursor, status)
+    return JobList(items=[JobOut.of(j) for j in page], next_cursor=next_cursor)
+
+
+async def list_page(services, owner: str, kind: str, limit: int, cursor: str | None, status: JobStatus | None):
+    """One page of an owner's jobs of a kind, newest first: (records, next_cursor or None)."""
+    jobs = await asyncio.to_thread(services.store.list_jobs, limit=limit + 1, kind=kind,
                                    before_seq=int(cursor) if cursor else None, status=status, owner=owner)
     page = jobs[:limit]
-    next_cursor = str(page[-1].seq) if len(jobs) > limit else None
-    return JobList(items=[JobOut.of(j) for j in page], next_cursor=next_cursor)
+    return page, (str(page[-1].seq) if len(jobs) > limit else None)
 
 
 @router.get("/{job_id}", response_model=JobOut, responses=_PROBLEMS, summary="A job's status and progress")
@@ -130,14 +135,20 @@ def _result(kind: str):
     return download
 
 
-async def result_response(job, kind: str, request: Request, services) -> Response:
-    """A finished job's result file (any job kind), streamed, with its ETag; 409 before success, 410 when gone."""
+def require_results(job, services, what: str = "results exist") -> None:
+    """409 (with Retry-After while it may still succeed) before the job has succeeded; 410 once its
+    results expired."""
     if job.status is not JobStatus.SUCCEEDED:
         headers = {"Retry-After": str(services.settings.retry_after_s)} if not job.status.is_terminal else None
-        raise ProblemError(409, f"the job is {job.status.value}; results exist once it has succeeded",
+        raise ProblemError(409, f"the job is {job.status.value}; {what} once it has succeeded",
                            title="No result yet" if headers else "No result", headers=headers)
     if job.results_expired:
         raise ProblemError(410, "the results were deleted after the retention period", title="Result expired")
+
+
+async def result_response(job, kind: str, request: Request, services) -> Response:
+    """A finished job's result file (any job kind), streamed, with its ETag; 409 before success, 410 when gone."""
+    require_results(job, services)
     etag = f'"{job.result_etags[kind]}"'
     headers = {"ETag": etag, "Cache-Control": "private, max-age=0, must-revalidate"}
     if _etag_matches(request.headers.get("if-none-match"), etag):

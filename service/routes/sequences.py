@@ -19,7 +19,7 @@ from ..problems import ProblemError
 from ..records import JobStatus
 from ..schemas import Problem, SequenceJobCreate, SequenceJobList, SequenceJobOut
 from ..validation import existing
-from .jobs import queue_job, result_response, stop_job
+from .jobs import list_page, queue_job, result_response, stop_job
 
 router = APIRouter(prefix="/sequence-jobs", tags=["sequence jobs"])
 
@@ -74,11 +74,8 @@ async def list_sequence_jobs(
     cursor: Annotated[str | None, Query(pattern=r"^[0-9]{1,18}$", description="next_cursor of the previous page")] = None,
     status: JobStatus | None = None,
 ) -> SequenceJobList:
-    jobs = await asyncio.to_thread(services.store.list_jobs, limit=limit + 1, kind="sequence",
-                                   before_seq=int(cursor) if cursor else None, status=status, owner=owner)
-    page = jobs[:limit]
-    return SequenceJobList(items=[SequenceJobOut.of(j) for j in page],
-                           next_cursor=str(page[-1].seq) if len(jobs) > limit else None)
+    page, next_cursor = await list_page(services, owner, "sequence", limit, cursor, status)
+    return SequenceJobList(items=[SequenceJobOut.of(j) for j in page], next_cursor=next_cursor)
 
 
 @router.get("/{job_id}", response_model=SequenceJobOut, responses=_PROBLEMS,

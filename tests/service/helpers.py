@@ -4,6 +4,7 @@ from __future__ import annotations
 import asyncio
 import io
 import os
+import shutil
 import signal
 import socket
 import sqlite3
@@ -16,6 +17,7 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+import pytest
 import trimesh
 
 FAST = {"stiffness_stages": 2, "max_iterations": 5, "node_count": 50}
@@ -180,3 +182,20 @@ def load_glb(data: bytes):
 
 def files_under(root: Path) -> set[Path]:
     return {p for p in root.rglob("*") if p.is_file()}
+
+
+def node_project(folder: Path, work: Path, what: str) -> str:
+    """Copy the npm project `folder` (without node_modules) to `work` and `npm ci` it there; returns the
+    node executable. Skips without node and npm, except under CI=true, where it fails (`what` says why)."""
+    node, npm = shutil.which("node"), shutil.which("npm")
+    if node is None or npm is None:
+        if os.environ.get("CI") == "true":
+            pytest.fail(f"CI=true but node/npm are missing: {what}")
+        pytest.skip(f"node and npm are needed: {what}")
+    shutil.copytree(folder, work, ignore=shutil.ignore_patterns("node_modules"))
+    env = {**os.environ, "npm_config_update_notifier": "false", "npm_config_fund": "false",
+           "npm_config_audit": "false"}
+    install = subprocess.run([npm, "ci", "--ignore-scripts", "--no-audit", "--no-fund"], cwd=work, env=env,
+                             capture_output=True, text=True, timeout=300)
+    assert install.returncode == 0, install.stderr[-3000:]
+    return node

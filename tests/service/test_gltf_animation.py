@@ -7,8 +7,6 @@ The validator needs node and npm; it is skipped without them, except under CI=tr
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import subprocess
 
 import numpy as np
@@ -17,7 +15,7 @@ import trimesh
 
 from service.gltf_animation import accessor_array, animated_glb_bytes, read_glb
 
-from .helpers import REPO, load_glb, sphere
+from .helpers import REPO, load_glb, node_project, sphere
 
 
 def _frames(mesh: trimesh.Trimesh, count: int) -> np.ndarray:
@@ -81,18 +79,8 @@ def test_bad_shapes_are_refused():
 
 
 def test_khronos_validator_finds_no_issue(tmp_path):
-    node, npm = shutil.which("node"), shutil.which("npm")
-    if node is None or npm is None:
-        if os.environ.get("CI") == "true":
-            pytest.fail("CI=true but node/npm are missing: the GLB cannot be validated")
-        pytest.skip("node and npm are needed for the Khronos glTF-Validator")
     work = tmp_path / "validator"
-    shutil.copytree(REPO / "tests" / "gltf_validator", work, ignore=shutil.ignore_patterns("node_modules"))
-    env = {**os.environ, "npm_config_update_notifier": "false", "npm_config_fund": "false",
-           "npm_config_audit": "false"}
-    install = subprocess.run([npm, "ci", "--ignore-scripts", "--no-audit", "--no-fund"], cwd=work, env=env,
-                             capture_output=True, text=True, timeout=300)
-    assert install.returncode == 0, install.stderr[-3000:]
+    node = node_project(REPO / "tests" / "gltf_validator", work, "the GLB cannot be validated")
     mesh = sphere(2)
     files = {"mesh": animated_glb_bytes(mesh.vertices, mesh.faces, _frames(mesh, 5), 24),
              "points": animated_glb_bytes(mesh.vertices, None, _frames(mesh, 3)),

@@ -1,5 +1,4 @@
 """Loading every supported format keeps vertex order; bad input raises a typed, readable error."""
-import io
 
 import numpy as np
 import pytest
