@@ -262,11 +262,13 @@ class SequenceJob(_JobState):
     template: str | None
     frames: list[str]
     frame_rate: float
+    num_landmarks: int
     progress: SequenceProgress | None
 
     @classmethod
     def from_json(cls, d: dict[str, Any], retry_after: float = 1.0) -> "SequenceJob":
         return cls(template=d.get("template"), frames=list(d["frames"]), frame_rate=d.get("frame_rate", 10.0),
+                   num_landmarks=d.get("num_landmarks", 0),
                    progress=SequenceProgress.from_json(d["progress"]) if d.get("progress") else None,
                    **_job_fields(d, retry_after))
 
@@ -361,12 +363,15 @@ class Client:
     # -------------------------------------------------------------- sequence jobs
     def submit_sequence(self, frames: list[str | Geometry], template: str | Geometry | None = None,
                         params: dict[str, Any] | None = None, *, frame_rate: float = 10.0,
-                        idempotency_key: str | None = None) -> SequenceJob:
+                        landmarks: dict[str, Any] | None = None, idempotency_key: str | None = None) -> SequenceJob:
         """Queue a sequence job: `template` (None: the first frame, or an urshape with params["urshape"])
-        deformed into every frame, in the order given; `params` holds SequenceParams fields."""
+        deformed into every frame, in the order given; `params` holds SequenceParams fields; `landmarks` is
+        {"template_indices": [...], "points": [[[x, y, z], ...] or None per frame]}."""
         body: dict[str, Any] = {"template": None if template is None else getattr(template, "id", template),
                                 "frames": [getattr(f, "id", f) for f in frames], "params": params or {},
                                 "frame_rate": frame_rate}
+        if landmarks is not None:
+            body["landmarks"] = landmarks
         headers = {"Idempotency-Key": idempotency_key} if idempotency_key else {}
         response = self._call("POST", "/v1/sequence-jobs", json=body, headers=headers)
         return SequenceJob.from_json(response.json(), _retry_after(response, 1.0))

@@ -223,7 +223,7 @@ class Runner:
                 job_id=job.id, db_path=str(self._layout.db_path),
                 template_path=str(self._layout.geometry_path(job.source_id)) if job.source_id else None,
                 frame_paths=tuple(str(self._layout.geometry_path(g)) for g in job.frame_ids or ()),
-                params=job.params, frame_rate=job.frame_rate or 10.0,
+                params=job.params, frame_rate=job.frame_rate or 10.0, landmarks=job.landmarks,
                 glb_path=str(self._layout.result_path(job.id, "glb")),
                 json_path=str(self._layout.result_path(job.id, "json")),
                 progress_interval_s=self._settings.progress_interval_s,

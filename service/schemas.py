@@ -44,6 +44,28 @@ class JobCreate(_Request):
     landmarks: LandmarksIn | None = None
 
 
+class SequenceLandmarksIn(_Request):
+    """Fixed pairs per frame: template vertex `template_indices[i]` should land on `points[t][i]` in frame t;
+    a null row leaves frame t without landmarks."""
+
+    template_indices: list[int] = Field(min_length=1, description="Template vertex indices (L,).")
+    points: list[list[tuple[float, float, float]] | None] = Field(
+        min_length=1, description="One row per frame (T rows): L points (L, 3), or null.")
+
+    @model_validator(mode="after")
+    def _rows(self) -> "SequenceLandmarksIn":
+        count = len(self.template_indices)
+        for t, row in enumerate(self.points):
+            if row is None:
+                continue
+            if len(row) != count:
+                raise ValueError(f"points[{t}] has {len(row)} points for {count} template_indices")
+            for i, p in enumerate(row):
+                if not all(math.isfinite(c) for c in p):
+                    raise ValueError(f"points[{t}][{i}] is not finite")
+        return self
+
+
 class SequenceJobCreate(_Request):
     """A template tracked through an ordered list of frames (solver.register_sequence)."""
 
@@ -53,6 +75,9 @@ class SequenceJobCreate(_Request):
     frames: list[str] = Field(min_length=1, description="Geometry ids of the frames, in time order (ids may repeat).")
     params: SequenceParams = Field(default_factory=SequenceParams)
     frame_rate: float = Field(10.0, gt=0, le=1000, description="Frames per second of the animation in result.glb.")
+    landmarks: SequenceLandmarksIn | None = Field(None, description=(
+        "Template vertices with known positions in some frames (needs a template, or the first frame as it; "
+        "not with an urshape)."))
 
 
 class GeometryOut(BaseModel):
@@ -151,6 +176,7 @@ class SequenceJobOut(BaseModel):
     frames: list[str]
     params: SequenceParams
     frame_rate: float
+    num_landmarks: int = Field(description="Landmark template vertices (0 without landmarks).")
     created_at: datetime
     started_at: datetime | None
     finished_at: datetime | None
@@ -169,6 +195,7 @@ class SequenceJobOut(BaseModel):
         return cls(
             template=rec.source_id or None, frames=list(rec.frame_ids or []),
             params=stored_params(rec.params, SequenceParams), frame_rate=rec.frame_rate or 10.0,
+            num_landmarks=len(rec.landmarks["template_indices"]) if rec.landmarks else 0,
             progress=SequenceProgressOut.model_validate(rec.progress) if rec.progress else None, **_record_fields(rec),
             links=SequenceJobLinks(self=base, result_glb=f"{base}/result.glb", result_json=f"{base}/result.json",
                                    viewer=f"/viewer/sequence-jobs/{rec.id}"),

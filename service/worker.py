@@ -49,6 +49,7 @@ class SequenceJobSpec:
     frame_paths: tuple[str, ...]
     params: dict[str, Any]
     frame_rate: float
+    landmarks: dict[str, Any] | None
     glb_path: str
     json_path: str
     progress_interval_s: float
@@ -92,8 +93,14 @@ def _run_sequence(spec: SequenceJobSpec, store: JobStore) -> JobOutcome:
     template = load_stored(Path(spec.template_path)) if spec.template_path else None
     frames = [load_stored(Path(p)) for p in spec.frame_paths]
     params = solver.SequenceParams.model_validate(spec.params)
+    landmarks = None
+    if spec.landmarks is not None:  # rows of null (frames without landmarks) become NaN rows
+        count = len(spec.landmarks["template_indices"])
+        points = np.array([np.full((count, 3), np.nan) if row is None else row for row in spec.landmarks["points"]],
+                          dtype=np.float64)
+        landmarks = (np.asarray(spec.landmarks["template_indices"], dtype=np.int64), points)
     reporter = _SequenceProgressReporter(store, spec.job_id, spec.progress_interval_s)
-    result = solver.register_sequence(template, frames, params, progress=reporter)
+    result = solver.register_sequence(template, frames, params, landmarks=landmarks, progress=reporter)
     reporter.final()
     metrics = export.json_safe(result.metrics())
     etags = export.write_sequence_results(Path(spec.glb_path), Path(spec.json_path), result, metrics,

@@ -18,7 +18,7 @@ from ..layout import new_id
 from ..problems import ProblemError
 from ..records import JobStatus
 from ..schemas import Problem, SequenceJobCreate, SequenceJobList, SequenceJobOut
-from ..validation import existing
+from ..validation import checked_sequence_landmarks, existing
 from .jobs import list_page, queue_job, result_response, stop_job
 
 router = APIRouter(prefix="/sequence-jobs", tags=["sequence jobs"])
@@ -54,10 +54,13 @@ async def create_sequence_job(
         raise ProblemError(422, f"{template_vertices} template vertices x {len(body.frames)} frames = {values} "
                                 f"exceeds the limit of {settings.max_sequence_values} (the result's size); use "
                                 "fewer frames or a smaller template", title="Sequence too large")
+    landmarks = checked_sequence_landmarks(body.landmarks, geometries[body.template or body.frames[0]].num_vertices,
+                                           len(body.frames), settings.max_landmarks,
+                                           body.template is None and body.params.urshape)
     request_hash = hashlib.sha256(body.model_dump_json().encode()).hexdigest()
     job, created = await queue_job(
         services, owner, idempotency_key, job_id=new_id(), source_id=body.template or "", target_id="",
-        params=body.params.model_dump(mode="json"), landmarks=None, request_hash=request_hash,
+        params=body.params.model_dump(mode="json"), landmarks=landmarks, request_hash=request_hash,
         kind="sequence", frame_ids=list(body.frames), frame_rate=body.frame_rate)
     if not created:
         response.headers["Idempotent-Replayed"] = "true"

@@ -3,6 +3,7 @@ animated GLB and the per-frame JSON checked against the frames' ground truth; ca
 and bad requests (problem+json, never a 500)."""
 from __future__ import annotations
 
+import json
 import time
 
 import numpy as np
@@ -170,3 +171,41 @@ def test_frame_and_size_limits_are_settings(make_server):
         big = _upload(c, sphere(3))  # 642 vertices x 1 frame
         r = c.post("/v1/sequence-jobs", json={"template": big, "frames": [fid]})
         assert r.status_code == 422 and "limit of 500" in r.json()["detail"], r.text
+
+
+def test_landmarks_pin_template_vertices_per_frame(shared_server):
+    """Landmarks over HTTP: per frame, the pinned template vertices end on their points; a null row
+    leaves a frame free; malformed landmarks are 422 problems."""
+    from service.client import Client
+
+    template = sphere(2)
+    poses = [_pose(template, k) for k in range(3)]
+    pinned = [0, 40, 80, 120]
+    points = [None] + [np.asarray(p.vertices)[pinned].tolist() for p in poses[1:]]
+    with shared_server.client() as c:
+        tid = _upload(c, template)
+        fids = [_upload(c, p) for p in poses]
+        bad = [
+            ({"template_indices": pinned, "points": points[:2]}, "2 rows of points for 3 frames"),
+            ({"template_indices": [0, 10_000], "points": [None, None, None]}, "out of range"),
+            ({"template_indices": pinned, "points": [None, [[0, 0, 0]], None]}, "has 1 points"),
+        ]
+        for landmarks, why in bad:
+            r = c.post("/v1/sequence-jobs", json={"template": tid, "frames": fids, "landmarks": landmarks})
+            assert r.status_code == 422 and why in r.text, r.text
+            assert r.headers["content-type"] == PROBLEM_JSON
+        r = c.post("/v1/sequence-jobs", json={"frames": fids, "params": {"urshape": True},
+                                              "landmarks": {"template_indices": pinned, "points": points}})
+        assert r.status_code == 422 and "urshape" in r.json()["detail"], r.text
+    with Client(shared_server.url) as client:
+        job = client.submit_sequence(fids, tid, SEQ_FAST, landmarks={"template_indices": pinned, "points": points})
+        assert job.num_landmarks == 4
+        done = client.wait_sequence(job.id, poll_s=0.05, timeout=90)
+        assert done.status.value == "succeeded", done.error
+        out = client.download_sequence(job.id, "json", shared_server.data_dir.parent / "landmarks.json")
+    doc = json.loads(out.read_text())
+    diagonal = float(np.linalg.norm(np.ptp(template.vertices, axis=0)))
+    for k in (1, 2):
+        got = np.asarray(doc["frames"][k]["vertices"])[pinned]
+        miss = np.linalg.norm(got - np.asarray(points[k]), axis=1).max() / diagonal
+        assert miss < 0.01, f"frame {k}: a landmark is {100 * miss:.2f} % of the diagonal off"
