@@ -178,8 +178,16 @@ class Runner:
         task.add_done_callback(self._tasks.discard)
         return True
 
-    def _spec(self, job: JobRecord) -> worker.JobSpec:
+    def _spec(self, job: JobRecord) -> worker.JobSpec | worker.SequenceJobSpec:
         """The job's payload, inputs by value (blocking: reads the stored geometries)."""
+        if job.kind == "sequence":
+            return worker.SequenceJobSpec(
+                job_id=job.id,
+                template_npz=self._layout.geometry_path(job.source_id).read_bytes() if job.source_id else None,
+                frame_npzs=tuple(self._layout.geometry_path(g).read_bytes() for g in job.frame_ids or ()),
+                params=job.params, frame_rate=job.frame_rate or 10.0, landmarks=job.landmarks,
+                progress_interval_s=self._settings.progress_interval_s,
+            )
         return worker.JobSpec(
             job_id=job.id,
             source_npz=self._layout.geometry_path(job.source_id).read_bytes(),

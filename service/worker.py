@@ -1,10 +1,11 @@
 """The job function, run by an executor in a solver process or on a Dask worker (never in the event loop).
 
 run_job(spec, channel) reads the geometries from the spec (they travel by value, as the .npz bytes the
-service stored), calls solver.register with a progress callback that reports throttled progress to the
-channel and stops the solve once the channel says the service flagged the job (cancel or timeout), and
-returns the metrics and the result files as bytes. The service writes the files (atomically) and changes
-the job's status; the function itself touches no file, so it runs the same on any machine.
+service stored), calls solver.register (or, for a SequenceJobSpec, solver.register_sequence) with a
+progress callback that reports throttled progress to the channel and stops the solve once the channel says
+the service flagged the job (cancel or timeout), and returns the metrics and the result files as bytes.
+The service writes the files (atomically) and changes the job's status; the function itself touches no
+file, so it runs the same on any machine.
 """
 from __future__ import annotations
 
@@ -37,6 +38,19 @@ class JobSpec:
 
 
 @dataclass(frozen=True)
+class SequenceJobSpec:
+    """A sequence job: the template (None: from the frames) and the frames in time order, as .npz bytes."""
+
+    job_id: str
+    template_npz: bytes | None
+    frame_npzs: tuple[bytes, ...]
+    params: dict[str, Any]
+    frame_rate: float
+    landmarks: dict[str, Any] | None
+    progress_interval_s: float
+
+
+@dataclass(frozen=True)
 class JobOutput:
     """What a job returns: its metrics, and its result files by kind ("glb", "json") as bytes."""
 
@@ -57,10 +71,38 @@ def warm_up() -> int:
     return os.getpid()
 
 
-def run_job(spec: JobSpec, channel: JobChannel) -> JobOutput:
+def run_job(spec: JobSpec | SequenceJobSpec, channel: JobChannel) -> JobOutput:
+    """Run one job of either kind; its output, or the solver's typed exception (JobStopped when asked to stop)."""
     channel.started()
-    source = load_stored(io.BytesIO(spec.source_npz))
-    target = load_stored(io.BytesIO(spec.target_npz))
+    if isinstance(spec, SequenceJobSpec):
+        return _run_sequence(spec, channel)
+    return _run_registration(spec, channel)
+
+
+def _load(npz: bytes) -> solver.Surface:
+    return load_stored(io.BytesIO(npz))
+
+
+def _run_sequence(spec: SequenceJobSpec, channel: JobChannel) -> JobOutput:
+    template = _load(spec.template_npz) if spec.template_npz is not None else None
+    frames = [_load(npz) for npz in spec.frame_npzs]
+    params = solver.SequenceParams.model_validate(spec.params)
+    landmarks = None
+    if spec.landmarks is not None:  # rows of null (frames without landmarks) become NaN rows
+        count = len(spec.landmarks["template_indices"])
+        points = np.array([np.full((count, 3), np.nan) if row is None else row for row in spec.landmarks["points"]],
+                          dtype=np.float64)
+        landmarks = (np.asarray(spec.landmarks["template_indices"], dtype=np.int64), points)
+    reporter = SequenceProgressReporter(channel, spec.progress_interval_s)
+    result = solver.register_sequence(template, frames, params, landmarks=landmarks, progress=reporter)
+    reporter.final()
+    metrics = export.json_safe(result.metrics())
+    return JobOutput(metrics=metrics, files=export.sequence_result_files(result, metrics, spec.frame_rate))
+
+
+def _run_registration(spec: JobSpec, channel: JobChannel) -> JobOutput:
+    source = _load(spec.source_npz)
+    target = _load(spec.target_npz)
     params = solver.RegistrationParams.model_validate(spec.params)
     landmarks = None
     if spec.landmarks is not None:
@@ -86,14 +128,20 @@ class ProgressReporter:
         self._latest: dict[str, Any] | None = None
 
     def __call__(self, p: solver.Progress) -> None:
-        reason = self._channel.stop_reason()
-        if reason is not None:
-            raise JobStopped(reason.value)
+        self._check_stop()
         self._latest = {
             "stage": p.stage, "stage_index": int(p.stage_index), "num_stages": int(p.num_stages),
             "iteration": int(p.iteration), "energy": export.json_safe(float(p.energy)),
             "fraction": float(min(max(p.fraction, 0.0), 1.0)),
         }
+        self._report_throttled()
+
+    def _check_stop(self) -> None:
+        reason = self._channel.stop_reason()
+        if reason is not None:
+            raise JobStopped(reason.value)
+
+    def _report_throttled(self) -> None:
         now = time.monotonic()
         if now - self._last_write >= self._interval:
             self._channel.progress(self._latest)
@@ -102,3 +150,19 @@ class ProgressReporter:
     def final(self) -> None:
         if self._latest is not None:
             self._channel.progress({**self._latest, "fraction": 1.0})
+
+
+class SequenceProgressReporter(ProgressReporter):
+    """register_sequence's progress callback: the same stop check and throttling, progress counted in frames."""
+
+    def __call__(self, p: solver.SequenceProgress) -> None:
+        self._check_stop()
+        tracking = p.stage in ("first", "track")
+        self._latest = {
+            "stage": p.stage, "num_frames": int(p.num_frames),
+            "frames_done": int(p.frame) + 1 if tracking else int(p.num_frames),
+            "refine_pass": int(p.frame) if p.stage == "refine" else None,
+            "iteration": int(p.iteration), "energy": export.json_safe(float(p.energy)),
+            "fraction": float(min(max(p.fraction, 0.0), 1.0)),
+        }
+        self._report_throttled()

@@ -15,7 +15,8 @@ import time
 import numpy as np
 import pytest
 
-from .helpers import ENDLESS, FAST, MEDIUM, REPO, load_glb, submit, upload_pair, wait_for, wait_running_with_progress
+from .helpers import (ENDLESS, FAST, MEDIUM, REPO, load_glb, sphere, submit, upload_pair, wait_for,
+                      wait_running_with_progress)
 
 try:
     import distributed
@@ -216,7 +217,7 @@ def test_a_crashed_service_leaves_no_solve_running_on_the_cluster(cluster, dask_
 def test_a_job_that_ignores_its_timeout_gets_its_dask_worker_restarted(cluster, dask_server):
     """Timeout, then no progress callback within the grace period (a long set-up): the job's task is cancelled
     and its worker restarted through its nanny; the job fails with the timeout and the cluster runs the next."""
-    from .helpers import sphere, squashed
+    from .helpers import squashed
 
     _wait_for_workers(cluster)
     server = dask_server(DEFORMREG_JOB_TIMEOUT_S=0.2, DEFORMREG_KILL_GRACE_S=0.2)
@@ -236,3 +237,37 @@ def test_a_job_that_ignores_its_timeout_gets_its_dask_worker_restarted(cluster, 
         nxt = wait_for(c, submit(c, small_src, small_tgt, FAST)["id"])  # a restarted worker runs it
         assert nxt["status"] == "succeeded" or nxt["error"]["code"] == "timeout", nxt  # 0.2 s, under load
         assert c.get("/healthz").json()["busy_workers"] == 0
+
+
+def test_sequence_job_on_dask(cluster, dask_server):
+    """A sequence job (template + frames) runs on the cluster the same way: progress in frames, the frames'
+    ground truth met, the animated GLB's morph targets equal to the per-frame result."""
+    from service.gltf_animation import accessor_array, read_glb
+
+    from .test_sequence_jobs import SEQ_FAST, _poll, _pose, _upload
+
+    _wait_for_workers(cluster)
+    server = dask_server()
+    template = sphere(2)
+    poses = [_pose(template, k) for k in range(4)]
+    diagonal = float(np.linalg.norm(np.ptp(template.vertices, axis=0)))
+    with server.client() as c:
+        tid = _upload(c, template, "template.ply")
+        fids = [_upload(c, p, f"frame{k}.ply") for k, p in enumerate(poses)]
+        r = c.post("/v1/sequence-jobs", json={"template": tid, "frames": fids, "params": SEQ_FAST})
+        assert r.status_code == 202, r.text
+        done, seen = _poll(c, r.json()["id"])
+        assert done["status"] == "succeeded", done
+        assert server.worker_pid(done["id"]) in _worker_pids(cluster)
+        assert seen and [p["frames_done"] for p in seen] == sorted(p["frames_done"] for p in seen)
+        assert done["progress"]["frames_done"] == 4 and done["progress"]["fraction"] == 1.0
+        doc = c.get(done["links"]["result_json"]).json()
+        for k, (frame, pose) in enumerate(zip(doc["frames"], poses)):
+            error = np.linalg.norm(np.asarray(frame["vertices"]) - pose.vertices, axis=1).mean() / diagonal
+            assert error < 0.01, f"frame {k}: mean error {100 * error:.2f} % of the diagonal"
+        gltf, binary = read_glb(c.get(done["links"]["result_glb"]).content)
+        prim = gltf["meshes"][0]["primitives"][0]
+        base = accessor_array(gltf, binary, prim["attributes"]["POSITION"])
+        for k, target in enumerate(prim["targets"]):
+            morphed = base + accessor_array(gltf, binary, target["POSITION"])
+            np.testing.assert_allclose(morphed, doc["frames"][k]["vertices"], atol=1e-5)
