@@ -119,8 +119,11 @@ def run_local(root: Path, jobs: int, workers: int) -> dict[str, float]:
 def run_dask(root: Path, jobs: int, workers: int) -> dict[str, float]:
     from distributed import LocalCluster
 
+    saved = dict(os.environ)  # the nannies (in this process) set OMP_NUM_THREADS=1 etc. here and keep them
     cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
                            host="127.0.0.1")
+    os.environ.clear()
+    os.environ.update(saved)  # the service gets the environment the local run had
     try:
         (root / "dask").mkdir()
         server = Server(data_dir=root / "dask", log_path=root / "dask.log",
@@ -131,6 +134,8 @@ def run_dask(root: Path, jobs: int, workers: int) -> dict[str, float]:
             server.stop()
     finally:
         cluster.close()
+        os.environ.clear()
+        os.environ.update(saved)
 
 
 def main() -> int:

@@ -304,8 +304,12 @@ class Runner:
             if reason is None:
                 continue
             if running.stop_sent is None:
-                running.stop_sent = reason
-                await running.handle.request_stop(reason)
+                try:
+                    await running.handle.request_stop(reason)
+                    running.stop_sent = reason
+                except Exception as exc:  # e.g. the cluster is unreachable: try again at the next tick
+                    log.warning("job %s: the stop request could not be forwarded (%s: %s)", job_id,
+                                type(exc).__name__, exc)
             if running.stop_seen is None:
                 running.stop_seen = now
             elif now - running.stop_seen > self._settings.kill_grace_s:

@@ -184,6 +184,7 @@ class DaskExecutor(Executor):
         self._pids: dict[str, int] = {}
         self._dirty = asyncio.Event()
         self._background: set[asyncio.Task] = set()
+        self._scheduler_id: str | None = None
 
     async def start(self) -> None:
         self._monitor = asyncio.create_task(self._monitor_loop(), name="deformreg-dask-monitor")
@@ -243,6 +244,8 @@ class DaskExecutor(Executor):
                 if self.client is None:
                     await self._connect()
                 elif self.client.status == "running":
+                    if self.client.scheduler_info().get("id") != self._scheduler_id:  # it restarted: a new one
+                        await self._subscribe(self.client)
                     self._threads = sum((await self.client.nthreads()).values())
             except asyncio.CancelledError:
                 raise
@@ -253,11 +256,17 @@ class DaskExecutor(Executor):
     async def _connect(self) -> None:
         client = await Client(self._address, asynchronous=True, timeout=self._connect_timeout_s,
                               set_as_default=False, name="deformreg-service")
-        client.subscribe_topic(TOPIC, self._on_event)
-        await client.register_plugin(WarmUp(), name=WarmUp.name)
+        await self._subscribe(client)
         self._threads = sum((await client.nthreads()).values())
         self.client = client
         log.info("connected to the Dask scheduler at %s (%d worker threads)", self._address, self._threads)
+
+    async def _subscribe(self, client: Client) -> None:
+        """Subscribe to the jobs' events and install the warm-up on this scheduler (again after a scheduler
+        restart: the client reconnects by itself, but a new scheduler knows neither)."""
+        self._scheduler_id = client.scheduler_info().get("id")
+        client.subscribe_topic(TOPIC, self._on_event)
+        await client.register_plugin(WarmUp(), name=WarmUp.name)
 
     # ------------------------------------------------------------ job events
     async def _on_event(self, event: tuple[float, dict]) -> None:

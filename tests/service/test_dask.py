@@ -35,14 +35,18 @@ def cluster():
     if distributed is None:  # under CI=true: each test fails, the rest of the run goes on
         pytest.fail("CI=true but dask[distributed] is not installed: .ci/run should have installed it",
                     pytrace=False)
-    with pytest.MonkeyPatch.context() as m:  # the worker processes import this checkout's service package
-        m.setenv("PYTHONPATH", os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH", "")) if p))
+    saved = dict(os.environ)  # the nannies (in this process) set OMP_NUM_THREADS=1 etc. here and keep them
+    try:
+        os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH", "")) if p)
         c = distributed.LocalCluster(n_workers=WORKERS, threads_per_worker=1, processes=True,
                                      dashboard_address=None, host="127.0.0.1")
-    try:
-        yield c
+        try:
+            yield c
+        finally:
+            c.close()
     finally:
-        c.close()
+        os.environ.clear()
+        os.environ.update(saved)
 
 
 @pytest.fixture
