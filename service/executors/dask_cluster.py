@@ -246,7 +246,8 @@ class DaskExecutor(Executor):
                 elif self.client.status == "running":
                     if self.client.scheduler_info().get("id") != self._scheduler_id:  # it restarted: a new one
                         await self._subscribe(self.client)
-                    self._threads = sum((await self.client.nthreads()).values())
+                    threads = await asyncio.wait_for(self.client.nthreads(), self._connect_timeout_s)
+                    self._threads = sum(threads.values())
             except asyncio.CancelledError:
                 raise
             except Exception as exc:  # the scheduler is not there (yet): try again
@@ -264,9 +265,12 @@ class DaskExecutor(Executor):
     async def _subscribe(self, client: Client) -> None:
         """Subscribe to the jobs' events and install the warm-up on this scheduler (again after a scheduler
         restart: the client reconnects by itself, but a new scheduler knows neither)."""
-        self._scheduler_id = client.scheduler_info().get("id")
+        scheduler_id = client.scheduler_info().get("id")
+        if self._scheduler_id is not None:
+            log.info("the Dask scheduler at %s is a new one (%s): subscribing again", self._address, scheduler_id)
+        self._scheduler_id = scheduler_id
         client.subscribe_topic(TOPIC, self._on_event)
-        await client.register_plugin(WarmUp(), name=WarmUp.name)
+        await asyncio.wait_for(client.register_plugin(WarmUp(), name=WarmUp.name), self._connect_timeout_s)
 
     # ------------------------------------------------------------ job events
     async def _on_event(self, event: tuple[float, dict]) -> None:

@@ -35,15 +35,20 @@ def cluster():
     if distributed is None:  # under CI=true: each test fails, the rest of the run goes on
         pytest.fail("CI=true but dask[distributed] is not installed: .ci/run should have installed it",
                     pytrace=False)
+    import dask
+
     saved = dict(os.environ)  # the nannies (in this process) set OMP_NUM_THREADS=1 etc. here and keep them
     try:
         os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH", "")) if p)
-        c = distributed.LocalCluster(n_workers=WORKERS, threads_per_worker=1, processes=True,
-                                     dashboard_address=None, host="127.0.0.1")
-        try:
-            yield c
-        finally:
-            c.close()
+        # LocalCluster closes a nanny whose worker is missing lost-worker-timeout (15 s) after any earlier
+        # loss of it, which can fall in a later restart: the tests kill and restart workers on purpose
+        with dask.config.set({"distributed.deploy.lost-worker-timeout": "1h"}):
+            c = distributed.LocalCluster(n_workers=WORKERS, threads_per_worker=1, processes=True,
+                                         dashboard_address=None, host="127.0.0.1")
+            try:
+                yield c
+            finally:
+                c.close()
     finally:
         os.environ.clear()
         os.environ.update(saved)
@@ -58,18 +63,23 @@ def dask_server(cluster, make_server):
         server = make_server(DEFORMREG_EXECUTOR=cluster.scheduler_address.replace("tcp://", "dask://"),
                              log_level="info", **env)
         with server.client() as c:
-            deadline = time.monotonic() + 30
+            deadline = time.monotonic() + 60
             while c.get("/readyz").status_code != 200 or c.get("/healthz").json()["workers"] != WORKERS:
-                assert time.monotonic() < deadline, "the service did not connect to the Dask scheduler"
+                assert time.monotonic() < deadline, (f"the service sees {c.get('/healthz').json()['workers']} "
+                                                     f"Dask worker threads; the scheduler: {_worker_states(cluster)}")
                 time.sleep(0.1)
         return server
     return make
 
 
+def _worker_states(cluster) -> dict[str, str]:
+    return {address: ws.status.name for address, ws in list(cluster.scheduler.workers.items())}
+
+
 def _wait_for_workers(cluster, timeout: float = 60) -> None:
     deadline = time.monotonic() + timeout
-    while len(cluster.scheduler.workers) < WORKERS:
-        assert time.monotonic() < deadline, f"only {len(cluster.scheduler.workers)} Dask workers"
+    while list(_worker_states(cluster).values()).count("running") < WORKERS:
+        assert time.monotonic() < deadline, f"Dask workers: {_worker_states(cluster)}"
         time.sleep(0.1)
 
 
