@@ -13,6 +13,9 @@ distributed.LocalCluster of WORKERS worker processes (1 thread each) started her
 4. round trip: ROUND_TRIPS jobs one after another, each timed from POST /v1/jobs to "succeeded" seen by a
    client polling every 10 ms (median), and the same minus its solver time.
 
+Then the same solve alone, SOLVES times (median wall and CPU): in this process, and as a task on a one-worker
+LocalCluster, without a progress callback and with the job's DaskChannel (its events and stop polls).
+
 Prints a Markdown table. Timings on a shared machine are inflated by load: the load average is printed.
 """
 from __future__ import annotations
@@ -32,6 +35,7 @@ from tests.service.helpers import FAST, Server, ply_bytes, sphere, squashed
 
 JOB = {**FAST, "max_iterations": 8}
 ROUND_TRIPS = 10
+SOLVES = 10
 LAPS = ("prepare", "rigid", "graph", "deform", "finalize")
 """The consecutive laps of solver.register's metrics.timings (solver/registration.py, _lap): together, the
 whole solve; the other keys are parts of "deform"."""
@@ -138,6 +142,48 @@ def run_dask(root: Path, jobs: int, workers: int) -> dict[str, float]:
         os.environ.update(saved)
 
 
+def solve_alone(mode: str = "none") -> tuple[float, float]:
+    """(median wall s, median CPU s) of SOLVES solves of the benchmark job in the calling process; mode
+    "channel" (inside a Dask task only) reports progress through the job's DaskChannel."""
+    import numpy as np
+
+    import solver
+    from service.worker import ProgressReporter
+
+    mesh = sphere(3)
+    source = solver.Surface(np.asarray(mesh.vertices), np.asarray(mesh.faces))
+    target = solver.Surface(np.asarray(squashed(mesh).vertices), np.asarray(mesh.faces))
+    params = solver.RegistrationParams(**JOB)
+    solver.register(source, target, params=params)  # warm
+    walls, cpus = [], []
+    for _ in range(SOLVES):
+        progress = None
+        if mode == "channel":
+            from distributed import get_worker
+
+            from service.executors.dask_cluster import DaskChannel
+            progress = ProgressReporter(DaskChannel("0" * 32, get_worker().get_current_task()), 0.2)
+        t0, c0 = time.perf_counter(), time.process_time()
+        solver.register(source, target, params=params, progress=progress)
+        walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
+    return statistics.median(walls), statistics.median(cpus)
+
+
+def solves() -> dict[str, tuple[float, float]]:
+    from distributed import Client, LocalCluster
+
+    out = {"plain process": solve_alone()}
+    saved = dict(os.environ)
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None,
+                      host="127.0.0.1") as cluster, Client(cluster) as client:
+        for mode in ("none", "channel"):
+            out[f"Dask task ({mode})"] = client.submit(solve_alone, mode, pure=False).result()
+    os.environ.clear()
+    os.environ.update(saved)
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.executors")
     ap.add_argument("--jobs", type=int, default=20)
@@ -156,6 +202,8 @@ def main() -> int:
                 result = run(root, args.jobs, args.workers)
                 rows.append((name, load, os.getloadavg()[0], result))
                 print(f"{name}: {result}", file=sys.stderr, flush=True)
+        load = os.getloadavg()[0]
+        alone = solves()
     print(f"{args.jobs} jobs ({JOB}), {args.workers} workers, {os.cpu_count()} cores\n")
     print("| executor | load avg (start-end) | wall s | jobs/s | solver ms/job (median) | overhead ms/job "
           "(median, p90) | round trip ms (median) | round trip minus solver ms |")
@@ -164,6 +212,10 @@ def main() -> int:
         print(f"| {name} | {l0:.1f}-{l1:.1f} | {r['wall_s']:.2f} | {r['jobs_per_s']:.2f} | {r['solver_ms']:.0f} | "
               f"{r['overhead_ms']:.0f}, {r['overhead_p90_ms']:.0f} | {r['round_trip_ms']:.0f} | "
               f"{r['round_trip_overhead_ms']:.0f} |")
+    print(f"\nThe solve alone, median of {SOLVES} (load average {load:.1f}-{os.getloadavg()[0]:.1f}):\n")
+    print("| where | wall ms | CPU ms |\n|---|---|---|")
+    for where, (wall, cpu) in alone.items():
+        print(f"| {where} | {1e3 * wall:.0f} | {1e3 * cpu:.0f} |")
     return 0
 
 

@@ -7,8 +7,9 @@ into the data directory. The worker cannot reach the service's SQLite store, so 
 
 - progress and "started" (worker address, pid): `Worker.log_event` on the topic TOPIC; the service
   subscribes to it (`Client.subscribe_topic`) and writes the latest progress of each job to the store;
-- stop requests: the service sets a `distributed.Variable` to the reason, then a `distributed.Event`; the
-  job polls the event at most every STOP_POLL_S (one scheduler round trip). It also stops at once when its
+- stop requests: the service sets the task's Dask event (`distributed.Event` on the scheduler) for the
+  reason, cancel or timeout; the worker's event loop waits for them (a long poll renewed every STOP_WAIT_S),
+  never the solver's thread, which reads what the wait found at each step. The job also stops at its next step when its
   task is no longer wanted (the worker marks it cancelled: the service cancelled it, or the service's
   client went away), so a crashed service leaves no solve running on the cluster;
 - a worker lost mid-job: with the scheduler's `allowed-failures` at 0 the task errs with KilledWorker;
@@ -26,12 +27,11 @@ import asyncio
 import contextlib
 import logging
 import os
-import time
 import uuid
 from collections.abc import Callable
 from typing import Any
 
-from distributed import Client, Event, Variable, WorkerPlugin, get_client, get_worker
+from distributed import Client, WorkerPlugin, get_worker
 from distributed.client import FutureCancelledError
 from distributed.scheduler import KilledWorker
 
@@ -43,32 +43,36 @@ log = logging.getLogger("deformreg.runner")
 
 TOPIC = "deformreg-jobs"
 """The event topic the jobs' channels log to."""
-STOP_POLL_S = 0.1
-"""Shortest interval between two looks of a running job at its stop event (each is a scheduler round trip)."""
+STOP_WAIT_S = 5.0
+"""How long one wait of a running job for its stop events lasts on the scheduler before it is renewed (a
+long poll: a stop request reaches the job as soon as it is set)."""
 MONITOR_S = 1.0
 """How often the service reconnects to a lost scheduler and refreshes the cluster's thread count."""
 CLEANUP_TIMEOUT_S = 5.0
 RESTART_TIMEOUT_S = 60.0
 
 
-def _stop_event(key: str) -> str:
-    return f"{key}-stop"
-
-
-def _stop_reason_variable(key: str) -> str:
-    return f"{key}-stop-reason"
+def _stop_event(key: str, reason: StopReason) -> str:
+    return f"{key}-stop-{reason.value}"
 
 
 # ---------------------------------------------------------------------------- on the worker
 class DaskChannel:
-    """The channel of a job running as the Dask task `key`."""
+    """The channel of a job running as the Dask task `key`.
+
+    Stop requests are awaited off the solver's thread: coroutines on the worker's event loop wait on the
+    scheduler for the task's stop events, and the solver's thread only reads what they found (and the
+    worker's own state of the task), so a solver step never waits on the network.
+    """
 
     def __init__(self, job_id: str, key: str):
         self._worker = get_worker()
         self._job_id = job_id
         self._key = key
-        self._last_poll = -float("inf")
-        self._reason: StopReason | None = None
+        self._found: StopReason | None = None
+        self._open = True
+        for reason in StopReason:
+            self._worker.loop.add_callback(self._wait_for_stop, reason)  # thread-safe
 
     def _send(self, kind: str, **fields: Any) -> None:
         self._worker.log_event(TOPIC, {"job_id": self._job_id, "key": self._key, "kind": kind, **fields})
@@ -80,16 +84,24 @@ class DaskChannel:
         self._send("progress", progress=progress)
 
     def stop_reason(self) -> StopReason | None:
-        if self._reason is None and self._released():
-            self._reason = StopReason.CANCEL
-        now = time.monotonic()
-        if self._reason is None and now - self._last_poll >= STOP_POLL_S:
-            self._last_poll = now
-            client = get_client()
-            if Event(_stop_event(self._key), client=client).is_set():
-                value = Variable(_stop_reason_variable(self._key), client=client).get(timeout=CLEANUP_TIMEOUT_S)
-                self._reason = StopReason(value)
-        return self._reason
+        if self._found is None and self._released():
+            self._found = StopReason.CANCEL
+        return self._found
+
+    def close(self) -> None:
+        self._open = False
+
+    async def _wait_for_stop(self, reason: StopReason) -> None:
+        """Long-poll the scheduler for the stop event of `reason` until it is set or the job ends."""
+        name = _stop_event(self._key, reason)
+        while self._open and self._found is None:
+            try:
+                if await self._worker.scheduler.event_wait(name=name, timeout=STOP_WAIT_S):
+                    self._found = self._found or reason
+                    return
+            except Exception as exc:  # the scheduler is away for a moment: ask again shortly
+                log.debug("waiting for %s failed: %s", name, exc)
+                await asyncio.sleep(STOP_WAIT_S)
 
     def _released(self) -> bool:
         """The scheduler no longer wants this task (cancelled, or its client is gone): the worker's own state,
@@ -100,7 +112,11 @@ class DaskChannel:
 
 def run_on_worker(fn: Callable[[Any, JobChannel], Any], job_id: str, key: str, payload: Any) -> Any:
     """What a Dask task runs: `fn(payload, channel)` with DaskChannel as the channel."""
-    return fn(payload, DaskChannel(job_id, key))
+    channel = DaskChannel(job_id, key)
+    try:
+        return fn(payload, channel)
+    finally:
+        channel.close()
 
 
 class WarmUp(WorkerPlugin):
@@ -122,7 +138,7 @@ class _DaskHandle(JobHandle):
         self.worker_address: str | None = None
         self.starts = 0
         self._lost: str | None = None
-        self._stop_sent = False
+        self._stop_sent: StopReason | None = None
 
     async def result(self) -> Any:
         try:
@@ -147,9 +163,8 @@ class _DaskHandle(JobHandle):
         client = self._executor.client
         if client is None:
             return
-        await Variable(_stop_reason_variable(self.key), client=client).set(reason.value)
-        await client.scheduler.event_set(name=_stop_event(self.key))
-        self._stop_sent = True
+        await client.scheduler.event_set(name=_stop_event(self.key, reason))
+        self._stop_sent = reason
 
     async def kill(self) -> str | None:
         address = self.worker_address
@@ -161,11 +176,11 @@ class _DaskHandle(JobHandle):
 
     async def _cleanup(self) -> None:
         client = self._executor.client
-        if not self._stop_sent or client is None or client.status != "running":
+        if self._stop_sent is None or client is None or client.status != "running":
             return
         with contextlib.suppress(Exception):
-            await asyncio.wait_for(client.scheduler.event_clear(name=_stop_event(self.key)), CLEANUP_TIMEOUT_S)
-            Variable(_stop_reason_variable(self.key), client=client).delete()
+            await asyncio.wait_for(client.scheduler.event_clear(name=_stop_event(self.key, self._stop_sent)),
+                                   CLEANUP_TIMEOUT_S)
 
 
 class DaskExecutor(Executor):
