@@ -189,6 +189,7 @@ def main() -> int:
     ap.add_argument("--jobs", type=int, default=20)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=1, help="alternate local and dask runs this many times")
+    ap.add_argument("--only", choices=("local", "dask"), help="run one executor (and skip the solve-alone part)")
     args = ap.parse_args()
     repo = str(Path(__file__).resolve().parents[1])
     os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (repo, os.environ.get("PYTHONPATH", "")) if p)
@@ -196,6 +197,8 @@ def main() -> int:
     with tempfile.TemporaryDirectory(prefix="deformreg-executors-") as tmp:
         for i in range(args.repeats):
             for name, run in (("local", run_local), ("dask", run_dask)):
+                if args.only not in (None, name):
+                    continue
                 root = Path(tmp) / f"{name}-{i}"
                 root.mkdir()
                 load = os.getloadavg()[0]
@@ -203,7 +206,7 @@ def main() -> int:
                 rows.append((name, load, os.getloadavg()[0], result))
                 print(f"{name}: {result}", file=sys.stderr, flush=True)
         load = os.getloadavg()[0]
-        alone = solves()
+        alone = solves() if args.only is None else {}
     print(f"{args.jobs} jobs ({JOB}), {args.workers} workers, {os.cpu_count()} cores\n")
     print("| executor | load avg (start-end) | wall s | jobs/s | solver ms/job (median) | overhead ms/job "
           "(median, p90) | round trip ms (median) | round trip minus solver ms |")
@@ -212,6 +215,8 @@ def main() -> int:
         print(f"| {name} | {l0:.1f}-{l1:.1f} | {r['wall_s']:.2f} | {r['jobs_per_s']:.2f} | {r['solver_ms']:.0f} | "
               f"{r['overhead_ms']:.0f}, {r['overhead_p90_ms']:.0f} | {r['round_trip_ms']:.0f} | "
               f"{r['round_trip_overhead_ms']:.0f} |")
+    if not alone:
+        return 0
     print(f"\nThe solve alone, median of {SOLVES} (load average {load:.1f}-{os.getloadavg()[0]:.1f}):\n")
     print("| where | wall ms | CPU ms |\n|---|---|---|")
     for where, (wall, cpu) in alone.items():
