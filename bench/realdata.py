@@ -102,6 +102,9 @@ def builders(root: Path, full: bool) -> dict[str, Callable[[], Case]]:
     add("real/cow/001-003", [co / "pcow-001.obj", co / "pcow-003.obj"],
         lambda: _pair("real/cow/001-003", "elastic cow, frames 1 to 3 (non-isometric stretch)",
                       co / "pcow-001.obj", co / "pcow-003.obj"))
+    add("real/cow/002-008", [co / "pcow-002.obj", co / "pcow-008.obj"],
+        lambda: _pair("real/cow/002-008", "elastic cow, frames 2 to 8 (non-isometric stretch, the largest gap)",
+                      co / "pcow-002.obj", co / "pcow-008.obj"))
     add("real/cow/005-008", [co / "pcow-005.obj", co / "pcow-008.obj"],
         lambda: _pair("real/cow/005-008", "elastic cow, frames 5 to 8 (non-isometric stretch)",
                       co / "pcow-005.obj", co / "pcow-008.obj"))

@@ -32,6 +32,8 @@ class NodeTransforms:
     rotations: np.ndarray
     translations: np.ndarray
 
+    dof = DOF
+
     @classmethod
     def identity(cls, nodes: np.ndarray) -> "NodeTransforms":
         m = len(nodes)

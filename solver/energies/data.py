@@ -19,12 +19,17 @@ how `normal_equations` assembles them (fewer, sparser products than JᵀJ of the
 rows; `linearize` builds the stacked rows themselves, for checks).
 
 Forward matches, symmetric (backward) matches and landmarks are all such pairs.
+
+With affine nodes (solver.affine, 12 unknowns per node) the point Jacobian is
+B_v = Σ_j w_j [ I ⊗ (v - g_j)ᵀ   I ] at columns 12j..: linear in the unknowns, so the same
+assembly applies with that B.
 """
 from __future__ import annotations
 
 import numpy as np
 from scipy import sparse
 
+from ..affine import AFFINE_DOF
 from ..deformation import DOF, NodeTransforms
 
 
@@ -80,6 +85,32 @@ class PointPairTerm:
         indptr = np.arange(0, 3 * u * 3 * k + 1, 3 * k)
         return sparse.csr_matrix((vals.ravel(), cols.ravel(), indptr), shape=(3 * u, DOF * self.num_nodes))
 
+    def affine_point_jacobian(self, offsets: np.ndarray) -> sparse.csr_matrix:
+        """B (3U, 12M) for affine nodes, from the rest offsets (U, K, 3) v - g_j.
+
+        In row d: A's columns 12j + 3d + e with values w_j (v - g_j)_e, and t's column 12j + 9 + d with w_j.
+        """
+        u, k = self.point_nodes.shape
+        w = self.point_weights
+        base = self.point_nodes * AFFINE_DOF                                       # (U, K)
+        d = np.arange(3)
+        cols = np.concatenate([
+            base[:, None, :, None] + 3 * d[None, :, None, None] + d[None, None, None, :],
+            base[:, None, :, None] + 9 + d[None, :, None, None],
+        ], axis=3)                                                                  # (U, 3, K, 4)
+        vals = np.concatenate([
+            np.broadcast_to((w[:, :, None] * offsets)[:, None, :, :], (u, 3, k, 3)),
+            np.broadcast_to(w[:, None, :, None], (u, 3, k, 1)),
+        ], axis=3)
+        indptr = np.arange(0, 3 * u * 4 * k + 1, 4 * k)
+        return sparse.csr_matrix((vals.ravel(), cols.ravel(), indptr), shape=(3 * u, AFFINE_DOF * self.num_nodes))
+
+    def _jacobian(self, transforms, arms: np.ndarray) -> sparse.csr_matrix:
+        """B for the transforms' kind: rotation nodes (6 unknowns) or affine nodes (12)."""
+        if getattr(transforms, "dof", DOF) == AFFINE_DOF:
+            return self.affine_point_jacobian(transforms.offsets(self.points, self.point_nodes))
+        return self.point_jacobian(arms)
+
     # -- the term interface -----------------------------------------------------
     def residuals(self, transforms: NodeTransforms) -> np.ndarray:
         _, p = self._deformed(transforms)
@@ -89,9 +120,9 @@ class PointPairTerm:
         return np.concatenate([r_pl, r_pt])
 
     def linearize(self, transforms: NodeTransforms):
-        """Stacked residuals (4P,) and Jacobian (4P, 6M): plane rows first, then point rows."""
+        """Stacked residuals (4P,) and Jacobian (4P, dof M): plane rows first, then point rows."""
         arms, p = self._deformed(transforms)
-        b = self.point_jacobian(arms)
+        b = self._jacobian(transforms, arms)
         pairs = len(self.targets)
         diff = p[self.pair_point] - self.targets
         sa, sb = np.sqrt(self.plane_weight), np.sqrt(self.point_weight)
@@ -111,7 +142,7 @@ class PointPairTerm:
     def normal_equations(self, transforms: NodeTransforms):
         """JᵀJ (6M, 6M), Jᵀr (6M,) and r·r, assembled as Bᵀ Q B and Bᵀ Q (f - c)."""
         arms, p = self._deformed(transforms)
-        b = self.point_jacobian(arms)
+        b = self._jacobian(transforms, arms)
         u = len(self.points)
         diff = p[self.pair_point] - self.targets                                 # (P, 3)
         nn = np.einsum("pi,pj->pij", self.normals, self.normals)

@@ -3,8 +3,9 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
+from solver.affine import AffineNodeTransforms, cofactor
 from solver.deformation import NodeTransforms, rodrigues, skew
-from solver.energies import ArapTerm, PointPairTerm
+from solver.energies import AffineConsistencyTerm, ArapTerm, LaplacianTerm, OrthogonalityTerm, PointPairTerm
 
 EPS = 1e-6
 
@@ -21,16 +22,18 @@ def _random_state(seed=0, m=9, p=50, k=4):
 
 
 def _check(term, transforms, rng, m):
+    n = transforms.dof * m
     r, jac = term.linearize(transforms)
+    assert jac.shape == (len(r), n)
     np.testing.assert_allclose(r, term.residuals(transforms), atol=1e-12)
     for _ in range(3):
-        direction = rng.normal(size=6 * m)
+        direction = rng.normal(size=n)
         fd = (term.residuals(transforms.updated(EPS * direction))
               - term.residuals(transforms.updated(-EPS * direction))) / (2 * EPS)
         np.testing.assert_allclose(jac @ direction, fd, rtol=1e-6, atol=1e-7 * max(1.0, np.abs(fd).max()))
     # column by column on a few unknowns, so a wrong sign in one block cannot cancel out
-    for col in rng.choice(6 * m, 12, replace=False):
-        e = np.zeros(6 * m)
+    for col in rng.choice(n, 12, replace=False):
+        e = np.zeros(n)
         e[col] = 1.0
         fd = (term.residuals(transforms.updated(EPS * e)) - term.residuals(transforms.updated(-EPS * e))) / (2 * EPS)
         np.testing.assert_allclose(jac[:, col].toarray().ravel(), fd, atol=1e-7)
@@ -100,3 +103,79 @@ def test_resampled_transforms_reproduce_a_rigid_motion():
     fine = transforms.resampled(points, point_nodes, weights)
     np.testing.assert_allclose(fine.rotations, np.broadcast_to(rot, fine.rotations.shape), atol=1e-10)
     np.testing.assert_allclose(fine.translations + points, points @ rot.T + [0.1, 0.2, 0.3], atol=1e-10)
+
+
+def _affine_state(seed=7, m=9, p=50, k=4):
+    rng, rigid, points, point_nodes, weights = _random_state(seed, m, p, k)
+    matrices = rigid.rotations + 0.3 * rng.normal(size=(m, 3, 3))
+    return rng, AffineNodeTransforms(rigid.nodes, matrices, rigid.translations), points, point_nodes, weights
+
+
+def _edges(rng, m):
+    return np.array([(i, j) for i in range(m) for j in range(m) if i != j and rng.random() < 0.4])
+
+
+@pytest.mark.parametrize("seed", [7, 8])
+def test_point_pair_term_jacobian_on_affine_nodes(seed):
+    rng, transforms, points, point_nodes, weights = _affine_state(seed)
+    pairs = 80
+    pair_point = rng.integers(0, len(points), pairs)
+    normals = rng.normal(size=(pairs, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    term = PointPairTerm(points, point_nodes, weights, pair_point, rng.normal(size=(pairs, 3)), normals,
+                         rng.random(pairs), rng.random(pairs), len(transforms.nodes))
+    _check(term, transforms, rng, len(transforms.nodes))
+
+
+def test_affine_consistency_jacobian():
+    rng, transforms, *_ = _affine_state(9)
+    m = len(transforms.nodes)
+    _check(AffineConsistencyTerm(_edges(rng, m), weight=3.0, spacing=0.5, num_nodes=m), transforms, rng, m)
+
+
+def test_orthogonality_jacobian():
+    rng, transforms, *_ = _affine_state(10)
+    m = len(transforms.nodes)
+    _check(OrthogonalityTerm(weight=2.0, rigidity=0.5, num_nodes=m), transforms, rng, m)
+
+
+@pytest.mark.parametrize("affine", [False, True])
+def test_laplacian_jacobian(affine):
+    rng, transforms, *_ = _affine_state(11) if affine else _random_state(11)
+    m = len(transforms.nodes)
+    term = LaplacianTerm(_edges(rng, m), weight=2.0, spacing=0.3, num_nodes=m, dof=transforms.dof)
+    _check(term, transforms, rng, m)
+
+
+def test_affine_regularizers_vanish_on_a_global_affine_map():
+    """Consistency and the Laplacian are zero for f(x) = Ax + b; orthogonality only when A is a rotation."""
+    rng = np.random.default_rng(12)
+    m = 30
+    nodes = rng.normal(size=(m, 3))
+    edges = _edges(rng, m)
+    a = np.diag([1.3, 0.8, 1.1]) @ rodrigues(np.array([[0.2, 0.4, -0.1]]))[0]
+    shift = np.array([0.3, -0.2, 0.5])
+    # on an irregular graph the umbrella Laplacian is exactly zero for a constant displacement
+    tr = NodeTransforms(nodes, np.tile(np.eye(3), (m, 1, 1)), np.tile(shift, (m, 1)))
+    assert np.abs(LaplacianTerm(edges, 1.0, 0.1, m, 6).residuals(tr)).max() < 1e-12
+    affine = AffineNodeTransforms(nodes, np.tile(a, (m, 1, 1)), nodes @ a.T + shift - nodes)
+    assert np.abs(AffineConsistencyTerm(edges, 1.0, 0.1, m).residuals(affine)).max() < 1e-12
+    assert np.abs(OrthogonalityTerm(1.0, 1.0, m).residuals(affine)).max() > 1e-3
+    rot = rodrigues(np.array([[0.2, 0.4, -0.1]]))[0]
+    rigid = AffineNodeTransforms(nodes, np.tile(rot, (m, 1, 1)), nodes @ rot.T + shift - nodes)
+    assert np.abs(OrthogonalityTerm(1.0, 1.0, m).residuals(rigid)).max() < 1e-12
+
+
+def test_affine_transforms_move_points_and_normals():
+    rng, transforms, points, point_nodes, weights = _affine_state(13)
+    a = np.array([[1.2, 0.1, 0.0], [0.0, 0.9, 0.2], [0.1, 0.0, 1.1]])
+    nodes = transforms.nodes
+    aff = AffineNodeTransforms(nodes, np.tile(a, (len(nodes), 1, 1)), nodes @ a.T - nodes + [0.1, 0.2, 0.3])
+    np.testing.assert_allclose(aff.apply(points, point_nodes, weights), points @ a.T + [0.1, 0.2, 0.3], atol=1e-12)
+    normals = rng.normal(size=points.shape)
+    expected = normals @ np.linalg.inv(a)          # A⁻ᵀ n, as rows
+    expected /= np.linalg.norm(expected, axis=1, keepdims=True)
+    np.testing.assert_allclose(aff.rotate_normals(normals, point_nodes, weights), expected, atol=1e-12)
+    np.testing.assert_allclose(cofactor(a), np.linalg.det(a) * np.linalg.inv(a).T, atol=1e-12)
+    fine = aff.resampled(points, point_nodes, weights)
+    np.testing.assert_allclose(fine.translations + points, points @ a.T + [0.1, 0.2, 0.3], atol=1e-12)
