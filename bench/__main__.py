@@ -11,6 +11,7 @@ import argparse
 import atexit
 import fnmatch
 import hashlib
+import json
 import shutil
 import subprocess
 import sys
@@ -20,7 +21,7 @@ from pathlib import Path
 
 from . import metrics, realdata, synthetic
 from .machine import describe
-from .methods import METHODS, Options
+from .methods import METHODS, MODEL_VARIANTS, Options
 from .report import markdown, ratios, to_json
 from .runner import run_isolated
 
@@ -43,14 +44,18 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--markdown", type=Path, default=None, help="also write the Markdown here")
     p.add_argument("--data", type=Path, default=DEFAULT_DATA,
                    help=f"folder of the real shapes (default: ../shared/data beside the checkout, {DEFAULT_DATA})")
-    p.add_argument("--methods", default=",".join(METHODS),
-                   help=f"comma-separated subset of {','.join(METHODS)} (default: all)")
+    p.add_argument("--methods", default=",".join(m for m in METHODS if m not in MODEL_VARIANTS),
+                   help=f"comma-separated subset of {','.join(METHODS)} (default: all but the model variants "
+                        f"{','.join(MODEL_VARIANTS)})")
     p.add_argument("--cases", nargs="*", default=None,
                    help="glob patterns on case names, e.g. 'real/*' 'synthetic/bend/*' (default: all of the mode)")
     p.add_argument("--list", action="store_true", help="list the selected cases and exit")
     p.add_argument("--timeout", type=float, default=300.0, help="time cap per (case, method) run, seconds")
     p.add_argument("--cpd-max-points", type=int, default=None,
                    help="subsample cap per side for pycpd (default 2000, 1000 with --quick)")
+    p.add_argument("--params", default=None,
+                   help="JSON object of RegistrationParams fields added to every ours* method, "
+                        "e.g. '{\"elastic_rigidity\": 0.3}'")
     p.add_argument("--solver-rev", default=None,
                    help="benchmark solver/ as committed at this git revision (default: the working tree, copied "
                         "at the start)")
@@ -126,7 +131,8 @@ def main(argv=None) -> int:
     if unknown:
         print(f"unknown method(s): {', '.join(unknown)}; choose from {', '.join(METHODS)}", file=sys.stderr)
         return 2
-    options = Options(cpd_max_points=args.cpd_max_points or (1000 if args.quick else 2000))
+    ours_params = tuple(sorted(json.loads(args.params).items())) if args.params else ()
+    options = Options(cpd_max_points=args.cpd_max_points or (1000 if args.quick else 2000), ours_params=ours_params)
     chosen, skipped = select_cases(args)
     if args.list:
         for n in chosen:
@@ -140,7 +146,8 @@ def main(argv=None) -> int:
     if args.solver_rev:
         args.solver_rev = subprocess.run(["git", "-C", str(CHECKOUT), "rev-parse", "--short", args.solver_rev],
                                          capture_output=True, text=True, check=True).stdout.strip()
-    snapshot = snapshot_solver(args.solver_rev) if ("ours" in methods or args.scaling or args.scaling_only) else None
+    uses_solver = any(m.startswith("ours") for m in methods) or args.scaling or args.scaling_only
+    snapshot = snapshot_solver(args.solver_rev) if uses_solver else None
     t_run = time.perf_counter()
     run = {
         "machine": describe(), "command": "python -m bench " + " ".join(sys.argv[1:] if argv is None else argv),
@@ -149,7 +156,8 @@ def main(argv=None) -> int:
                                   + ", used by every run" if snapshot else ""), "methods": methods,
         "method_descriptions": {m: METHODS[m].description for m in methods},
         "options": {"timeout_s": args.timeout, "cpd_max_points": options.cpd_max_points,
-                    "rigid_iterations": options.rigid_iterations, "quick": args.quick, "data": str(args.data)},
+                    "rigid_iterations": options.rigid_iterations, "quick": args.quick, "data": str(args.data),
+                    "ours_params": dict(ours_params)},
         "skipped": skipped, "cases": [], "_records": [], "ratios": {}, "elapsed_s": 0.0,
     }
     run["method_descriptions"]["cpd"] = (
@@ -183,7 +191,7 @@ def main(argv=None) -> int:
                 shown = (f"mean {rec.metrics['mean']:.2f}% p95 {rec.metrics['p95']:.2f}%" if rec.status == "ok"
                          else rec.reason)
                 wall = f"{rec.wall_s:.1f}s" if rec.wall_s is not None else "-"
-                print(f"[{k}/{total}] {name:34s} {m:7s} {rec.status:6s} {wall:>7s} {shown}",
+                print(f"[{k}/{total}] {name:34s} {m:19s} {rec.status:6s} {wall:>7s} {shown}",
                       file=sys.stderr, flush=True)
             run["ratios"] = ratios(run["_records"])
             _save(run, args, t_run)

@@ -4,6 +4,8 @@ Every method gets the same Case: the same source mesh, the same target (mesh or 
 the case has them, the same landmarks. Nothing is tuned per case.
 
     ours     solver.register with default RegistrationParams
+    ours-*   the same with one deformation model or robust kernel chosen (MODEL_VARIANTS); `--params` adds
+             overrides to every ours* method
     amberg   trimesh.registration.nricp_amberg, library defaults (use_faces=False for point targets)
     sumner   trimesh.registration.nricp_sumner, library defaults (use_faces=False for point targets)
     rigid    rigid ICP, Horn/Kabsch closed form on nearest neighbours (ours, below), landmark start
@@ -30,6 +32,8 @@ class Options:
     cpd_max_points: int = 2000
     rigid_iterations: int = 50
     seed: int = 0
+    ours_params: tuple = ()
+    """(field, value) pairs added to every ours* method's RegistrationParams (bench --params)."""
 
 
 @dataclass
@@ -41,12 +45,23 @@ class Output:
 
 # --- ours ---------------------------------------------------------------------------------------------
 
-def run_ours(case: Case, options: Options, fast: bool = False) -> Output:
+MODEL_VARIANTS: dict[str, dict] = {
+    "ours-elastic": {"regularizer": "elastic"},
+    "ours-tps": {"regularizer": "tps"},
+    "ours-welsch": {"robust_kernel": "welsch"},
+    "ours-gm": {"robust_kernel": "geman_mcclure"},
+    "ours-elastic-welsch": {"regularizer": "elastic", "robust_kernel": "welsch"},
+}
+"""Method name -> the RegistrationParams fields it sets (the rest are defaults)."""
+
+
+def run_ours(case: Case, options: Options, fast: bool = False, overrides: dict | None = None) -> Output:
     import solver
 
     src = solver.validate_surface(case.source_vertices, case.source_faces, name="source")
     tgt = solver.validate_surface(case.target_vertices, case.target_faces, name="target")
-    params = solver.RegistrationParams.fast() if fast else None
+    fields = {**(overrides or {}), **dict(options.ours_params)}
+    params = solver.RegistrationParams.fast(**fields) if fast else solver.RegistrationParams(**fields)
     res = solver.register(src, tgt, params=params, landmarks=case.landmarks)
     return Output(np.asarray(res.vertices), int(res.iterations), {
         "converged": bool(res.converged),
@@ -58,6 +73,12 @@ def run_ours(case: Case, options: Options, fast: bool = False) -> Output:
 
 def run_ours_fast(case: Case, options: Options) -> Output:
     return run_ours(case, options, fast=True)
+
+
+def _variant(overrides: dict) -> Callable[[Case, Options], Output]:
+    def run(case: Case, options: Options) -> Output:
+        return run_ours(case, options, overrides=overrides)
+    return run
 
 
 # --- trimesh ---------------------------------------------------------------------------------------------
@@ -184,6 +205,9 @@ METHODS: dict[str, Method] = {m.name: m for m in [
     Method("ours", run_ours, "deformreg solver.register, default parameters"),
     Method("ours-fast", run_ours_fast,
            "deformreg solver.register with RegistrationParams.fast(), the same for every case"),
+    *[Method(name, _variant(fields), "deformreg solver.register with "
+             + ", ".join(f"{k}={v!r}" for k, v in fields.items()) + ", other parameters default")
+      for name, fields in MODEL_VARIANTS.items()],
     Method("amberg", run_amberg, "trimesh.registration.nricp_amberg, library defaults"),
     Method("sumner", run_sumner, "trimesh.registration.nricp_sumner, library defaults"),
     Method("cpd", run_cpd, "pycpd DeformableRegistration, defaults, subsampled (see notes)"),

@@ -141,6 +141,25 @@ def summary_table(cases: list[dict], records: list[RunRecord]) -> str:
     return "\n".join(lines)
 
 
+def model_table(cases: list[dict], records: list[RunRecord]) -> str:
+    """Case x ours* method: mean % (p95 %), the best mean per case in bold."""
+    methods = sorted({r.method for r in records if r.method.startswith("ours")}, key=_method_order)
+    ok = {(r.case, r.method): r for r in records if r.status == "ok"}
+    lines = ["| case | " + " | ".join(methods) + " |", "|" + "---|" * (len(methods) + 1)]
+    for c in cases:
+        means = {m: ok[(c["name"], m)].metrics["mean"] for m in methods if (c["name"], m) in ok}
+        best = min(means.values(), default=None)
+        cells = []
+        for m in methods:
+            if m not in means:
+                cells.append("FAILED" if any(r.case == c["name"] and r.method == m for r in records) else "-")
+                continue
+            cell = f"{_f(means[m])} ({_f(ok[(c['name'], m)].metrics['p95'])})"
+            cells.append(f"**{cell}**" if means[m] == best else cell)
+        lines.append("| " + " | ".join([c["name"]] + cells) + " |")
+    return "\n".join(lines)
+
+
 def _median(xs):
     xs = sorted(xs)
     if not xs:
@@ -181,6 +200,9 @@ def markdown(run: dict) -> str:
         parts += ["## Ours / theirs (time ratio, mean-error ratio; below 1 is better for ours)", "",
                   ratio_table(run["cases"], run["ratios"]), ""]
         parts += ["## Summary per group", "", summary_table(run["cases"], run["_records"]), ""]
+        if sum(m.startswith("ours") for m in run["methods"]) > 1:
+            parts += ["## Deformation models and kernels: mean % (p95 %) per case, best in bold", "",
+                      model_table(run["cases"], run["_records"]), ""]
     if run.get("scaling"):
         from .scaling import markdown as scaling_md
         parts += [scaling_md(run["scaling"]), ""]

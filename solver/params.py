@@ -4,6 +4,8 @@ Lengths are fractions of the source's bounding-box diagonal, so defaults work at
 """
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 
@@ -75,11 +77,34 @@ class RegistrationParams(BaseModel):
         300_000, ge=1000, le=50_000_000,
         description="A larger target is thinned to this many points (a fixed random subset) before matching.")
 
+    robust_kernel: Literal["none", "welsch", "geman_mcclure"] = Field(
+        "none",
+        description="Robust kernel on the data term, by iteratively reweighted least squares: 'none' (least "
+                    "squares after the hard rejections), 'welsch' (w = exp(-d^2/2s^2)) or 'geman_mcclure' "
+                    "(w = 1/(1 + d^2/s^2)^2); the scale s is annealed from wide to narrow over the stages.")
+    robust_scale_start: float = Field(
+        3.0, gt=0.0, le=1000.0,
+        description="Robust kernel scale in the first stage, in node spacings.")
+    robust_scale_end: float = Field(
+        0.5, gt=0.0, le=1000.0,
+        description="Robust kernel scale in the last stage, in node spacings (never below 2 sample spacings).")
+
     # --- regularizer and schedule ------------------------------------------------
+    regularizer: Literal["arap", "elastic", "tps"] = Field(
+        "arap",
+        description="Deformation model: 'arap' (rotation nodes, as rigid as possible; 6 unknowns per node), "
+                    "'elastic' (affine nodes with neighbour consistency and the orthogonality energy "
+                    "|A^T A - I|^2, so stretch costs elastic_rigidity times what ARAP charges; 12 unknowns per "
+                    "node) or 'tps' (affine nodes, graph Laplacian of the displacements: stretch is free, "
+                    "bending costs).")
+    elastic_rigidity: float = Field(
+        0.1, gt=0.0, le=1e4,
+        description="For regularizer='elastic': weight of the orthogonality energy relative to the stiffness "
+                    "(about 1 charges stretch like ARAP; smaller lets the shape stretch).")
     stiffness_start: float = Field(
-        10.0, gt=0.0, le=1e8, description="ARAP weight in the first (stiffest) stage.")
+        10.0, gt=0.0, le=1e8, description="Regularizer weight in the first (stiffest) stage.")
     stiffness_end: float = Field(
-        0.1, gt=0.0, le=1e8, description="ARAP weight in the last (softest) stage.")
+        0.1, gt=0.0, le=1e8, description="Regularizer weight in the last (softest) stage.")
     stiffness_stages: int = Field(
         5, ge=1, le=50, description="Stages from stiff to soft, spaced geometrically.")
     landmark_weight: float = Field(
@@ -100,6 +125,8 @@ class RegistrationParams(BaseModel):
     def _check_schedule(self) -> "RegistrationParams":
         if self.stiffness_end > self.stiffness_start:
             raise ValueError("stiffness_end must not exceed stiffness_start (the schedule goes from stiff to soft)")
+        if self.robust_scale_end > self.robust_scale_start:
+            raise ValueError("robust_scale_end must not exceed robust_scale_start (the scale goes from wide to narrow)")
         if self.point_to_plane_weight == 0 and self.point_to_point_weight == 0:
             raise ValueError("point_to_plane_weight and point_to_point_weight cannot both be 0")
         return self

@@ -4,7 +4,8 @@ Deformable ICP (the seeds' algorithm): start from f = id after a rigid pre-align
 then, for each stiffness λ from stiff to soft, alternate
 
     1. correspondences for the current f (closest points, robustly filtered),
-    2. one Levenberg-Marquardt step on E(f) = E_match(f) + λ E_arap(f) (+ landmarks),
+    2. one Levenberg-Marquardt step on E(f) = E_match(f) + λ E_reg(f) (+ landmarks),
+       E_reg the chosen deformation model (ARAP, elastic or TPS: solver.regularizers),
 
 until the relative energy change falls below the tolerance.
 
@@ -23,7 +24,7 @@ from .spatial import query_workers
 
 from .correspondence import Matches, backward_matches, forward_matches
 from .deformation import NodeTransforms
-from .energies import ArapTerm, PointPairTerm
+from .energies import PointPairTerm
 from .errors import InvalidLandmarksError
 from .gauss_newton import LMState, lm_step
 from .geometry import Surface, as_surface
@@ -31,6 +32,8 @@ from .graph import DeformationGraph, build_graph
 from .normals import mesh_boundary_vertices, mesh_vertex_normals, point_cloud_normals
 from .params import RegistrationParams, coerce_params
 from .prealign import rigid_icp
+from .regularizers import initial_transforms, regularizer_terms
+from .robust import kernel_scales, kernel_weights
 from .result import Progress, RegistrationResult
 from .target import PreparedTarget, prepare_target, thin
 
@@ -101,7 +104,7 @@ def register(source, target, params: RegistrationParams | dict | None = None,
     graphs = _graph_levels(src, params)
     clock = _lap(timings, "graph", clock)
 
-    transforms = NodeTransforms.identity(graphs[0].nodes)
+    transforms = initial_transforms(params.regularizer, graphs[0].nodes)
     history: list[float] = []
     iterations, converged = 0, False
     solve_times: dict[str, float] = {}
@@ -177,6 +180,7 @@ def _deform(src: _Source, tgt: PreparedTarget, graph: DeformationGraph, transfor
     timings = {"correspondences": 0.0}
     history: list[float] = []
     schedule = params.stiffness_schedule()
+    scales = kernel_scales(params.robust_scale_start, params.robust_scale_end, len(schedule), graph.spacing, spacing)
     if level < num_levels - 1:  # a coarse level only finds the large motion: its stiff half of the schedule
         schedule = schedule[: max(1, (len(schedule) + 1) // 2)]
     iterations = 0
@@ -189,11 +193,15 @@ def _deform(src: _Source, tgt: PreparedTarget, graph: DeformationGraph, transfor
             t0 = time.perf_counter()
             matches, pair_weight = _match(transforms, rest, rest_normals, nodes_of, weights_of,
                                           src.boundary[data_idx], tgt, target_sample, params, spacing)
+            if params.robust_kernel != "none":
+                pair_weight = pair_weight * kernel_weights(
+                    params.robust_kernel, _pair_distances(transforms, rest, nodes_of, weights_of, matches),
+                    scales[stage])
             timings["correspondences"] += time.perf_counter() - t0
             terms = [_data_term(matches, pair_weight, rest, nodes_of, weights_of, graph.num_nodes, params)]
             if landmarks is not None and lm_weight > 0:
                 terms.append(_landmark_term(landmarks, src, graph, lm_weight))
-            terms.append(ArapTerm(graph.edges, stiffness, graph.spacing, graph.num_nodes))
+            terms += regularizer_terms(params.regularizer, graph, stiffness, params.elastic_rigidity)
             before = transforms.translations
             transforms, _, energy = lm_step(terms, transforms, state)
             motion = float(np.abs(transforms.translations - before).max(initial=0.0))
@@ -230,6 +238,12 @@ def _match(transforms, rest, rest_normals, nodes_of, weights_of, boundary, tgt, 
     backward = backward_matches(tgt, target_sample, local, moved, moved_normals, boundary, params, spacing, tree)
     weight_back = backward.weights * params.symmetric_weight / max(len(target_sample), 1)
     return Matches.concatenate([forward, backward]), np.concatenate([weight, weight_back])
+
+
+def _pair_distances(transforms, rest, nodes_of, weights_of, matches: Matches) -> np.ndarray:
+    """(P,) distances ‖f(v) - c‖ of the matched pairs at the current deformation."""
+    i = matches.source_index
+    return np.linalg.norm(transforms.apply(rest[i], nodes_of[i], weights_of[i]) - matches.points, axis=1)
 
 
 def _data_term(matches: Matches, pair_weight, rest, nodes_of, weights_of, num_nodes, params) -> PointPairTerm:
