@@ -67,6 +67,30 @@ def build_graph(points: np.ndarray, faces: np.ndarray | None, spacing: float,
     return DeformationGraph(node_ids, points[node_ids].copy(), edges, point_nodes, point_weights, owner, spacing)
 
 
+def per_point_graph(points: np.ndarray, faces: np.ndarray | None) -> DeformationGraph:
+    """One node per point (N nodes): edges are the surface graph's (mesh edges, k-NN for loose points),
+    every point follows its own node with weight 1, and the spacing is the mean edge length."""
+    n = len(points)
+    spacing0 = _mean_knn_distance(points) if faces is None or not len(faces) else None
+    surface = surface_graph(points, faces, spacing0 if spacing0 is not None else _mean_edge(points, faces))
+    edges = connect_components(points, _edge_list(((surface + surface.T) > 0).astype(np.float64).tocsr()))
+    length = np.linalg.norm(points[edges[:, 0]] - points[edges[:, 1]], axis=1)
+    spacing = float(length.mean()) if len(length) else 1.0
+    index = np.arange(n)
+    return DeformationGraph(index, points.copy(), edges, index[:, None], np.ones((n, 1)), index, max(spacing, 1e-12))
+
+
+def _mean_edge(points: np.ndarray, faces: np.ndarray) -> float:
+    e = points[faces[:, [1, 2, 0]]] - points[faces]
+    return float(np.linalg.norm(e, axis=2).mean())
+
+
+def _mean_knn_distance(points: np.ndarray) -> float:
+    """A spacing for the k-NN surface graph of a point cloud: 2x the median nearest-neighbour distance."""
+    dist, _ = cKDTree(points).query(points, k=2, workers=query_workers(len(points)))
+    return 2.0 * float(np.median(dist[:, 1]))
+
+
 def sample_nodes(points: np.ndarray, spacing: float, node_count: int | None):
     """Farthest-point sampling. Returns node point indices (M,) and the achieved spacing."""
     n = len(points)

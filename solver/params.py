@@ -40,6 +40,15 @@ class RegistrationParams(BaseModel):
         0, ge=0, le=4,
         description="Coarser graphs solved first (each doubling the node spacing), so large motions of whole "
                     "parts are found before the details.")
+    per_point: Literal["off", "refine", "only"] = Field(
+        "off",
+        description="One graph node per source vertex: 'off'; 'refine' (after the graph levels, one more level "
+                    "with a node per vertex runs the softest stage); 'only' (the per-vertex graph is the only "
+                    "level, for small meshes).")
+    per_point_max_points: int = Field(
+        20000, ge=100, le=1_000_000,
+        description="per_point is refused for a source with more points than this (its system has 6 or 12 "
+                    "unknowns per point).")
     blend_neighbors: int = Field(
         4, ge=1, le=16, description="Nodes blended onto each point (k nearest on the graph).")
 

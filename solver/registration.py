@@ -25,10 +25,10 @@ from .spatial import query_workers
 from .correspondence import Matches, backward_matches, forward_matches
 from .deformation import NodeTransforms
 from .energies import PointPairTerm
-from .errors import InvalidLandmarksError
+from .errors import InvalidGeometryError, InvalidLandmarksError
 from .gauss_newton import LMState, lm_step
 from .geometry import Surface, as_surface
-from .graph import DeformationGraph, build_graph
+from .graph import DeformationGraph, build_graph, per_point_graph
 from .normals import mesh_boundary_vertices, mesh_vertex_normals, point_cloud_normals
 from .params import RegistrationParams, coerce_params
 from .prealign import rigid_icp
@@ -114,7 +114,8 @@ def register(source, target, params: RegistrationParams | dict | None = None,
             transforms = transforms.resampled(graph.nodes, coarse.point_nodes[graph.node_index],
                                               coarse.point_weights[graph.node_index])
         transforms, level_history, steps, converged, level_times = _deform(
-            src, tgt, graph, transforms, landmarks_n, params, progress, level, len(graphs))
+            src, tgt, graph, transforms, landmarks_n, params, progress, level, len(graphs),
+            schedule=_level_schedule(params, level, len(graphs)))
         history += level_history
         iterations += steps
         for key, value in level_times.items():
@@ -151,7 +152,14 @@ def register(source, target, params: RegistrationParams | dict | None = None,
 
 
 def _graph_levels(src: _Source, params: RegistrationParams) -> list[DeformationGraph]:
-    """Deformation graphs from coarsest to finest: the finest at the requested spacing (or node count)."""
+    """Deformation graphs from coarsest to finest: the finest at the requested spacing (or node count),
+    then the per-vertex graph when per_point is 'refine'; only the per-vertex graph when it is 'only'."""
+    if params.per_point != "off" and len(src.points) > params.per_point_max_points:
+        raise InvalidGeometryError(
+            f"per_point={params.per_point!r} needs a source of at most per_point_max_points="
+            f"{params.per_point_max_points} points; this one has {len(src.points)}")
+    if params.per_point == "only":
+        return [per_point_graph(src.points, src.faces)]
     finest = build_graph(src.points, src.faces, params.node_spacing, params.node_count, params.blend_neighbors)
     graphs = [finest]
     for level in range(1, params.coarse_levels + 1):
@@ -160,13 +168,28 @@ def _graph_levels(src: _Source, params: RegistrationParams) -> list[DeformationG
         if graph.num_nodes < COARSEST_NODES:
             break
         graphs.insert(0, graph)
+    if params.per_point == "refine":
+        graphs.append(per_point_graph(src.points, src.faces))
     return graphs
 
 
+def _level_schedule(params: RegistrationParams, level: int, num_levels: int) -> list[float]:
+    """Stiffness per stage on one level: a coarse level runs the stiff half of the schedule (it only finds
+    the large motion), the finest graph all of it, and a per-vertex refinement level the softest stage."""
+    schedule = params.stiffness_schedule()
+    finest_graph = num_levels - 1 - (params.per_point == "refine")
+    if level > finest_graph:
+        return schedule[-1:]
+    if level < finest_graph:
+        return schedule[: max(1, (len(schedule) + 1) // 2)]
+    return schedule
+
+
 def _deform(src: _Source, tgt: PreparedTarget, graph: DeformationGraph, transforms: NodeTransforms, landmarks,
-            params: RegistrationParams, progress, level: int, num_levels: int):
+            params: RegistrationParams, progress, level: int, num_levels: int, schedule: list[float] | None = None):
     """The stiff-to-soft deformable ICP loop on one graph, from `transforms`.
 
+    schedule : stiffness per stage; None takes the parameters' (its stiff half on a coarse level)
     Returns transforms, energy history, steps, converged, timings.
     """
     data_idx = thin(len(src.points), params.max_data_points)
@@ -179,10 +202,15 @@ def _deform(src: _Source, tgt: PreparedTarget, graph: DeformationGraph, transfor
     state = LMState()
     timings = {"correspondences": 0.0}
     history: list[float] = []
-    schedule = params.stiffness_schedule()
-    scales = kernel_scales(params.robust_scale_start, params.robust_scale_end, len(schedule), graph.spacing, spacing)
-    if level < num_levels - 1:  # a coarse level only finds the large motion: its stiff half of the schedule
-        schedule = schedule[: max(1, (len(schedule) + 1) // 2)]
+    full = params.stiffness_schedule()
+    scales = kernel_scales(params.robust_scale_start, params.robust_scale_end, len(full), graph.spacing, spacing)
+    if schedule is None:
+        schedule = full
+        if level < num_levels - 1:  # a coarse level only finds the large motion: its stiff half of the schedule
+            schedule = schedule[: max(1, (len(schedule) + 1) // 2)]
+    # the kernel scale follows the stage's place in the full schedule (a refinement's softest stage is narrowest)
+    first = len(full) - len(schedule) if schedule[0] != full[0] else 0
+    scales = scales[first:first + len(schedule)]
     iterations = 0
     converged = False
     lm_weight = params.landmark_weight

@@ -33,7 +33,7 @@ BOUNDS = {
 }
 # The warp stretches the bar by up to ~10%, which ARAP resists; it ends near 1.1 % (same
 # vertices; 0.13 % with blend_neighbors=6, which the real shapes do not need) and 1.6-2 % on
-# point clouds. Its bound is looser until the elastic model (issue 5) lands.
+# point clouds. regularizer="elastic" fits it (tests/solver/test_models.py); ARAP, the default, keeps this bound.
 WARP_BOUNDS = {"same": (1.6, 4.5)}
 WARP_DEFAULT = (2.5, 5.0)
 
