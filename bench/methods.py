@@ -51,6 +51,9 @@ MODEL_VARIANTS: dict[str, dict] = {
     "ours-welsch": {"robust_kernel": "welsch"},
     "ours-gm": {"robust_kernel": "geman_mcclure"},
     "ours-elastic-welsch": {"regularizer": "elastic", "robust_kernel": "welsch"},
+    "ours-per-point": {"per_point": "refine"},
+    "ours-plane-fit": {"target_fit": "plane"},
+    "ours-quadric-fit": {"target_fit": "quadric"},
 }
 """Method name -> the RegistrationParams fields it sets (the rest are defaults)."""
 
