@@ -52,8 +52,7 @@ MODEL_VARIANTS: dict[str, dict] = {
     "ours-gm": {"robust_kernel": "geman_mcclure"},
     "ours-elastic-welsch": {"regularizer": "elastic", "robust_kernel": "welsch"},
     "ours-per-point": {"per_point": "refine"},
-    "ours-plane-fit": {"target_fit": "plane"},
-    "ours-quadric-fit": {"target_fit": "quadric"},
+    "ours-elastic-per-point": {"regularizer": "elastic", "per_point": "refine"},
 }
 """Method name -> the RegistrationParams fields it sets (the rest are defaults)."""
 

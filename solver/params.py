@@ -65,13 +65,6 @@ class RegistrationParams(BaseModel):
     surface_projection: bool = Field(
         False, description="For mesh targets, match to the closest point on the triangles, not only to the nearest "
                            "vertex (point-to-plane already follows the surface; measured less accurate by default).")
-    target_fit: Literal["point", "plane", "quadric"] = Field(
-        "point",
-        description="Move each match onto a local fit of the target's nearest points before the data term: "
-                    "'point' (the closest target point as it is), 'plane' (first-order moving least squares) "
-                    "or 'quadric' (a local quadric height field); averages out target noise.")
-    target_fit_neighbors: int = Field(
-        16, ge=4, le=128, description="Target points in each local fit (target_fit 'plane' or 'quadric').")
     max_distance: float = Field(
         0.15, gt=0.0, le=10.0,
         description="Reject matches farther than this (fraction of the diagonal).")
@@ -114,7 +107,7 @@ class RegistrationParams(BaseModel):
                     "node) or 'tps' (affine nodes, graph Laplacian of the displacements: stretch is free, "
                     "bending costs).")
     elastic_rigidity: float = Field(
-        0.1, gt=0.0, le=1e4,
+        0.01, gt=0.0, le=1e4,
         description="For regularizer='elastic': weight of the orthogonality energy relative to the stiffness "
                     "(about 1 charges stretch like ARAP; smaller lets the shape stretch).")
     stiffness_start: float = Field(

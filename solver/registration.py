@@ -34,7 +34,6 @@ from .params import RegistrationParams, coerce_params
 from .prealign import rigid_icp
 from .regularizers import initial_transforms, regularizer_terms
 from .robust import kernel_scales, kernel_weights
-from .surface_fit import fit_matches
 from .result import Progress, RegistrationResult
 from .target import PreparedTarget, prepare_target, thin
 
@@ -222,7 +221,6 @@ def _deform(src: _Source, tgt: PreparedTarget, graph: DeformationGraph, transfor
             t0 = time.perf_counter()
             matches, pair_weight = _match(transforms, rest, rest_normals, nodes_of, weights_of,
                                           src.boundary[data_idx], tgt, target_sample, params, spacing)
-            matches = fit_matches(tgt, matches, params.target_fit, params.target_fit_neighbors)
             if params.robust_kernel != "none":
                 pair_weight = pair_weight * kernel_weights(
                     params.robust_kernel, _pair_distances(transforms, rest, nodes_of, weights_of, matches),

@@ -106,33 +106,3 @@ def test_model_params_are_validated():
                 {"elastic_rigidity": 0}, {"robust_scale_start": 1, "robust_scale_end": 2}):
         with pytest.raises(ValidationError):
             solver.RegistrationParams(**bad)
-
-
-def test_target_fits_remove_noise_across_the_surface_and_keep_a_quadric_exact():
-    from solver.geometry import Surface
-    from solver.surface_fit import fit_points
-    from solver.target import prepare_target
-    rng = np.random.default_rng(3)
-    uv = rng.uniform(-1, 1, size=(4000, 2))
-    height = lambda u, v: 0.3 * u**2 - 0.2 * u * v + 0.1 * v**2  # noqa: E731
-    clean = np.column_stack([uv, height(uv[:, 0], uv[:, 1])])
-    queries = clean[rng.choice(len(clean), 200, replace=False)]
-    queries = queries[np.abs(queries[:, :2]).max(axis=1) < 0.8]       # away from the border
-    up = np.tile([0.0, 0.0, 1.0], (len(queries), 1))
-    exact = prepare_target(Surface(clean, None), 12, 10**6)
-    fitted, normal = fit_points(exact, queries, up, "quadric", 16)
-    planar, _ = fit_points(exact, queries, up, "plane", 16)
-    # the height field lives in the fitted plane's (slightly tilted) frame: near exact (6e-5 here), 7x closer than the plane
-    quadric_gap = np.linalg.norm(fitted - queries, axis=1).mean()
-    assert quadric_gap < 1e-4 and quadric_gap < 0.25 * np.linalg.norm(planar - queries, axis=1).mean()
-    true_n = np.column_stack([-(0.6 * queries[:, 0] - 0.2 * queries[:, 1]), -(-0.2 * queries[:, 0] + 0.2 * queries[:, 1]),
-                              np.ones(len(queries))])
-    np.testing.assert_allclose(normal, true_n / np.linalg.norm(true_n, axis=1, keepdims=True), atol=2e-3)
-    noisy = clean + rng.normal(scale=0.01, size=clean.shape)
-    target = prepare_target(Surface(noisy, None), 12, 10**6)
-    _, j = target.tree.query(queries)
-    samples = noisy[target.usable_index[j]]
-    gap = lambda p: np.abs(p[:, 2] - height(p[:, 0], p[:, 1])).mean()  # noqa: E731
-    for kind in ("plane", "quadric"):
-        moved, _ = fit_points(target, samples, up, kind, 32)
-        assert gap(moved) < 0.6 * gap(samples), kind   # about sqrt(unknowns / neighbours): 0.3 plane, 0.45 quadric
