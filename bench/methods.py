@@ -52,7 +52,7 @@ MODEL_VARIANTS: dict[str, dict] = {
     "ours-gm": {"robust_kernel": "geman_mcclure"},
     "ours-elastic-welsch": {"regularizer": "elastic", "robust_kernel": "welsch"},
     "ours-per-point": {"per_point": "refine"},
-    "ours-elastic-per-point": {"regularizer": "elastic", "per_point": "refine"},
+    "ours-elastic-c2f": {"regularizer": "elastic", "coarse_levels": 1, "per_point": "refine"},
 }
 """Method name -> the RegistrationParams fields it sets (the rest are defaults)."""
 
