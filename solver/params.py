@@ -106,10 +106,15 @@ class RegistrationParams(BaseModel):
                     "|A^T A - I|^2, so stretch costs elastic_rigidity times what ARAP charges; 12 unknowns per "
                     "node) or 'tps' (affine nodes, graph Laplacian of the displacements: stretch is free, "
                     "bending costs).")
+    elastic_rigidity_start: float = Field(
+        0.01, gt=0.0, le=1e4,
+        description="For regularizer='elastic': weight of the orthogonality energy relative to the stiffness in "
+                    "the first stage (about 1 charges stretch like ARAP; 0.1 keeps large poses with landmarks "
+                    "from stretching onto the wrong part, at some cost on strongly stretching shapes).")
     elastic_rigidity: float = Field(
         0.01, gt=0.0, le=1e4,
-        description="For regularizer='elastic': weight of the orthogonality energy relative to the stiffness "
-                    "(about 1 charges stretch like ARAP; smaller lets the shape stretch).")
+        description="For regularizer='elastic': the same weight in the last stage (smaller lets the shape "
+                    "stretch); geometric in between.")
     stiffness_start: float = Field(
         10.0, gt=0.0, le=1e8, description="Regularizer weight in the first (stiffest) stage.")
     stiffness_end: float = Field(
@@ -134,6 +139,8 @@ class RegistrationParams(BaseModel):
     def _check_schedule(self) -> "RegistrationParams":
         if self.stiffness_end > self.stiffness_start:
             raise ValueError("stiffness_end must not exceed stiffness_start (the schedule goes from stiff to soft)")
+        if self.elastic_rigidity > self.elastic_rigidity_start:
+            raise ValueError("elastic_rigidity must not exceed elastic_rigidity_start (rigid to stretchy)")
         if self.robust_scale_end > self.robust_scale_start:
             raise ValueError("robust_scale_end must not exceed robust_scale_start (the scale goes from wide to narrow)")
         if self.point_to_plane_weight == 0 and self.point_to_point_weight == 0:
@@ -148,12 +155,20 @@ class RegistrationParams(BaseModel):
         return cls(**{**FAST_SETTINGS, **overrides})
 
     def stiffness_schedule(self) -> list[float]:
-        """ARAP weights per stage, geometric from stiffness_start to stiffness_end."""
-        n = self.stiffness_stages
-        if n == 1:
-            return [self.stiffness_end]
-        ratio = (self.stiffness_end / self.stiffness_start) ** (1.0 / (n - 1))
-        return [self.stiffness_start * ratio**i for i in range(n)]
+        """Regularizer weights per stage, geometric from stiffness_start to stiffness_end."""
+        return geometric(self.stiffness_start, self.stiffness_end, self.stiffness_stages)
+
+    def rigidity_schedule(self) -> list[float]:
+        """Elastic rigidity κ per stage, geometric from elastic_rigidity_start to elastic_rigidity."""
+        return geometric(self.elastic_rigidity_start, self.elastic_rigidity, self.stiffness_stages)
+
+
+def geometric(start: float, end: float, n: int) -> list[float]:
+    """n values from start to end in a geometric progression (just end when n is 1)."""
+    if n == 1:
+        return [end]
+    ratio = (end / start) ** (1.0 / (n - 1))
+    return [start * ratio**i for i in range(n)]
 
 
 FAST_SETTINGS = {

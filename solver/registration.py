@@ -211,6 +211,7 @@ def _deform(src: _Source, tgt: PreparedTarget, graph: DeformationGraph, transfor
     # the kernel scale follows the stage's place in the full schedule (a refinement's softest stage is narrowest)
     first = len(full) - len(schedule) if schedule[0] != full[0] else 0
     scales = scales[first:first + len(schedule)]
+    rigidities = params.rigidity_schedule()[first:first + len(schedule)]
     iterations = 0
     converged = False
     lm_weight = params.landmark_weight
@@ -229,7 +230,7 @@ def _deform(src: _Source, tgt: PreparedTarget, graph: DeformationGraph, transfor
             terms = [_data_term(matches, pair_weight, rest, nodes_of, weights_of, graph.num_nodes, params)]
             if landmarks is not None and lm_weight > 0:
                 terms.append(_landmark_term(landmarks, src, graph, lm_weight))
-            terms += regularizer_terms(params.regularizer, graph, stiffness, params.elastic_rigidity)
+            terms += regularizer_terms(params.regularizer, graph, stiffness, rigidities[stage])
             before = transforms.translations
             transforms, _, energy = lm_step(terms, transforms, state)
             motion = float(np.abs(transforms.translations - before).max(initial=0.0))

@@ -2,7 +2,7 @@
 
     arap     rotation nodes (6 unknowns), ArapTerm: as rigid as possible, stretch costs like bending
     elastic  affine nodes (12 unknowns), AffineConsistencyTerm + κ OrthogonalityTerm: stretch costs κ
-             times what ARAP charges, bending as ARAP
+             times what ARAP charges, bending as ARAP; κ per stage from RegistrationParams.rigidity_schedule
     tps      affine nodes (12 unknowns), LaplacianTerm on the displacements + a weak consistency tie:
              stretch is free, bending costs (a thin-plate-spline-like smoothness)
 

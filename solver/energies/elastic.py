@@ -17,7 +17,8 @@ orthogonality, per node j (‖AᵀA - I‖_F = ‖AAᵀ - I‖_F, the seeds' mea
     ∂(AᵀA)_ab/∂A_de = δ_ae A_db + A_da δ_be,
 
 with s_o = (h_ref/2) √(κ λ / M): a uniform stretch by (1 + ε) costs 3 κ λ h_ref² ε², about κ
-times what ARAP charges for it. κ (elastic_rigidity) sets how much stretch is allowed.
+times what ARAP charges for it. κ sets how much stretch is allowed; registration can anneal it
+over the stages, from elastic_rigidity_start to elastic_rigidity (both 0.01 by default).
 """
 from __future__ import annotations
 

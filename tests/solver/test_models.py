@@ -103,6 +103,9 @@ def test_kernel_weights_and_scales():
 def test_model_params_are_validated():
     from pydantic import ValidationError
     for bad in ({"regularizer": "rigid"}, {"robust_kernel": "huber"}, {"per_point": "yes"},
-                {"elastic_rigidity": 0}, {"robust_scale_start": 1, "robust_scale_end": 2}):
+                {"elastic_rigidity": 0}, {"elastic_rigidity": 0.1},
+                {"robust_scale_start": 1, "robust_scale_end": 2}):
         with pytest.raises(ValidationError):
             solver.RegistrationParams(**bad)
+    np.testing.assert_allclose(solver.RegistrationParams(elastic_rigidity_start=1.0, elastic_rigidity=0.01,
+                                                         stiffness_stages=3).rigidity_schedule(), [1.0, 0.1, 0.01])
