@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from ..params import RegistrationParams
 
@@ -67,6 +67,14 @@ class SequenceParams(BaseModel):
                     "frame pairs, see solver.sequence.urshape) instead of taking the first frame as the template.")
     keep_tracking: bool = Field(
         False, description="Also return each frame's vertices before the refinement (for comparisons).")
+
+    @model_validator(mode="after")
+    def _check_pair_model(self) -> "SequenceParams":
+        reg = self.registration
+        if reg.regularizer != "arap" or reg.per_point != "off" or reg.robust_kernel != "none":
+            raise ValueError("sequences track with the ARAP model on one graph and no robust kernel: "
+                             "registration.regularizer must be 'arap', per_point 'off' and robust_kernel 'none'")
+        return self
 
     def tracking_schedule(self) -> list[float]:
         end = self.frame_stiffness()

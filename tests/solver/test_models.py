@@ -109,3 +109,12 @@ def test_model_params_are_validated():
             solver.RegistrationParams(**bad)
     np.testing.assert_allclose(solver.RegistrationParams(elastic_rigidity_start=1.0, elastic_rigidity=0.01,
                                                          stiffness_stages=3).rigidity_schedule(), [1.0, 0.1, 0.01])
+
+
+def test_sequences_refuse_the_pair_only_models():
+    from pydantic import ValidationError
+    from solver.sequence import SequenceParams
+    for field, value in (("regularizer", "elastic"), ("per_point", "refine"), ("robust_kernel", "welsch")):
+        with pytest.raises(ValidationError, match="sequences track with the ARAP model"):
+            SequenceParams(registration={field: value})
+    assert SequenceParams(registration={"regularizer": "arap"}).registration.regularizer == "arap"
