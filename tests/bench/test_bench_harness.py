@@ -143,3 +143,19 @@ def test_report_shows_failed_rows_and_valid_json():
     assert {r["method"] for r in data["results"]} == {"ours", "amberg", "cpd"}
     assert data["ratios"]["amberg"]["per_case"]["t/x"]["mean_error"] == 0 or math.isfinite(
         data["ratios"]["amberg"]["per_case"]["t/x"]["mean_error"])
+
+
+def test_model_table_bolds_the_best_variant_and_variants_set_their_fields():
+    from bench.methods import METHODS, MODEL_VARIANTS
+    from bench.report import model_table
+    cases = [{"name": "a"}, {"name": "b"}]
+    rec = lambda c, m, mean: RunRecord(c, m, "ok", metrics={"mean": mean, "p95": 2 * mean})  # noqa: E731
+    records = [rec("a", "ours", 1.0), rec("a", "ours-elastic", 0.5), rec("b", "ours", 0.3),
+               RunRecord("b", "ours-elastic", "FAILED", reason="timeout"), rec("a", "amberg", 0.1)]
+    table = model_table(cases, records).splitlines()
+    assert table[0] == "| case | ours | ours-elastic |"
+    assert table[2] == "| a | 1.00 (2.00) | **0.50 (1.00)** |"
+    assert table[3] == "| b | **0.30 (0.60)** | FAILED |"
+    import solver
+    for name, fields in MODEL_VARIANTS.items():
+        assert name in METHODS and fields and solver.RegistrationParams(**fields)
