@@ -4,6 +4,8 @@ Lengths are fractions of the source's bounding-box diagonal, so defaults work at
 """
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 
@@ -38,6 +40,15 @@ class RegistrationParams(BaseModel):
         0, ge=0, le=4,
         description="Coarser graphs solved first (each doubling the node spacing), so large motions of whole "
                     "parts are found before the details.")
+    per_point: Literal["off", "refine", "only"] = Field(
+        "off",
+        description="One graph node per source vertex: 'off'; 'refine' (after the graph levels, one more level "
+                    "with a node per vertex runs the softest stage); 'only' (the per-vertex graph is the only "
+                    "level, for small meshes).")
+    per_point_max_points: int = Field(
+        20000, ge=100, le=1_000_000,
+        description="per_point is refused for a source with more points than this (its system has 6 or 12 "
+                    "unknowns per point).")
     blend_neighbors: int = Field(
         4, ge=1, le=16, description="Nodes blended onto each point (k nearest on the graph).")
 
@@ -75,11 +86,39 @@ class RegistrationParams(BaseModel):
         300_000, ge=1000, le=50_000_000,
         description="A larger target is thinned to this many points (a fixed random subset) before matching.")
 
+    robust_kernel: Literal["none", "welsch", "geman_mcclure"] = Field(
+        "none",
+        description="Robust kernel on the data term, by iteratively reweighted least squares: 'none' (least "
+                    "squares after the hard rejections), 'welsch' (w = exp(-d^2/2s^2)) or 'geman_mcclure' "
+                    "(w = 1/(1 + d^2/s^2)^2); the scale s is annealed from wide to narrow over the stages.")
+    robust_scale_start: float = Field(
+        3.0, gt=0.0, le=1000.0,
+        description="Robust kernel scale in the first stage, in node spacings.")
+    robust_scale_end: float = Field(
+        0.5, gt=0.0, le=1000.0,
+        description="Robust kernel scale in the last stage, in node spacings (never below 2 sample spacings).")
+
     # --- regularizer and schedule ------------------------------------------------
+    regularizer: Literal["arap", "elastic", "tps"] = Field(
+        "arap",
+        description="Deformation model: 'arap' (rotation nodes, as rigid as possible; 6 unknowns per node), "
+                    "'elastic' (affine nodes with neighbour consistency and the orthogonality energy "
+                    "|A^T A - I|^2, so stretch costs elastic_rigidity times what ARAP charges; 12 unknowns per "
+                    "node) or 'tps' (affine nodes, graph Laplacian of the displacements: stretch is free, "
+                    "bending costs).")
+    elastic_rigidity_start: float = Field(
+        0.01, gt=0.0, le=1e4,
+        description="For regularizer='elastic': weight of the orthogonality energy relative to the stiffness in "
+                    "the first stage (about 1 charges stretch like ARAP; 0.1 keeps large poses with landmarks "
+                    "from stretching onto the wrong part, at some cost on strongly stretching shapes).")
+    elastic_rigidity: float = Field(
+        0.01, gt=0.0, le=1e4,
+        description="For regularizer='elastic': the same weight in the last stage (smaller lets the shape "
+                    "stretch); geometric in between.")
     stiffness_start: float = Field(
-        10.0, gt=0.0, le=1e8, description="ARAP weight in the first (stiffest) stage.")
+        10.0, gt=0.0, le=1e8, description="Regularizer weight in the first (stiffest) stage.")
     stiffness_end: float = Field(
-        0.1, gt=0.0, le=1e8, description="ARAP weight in the last (softest) stage.")
+        0.1, gt=0.0, le=1e8, description="Regularizer weight in the last (softest) stage.")
     stiffness_stages: int = Field(
         5, ge=1, le=50, description="Stages from stiff to soft, spaced geometrically.")
     landmark_weight: float = Field(
@@ -100,6 +139,10 @@ class RegistrationParams(BaseModel):
     def _check_schedule(self) -> "RegistrationParams":
         if self.stiffness_end > self.stiffness_start:
             raise ValueError("stiffness_end must not exceed stiffness_start (the schedule goes from stiff to soft)")
+        if self.elastic_rigidity > self.elastic_rigidity_start:
+            raise ValueError("elastic_rigidity must not exceed elastic_rigidity_start (rigid to stretchy)")
+        if self.robust_scale_end > self.robust_scale_start:
+            raise ValueError("robust_scale_end must not exceed robust_scale_start (the scale goes from wide to narrow)")
         if self.point_to_plane_weight == 0 and self.point_to_point_weight == 0:
             raise ValueError("point_to_plane_weight and point_to_point_weight cannot both be 0")
         return self
@@ -112,12 +155,20 @@ class RegistrationParams(BaseModel):
         return cls(**{**FAST_SETTINGS, **overrides})
 
     def stiffness_schedule(self) -> list[float]:
-        """ARAP weights per stage, geometric from stiffness_start to stiffness_end."""
-        n = self.stiffness_stages
-        if n == 1:
-            return [self.stiffness_end]
-        ratio = (self.stiffness_end / self.stiffness_start) ** (1.0 / (n - 1))
-        return [self.stiffness_start * ratio**i for i in range(n)]
+        """Regularizer weights per stage, geometric from stiffness_start to stiffness_end."""
+        return geometric(self.stiffness_start, self.stiffness_end, self.stiffness_stages)
+
+    def rigidity_schedule(self) -> list[float]:
+        """Elastic rigidity κ per stage, geometric from elastic_rigidity_start to elastic_rigidity."""
+        return geometric(self.elastic_rigidity_start, self.elastic_rigidity, self.stiffness_stages)
+
+
+def geometric(start: float, end: float, n: int) -> list[float]:
+    """n values from start to end in a geometric progression (just end when n is 1)."""
+    if n == 1:
+        return [end]
+    ratio = (end / start) ** (1.0 / (n - 1))
+    return [start * ratio**i for i in range(n)]
 
 
 FAST_SETTINGS = {

@@ -4,7 +4,8 @@ Deformable ICP (the seeds' algorithm): start from f = id after a rigid pre-align
 then, for each stiffness λ from stiff to soft, alternate
 
     1. correspondences for the current f (closest points, robustly filtered),
-    2. one Levenberg-Marquardt step on E(f) = E_match(f) + λ E_arap(f) (+ landmarks),
+    2. one Levenberg-Marquardt step on E(f) = E_match(f) + λ E_reg(f) (+ landmarks),
+       E_reg the chosen deformation model (ARAP, elastic or TPS: solver.regularizers),
 
 until the relative energy change falls below the tolerance.
 
@@ -23,14 +24,16 @@ from .spatial import query_workers
 
 from .correspondence import Matches, backward_matches, forward_matches
 from .deformation import NodeTransforms
-from .energies import ArapTerm, PointPairTerm
-from .errors import InvalidLandmarksError
+from .energies import PointPairTerm
+from .errors import InvalidGeometryError, InvalidLandmarksError
 from .gauss_newton import LMState, lm_step
 from .geometry import Surface, as_surface
-from .graph import DeformationGraph, build_graph
+from .graph import DeformationGraph, build_graph, per_point_graph
 from .normals import mesh_boundary_vertices, mesh_vertex_normals, point_cloud_normals
 from .params import RegistrationParams, coerce_params
 from .prealign import rigid_icp
+from .regularizers import initial_transforms, regularizer_terms
+from .robust import kernel_scales, kernel_weights
 from .result import Progress, RegistrationResult
 from .target import PreparedTarget, prepare_target, thin
 
@@ -101,7 +104,7 @@ def register(source, target, params: RegistrationParams | dict | None = None,
     graphs = _graph_levels(src, params)
     clock = _lap(timings, "graph", clock)
 
-    transforms = NodeTransforms.identity(graphs[0].nodes)
+    transforms = initial_transforms(params.regularizer, graphs[0].nodes)
     history: list[float] = []
     iterations, converged = 0, False
     solve_times: dict[str, float] = {}
@@ -111,7 +114,8 @@ def register(source, target, params: RegistrationParams | dict | None = None,
             transforms = transforms.resampled(graph.nodes, coarse.point_nodes[graph.node_index],
                                               coarse.point_weights[graph.node_index])
         transforms, level_history, steps, converged, level_times = _deform(
-            src, tgt, graph, transforms, landmarks_n, params, progress, level, len(graphs))
+            src, tgt, graph, transforms, landmarks_n, params, progress, level, len(graphs),
+            schedule=_level_schedule(params, level, len(graphs)))
         history += level_history
         iterations += steps
         for key, value in level_times.items():
@@ -148,7 +152,14 @@ def register(source, target, params: RegistrationParams | dict | None = None,
 
 
 def _graph_levels(src: _Source, params: RegistrationParams) -> list[DeformationGraph]:
-    """Deformation graphs from coarsest to finest: the finest at the requested spacing (or node count)."""
+    """Deformation graphs from coarsest to finest: the finest at the requested spacing (or node count),
+    then the per-vertex graph when per_point is 'refine'; only the per-vertex graph when it is 'only'."""
+    if params.per_point != "off" and len(src.points) > params.per_point_max_points:
+        raise InvalidGeometryError(
+            f"per_point={params.per_point!r} needs a source of at most per_point_max_points="
+            f"{params.per_point_max_points} points; this one has {len(src.points)}")
+    if params.per_point == "only":
+        return [per_point_graph(src.points, src.faces)]
     finest = build_graph(src.points, src.faces, params.node_spacing, params.node_count, params.blend_neighbors)
     graphs = [finest]
     for level in range(1, params.coarse_levels + 1):
@@ -157,13 +168,28 @@ def _graph_levels(src: _Source, params: RegistrationParams) -> list[DeformationG
         if graph.num_nodes < COARSEST_NODES:
             break
         graphs.insert(0, graph)
+    if params.per_point == "refine":
+        graphs.append(per_point_graph(src.points, src.faces))
     return graphs
 
 
+def _level_schedule(params: RegistrationParams, level: int, num_levels: int) -> list[float]:
+    """Stiffness per stage on one level: a coarse level runs the stiff half of the schedule (it only finds
+    the large motion), the finest graph all of it, and a per-vertex refinement level the softest stage."""
+    schedule = params.stiffness_schedule()
+    finest_graph = num_levels - 1 - (params.per_point == "refine")
+    if level > finest_graph:
+        return schedule[-1:]
+    if level < finest_graph:
+        return schedule[: max(1, (len(schedule) + 1) // 2)]
+    return schedule
+
+
 def _deform(src: _Source, tgt: PreparedTarget, graph: DeformationGraph, transforms: NodeTransforms, landmarks,
-            params: RegistrationParams, progress, level: int, num_levels: int):
+            params: RegistrationParams, progress, level: int, num_levels: int, schedule: list[float] | None = None):
     """The stiff-to-soft deformable ICP loop on one graph, from `transforms`.
 
+    schedule : stiffness per stage; None takes the parameters' (its stiff half on a coarse level)
     Returns transforms, energy history, steps, converged, timings.
     """
     data_idx = thin(len(src.points), params.max_data_points)
@@ -176,9 +202,16 @@ def _deform(src: _Source, tgt: PreparedTarget, graph: DeformationGraph, transfor
     state = LMState()
     timings = {"correspondences": 0.0}
     history: list[float] = []
-    schedule = params.stiffness_schedule()
-    if level < num_levels - 1:  # a coarse level only finds the large motion: its stiff half of the schedule
-        schedule = schedule[: max(1, (len(schedule) + 1) // 2)]
+    full = params.stiffness_schedule()
+    scales = kernel_scales(params.robust_scale_start, params.robust_scale_end, len(full), graph.spacing, spacing)
+    if schedule is None:
+        schedule = full
+        if level < num_levels - 1:  # a coarse level only finds the large motion: its stiff half of the schedule
+            schedule = schedule[: max(1, (len(schedule) + 1) // 2)]
+    # the kernel scale follows the stage's place in the full schedule (a refinement's softest stage is narrowest)
+    first = len(full) - len(schedule) if schedule[0] != full[0] else 0
+    scales = scales[first:first + len(schedule)]
+    rigidities = params.rigidity_schedule()[first:first + len(schedule)]
     iterations = 0
     converged = False
     lm_weight = params.landmark_weight
@@ -189,11 +222,15 @@ def _deform(src: _Source, tgt: PreparedTarget, graph: DeformationGraph, transfor
             t0 = time.perf_counter()
             matches, pair_weight = _match(transforms, rest, rest_normals, nodes_of, weights_of,
                                           src.boundary[data_idx], tgt, target_sample, params, spacing)
+            if params.robust_kernel != "none":
+                pair_weight = pair_weight * kernel_weights(
+                    params.robust_kernel, _pair_distances(transforms, rest, nodes_of, weights_of, matches),
+                    scales[stage])
             timings["correspondences"] += time.perf_counter() - t0
             terms = [_data_term(matches, pair_weight, rest, nodes_of, weights_of, graph.num_nodes, params)]
             if landmarks is not None and lm_weight > 0:
                 terms.append(_landmark_term(landmarks, src, graph, lm_weight))
-            terms.append(ArapTerm(graph.edges, stiffness, graph.spacing, graph.num_nodes))
+            terms += regularizer_terms(params.regularizer, graph, stiffness, rigidities[stage])
             before = transforms.translations
             transforms, _, energy = lm_step(terms, transforms, state)
             motion = float(np.abs(transforms.translations - before).max(initial=0.0))
@@ -230,6 +267,12 @@ def _match(transforms, rest, rest_normals, nodes_of, weights_of, boundary, tgt, 
     backward = backward_matches(tgt, target_sample, local, moved, moved_normals, boundary, params, spacing, tree)
     weight_back = backward.weights * params.symmetric_weight / max(len(target_sample), 1)
     return Matches.concatenate([forward, backward]), np.concatenate([weight, weight_back])
+
+
+def _pair_distances(transforms, rest, nodes_of, weights_of, matches: Matches) -> np.ndarray:
+    """(P,) distances ‖f(v) - c‖ of the matched pairs at the current deformation."""
+    i = matches.source_index
+    return np.linalg.norm(transforms.apply(rest[i], nodes_of[i], weights_of[i]) - matches.points, axis=1)
 
 
 def _data_term(matches: Matches, pair_weight, rest, nodes_of, weights_of, num_nodes, params) -> PointPairTerm:
