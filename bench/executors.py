@@ -124,7 +124,7 @@ def run_dask(root: Path, jobs: int, workers: int) -> dict[str, float]:
     from distributed import LocalCluster
 
     saved = dict(os.environ)  # the nannies (in this process) set OMP_NUM_THREADS=1 etc. here and keep them
-    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=":0",
                            host="127.0.0.1")
     os.environ.clear()
     os.environ.update(saved)  # the service gets the environment the local run had
@@ -175,7 +175,7 @@ def solves() -> dict[str, tuple[float, float]]:
 
     out = {"plain process": solve_alone()}
     saved = dict(os.environ)
-    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None,
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=":0",
                       host="127.0.0.1") as cluster, Client(cluster) as client:
         for mode in ("none", "channel"):
             out[f"Dask task ({mode})"] = client.submit(solve_alone, mode, pure=False).result()

@@ -44,7 +44,7 @@ def cluster():
         # loss of it, which can fall in a later restart: the tests kill and restart workers on purpose
         with dask.config.set({"distributed.deploy.lost-worker-timeout": "1h"}):
             c = distributed.LocalCluster(n_workers=WORKERS, threads_per_worker=1, processes=True,
-                                         dashboard_address=None, host="127.0.0.1")
+                                         dashboard_address=":0", host="127.0.0.1")
             try:
                 yield c
             finally:
@@ -285,3 +285,34 @@ def test_sequence_job_on_dask(cluster, dask_server):
         for k, target in enumerate(prim["targets"]):
             morphed = base + accessor_array(gltf, binary, target["POSITION"])
             np.testing.assert_allclose(morphed, doc["frames"][k]["vertices"], atol=1e-5)
+
+
+def test_a_scheduler_that_is_not_there_yet(make_server):
+    """The service starts before its scheduler: not ready (503), jobs are accepted and stay queued; once a
+    scheduler listens on the address, the service connects and runs them."""
+    import dask
+
+    from .helpers import free_port
+
+    port = free_port()
+    server = make_server(DEFORMREG_EXECUTOR=f"dask://127.0.0.1:{port}", DEFORMREG_DASK_CONNECT_TIMEOUT_S=1)
+    with server.client() as c:
+        assert c.get("/readyz").status_code == 503 and c.get("/healthz").json()["workers"] == 0
+        src, tgt = upload_pair(c)
+        job = submit(c, src, tgt, FAST)
+        time.sleep(1.5)
+        assert c.get(f"/v1/jobs/{job['id']}").json()["status"] == "queued"
+        saved = dict(os.environ)
+        try:
+            with dask.config.set({"distributed.deploy.lost-worker-timeout": "1h"}):
+                late = distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
+                                                dashboard_address=":0", host="127.0.0.1", scheduler_port=port)
+        finally:
+            os.environ.clear()
+            os.environ.update(saved)
+        try:
+            done = wait_for(c, job["id"], timeout=60)
+            assert done["status"] == "succeeded" and done["attempts"] == 1, done
+            assert c.get("/readyz").status_code == 200 and c.get("/healthz").json()["workers"] == 1
+        finally:
+            late.close()
