@@ -222,7 +222,10 @@ class DaskExecutor(Executor):
 
     @property
     def ready(self) -> bool:
-        return self.client is not None and self.client.status == "running"
+        """Connected, and subscribed to this scheduler's job events (a restarted scheduler is a new one: no job
+        goes to it before the monitor has subscribed again, so none loses its progress)."""
+        return (self.client is not None and self.client.status == "running"
+                and self.client.scheduler_info().get("id") == self._scheduler_id)
 
     def describe(self) -> str:
         return f"the Dask scheduler at {self._address}"

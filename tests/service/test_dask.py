@@ -287,32 +287,52 @@ def test_sequence_job_on_dask(cluster, dask_server):
             np.testing.assert_allclose(morphed, doc["frames"][k]["vertices"], atol=1e-5)
 
 
-def test_a_scheduler_that_is_not_there_yet(make_server):
-    """The service starts before its scheduler: not ready (503), jobs are accepted and stay queued; once a
-    scheduler listens on the address, the service connects and runs them."""
+def _cluster_on(port: int, workers: int = 1):
+    """A LocalCluster whose scheduler listens on `port` (this process's environment kept as it was)."""
     import dask
 
+    saved = dict(os.environ)
+    try:
+        with dask.config.set({"distributed.deploy.lost-worker-timeout": "1h"}):
+            return distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                            dashboard_address=":0", host="127.0.0.1", scheduler_port=port)
+    finally:
+        os.environ.clear()
+        os.environ.update(saved)
+
+
+def test_a_scheduler_that_is_not_there_yet_and_then_restarts(make_server):
+    """The service starts before its scheduler: not ready (503), jobs are accepted and stay queued; once a
+    scheduler listens on the address, the service connects and runs them. The scheduler is then replaced
+    by a new one on the same address: the service reconnects, subscribes to the new one's job events
+    (progress is seen again) and runs the next job."""
     from .helpers import free_port
 
     port = free_port()
-    server = make_server(DEFORMREG_EXECUTOR=f"dask://127.0.0.1:{port}", DEFORMREG_DASK_CONNECT_TIMEOUT_S=1)
+    server = make_server(DEFORMREG_EXECUTOR=f"dask://127.0.0.1:{port}", DEFORMREG_DASK_CONNECT_TIMEOUT_S=1,
+                         log_level="info")
     with server.client() as c:
         assert c.get("/readyz").status_code == 503 and c.get("/healthz").json()["workers"] == 0
         src, tgt = upload_pair(c)
         job = submit(c, src, tgt, FAST)
         time.sleep(1.5)
         assert c.get(f"/v1/jobs/{job['id']}").json()["status"] == "queued"
-        saved = dict(os.environ)
-        try:
-            with dask.config.set({"distributed.deploy.lost-worker-timeout": "1h"}):
-                late = distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
-                                                dashboard_address=":0", host="127.0.0.1", scheduler_port=port)
-        finally:
-            os.environ.clear()
-            os.environ.update(saved)
+        first = _cluster_on(port)
         try:
             done = wait_for(c, job["id"], timeout=60)
             assert done["status"] == "succeeded" and done["attempts"] == 1, done
             assert c.get("/readyz").status_code == 200 and c.get("/healthz").json()["workers"] == 1
         finally:
-            late.close()
+            first.close()
+        second = _cluster_on(port)
+        try:
+            deadline = time.monotonic() + 60
+            while c.get("/readyz").status_code != 200 or c.get("/healthz").json()["workers"] != 1:
+                assert time.monotonic() < deadline, "the service did not reconnect"
+                time.sleep(0.1)
+            nxt = submit(c, src, tgt, MEDIUM)
+            assert wait_running_with_progress(c, nxt["id"], timeout=30)["progress"]["fraction"] < 1
+            assert wait_for(c, nxt["id"], timeout=60)["status"] == "succeeded"
+            assert "is a new one" in server.log_path.read_text()
+        finally:
+            second.close()
