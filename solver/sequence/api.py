@@ -21,6 +21,7 @@ from ..registration import (
     _prepare_source,
     _Source,
 )
+from .factor import ReusedFactor
 from .params import SequenceParams
 from .refine import refine
 from .result import FrameResult, SequenceProgress, SequenceResult
@@ -56,6 +57,7 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
     reg = params.registration
     timings: dict[str, float] = {}
     clock = time.perf_counter()
+    cpu_start = time.process_time()
     frames = list(frames) if frames is not None else []
     if not frames:
         raise InvalidGeometryError("frames: a sequence needs at least one frame")
@@ -114,6 +116,7 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
         coarse = graph
     graph = graphs[-1]
     clock = _lap(timings, "first_frame", clock)
+    timings["cpu_first_frame"] = time.process_time() - cpu_start
 
     # --- tracking ------------------------------------------------------------------------
     sample = DataSample(src, graph, params.tracking_data_points)
@@ -122,6 +125,7 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
     steps_per_frame = [first_steps]
     last_energy = float("inf")
     refits = 0
+    linear = ReusedFactor()
     for i in range(1, count):
         tgt = target(i)
         previous = tracked[-1]
@@ -131,14 +135,15 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
         moved_n = start.rotate_normals(src.normals, graph.point_nodes, graph.point_weights)
         _orient_target_like_source(tgt, _Source(moved, src.faces, moved_n, src.boundary, src.spacing))
         priors = causal_priors(previous, before, params)
-        fitted, history, steps, last_terms = fit_frame(start, sample, src, tgt, graph, priors, params, lm_of(i))
+        fitted, history, steps, last_terms = fit_frame(start, sample, src, tgt, graph, priors, params, lm_of(i), linear)
         # safeguard: the velocity extrapolation can feed a bad fit forward (measured: a bar bent over 50 frames
         # diverged at frame 40); when the fit ends well above the last frame's energy or uses every step,
         # refit from frame t-1 itself and keep the lower energy
         budget = params.tracking_iterations * params.tracking_stages
         if (params.extrapolate and before is not None and history
                 and (history[-1] > REFIT_ENERGY_RATIO * last_energy or steps >= budget)):
-            alt = fit_frame(previous.copy(), sample, src, tgt, graph, priors, params, lm_of(i))
+            alt = fit_frame(previous.copy(), sample, src, tgt, graph, priors, params, lm_of(i),
+                            linear)
             if alt[1] and alt[1][-1] < history[-1]:
                 fitted, history, steps, last_terms = alt
             refits += 1
@@ -152,6 +157,8 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
                                       0.1 + 0.5 * i / max(count - 1, 1)))
     clock = _lap(timings, "tracking", clock)
     timings["tracking_refits"] = refits
+    for key, value in linear.counts.items():
+        timings["tracking_" + key] = value
 
     # --- global refinement -----------------------------------------------------------------
     seq = SequenceTransforms(tracked)
@@ -162,7 +169,8 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
             if progress is not None:
                 progress(SequenceProgress("refine", it, count, it + 1, energy,
                                           0.6 + 0.35 * (it + 1) / params.refine_iterations))
-        seq, history, refine_times, _, final_terms = refine(seq, sample, src, targets, graph, params, lms, report)
+        seq, history, refine_times, _, final_terms = refine(seq, sample, src, targets, graph, params, lms, report,
+                                                            linear.factor)
         timings.update(refine_times)
     clock = _lap(timings, "refine", clock)
 
@@ -189,6 +197,7 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
                                    weights=final.weights, energies=energies, iterations=steps_per_frame[i],
                                    tracked_vertices=kept))
     _lap(timings, "finalize", clock)
+    timings["cpu_total"] = time.process_time() - cpu_start
     if progress is not None:
         progress(SequenceProgress("finalize", count - 1, count, 0, history[-1] if history else float("nan"), 1.0))
 

@@ -18,13 +18,16 @@ import numpy as np
 from scipy import sparse
 
 from ..gauss_newton import LMState, lm_step
-from ..linear import HAVE_CHOLESPY, solve_spd
+from ..linear import solve_spd
+from .factor import factor_spd, pcg_with
 
 DIRECT_MAX_UNKNOWNS = 3000
 """Above this many unknowns (all frames) "auto" solves the joint system by block-preconditioned CG."""
 PCG_TOLERANCE = 1e-8
 """CG stops when ‖r‖ ≤ this x ‖b‖."""
 PCG_MAX_ITERATIONS = 300
+SHARED_MAX_ITERATIONS = 60
+"""CG preconditioned by one shared factor gives up after this many iterations (then the blocks are factored)."""
 
 
 class BlockJacobi:
@@ -36,7 +39,7 @@ class BlockJacobi:
         self.solvers = []
         for t in range(self.count):
             sl = slice(t * block, (t + 1) * block)
-            self.solvers.append(_factor(matrix[sl, sl]))
+            self.solvers.append(factor_spd(matrix[sl, sl]))
 
     def solve(self, rhs: np.ndarray) -> np.ndarray:
         out = np.empty_like(rhs)
@@ -46,65 +49,59 @@ class BlockJacobi:
         return out
 
 
-def _factor(matrix):
-    if HAVE_CHOLESPY:
-        from cholespy import CholeskySolverD, MatrixType  # type: ignore
-        coo = sparse.coo_matrix(matrix)
-        chol = CholeskySolverD(matrix.shape[0], coo.row.astype(np.int32), coo.col.astype(np.int32),
-                               coo.data.astype(np.float64), MatrixType.COO)
+class SharedBlock:
+    """One factor (of a matrix like every frame's block, e.g. the tracking's last) applied to all blocks."""
 
-        def solve(b):
-            x = np.zeros_like(b)
-            chol.solve(np.ascontiguousarray(b, dtype=np.float64), x)
-            return x
-        return solve
-    from scipy.sparse import linalg as splinalg
-    return splinalg.splu(sparse.csc_matrix(matrix), permc_spec="COLAMD").solve
+    def __init__(self, factor, block: int):
+        self.factor = factor
+        self.block = block
+
+    def solve(self, rhs: np.ndarray) -> np.ndarray:
+        per_frame = np.ascontiguousarray(rhs.reshape(-1, self.block).T)                   # (6M, T)
+        return np.ascontiguousarray(self.factor(per_frame).T).ravel()
 
 
 def pcg(matrix: sparse.csr_matrix, rhs: np.ndarray, block: int, tolerance: float = PCG_TOLERANCE,
-        max_iterations: int = PCG_MAX_ITERATIONS):
-    """x with matrix @ x ≈ rhs by block-Jacobi preconditioned CG. Returns x and the iterations taken."""
-    pre = BlockJacobi(matrix, block)
-    x = pre.solve(rhs)
-    r = rhs - matrix @ x
-    target = tolerance * max(float(np.linalg.norm(rhs)), 1e-300)
-    z = pre.solve(r)
-    p = z.copy()
-    rz = float(r @ z)
-    it = 0
-    for it in range(1, max_iterations + 1):
-        if np.linalg.norm(r) <= target:
-            return x, it - 1
-        q = matrix @ p
-        alpha = rz / float(p @ q)
-        x += alpha * p
-        r -= alpha * q
-        z = pre.solve(r)
-        rz_new = float(r @ z)
-        p = z + (rz_new / rz) * p
-        rz = rz_new
-    return x, it
+        max_iterations: int = PCG_MAX_ITERATIONS, preconditioner=None):
+    """x with matrix @ x ≈ rhs by block-Jacobi preconditioned CG (the blocks factored here unless a
+    `preconditioner` with .solve(r) is given). Returns x and the iterations taken."""
+    pre = BlockJacobi(matrix, block) if preconditioner is None else preconditioner
+    x, iterations, _ = pcg_with(matrix, rhs, pre.solve, tolerance, max_iterations)
+    return x, iterations
 
 
-def solve_joint(matrix, rhs, block: int, method: str = "auto"):
-    """The joint system, by `method` ("auto", "direct" or "pcg"). Returns x and CG iterations (0 if direct)."""
+def solve_joint(matrix, rhs, block: int, method: str = "auto", shared=None, counts=None):
+    """The joint system, by `method` ("auto", "direct" or "pcg"). Returns x and CG iterations (0 if direct).
+
+    shared : for "pcg", a factor callable to try first as the preconditioner of every block (SharedBlock);
+             when CG on it has not converged in SHARED_MAX_ITERATIONS, the blocks are factored afresh.
+    counts : a dict that gets "shared_fallbacks" (times the shared preconditioner was not enough)
+    """
     if method == "auto":
         method = "direct" if matrix.shape[0] <= DIRECT_MAX_UNKNOWNS else "pcg"
     if method == "direct":
         return solve_spd(matrix, rhs), 0
     if method == "pcg":
+        if shared is not None:
+            x, iterations, ok = pcg_with(matrix, rhs, SharedBlock(shared, block).solve, PCG_TOLERANCE,
+                                         SHARED_MAX_ITERATIONS)
+            if ok:
+                return x, iterations
+            if counts is not None:
+                counts["shared_fallbacks"] = counts.get("shared_fallbacks", 0) + 1
+            more, extra = pcg(matrix, rhs, block)
+            return more, iterations + extra
         return pcg(matrix, rhs, block)
     raise ValueError(f"unknown joint solver {method!r}")
 
 
-def joint_lm_step(terms, transforms, state: LMState, block: int, method: str = "auto"):
+def joint_lm_step(terms, transforms, state: LMState, block: int, method: str = "auto", shared=None):
     """solver.gauss_newton.lm_step on the joint system, with its solver chosen by `method`.
 
     Returns (new transforms, energy before, energy after); state.timings also gets "cg_iterations".
     """
     def solve(matrix, rhs):
-        step, iterations = solve_joint(matrix.tocsr(), rhs, block, method)
+        step, iterations = solve_joint(matrix.tocsr(), rhs, block, method, shared, state.timings)
         state.timings["cg_iterations"] = state.timings.get("cg_iterations", 0) + iterations
         return step
 

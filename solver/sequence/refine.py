@@ -20,8 +20,10 @@ from .tracking import frame_terms
 from .trajectory import FramesTerm, SequenceTransforms, TrajectoryTerm
 
 
-def refine(seq: SequenceTransforms, samples, src, targets, graph, params, landmarks_per_frame, report=None):
-    """`params.refine_iterations` joint passes. Returns the transforms, energy history, timings, the trajectory
+def refine(seq: SequenceTransforms, samples, src, targets, graph, params, landmarks_per_frame, report=None,
+           shared=None):
+    """`params.refine_iterations` joint passes (shared: a factor to precondition every frame block with, see
+    joint.solve_joint). Returns the transforms, energy history, timings, the trajectory
     term and the last pass's per-frame terms."""
     trajectory = TrajectoryTerm(seq.num_frames, seq.num_nodes, params.acceleration_weight, params.velocity_weight)
     state = LMState()
@@ -34,7 +36,7 @@ def refine(seq: SequenceTransforms, samples, src, targets, graph, params, landma
                      for f, tgt, lm in zip(seq.frames, targets, landmarks_per_frame)]
         timings["refine_match"] += time.perf_counter() - t0
         seq, _, energy = joint_lm_step([FramesTerm(per_frame), trajectory], seq, state, DOF * seq.num_nodes,
-                                       params.refine_solver)
+                                       params.refine_solver, shared)
         history.append(energy)
         if report is not None:
             report(it, energy)

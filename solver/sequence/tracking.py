@@ -76,9 +76,11 @@ def causal_priors(previous: NodeTransforms, before: NodeTransforms | None, param
 
 
 def fit_frame(transforms: NodeTransforms, sample: DataSample, src: _Source, tgt: PreparedTarget,
-              graph: DeformationGraph, priors: list, params: SequenceParams, landmarks=None):
+              graph: DeformationGraph, priors: list, params: SequenceParams, landmarks=None, solve=None):
     """A few deformable-ICP steps on one frame from `transforms`, per stage of the short tracking schedule.
 
+    solve : the linear solver of the steps (default: a fresh sparse Cholesky each step); the tracking loop
+            passes one solver.sequence.factor.ReusedFactor for the whole sequence.
     Returns transforms, energy history, steps, and the last step's terms.
     """
     reg = params.registration
@@ -91,7 +93,7 @@ def fit_frame(transforms: NodeTransforms, sample: DataSample, src: _Source, tgt:
         for _ in range(params.tracking_iterations):
             terms = frame_terms(transforms, sample, src, tgt, graph, params, landmarks, stiffness) + priors
             before = transforms.translations
-            transforms, _, energy = lm_step(terms, transforms, state)
+            transforms, _, energy = lm_step(terms, transforms, state, **({} if solve is None else {"solve": solve}))
             steps += 1
             history.append(energy)
             motion = float(np.abs(transforms.translations - before).max(initial=0.0))

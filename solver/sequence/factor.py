@@ -1,0 +1,100 @@
+"""A sparse Cholesky factor reused over many similar systems, as the preconditioner of conjugate gradients.
+
+Tracking solves one normal-equation system per Gauss-Newton step, A_k δ = b, and consecutive systems differ
+little (same graph, same data sample, slightly moved correspondences and rotations). Factoring A_k costs
+~20 ms at 318 nodes; one CG iteration preconditioned by the factor L of an earlier A_0,
+
+    z = (L Lᵀ)⁻¹ r = A_0⁻¹ r,
+
+costs a matrix-vector product and two triangular solves (~0.4 ms), and CG needs a handful of them while
+A_0 is close to A_k. The factor is rebuilt (and the system then solved directly with it) when CG has not
+reached ‖r‖ ≤ tolerance ‖b‖ within `max_iterations`, or the size changes.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy import sparse
+
+from ..linear import HAVE_CHOLESPY
+
+REUSE_TOLERANCE = 1e-6
+"""CG on a reused factor stops at ‖r‖ ≤ this x ‖b‖ (Gauss-Newton steps need no more)."""
+REUSE_MAX_ITERATIONS = 25
+"""Above this many CG iterations the factor is stale: it is rebuilt on the current matrix."""
+
+
+def factor_spd(matrix: sparse.spmatrix):
+    """A callable rhs (n,) -> (n,) solving with the sparse Cholesky (or LU) factorization of `matrix` (n, n)."""
+    if HAVE_CHOLESPY:
+        from cholespy import CholeskySolverD, MatrixType  # type: ignore
+        coo = sparse.coo_matrix(matrix)
+        chol = CholeskySolverD(matrix.shape[0], coo.row.astype(np.int32), coo.col.astype(np.int32),
+                               coo.data.astype(np.float64), MatrixType.COO)
+
+        def solve(b):
+            b = np.ascontiguousarray(b, dtype=np.float64)
+            x = np.zeros_like(b)
+            chol.solve(b, x)
+            return x
+        return solve
+    from scipy.sparse import linalg as splinalg
+    return splinalg.splu(sparse.csc_matrix(matrix), permc_spec="COLAMD").solve
+
+
+def pcg_with(matrix, rhs: np.ndarray, precondition, tolerance: float, max_iterations: int, start=None):
+    """Preconditioned CG on matrix @ x = rhs (matrix SPD, (n, n)); precondition: callable r -> M⁻¹ r.
+
+    Starts from `start` (default M⁻¹ rhs). Returns x, iterations taken and whether ‖r‖ ≤ tolerance ‖b‖.
+    """
+    x = precondition(rhs) if start is None else start.copy()
+    r = rhs - matrix @ x
+    target = tolerance * max(float(np.linalg.norm(rhs)), 1e-300)
+    if np.linalg.norm(r) <= target:
+        return x, 0, True
+    z = precondition(r)
+    p = z.copy()
+    rz = float(r @ z)
+    for it in range(1, max_iterations + 1):
+        q = matrix @ p
+        pq = float(p @ q)
+        if not pq > 0:
+            return x, it, False
+        alpha = rz / pq
+        x += alpha * p
+        r -= alpha * q
+        if np.linalg.norm(r) <= target:
+            return x, it, True
+        z = precondition(r)
+        rz_new = float(r @ z)
+        p = z + (rz_new / rz) * p
+        rz = rz_new
+    return x, max_iterations, False
+
+
+class ReusedFactor:
+    """solve(matrix, rhs): CG preconditioned by the factor of an earlier matrix; refactors when that is stale.
+
+    counts: "factorizations", "cg_iterations", "solves".
+    """
+
+    def __init__(self, tolerance: float = REUSE_TOLERANCE, max_iterations: int = REUSE_MAX_ITERATIONS):
+        self.tolerance = tolerance
+        self.max_iterations = max_iterations
+        self.factor = None
+        self.size = -1
+        self.counts = {"factorizations": 0, "cg_iterations": 0, "solves": 0}
+
+    def refactor(self, matrix) -> None:
+        self.factor = factor_spd(matrix)
+        self.size = matrix.shape[0]
+        self.counts["factorizations"] += 1
+
+    def __call__(self, matrix, rhs: np.ndarray) -> np.ndarray:
+        self.counts["solves"] += 1
+        if self.factor is not None and self.size == matrix.shape[0]:
+            x, iterations, ok = pcg_with(matrix, rhs, self.factor, self.tolerance, self.max_iterations)
+            self.counts["cg_iterations"] += iterations
+            if ok:
+                return x
+        self.refactor(matrix)
+        return self.factor(rhs)
