@@ -110,6 +110,7 @@ def run_case(root, name, variant, frames, pairwise, params):
         "fps_after_first": (len(truth) - 1) / after_first if after_first > 0 else float("inf"),
         "cpu_fps_after_first": (len(truth) - 1) / max(res.timings["cpu_total"] - res.timings["cpu_first_frame"], 1e-9),
         "tracking_fps": (len(truth) - 1) / max(res.timings.get("tracking", 0.0), 1e-9),
+        "cpu_tracking_fps": (len(truth) - 1) / max(res.timings.get("cpu_tracking", 0.0), 1e-9),
         "seconds": total, "first_frame_seconds": res.timings.get("first_frame", 0.0),
         "refine_seconds": res.timings.get("refine", 0.0),
         "per_frame": refined, "per_frame_tracked": tracked, "timings": res.timings,
@@ -210,7 +211,7 @@ def run_urshape(root, name, frames, params):
 def markdown(rows) -> str:
     out = [("| sequence | variant | frames | verts | nodes | mean err % | tracked % | first / last / worst frame % | "
             "drift %/frame | cropped frames: refined / tracked % | frames/s after 1st | CPU frames/s after 1st | "
-            "tracking frames/s | load | pairwise % (frames) | sequence % same frames | pairwise s/frame |"),
+            "tracking frames/s: wall / CPU | load | pairwise % (frames) | sequence % same frames | pairwise s/frame |"),
            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         crop = (f"{r['cropped_frames_refined']:.3f} / {r['cropped_frames_tracked']:.3f}"
@@ -221,7 +222,8 @@ def markdown(rows) -> str:
         out.append(f"| {r['sequence']} | {r['variant']} | {r['frames']} | {r['vertices']} | {r['nodes']} | "
                    f"{r['error_mean']:.3f} | {r['tracked_mean']:.3f} | {r['error_first']:.3f} / {r['error_last']:.3f}"
                    f" / {r['error_max_frame']:.3f} | {r['drift']:+.4f} | {crop} | {r['fps_after_first']:.2f} | "
-                   f"{r.get('cpu_fps_after_first', float('nan')):.2f} | {r.get('tracking_fps', float('nan')):.2f} | "
+                   f"{r.get('cpu_fps_after_first', float('nan')):.2f} | {r.get('tracking_fps', float('nan')):.2f} / "
+                   f"{r.get('cpu_tracking_fps', float('nan')):.2f} | "
                    f"{r.get('load', float('nan')):.1f} | "
                    f"{pw} | {same} | {pws} |")
     return "\n".join(out)

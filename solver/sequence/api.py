@@ -32,12 +32,15 @@ from .tracking import (
     extrapolate,
     fit_frame,
     frame_terms,
+    term_energies,
 )
-from .trajectory import FramesTerm, SequenceTransforms, TrajectoryTerm
+from .trajectory import SequenceTransforms, TrajectoryTerm
 from .urshape import build_urshape
 
 REFIT_ENERGY_RATIO = 3.0
 """A tracked frame whose final energy exceeds this x the previous frame's is refit without extrapolation."""
+REFIT_ON_BUDGET = True
+"""Also refit a tracked frame that used every step of its budget."""
 
 
 def register_sequence(template, frames, params: SequenceParams | dict | None = None, landmarks=None,
@@ -135,27 +138,29 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
         moved_n = start.rotate_normals(src.normals, graph.point_nodes, graph.point_weights)
         _orient_target_like_source(tgt, _Source(moved, src.faces, moved_n, src.boundary, src.spacing))
         priors = causal_priors(previous, before, params)
-        fitted, history, steps, last_terms = fit_frame(start, sample, src, tgt, graph, priors, params, lm_of(i), linear)
+        fitted, history, steps, last_terms = fit_frame(start, sample, src, tgt, graph, priors, params, lm_of(i), linear,
+                                                        previous)
         # safeguard: the velocity extrapolation can feed a bad fit forward (measured: a bar bent over 50 frames
         # diverged at frame 40); when the fit ends well above the last frame's energy or uses every step,
         # refit from frame t-1 itself and keep the lower energy
         budget = params.tracking_iterations * params.tracking_stages
         if (params.extrapolate and before is not None and history
-                and (history[-1] > REFIT_ENERGY_RATIO * last_energy or steps >= budget)):
+                and (history[-1] > REFIT_ENERGY_RATIO * last_energy or (REFIT_ON_BUDGET and steps >= budget))):
             alt = fit_frame(previous.copy(), sample, src, tgt, graph, priors, params, lm_of(i),
-                            linear)
+                            linear, previous)
             if alt[1] and alt[1][-1] < history[-1]:
                 fitted, history, steps, last_terms = alt
             refits += 1
         last_energy = history[-1] if history else last_energy
         targets.append(tgt)
         tracked.append(fitted)
-        final_terms.append(last_terms[:3] if lm_of(i) is not None else last_terms[:2])
+        final_terms.append(last_terms[:len(last_terms) - len(priors)])
         steps_per_frame.append(steps)
         if progress is not None:
             progress(SequenceProgress("track", i, count, steps, history[-1] if history else float("nan"),
                                       0.1 + 0.5 * i / max(count - 1, 1)))
     clock = _lap(timings, "tracking", clock)
+    timings["cpu_tracking"] = time.process_time() - cpu_start - timings["cpu_first_frame"]
     timings["tracking_refits"] = refits
     for key, value in linear.counts.items():
         timings["tracking_" + key] = value
@@ -169,15 +174,18 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
             if progress is not None:
                 progress(SequenceProgress("refine", it, count, it + 1, energy,
                                           0.6 + 0.35 * (it + 1) / params.refine_iterations))
-        seq, history, refine_times, _, final_terms = refine(seq, sample, src, targets, graph, params, lms, report,
+        refine_sample = sample
+        if params.refine_data_points is not None and params.refine_data_points != params.tracking_data_points:
+            refine_sample = DataSample(src, graph, params.refine_data_points)
+        seq, history, refine_times, _, final_terms = refine(seq, refine_sample, src, targets, graph, params, lms, report,
                                                             linear.factor)
         timings.update(refine_times)
     clock = _lap(timings, "refine", clock)
+    timings["cpu_refine"] = time.process_time() - cpu_start - timings["cpu_first_frame"] - timings["cpu_tracking"]
 
     # --- results -------------------------------------------------------------------------
     trajectory = TrajectoryTerm(count, graph.num_nodes, params.acceleration_weight, params.velocity_weight)
     # energies at the final transforms, with each frame's last correspondences (of the refinement, or of tracking)
-    per_frame = FramesTerm(final_terms).per_frame_energy(seq)
     traj_share = trajectory.per_frame_energy(seq)
     results = []
     for i, (f, tgt) in enumerate(zip(seq.frames, targets)):
@@ -186,9 +194,7 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
         spacing = max(src.spacing, tgt.spacing)
         final = forward_matches(tgt, np.arange(len(deformed)), deformed, normals, reg, spacing,
                                 cKDTree(deformed) if reg.reject_many_to_one else None)
-        energies = {"data": per_frame[i][0], "arap": per_frame[i][1], "trajectory": float(traj_share[i])}
-        if len(per_frame[i]) > 2:
-            energies["landmarks"] = per_frame[i][2]
+        energies = {**term_energies(final_terms[i], f), "trajectory": float(traj_share[i])}
         energies["total"] = float(sum(energies.values()))
         kept = None
         if params.keep_tracking:

@@ -34,9 +34,17 @@ class SequenceParams(BaseModel):
         None, gt=0.0, le=1e8,
         description="ARAP weight of the frame fits and the refinement; None takes the registration's stiffness_end "
                     "(measured: on the stretching cow 1.0 doubles the error of 0.1; on a noisy bent bar 1.0 is better).")
+    pose_stiffness_share: float = Field(
+        0.0, ge=0.0, le=1.0,
+        description="Share of the frame stiffness put on ARAP against the previous frame's pose instead of the "
+                    "template (solver.sequence.pose_arap): 0 regularizes against the template only; larger values "
+                    "let a stretch accumulate over the frames (elastic shapes).")
     tracking_data_points: int = Field(
         3000, ge=100, le=10_000_000,
-        description="Template points in the data term of each frame fit and of the refinement (a fixed subsample).")
+        description="Template points in the data term of each frame fit (a fixed subsample).")
+    refine_data_points: int | None = Field(
+        None, ge=100, le=10_000_000,
+        description="Template points in the data term of the refinement; None takes tracking_data_points.")
 
     # --- trajectories ---------------------------------------------------------------
     acceleration_weight: float = Field(

@@ -32,8 +32,10 @@ def refine(seq: SequenceTransforms, samples, src, targets, graph, params, landma
     timings = {"refine_match": 0.0}
     for it in range(params.refine_iterations):
         t0 = time.perf_counter()
-        per_frame = [frame_terms(f, samples, src, tgt, graph, params, lm)
-                     for f, tgt, lm in zip(seq.frames, targets, landmarks_per_frame)]
+        # the pose ARAP of frame t holds frame t-1 at this pass's start fixed (frame 0: the template only)
+        references = [None] + seq.frames[:-1]
+        per_frame = [frame_terms(f, samples, src, tgt, graph, params, lm, reference=ref)
+                     for f, tgt, lm, ref in zip(seq.frames, targets, landmarks_per_frame, references)]
         timings["refine_match"] += time.perf_counter() - t0
         seq, _, energy = joint_lm_step([FramesTerm(per_frame), trajectory], seq, state, DOF * seq.num_nodes,
                                        params.refine_solver, shared)

@@ -20,6 +20,7 @@ from ..graph import DeformationGraph
 from ..registration import _data_term, _landmark_term, _match, _Source
 from ..target import PreparedTarget, prepare_target, thin
 from .params import SequenceParams
+from .pose_arap import PoseArapTerm
 from .trajectory import TranslationPriorTerm
 
 
@@ -37,20 +38,39 @@ class DataSample:
 
 
 def frame_terms(transforms: NodeTransforms, sample: DataSample, src: _Source, tgt: PreparedTarget,
-                graph: DeformationGraph, params: SequenceParams, landmarks=None, stiffness: float | None = None) -> list:
+                graph: DeformationGraph, params: SequenceParams, landmarks=None, stiffness: float | None = None,
+                reference: NodeTransforms | None = None) -> list:
     """Data (fresh correspondences at `transforms`), ARAP (at `stiffness`, default the frame stiffness) and
-    landmark terms of one frame."""
+    landmark terms of one frame. With a `reference` pose (frame t-1) and params.pose_stiffness_share = s > 0,
+    the ARAP weight λ is split: (1 - s) λ against the template, s λ against the reference (PoseArapTerm,
+    appended last)."""
     reg = params.registration
     target_sample = tgt.usable_index[thin(len(tgt.usable_index), params.tracking_data_points)]
     spacing = max(src.spacing, tgt.spacing)
     matches, pair_weight = _match(transforms, sample.rest, sample.normals, sample.nodes_of, sample.weights_of,
                                   sample.boundary, tgt, target_sample, reg, spacing)
-    terms = [_data_term(matches, pair_weight, sample.rest, sample.nodes_of, sample.weights_of, graph.num_nodes, reg),
-             ArapTerm(graph.edges, params.frame_stiffness() if stiffness is None else stiffness, graph.spacing,
-                      graph.num_nodes)]
+    weight = params.frame_stiffness() if stiffness is None else stiffness
+    share = params.pose_stiffness_share if reference is not None else 0.0
+    terms = [_data_term(matches, pair_weight, sample.rest, sample.nodes_of, sample.weights_of, graph.num_nodes, reg)]
+    if share < 1.0:
+        terms.append(ArapTerm(graph.edges, (1.0 - share) * weight, graph.spacing, graph.num_nodes))
     if landmarks is not None and reg.landmark_weight > 0:
         terms.append(_landmark_term(landmarks, src, graph, reg.landmark_weight))
+    if share > 0.0:
+        terms.append(PoseArapTerm(graph.edges, share * weight, graph.spacing, graph.num_nodes, reference))
     return terms
+
+
+def term_energies(terms: list, transforms: NodeTransforms) -> dict[str, float]:
+    """r·r of one frame's terms by kind: "data" (the first), "arap" (template and pose ARAP), "landmarks",
+    "prior" (the causal trajectory terms)."""
+    out: dict[str, float] = {}
+    for i, term in enumerate(terms):
+        r = term.residuals(transforms)
+        kind = ("data" if i == 0 else "arap" if isinstance(term, ArapTerm)
+                else "prior" if isinstance(term, TranslationPriorTerm) else "landmarks")
+        out[kind] = out.get(kind, 0.0) + float(r @ r)
+    return out
 
 
 def extrapolate(previous: NodeTransforms, before: NodeTransforms | None) -> NodeTransforms:
@@ -76,12 +96,14 @@ def causal_priors(previous: NodeTransforms, before: NodeTransforms | None, param
 
 
 def fit_frame(transforms: NodeTransforms, sample: DataSample, src: _Source, tgt: PreparedTarget,
-              graph: DeformationGraph, priors: list, params: SequenceParams, landmarks=None, solve=None):
+              graph: DeformationGraph, priors: list, params: SequenceParams, landmarks=None, solve=None,
+              reference: NodeTransforms | None = None):
     """A few deformable-ICP steps on one frame from `transforms`, per stage of the short tracking schedule.
 
     solve : the linear solver of the steps (default: a fresh sparse Cholesky each step); the tracking loop
             passes one solver.sequence.factor.ReusedFactor for the whole sequence.
-    Returns transforms, energy history, steps, and the last step's terms.
+    reference : frame t-1's pose, for the pose ARAP (see frame_terms)
+    Returns transforms, energy history, steps, and the last step's terms (priors last).
     """
     reg = params.registration
     state = LMState()
@@ -91,7 +113,7 @@ def fit_frame(transforms: NodeTransforms, sample: DataSample, src: _Source, tgt:
     for stiffness in params.tracking_schedule():
         previous = None
         for _ in range(params.tracking_iterations):
-            terms = frame_terms(transforms, sample, src, tgt, graph, params, landmarks, stiffness) + priors
+            terms = frame_terms(transforms, sample, src, tgt, graph, params, landmarks, stiffness, reference) + priors
             before = transforms.translations
             transforms, _, energy = lm_step(terms, transforms, state, **({} if solve is None else {"solve": solve}))
             steps += 1

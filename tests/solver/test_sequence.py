@@ -15,7 +15,9 @@ import solver
 from solver import InvalidGeometryError, InvalidLandmarksError
 from solver.deformation import NodeTransforms, rodrigues
 from solver.energies import ArapTerm, PointPairTerm
+from solver.sequence.factor import ReusedFactor, factor_spd
 from solver.sequence.joint import pcg, solve_joint
+from solver.sequence.pose_arap import PoseArapTerm
 from solver.sequence.tracking import extrapolate
 from solver.sequence.trajectory import (
     FramesTerm,
@@ -137,6 +139,67 @@ def test_pcg_matches_the_direct_solve():
     assert 0 < iterations < 100
 
 
+def _random_edges(rng, m):
+    return np.array([(i, j) for i in range(m) for j in range(m) if i != j and rng.random() < 0.5])
+
+
+def test_pose_arap_jacobian_and_its_reference():
+    rng, seq = _random_sequence(7, frames=2, m=6)
+    reference, state = seq.frames
+    edges = _random_edges(rng, seq.num_nodes)
+    term = PoseArapTerm(edges, 1.5, 0.3, seq.num_nodes, reference)
+    _fd_check(term, state, rng, 6 * seq.num_nodes)
+    # zero at the reference pose, and any rigid motion of it
+    np.testing.assert_allclose(term.residuals(reference), 0.0, atol=1e-12)
+    rot = rodrigues(np.array([[0.3, -0.2, 0.5]]))[0]
+    shift = np.array([0.4, -1.0, 2.0])
+    moved_x = (reference.nodes + reference.translations) @ rot.T + shift
+    moved = NodeTransforms(reference.nodes, rot @ reference.rotations, moved_x - reference.nodes)
+    np.testing.assert_allclose(term.residuals(moved), 0.0, atol=1e-12)
+    # with the template as the reference it is the template ARAP
+    rest = NodeTransforms.identity(reference.nodes)
+    np.testing.assert_allclose(PoseArapTerm(edges, 1.5, 0.3, seq.num_nodes, rest).residuals(state),
+                               ArapTerm(edges, 1.5, 0.3, seq.num_nodes).residuals(state), atol=1e-12)
+
+
+def _spd(rng, n, scale=1.0):
+    a = rng.normal(size=(n, n)) * scale
+    return sparse.csr_matrix(a @ a.T + n * np.eye(n))
+
+
+def test_reused_factor_solves_nearby_systems_and_refactors_when_stale():
+    rng = np.random.default_rng(8)
+    base = _spd(rng, 60)
+    solve = ReusedFactor(tolerance=1e-10, max_iterations=25)
+    for k in range(6):                       # small changes: CG on the first factor
+        matrix = (base + 0.02 * _spd(rng, 60, 0.3)).tocsr()
+        rhs = rng.normal(size=60)
+        np.testing.assert_allclose(matrix @ solve(matrix, rhs), rhs, atol=1e-8)
+    assert solve.counts["factorizations"] == 1 and solve.counts["cg_iterations"] > 0
+    far = _spd(rng, 60, 5.0)                 # a very different matrix: the factor is rebuilt
+    rhs = rng.normal(size=60)
+    np.testing.assert_allclose(far @ solve(far, rhs), rhs, atol=1e-8)
+    assert solve.counts["factorizations"] == 2
+    small = _spd(rng, 30)                    # another size: rebuilt too
+    rhs = rng.normal(size=30)
+    np.testing.assert_allclose(small @ solve(small, rhs), rhs, atol=1e-8)
+    assert solve.counts["factorizations"] == 3
+
+
+def test_joint_pcg_with_a_shared_block_factor_matches_the_direct_solve():
+    rng = np.random.default_rng(9)
+    frames, block = 5, 24
+    blocks = [_spd(rng, block) for _ in range(frames)]
+    coupling = TrajectoryTerm(frames, block // 6, 3.0, 0.1).hessian
+    matrix = (sparse.block_diag(blocks) + coupling).tocsr()
+    rhs = rng.normal(size=frames * block)
+    direct, _ = solve_joint(matrix, rhs, block, "direct")
+    counts = {}
+    shared, iterations = solve_joint(matrix, rhs, block, "pcg", shared=factor_spd(blocks[0]), counts=counts)
+    np.testing.assert_allclose(shared, direct, rtol=1e-6, atol=1e-8)
+    assert 0 < iterations and counts.get("shared_fallbacks", 0) == 0
+
+
 def test_extrapolation_continues_a_constant_motion():
     rng, seq = _random_sequence(6, frames=1, m=4)
     base = seq.frames[0]
@@ -210,6 +273,30 @@ def test_no_template_takes_the_first_frame_and_direct_equals_pcg(bar, truth):
     for a, b in zip(results[0].frames, results[1].frames):
         np.testing.assert_allclose(a.vertices, b.vertices, atol=1e-6 * 4)
     assert max(_errors(results[1], truth[:3])) < 0.3
+
+
+def _stretch(v: np.ndarray, factor: float) -> np.ndarray:
+    """Stretch along x by `factor` about the centre, and bend slightly (a non-isometric motion)."""
+    c = v.mean(axis=0)
+    out = (v - c) * np.array([factor, 1.0, 1.0]) + c
+    return bend(out, 0.1 * (factor - 1.0) / 0.3)
+
+
+def test_pose_arap_follows_a_growing_stretch_without_drift(bar):
+    # the bar stretches by up to 30 % along x; ARAP against the template alone resists that
+    truth = [bar.vertices.copy()] + [_stretch(bar.vertices, 1.0 + 0.06 * t) for t in range(1, FRAMES)]
+    frames = [trimesh.Trimesh(v, bar.faces, process=False) for v in truth]
+    errs = {}
+    for share in (0.0, 0.5):
+        result = solver.register_sequence(bar, frames, {"pose_stiffness_share": share, "refine_iterations": 1})
+        errs[share] = _errors(result, truth)
+    # measured: template ARAP only 0.56 % mean, growing to 1.89 % in the last frame; half on the pose
+    # 0.30 % mean, 0.37 % in frame 1 and 0.38 % in the last
+    assert errs[0.5][-1] < 0.5 * errs[0.0][-1], errs
+    assert errs[0.5].mean() < errs[0.0].mean(), errs
+    assert errs[0.5].max() < 0.6, errs
+    assert errs[0.5][-1] < errs[0.5][1] + 0.2, errs            # no growth over the sequence
+    assert set(result.frames[-1].energies) >= {"data", "arap", "trajectory", "total"}
 
 
 def test_landmarks_and_input_checks(bar, truth):
