@@ -39,8 +39,10 @@ from .urshape import build_urshape
 
 REFIT_ENERGY_RATIO = 3.0
 """A tracked frame whose final energy exceeds this x the previous frame's is refit without extrapolation."""
-REFIT_ON_BUDGET = True
-"""Also refit a tracked frame that used every step of its budget."""
+REFIT_ON_BUDGET = False
+"""Also refit a tracked frame that used every step of its budget. Off: noisy frames use every step, so this
+refit every one of them (measured, crane noise: 98 -> 56 steps over 7 frames; gallop noise 1.55 -> 1.18 % mean,
+gallop clean 0.65 -> 0.68 %)."""
 
 
 def register_sequence(template, frames, params: SequenceParams | dict | None = None, landmarks=None,
@@ -141,8 +143,8 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
         fitted, history, steps, last_terms = fit_frame(start, sample, src, tgt, graph, priors, params, lm_of(i), linear,
                                                         previous)
         # safeguard: the velocity extrapolation can feed a bad fit forward (measured: a bar bent over 50 frames
-        # diverged at frame 40); when the fit ends well above the last frame's energy or uses every step,
-        # refit from frame t-1 itself and keep the lower energy
+        # diverged at frame 40); when the fit ends well above the last frame's energy (or, with REFIT_ON_BUDGET,
+        # uses every step), refit from frame t-1 itself and keep the lower energy
         budget = params.tracking_iterations * params.tracking_stages
         if (params.extrapolate and before is not None and history
                 and (history[-1] > REFIT_ENERGY_RATIO * last_energy or (REFIT_ON_BUDGET and steps >= budget))):

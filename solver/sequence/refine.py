@@ -1,13 +1,17 @@
 """Global refinement: all frames solved jointly, with smooth node trajectories.
 
-    E = Σ_t [E_data,t + λ E_arap,t (+ landmarks)] + α Σ_t ‖x(t+1) - 2x(t) + x(t-1)‖² / M
+    E = Σ_t [E_data,t + (1 - s) λ E_arap,t + s λ E_pose,t (+ landmarks)] + α Σ_t ‖x(t+1) - 2x(t) + x(t-1)‖² / M
         + β Σ_t ‖x(t+1) - x(t)‖² / M
+
+(E_pose,t: ARAP of frame t against frame t-1's pose at the start of the pass, held fixed during the pass,
+s = pose_stiffness_share; frame 0 has the template ARAP only.)
 
 Each pass re-matches every frame at the current deformation (correspondences then stay fixed),
 assembles the normal equations of all frames, block-diagonal per frame plus the trajectory terms'
 block-banded coupling (frame-major unknowns: bandwidth two frames), and takes one Levenberg-Marquardt
 step on the whole system (solver: see joint.py; a sparse Cholesky of the whole, or CG preconditioned
-by the per-frame blocks).
+by the per-frame blocks; the blocks are preconditioned first with the tracking's last Cholesky factor,
+shared by all frames, and factored afresh only when CG on it does not converge).
 """
 from __future__ import annotations
 

@@ -7,7 +7,9 @@ Every later frame t starts from frame t-1's node transforms extrapolated with it
 
 and takes a few deformable-ICP steps on a short stiff-to-soft schedule (tracking_stages stiffnesses, a
 factor 10 apart, ending at the frame stiffness; measured: one soft stage slides off on a bar bent
-0.16 rad per frame), optionally with the causal half of the trajectory energy pulling towards the prediction.
+0.16 rad per frame), optionally with the causal half of the trajectory energy pulling towards the prediction,
+and with part of the ARAP weight against frame t-1's pose (pose_arap.py). The linear systems of all these
+steps are solved by CG on one reused Cholesky factor (factor.py).
 """
 from __future__ import annotations
 
