@@ -21,7 +21,7 @@ from ..registration import (
     _prepare_source,
     _Source,
 )
-from .factor import ReusedFactor
+from .factor import StageFactors
 from .params import SequenceParams
 from .refine import refine
 from .result import FrameResult, SequenceProgress, SequenceResult
@@ -130,7 +130,7 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
     steps_per_frame = [first_steps]
     last_energy = float("inf")
     refits = 0
-    linear = ReusedFactor()
+    linear = StageFactors()
     for i in range(1, count):
         tgt = target(i)
         previous = tracked[-1]
@@ -180,7 +180,7 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
         if params.refine_data_points is not None and params.refine_data_points != params.tracking_data_points:
             refine_sample = DataSample(src, graph, params.refine_data_points)
         seq, history, refine_times, _, final_terms = refine(seq, refine_sample, src, targets, graph, params, lms, report,
-                                                            linear.factor)
+                                                            linear.last_factor(params.frame_stiffness()))
         timings.update(refine_times)
     clock = _lap(timings, "refine", clock)
     timings["cpu_refine"] = time.process_time() - cpu_start - timings["cpu_first_frame"] - timings["cpu_tracking"]

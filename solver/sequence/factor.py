@@ -98,3 +98,30 @@ class ReusedFactor:
                 return x
         self.refactor(matrix)
         return self.factor(rhs)
+
+
+class StageFactors:
+    """One ReusedFactor per stiffness stage: the stages' systems differ by their ARAP weight (a factor 10), so a
+    factor from one stage preconditions the other poorly (measured: gallop refactored 37 times in 94 solves
+    with one shared factor)."""
+
+    def __init__(self):
+        self.by_stage: dict = {}
+
+    def stage(self, key) -> ReusedFactor:
+        if key not in self.by_stage:
+            self.by_stage[key] = ReusedFactor()
+        return self.by_stage[key]
+
+    @property
+    def counts(self) -> dict:
+        out = {"factorizations": 0, "cg_iterations": 0, "solves": 0}
+        for solver in self.by_stage.values():
+            for k, v in solver.counts.items():
+                out[k] += v
+        return out
+
+    def last_factor(self, key):
+        """The factor of stage `key` (None if that stage never factored)."""
+        solver = self.by_stage.get(key)
+        return None if solver is None else solver.factor

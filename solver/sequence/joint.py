@@ -70,38 +70,54 @@ def pcg(matrix: sparse.csr_matrix, rhs: np.ndarray, block: int, tolerance: float
     return x, iterations
 
 
-def solve_joint(matrix, rhs, block: int, method: str = "auto", shared=None, counts=None):
+class JointPreconditioner:
+    """The preconditioner carried over the refinement's passes: first one shared factor on every block
+    (SharedBlock, e.g. the tracking's last), then the per-frame block factors of the latest pass that
+    needed them (BlockJacobi). Each is kept while CG on it converges within SHARED_MAX_ITERATIONS, and
+    replaced by BlockJacobi of the current matrix when it does not."""
+
+    def __init__(self, block: int, shared=None):
+        self.block = block
+        self.current = None if shared is None else SharedBlock(shared, block)
+        self.counts = {"refactors": 0}
+
+    def solve(self, matrix, rhs: np.ndarray):
+        """x and the CG iterations taken."""
+        taken = 0
+        if self.current is not None:
+            x, taken, ok = pcg_with(matrix, rhs, self.current.solve, PCG_TOLERANCE, SHARED_MAX_ITERATIONS)
+            if ok:
+                return x, taken
+        self.current = BlockJacobi(matrix, self.block)
+        self.counts["refactors"] += 1
+        x, more = pcg(matrix, rhs, self.block, preconditioner=self.current)
+        return x, taken + more
+
+
+def solve_joint(matrix, rhs, block: int, method: str = "auto", preconditioner: JointPreconditioner | None = None):
     """The joint system, by `method` ("auto", "direct" or "pcg"). Returns x and CG iterations (0 if direct).
 
-    shared : for "pcg", a factor callable to try first as the preconditioner of every block (SharedBlock);
-             when CG on it has not converged in SHARED_MAX_ITERATIONS, the blocks are factored afresh.
-    counts : a dict that gets "shared_fallbacks" (times the shared preconditioner was not enough)
+    preconditioner : for "pcg", a JointPreconditioner carried over calls (default: the blocks factored here)
     """
     if method == "auto":
         method = "direct" if matrix.shape[0] <= DIRECT_MAX_UNKNOWNS else "pcg"
     if method == "direct":
         return solve_spd(matrix, rhs), 0
     if method == "pcg":
-        if shared is not None:
-            x, iterations, ok = pcg_with(matrix, rhs, SharedBlock(shared, block).solve, PCG_TOLERANCE,
-                                         SHARED_MAX_ITERATIONS)
-            if ok:
-                return x, iterations
-            if counts is not None:
-                counts["shared_fallbacks"] = counts.get("shared_fallbacks", 0) + 1
-            more, extra = pcg(matrix, rhs, block)
-            return more, iterations + extra
+        if preconditioner is not None:
+            return preconditioner.solve(matrix, rhs)
         return pcg(matrix, rhs, block)
     raise ValueError(f"unknown joint solver {method!r}")
 
 
-def joint_lm_step(terms, transforms, state: LMState, block: int, method: str = "auto", shared=None):
+def joint_lm_step(terms, transforms, state: LMState, block: int, method: str = "auto",
+                  preconditioner: JointPreconditioner | None = None):
     """solver.gauss_newton.lm_step on the joint system, with its solver chosen by `method`.
 
     Returns (new transforms, energy before, energy after); state.timings also gets "cg_iterations".
     """
     def solve(matrix, rhs):
-        step, iterations = solve_joint(matrix.tocsr(), rhs, block, method, shared, state.timings)
+        step, iterations = solve_joint(matrix.tocsr(), rhs, block, method, preconditioner)
         state.timings["cg_iterations"] = state.timings.get("cg_iterations", 0) + iterations
         return step
 

@@ -36,11 +36,11 @@ class SequenceParams(BaseModel):
                     "(measured: on the stretching cow 1.0 doubles the error of 0.1; on a noisy bent bar 1.0 is better).")
     pose_stiffness_share: float = Field(
         0.5, ge=0.0, le=1.0,
-        description="Share of the frame stiffness put on ARAP against the previous frame's pose instead of the "
-                    "template (solver.sequence.pose_arap), in tracking and refinement: 0 regularizes against the "
-                    "template only; larger values let a stretch accumulate over the frames. Measured (0 -> 0.5): "
-                    "elastic cow 0.60 -> 0.39 % mean error (last frame 1.09 -> 0.51), noisy cow 2.02 -> 1.71, "
-                    "crane 0.041 -> 0.034, noisy crane 0.288 -> 0.31, gallop unchanged (0.68).")
+        description="Share of the frame stiffness that tracking puts on ARAP against the previous frame's pose "
+                    "instead of the template (solver.sequence.pose_arap; the refinement keeps the template ARAP): "
+                    "0 regularizes against the template only; larger values let a stretch accumulate over the "
+                    "frames. Measured (0 -> 0.5, see bench/SEQUENCES.md): elastic cow 0.60 -> 0.41 % mean error, "
+                    "noisy cow 2.02 -> 1.70, crane 0.041 -> 0.034, gallop and noisy crane unchanged.")
     tracking_data_points: int = Field(
         3000, ge=100, le=10_000_000,
         description="Template points in the data term of each frame fit (a fixed subsample).")

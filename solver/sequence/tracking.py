@@ -43,9 +43,9 @@ def frame_terms(transforms: NodeTransforms, sample: DataSample, src: _Source, tg
                 graph: DeformationGraph, params: SequenceParams, landmarks=None, stiffness: float | None = None,
                 reference: NodeTransforms | None = None) -> list:
     """Data (fresh correspondences at `transforms`), ARAP (at `stiffness`, default the frame stiffness) and
-    landmark terms of one frame. With a `reference` pose (frame t-1) and params.pose_stiffness_share = s > 0,
-    the ARAP weight λ is split: (1 - s) λ against the template, s λ against the reference (PoseArapTerm,
-    appended last)."""
+    landmark terms of one frame. With a `reference` pose (frame t-1, while tracking) and
+    params.pose_stiffness_share = s > 0, the ARAP weight λ is split: (1 - s) λ against the template,
+    s λ against the reference (PoseArapTerm, appended last)."""
     reg = params.registration
     target_sample = tgt.usable_index[thin(len(tgt.usable_index), params.tracking_data_points)]
     spacing = max(src.spacing, tgt.spacing)
@@ -102,8 +102,9 @@ def fit_frame(transforms: NodeTransforms, sample: DataSample, src: _Source, tgt:
               reference: NodeTransforms | None = None):
     """A few deformable-ICP steps on one frame from `transforms`, per stage of the short tracking schedule.
 
-    solve : the linear solver of the steps (default: a fresh sparse Cholesky each step); the tracking loop
-            passes one solver.sequence.factor.ReusedFactor for the whole sequence.
+    solve : the linear solver of the steps (default: a fresh sparse Cholesky each step), or an object whose
+            .stage(stiffness) gives it per stage; the tracking loop passes one solver.sequence.factor.StageFactors
+            for the whole sequence.
     reference : frame t-1's pose, for the pose ARAP (see frame_terms)
     Returns transforms, energy history, steps, and the last step's terms (priors last).
     """
@@ -117,7 +118,9 @@ def fit_frame(transforms: NodeTransforms, sample: DataSample, src: _Source, tgt:
         for _ in range(params.tracking_iterations):
             terms = frame_terms(transforms, sample, src, tgt, graph, params, landmarks, stiffness, reference) + priors
             before = transforms.translations
-            transforms, _, energy = lm_step(terms, transforms, state, **({} if solve is None else {"solve": solve}))
+            stage_solve = solve.stage(stiffness) if hasattr(solve, "stage") else solve
+            transforms, _, energy = lm_step(terms, transforms, state,
+                                            **({} if stage_solve is None else {"solve": stage_solve}))
             steps += 1
             history.append(energy)
             motion = float(np.abs(transforms.translations - before).max(initial=0.0))

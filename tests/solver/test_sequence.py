@@ -15,8 +15,8 @@ import solver
 from solver import InvalidGeometryError, InvalidLandmarksError
 from solver.deformation import NodeTransforms, rodrigues
 from solver.energies import ArapTerm, PointPairTerm
-from solver.sequence.factor import ReusedFactor, factor_spd
-from solver.sequence.joint import pcg, solve_joint
+from solver.sequence.factor import ReusedFactor, StageFactors, factor_spd
+from solver.sequence.joint import BlockJacobi, JointPreconditioner, pcg, solve_joint
 from solver.sequence.pose_arap import PoseArapTerm
 from solver.sequence.tracking import extrapolate
 from solver.sequence.trajectory import (
@@ -184,6 +184,11 @@ def test_reused_factor_solves_nearby_systems_and_refactors_when_stale():
     rhs = rng.normal(size=30)
     np.testing.assert_allclose(small @ solve(small, rhs), rhs, atol=1e-8)
     assert solve.counts["factorizations"] == 3
+    stages = StageFactors()                  # one reused factor per stage key, counts summed
+    for key in (1.0, 0.1, 1.0):
+        np.testing.assert_allclose(small @ stages.stage(key)(small, rhs), rhs, atol=1e-8)
+    assert stages.counts["factorizations"] == 2 and stages.counts["solves"] == 3
+    assert stages.last_factor(0.1) is not None and stages.last_factor(5.0) is None
 
 
 def test_joint_pcg_with_a_shared_block_factor_matches_the_direct_solve():
@@ -194,10 +199,17 @@ def test_joint_pcg_with_a_shared_block_factor_matches_the_direct_solve():
     matrix = (sparse.block_diag(blocks) + coupling).tocsr()
     rhs = rng.normal(size=frames * block)
     direct, _ = solve_joint(matrix, rhs, block, "direct")
-    counts = {}
-    shared, iterations = solve_joint(matrix, rhs, block, "pcg", shared=factor_spd(blocks[0]), counts=counts)
+    pre = JointPreconditioner(block, factor_spd(blocks[0]))
+    shared, iterations = solve_joint(matrix, rhs, block, "pcg", pre)
     np.testing.assert_allclose(shared, direct, rtol=1e-6, atol=1e-8)
-    assert 0 < iterations and counts.get("shared_fallbacks", 0) == 0
+    assert 0 < iterations and pre.counts["refactors"] == 0
+    # a useless shared factor (of a very different matrix): the blocks are factored, and kept for the next call
+    pre = JointPreconditioner(block, factor_spd(_spd(rng, block, 30.0)))
+    again = solve_joint(matrix, rhs, block, "pcg", pre)[0]
+    np.testing.assert_allclose(again, direct, rtol=1e-6, atol=1e-8)
+    assert pre.counts["refactors"] == 1 and isinstance(pre.current, BlockJacobi)
+    np.testing.assert_allclose(solve_joint(matrix, 2 * rhs, block, "pcg", pre)[0], 2 * direct, rtol=1e-6, atol=1e-8)
+    assert pre.counts["refactors"] == 1
 
 
 def test_extrapolation_continues_a_constant_motion():
@@ -291,7 +303,7 @@ def test_pose_arap_follows_a_growing_stretch_without_drift(bar):
         result = solver.register_sequence(bar, frames, {"pose_stiffness_share": share, "refine_iterations": 1})
         errs[share] = _errors(result, truth)
     # measured: template ARAP only 0.56 % mean, growing to 1.89 % in the last frame; half on the pose
-    # 0.30 % mean, 0.37 % in frame 1 and 0.38 % in the last
+    # (tracking; the refinement pass keeps the template ARAP) 0.32 % mean, 0.37 % in frame 1, 0.43 % in the last
     assert errs[0.5][-1] < 0.5 * errs[0.0][-1], errs
     assert errs[0.5].mean() < errs[0.0].mean(), errs
     assert errs[0.5].max() < 0.6, errs
