@@ -39,8 +39,9 @@ class SequenceParams(BaseModel):
         description="Share of the frame stiffness that tracking puts on ARAP against the previous frame's pose "
                     "instead of the template (solver.sequence.pose_arap; the refinement keeps the template ARAP): "
                     "0 regularizes against the template only; larger values let a stretch accumulate over the "
-                    "frames. Measured (0 -> 0.5, see bench/SEQUENCES.md): elastic cow 0.60 -> 0.41 % mean error, "
-                    "noisy cow 2.02 -> 1.70, crane 0.041 -> 0.034, gallop and noisy crane unchanged.")
+                    "frames. Measured (0 -> 0.5, bench/SEQUENCES.md): elastic cow 0.60 -> 0.41 % mean error, "
+                    "noisy cow 2.02 -> 1.72, crane 0.041 -> 0.041, noisy crane 0.288 -> 0.298, gallop "
+                    "0.68 -> 0.69, noisy gallop 1.18 -> 1.18.")
     tracking_data_points: int = Field(
         3000, ge=100, le=10_000_000,
         description="Template points in the data term of each frame fit (a fixed subsample).")
