@@ -39,10 +39,12 @@ from .urshape import build_urshape
 
 REFIT_ENERGY_RATIO = 3.0
 """A tracked frame whose final energy exceeds this x the previous frame's is refit without extrapolation."""
-REFIT_ON_BUDGET = False
-"""Also refit a tracked frame that used every step of its budget. Off: noisy frames use every step, so this
-refit every one of them (measured, crane noise: 98 -> 56 steps over 7 frames; gallop noise 1.55 -> 1.18 % mean,
-gallop clean 0.65 -> 0.68 %)."""
+REFIT_MIN_PROGRESS = 0.01
+"""A tracked frame that used every step of its budget is also refit when its last step still lowered the energy
+by at least this fraction (it was still converging from a poor extrapolated start). Noisy frames use every step
+too, but their energy has levelled off, so they are not refit (measured: refitting every frame that used its
+budget doubled the noisy crane's steps and took the noisy gallop from 1.18 to 1.55 %; with this test the gallop
+goes from 0.69 to 0.54 % clean and 0.80 to 0.58 % cropped against no budget refit, noisy frames unchanged)."""
 
 
 def register_sequence(template, frames, params: SequenceParams | dict | None = None, landmarks=None,
@@ -143,11 +145,13 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
         fitted, history, steps, last_terms = fit_frame(start, sample, src, tgt, graph, priors, params, lm_of(i), linear,
                                                         previous)
         # safeguard: the velocity extrapolation can feed a bad fit forward (measured: a bar bent over 50 frames
-        # diverged at frame 40); when the fit ends well above the last frame's energy (or, with REFIT_ON_BUDGET,
-        # uses every step), refit from frame t-1 itself and keep the lower energy
+        # diverged at frame 40); when the fit ends well above the last frame's energy, or uses every step and
+        # is still converging, refit from frame t-1 itself and keep the lower energy
         budget = params.tracking_iterations * params.tracking_stages
         if (params.extrapolate and before is not None and history
-                and (history[-1] > REFIT_ENERGY_RATIO * last_energy or (REFIT_ON_BUDGET and steps >= budget))):
+                and (history[-1] > REFIT_ENERGY_RATIO * last_energy
+                     or (steps >= budget and len(history) >= 2
+                         and history[-1] < (1.0 - REFIT_MIN_PROGRESS) * history[-2]))):
             alt = fit_frame(previous.copy(), sample, src, tgt, graph, priors, params, lm_of(i),
                             linear, previous)
             if alt[1] and alt[1][-1] < history[-1]:
