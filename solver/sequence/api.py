@@ -21,6 +21,7 @@ from ..registration import (
     _prepare_source,
     _Source,
 )
+from .factor import StageFactors
 from .params import SequenceParams
 from .refine import refine
 from .result import FrameResult, SequenceProgress, SequenceResult
@@ -31,12 +32,19 @@ from .tracking import (
     extrapolate,
     fit_frame,
     frame_terms,
+    term_energies,
 )
-from .trajectory import FramesTerm, SequenceTransforms, TrajectoryTerm
+from .trajectory import SequenceTransforms, TrajectoryTerm
 from .urshape import build_urshape
 
 REFIT_ENERGY_RATIO = 3.0
 """A tracked frame whose final energy exceeds this x the previous frame's is refit without extrapolation."""
+REFIT_MIN_PROGRESS = 0.01
+"""A tracked frame that used every step of its budget is also refit when its last step still lowered the energy
+by at least this fraction (it was still converging from a poor extrapolated start). Noisy frames use every step
+too, but their energy has levelled off, so they are not refit (measured: refitting every frame that used its
+budget doubled the noisy crane's steps and took the noisy gallop from 1.18 to 1.55 %; with this test the gallop
+goes from 0.69 to 0.54 % clean and 0.80 to 0.58 % cropped against no budget refit, noisy frames unchanged)."""
 
 
 def register_sequence(template, frames, params: SequenceParams | dict | None = None, landmarks=None,
@@ -56,6 +64,7 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
     reg = params.registration
     timings: dict[str, float] = {}
     clock = time.perf_counter()
+    cpu_start = time.process_time()
     frames = list(frames) if frames is not None else []
     if not frames:
         raise InvalidGeometryError("frames: a sequence needs at least one frame")
@@ -114,6 +123,7 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
         coarse = graph
     graph = graphs[-1]
     clock = _lap(timings, "first_frame", clock)
+    timings["cpu_first_frame"] = time.process_time() - cpu_start
 
     # --- tracking ------------------------------------------------------------------------
     sample = DataSample(src, graph, params.tracking_data_points)
@@ -122,6 +132,7 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
     steps_per_frame = [first_steps]
     last_energy = float("inf")
     refits = 0
+    linear = StageFactors()
     for i in range(1, count):
         tgt = target(i)
         previous = tracked[-1]
@@ -131,27 +142,34 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
         moved_n = start.rotate_normals(src.normals, graph.point_nodes, graph.point_weights)
         _orient_target_like_source(tgt, _Source(moved, src.faces, moved_n, src.boundary, src.spacing))
         priors = causal_priors(previous, before, params)
-        fitted, history, steps, last_terms = fit_frame(start, sample, src, tgt, graph, priors, params, lm_of(i))
+        fitted, history, steps, last_terms = fit_frame(start, sample, src, tgt, graph, priors, params, lm_of(i), linear,
+                                                        previous)
         # safeguard: the velocity extrapolation can feed a bad fit forward (measured: a bar bent over 50 frames
-        # diverged at frame 40); when the fit ends well above the last frame's energy or uses every step,
-        # refit from frame t-1 itself and keep the lower energy
+        # diverged at frame 40); when the fit ends well above the last frame's energy, or uses every step and
+        # is still converging, refit from frame t-1 itself and keep the lower energy
         budget = params.tracking_iterations * params.tracking_stages
         if (params.extrapolate and before is not None and history
-                and (history[-1] > REFIT_ENERGY_RATIO * last_energy or steps >= budget)):
-            alt = fit_frame(previous.copy(), sample, src, tgt, graph, priors, params, lm_of(i))
+                and (history[-1] > REFIT_ENERGY_RATIO * last_energy
+                     or (steps >= budget and len(history) >= 2
+                         and history[-1] < (1.0 - REFIT_MIN_PROGRESS) * history[-2]))):
+            alt = fit_frame(previous.copy(), sample, src, tgt, graph, priors, params, lm_of(i),
+                            linear, previous)
             if alt[1] and alt[1][-1] < history[-1]:
                 fitted, history, steps, last_terms = alt
             refits += 1
         last_energy = history[-1] if history else last_energy
         targets.append(tgt)
         tracked.append(fitted)
-        final_terms.append(last_terms[:3] if lm_of(i) is not None else last_terms[:2])
+        final_terms.append(last_terms[:len(last_terms) - len(priors)])
         steps_per_frame.append(steps)
         if progress is not None:
             progress(SequenceProgress("track", i, count, steps, history[-1] if history else float("nan"),
                                       0.1 + 0.5 * i / max(count - 1, 1)))
     clock = _lap(timings, "tracking", clock)
+    timings["cpu_tracking"] = time.process_time() - cpu_start - timings["cpu_first_frame"]
     timings["tracking_refits"] = refits
+    for key, value in linear.counts.items():
+        timings["tracking_" + key] = value
 
     # --- global refinement -----------------------------------------------------------------
     seq = SequenceTransforms(tracked)
@@ -162,14 +180,18 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
             if progress is not None:
                 progress(SequenceProgress("refine", it, count, it + 1, energy,
                                           0.6 + 0.35 * (it + 1) / params.refine_iterations))
-        seq, history, refine_times, _, final_terms = refine(seq, sample, src, targets, graph, params, lms, report)
+        refine_sample = sample
+        if params.refine_data_points is not None and params.refine_data_points != params.tracking_data_points:
+            refine_sample = DataSample(src, graph, params.refine_data_points)
+        seq, history, refine_times, _, final_terms = refine(seq, refine_sample, src, targets, graph, params, lms, report,
+                                                            linear.last_factor(params.frame_stiffness()))
         timings.update(refine_times)
     clock = _lap(timings, "refine", clock)
+    timings["cpu_refine"] = time.process_time() - cpu_start - timings["cpu_first_frame"] - timings["cpu_tracking"]
 
     # --- results -------------------------------------------------------------------------
     trajectory = TrajectoryTerm(count, graph.num_nodes, params.acceleration_weight, params.velocity_weight)
     # energies at the final transforms, with each frame's last correspondences (of the refinement, or of tracking)
-    per_frame = FramesTerm(final_terms).per_frame_energy(seq)
     traj_share = trajectory.per_frame_energy(seq)
     results = []
     for i, (f, tgt) in enumerate(zip(seq.frames, targets)):
@@ -178,9 +200,7 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
         spacing = max(src.spacing, tgt.spacing)
         final = forward_matches(tgt, np.arange(len(deformed)), deformed, normals, reg, spacing,
                                 cKDTree(deformed) if reg.reject_many_to_one else None)
-        energies = {"data": per_frame[i][0], "arap": per_frame[i][1], "trajectory": float(traj_share[i])}
-        if len(per_frame[i]) > 2:
-            energies["landmarks"] = per_frame[i][2]
+        energies = {**term_energies(final_terms[i], f), "trajectory": float(traj_share[i])}
         energies["total"] = float(sum(energies.values()))
         kept = None
         if params.keep_tracking:
@@ -189,6 +209,7 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
                                    weights=final.weights, energies=energies, iterations=steps_per_frame[i],
                                    tracked_vertices=kept))
     _lap(timings, "finalize", clock)
+    timings["cpu_total"] = time.process_time() - cpu_start
     if progress is not None:
         progress(SequenceProgress("finalize", count - 1, count, 0, history[-1] if history else float("nan"), 1.0))
 
