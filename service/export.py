@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any
 
 import numpy as np
 import trimesh
 
-from .atomic import atomic_write, atomic_write_bytes
+from .atomic import atomic_write_bytes
 from .gltf_animation import animated_glb_bytes
 
 
@@ -48,15 +48,17 @@ def result_document(vertices: np.ndarray, target_points: np.ndarray, weights: np
     }
 
 
+def result_json_bytes(vertices: np.ndarray, target_points: np.ndarray, weights: np.ndarray,
+                      metrics: dict[str, Any]) -> bytes:
+    """`{"vertices", "correspondences": {"target_points", "weights"}, "metrics"}` as compact UTF-8 JSON."""
+    doc = result_document(vertices, target_points, weights, metrics)
+    return json.dumps(doc, allow_nan=False, separators=(",", ":")).encode("utf-8")
+
+
 def write_result_json(path: Path, vertices: np.ndarray, target_points: np.ndarray, weights: np.ndarray,
                       metrics: dict[str, Any]) -> str:
-    """Atomically write `{"vertices", "correspondences": {"target_points", "weights"}, "metrics"}`."""
-    doc = result_document(vertices, target_points, weights, metrics)
-
-    def write(fh: BinaryIO) -> None:
-        fh.write(json.dumps(doc, allow_nan=False, separators=(",", ":")).encode("utf-8"))
-
-    return atomic_write(Path(path), write)
+    """Atomically write the result JSON (see result_json_bytes); returns its SHA-256 hex digest."""
+    return atomic_write_bytes(Path(path), result_json_bytes(vertices, target_points, weights, metrics))
 
 
 def json_safe(value: Any) -> Any:
@@ -95,14 +97,9 @@ def sequence_document(result, metrics: dict[str, Any]) -> dict[str, Any]:
     return doc
 
 
-def write_sequence_results(glb_path: Path, json_path: Path, result, metrics: dict[str, Any],
-                           frame_rate: float) -> dict[str, str]:
-    """Atomically write the animated GLB and result.json of a sequence; returns their SHA-256 digests."""
+def sequence_result_files(result, metrics: dict[str, Any], frame_rate: float) -> dict[str, bytes]:
+    """A sequence job's result files as bytes: the animated GLB (a morph target per frame) and result.json."""
     frames = np.stack([f.vertices for f in result.frames])
     glb = animated_glb_bytes(result.template_vertices, result.template_faces, frames, frame_rate)
     doc = sequence_document(result, metrics)
-
-    def write(fh: BinaryIO) -> None:
-        fh.write(json.dumps(doc, allow_nan=False, separators=(",", ":")).encode("utf-8"))
-
-    return {"glb": atomic_write_bytes(Path(glb_path), glb), "json": atomic_write(Path(json_path), write)}
+    return {"glb": glb, "json": json.dumps(doc, allow_nan=False, separators=(",", ":")).encode("utf-8")}
