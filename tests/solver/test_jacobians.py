@@ -44,8 +44,9 @@ def _check(term, transforms, rng, m):
 
 
 @pytest.mark.parametrize("seed", [0, 1])
-def test_point_pair_term_jacobian(seed):
-    rng, transforms, points, point_nodes, weights = _random_state(seed)
+def test_point_pair_term_jacobian(seed, state=None):
+    """PointPairTerm against finite differences on rotation nodes (and, with state=_affine_state, affine ones)."""
+    rng, transforms, points, point_nodes, weights = (state or _random_state)(seed)
     pairs = 80
     pair_point = rng.integers(0, len(points), pairs)
     normals = rng.normal(size=(pairs, 3))
@@ -117,14 +118,7 @@ def _edges(rng, m):
 
 @pytest.mark.parametrize("seed", [7, 8])
 def test_point_pair_term_jacobian_on_affine_nodes(seed):
-    rng, transforms, points, point_nodes, weights = _affine_state(seed)
-    pairs = 80
-    pair_point = rng.integers(0, len(points), pairs)
-    normals = rng.normal(size=(pairs, 3))
-    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-    term = PointPairTerm(points, point_nodes, weights, pair_point, rng.normal(size=(pairs, 3)), normals,
-                         rng.random(pairs), rng.random(pairs), len(transforms.nodes))
-    _check(term, transforms, rng, len(transforms.nodes))
+    test_point_pair_term_jacobian(seed, state=_affine_state)
 
 
 def test_affine_consistency_jacobian():
