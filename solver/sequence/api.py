@@ -22,6 +22,7 @@ from ..registration import (
     _Source,
 )
 from .factor import StageFactors
+from .parallel import map_frames
 from .params import SequenceParams
 from .refine import refine
 from .result import FrameResult, SequenceProgress, SequenceResult
@@ -193,8 +194,8 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
     trajectory = TrajectoryTerm(count, graph.num_nodes, params.acceleration_weight, params.velocity_weight)
     # energies at the final transforms, with each frame's last correspondences (of the refinement, or of tracking)
     traj_share = trajectory.per_frame_energy(seq)
-    results = []
-    for i, (f, tgt) in enumerate(zip(seq.frames, targets)):
+
+    def frame_result(i, f, tgt) -> FrameResult:
         deformed = f.apply(src.points, graph.point_nodes, graph.point_weights)
         normals = f.rotate_normals(src.normals, graph.point_nodes, graph.point_weights)
         spacing = max(src.spacing, tgt.spacing)
@@ -205,9 +206,11 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
         kept = None
         if params.keep_tracking:
             kept = frame.back(tracked[i].apply(src.points, graph.point_nodes, graph.point_weights))
-        results.append(FrameResult(vertices=frame.back(deformed), target_points=frame.back(final.points),
-                                   weights=final.weights, energies=energies, iterations=steps_per_frame[i],
-                                   tracked_vertices=kept))
+        return FrameResult(vertices=frame.back(deformed), target_points=frame.back(final.points),
+                           weights=final.weights, energies=energies, iterations=steps_per_frame[i],
+                           tracked_vertices=kept)
+
+    results = map_frames(frame_result, range(count), seq.frames, targets)
     _lap(timings, "finalize", clock)
     timings["cpu_total"] = time.process_time() - cpu_start
     if progress is not None:

@@ -11,7 +11,8 @@ block-banded coupling (frame-major unknowns: bandwidth two frames), and takes on
 step on the whole system (solver: see joint.py; a sparse Cholesky of the whole, or CG preconditioned
 by the per-frame blocks; the blocks are preconditioned first with the tracking's last Cholesky factor,
 shared by all frames, and factored afresh only when CG on it does not converge, those factors then
-carried to the next pass on the same terms).
+carried to the next pass on the same terms). The per-frame matching and normal equations run on a few
+threads (parallel.py).
 """
 from __future__ import annotations
 
@@ -20,6 +21,7 @@ import time
 from ..deformation import DOF
 from ..gauss_newton import LMState
 from .joint import JointPreconditioner, joint_lm_step
+from .parallel import map_frames
 from .tracking import frame_terms
 from .trajectory import FramesTerm, SequenceTransforms, TrajectoryTerm
 
@@ -40,8 +42,8 @@ def refine(seq: SequenceTransforms, samples, src, targets, graph, params, landma
         # template ARAP only: the pose ARAP of tracking is left out here (measured, with it in the refinement:
         # noisy crane 0.298 -> 0.310 %, noisy gallop 1.180 -> 1.185, noisy cow 1.700 -> 1.711; elastic cow
         # clean 0.409 -> 0.385)
-        per_frame = [frame_terms(f, samples, src, tgt, graph, params, lm)
-                     for f, tgt, lm in zip(seq.frames, targets, landmarks_per_frame)]
+        per_frame = map_frames(lambda f, tgt, lm: frame_terms(f, samples, src, tgt, graph, params, lm),
+                               seq.frames, targets, landmarks_per_frame)
         timings["refine_match"] += time.perf_counter() - t0
         seq, _, energy = joint_lm_step([FramesTerm(per_frame), trajectory], seq, state, DOF * seq.num_nodes,
                                        params.refine_solver, preconditioner)

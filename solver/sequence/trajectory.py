@@ -28,6 +28,7 @@ from scipy import sparse
 
 from ..deformation import DOF, NodeTransforms
 from ..energies import normal_equations_all
+from .parallel import map_frames
 
 
 @dataclass
@@ -165,13 +166,9 @@ class FramesTerm:
         return np.concatenate(rs), sparse.block_diag(js, format="csr")
 
     def normal_equations(self, transforms: SequenceTransforms):
-        hs, gs, energy = [], [], 0.0
-        for terms, f in zip(self.frame_terms, transforms.frames):
-            h, g, e = normal_equations_all(terms, f)
-            hs.append(h)
-            gs.append(g)
-            energy += e
-        return sparse.block_diag(hs, format="csr"), np.concatenate(gs), energy
+        per_frame = map_frames(normal_equations_all, self.frame_terms, transforms.frames)
+        return (sparse.block_diag([h for h, _, _ in per_frame], format="csr"),
+                np.concatenate([g for _, g, _ in per_frame]), sum(e for _, _, e in per_frame))
 
     def per_frame_energy(self, transforms: SequenceTransforms) -> list[list[float]]:
         """[t][k] r·r of frame t's k-th term."""
