@@ -19,6 +19,7 @@ from .body_limit import BodyLimitMiddleware
 from .deps import Services, require_api_key
 from .layout import DataLayout
 from .parser_pool import ParserPool
+from .processes import start_forkserver
 from .routes import docs, files, geometries, health, jobs, sequences, viewer
 from .runner import Runner
 from .settings import Settings
@@ -58,6 +59,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         shutil.rmtree(layout.tmp_dir, ignore_errors=True)  # half-received uploads of an earlier run
         layout.tmp_dir.mkdir()
         store = JobStore(layout.db_path)
+        await asyncio.to_thread(start_forkserver, settings.solver_blas_threads)
         parser = ParserPool(settings.parse_workers, memory_mb=settings.worker_memory_mb)
         parser.start()
         runner = Runner(store, layout, settings)

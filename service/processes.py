@@ -23,6 +23,32 @@ def mp_context() -> multiprocessing.context.BaseContext:
     return multiprocessing.get_context("spawn")
 
 
+BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def start_forkserver(blas_threads: int = 0) -> None:
+    """Start the fork server now, with its BLAS/OpenMP libraries limited to `blas_threads` threads
+    (0: their default), so every solver and parser process forked from it inherits the limit. The
+    variables are set for the server's start only; this process's environment is left as it was.
+    No effect where forkserver is unavailable, or when the server is already running."""
+    if "forkserver" not in multiprocessing.get_all_start_methods():
+        return
+    from multiprocessing import forkserver
+
+    multiprocessing.get_context("forkserver").set_forkserver_preload(PRELOAD)
+    saved = {name: os.environ.get(name) for name in BLAS_THREAD_VARIABLES}
+    try:
+        if blas_threads > 0:
+            os.environ.update({name: str(blas_threads) for name in BLAS_THREAD_VARIABLES})
+        forkserver.ensure_running()
+    finally:
+        for name, value in saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
+
+
 def kill(pid: int) -> None:
     """SIGKILL a child; a process that is already gone is fine."""
     try:

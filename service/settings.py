@@ -57,6 +57,10 @@ class Settings(BaseSettings):
                                                                  "(beyond: 429).")
     max_stored_bytes_per_key: int = Field(10 * 1024**3, ge=1, description="Bytes of uploads and results one API "
                                                                           "key may keep stored (beyond: 507).")
+    solver_blas_threads: int = Field(1, ge=0, le=256, description=(
+        "BLAS/OpenMP threads in each solver and parser process (OPENBLAS_NUM_THREADS, OMP_NUM_THREADS, "
+        "MKL_NUM_THREADS); every worker is its own process, so 1 avoids oversubscribing the cores (measured: 4 "
+        "crane jobs on 2 workers, 2 cores: 4.3 s with the library default, 3.0 s with 1); 0 keeps the default."))
     worker_memory_mb: int = Field(0, ge=0, description="Address-space cap (RLIMIT_AS) of every solver and parser "
                                                        "process, in MiB; a job over it fails (0 = no cap).")
     shutdown_grace_s: float = Field(0.0, ge=0, description="On SIGTERM, seconds to let running jobs finish before "

@@ -52,3 +52,26 @@ def test_executor_setting(monkeypatch):
         monkeypatch.setenv("DEFORMREG_EXECUTOR", bad)
         with pytest.raises(ValidationError, match="dask://HOST:PORT"):
             Settings()
+
+
+def _environment_of(pid: int) -> dict[str, str]:
+    raw = open(f"/proc/{pid}/environ", "rb").read().split(b"\0")
+    return dict(item.decode().split("=", 1) for item in raw if b"=" in item)
+
+
+@pytest.mark.skipif(not __import__("os").path.exists("/proc/self/environ"), reason="needs /proc")
+@pytest.mark.parametrize("threads, expected", [(None, "1"), (3, "3")])
+def test_solver_processes_get_the_blas_thread_limit(make_server, threads, expected):
+    """SOLVER_BLAS_THREADS (default 1) reaches the solver processes' BLAS/OpenMP variables."""
+    from .helpers import ENDLESS, wait_running_with_progress
+
+    env = {"DEFORMREG_WORKERS": 1, **({"DEFORMREG_SOLVER_BLAS_THREADS": threads} if threads else {})}
+    server = make_server(**env)
+    with server.client() as c:
+        src, tgt = upload_pair(c)
+        job = submit(c, src, tgt, ENDLESS)
+        wait_running_with_progress(c, job["id"])
+        solver_env = _environment_of(server.worker_pid(job["id"]))
+        c.delete(f"/v1/jobs/{job['id']}")
+    for name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        assert solver_env.get(name) == expected, (name, solver_env.get(name))
