@@ -12,8 +12,9 @@ from .helpers import ENDLESS, FAST, ply_bytes, run_app, sphere, squashed, submit
 
 
 def test_a_job_over_the_memory_cap_fails_and_the_service_stays_up(make_server):
-    # an idle solver process maps about 450 MB, a small job stays under 600 MB; the big one needs about 800 MB
-    server = make_server(DEFORMREG_WORKERS=1, DEFORMREG_WORKER_MEMORY_MB=650, DEFORMREG_MAX_ATTEMPTS=1)
+    # with one BLAS thread per process (SOLVER_BLAS_THREADS=1, the default) a small job peaks at about 430 MB of
+    # address space and the big one at about 690 MB (VmPeak; OpenBLAS's per-thread buffers add ~200 MB more)
+    server = make_server(DEFORMREG_WORKERS=1, DEFORMREG_WORKER_MEMORY_MB=560, DEFORMREG_MAX_ATTEMPTS=1)
     big = sphere(6)  # 40962 vertices
     with server.client() as c:
         small_src, small_tgt = upload_pair(c)
