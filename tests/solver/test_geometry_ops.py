@@ -1,6 +1,5 @@
 """Rigid fits, normals, boundaries, closest points and the deformation graph, each against ground truth."""
 import numpy as np
-import pytest
 import trimesh
 
 from solver.deformation import rodrigues

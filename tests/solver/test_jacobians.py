@@ -7,7 +7,8 @@ from solver.affine import AffineNodeTransforms, cofactor
 from solver.deformation import NodeTransforms, rodrigues, skew
 from solver.energies import AffineConsistencyTerm, ArapTerm, LaplacianTerm, OrthogonalityTerm, PointPairTerm
 
-EPS = 1e-6
+from .fd import check_term
+
 
 
 def _random_state(seed=0, m=9, p=50, k=4):
@@ -22,25 +23,7 @@ def _random_state(seed=0, m=9, p=50, k=4):
 
 
 def _check(term, transforms, rng, m):
-    n = transforms.dof * m
-    r, jac = term.linearize(transforms)
-    assert jac.shape == (len(r), n)
-    np.testing.assert_allclose(r, term.residuals(transforms), atol=1e-12)
-    for _ in range(3):
-        direction = rng.normal(size=n)
-        fd = (term.residuals(transforms.updated(EPS * direction))
-              - term.residuals(transforms.updated(-EPS * direction))) / (2 * EPS)
-        np.testing.assert_allclose(jac @ direction, fd, rtol=1e-6, atol=1e-7 * max(1.0, np.abs(fd).max()))
-    # column by column on a few unknowns, so a wrong sign in one block cannot cancel out
-    for col in rng.choice(n, 12, replace=False):
-        e = np.zeros(n)
-        e[col] = 1.0
-        fd = (term.residuals(transforms.updated(EPS * e)) - term.residuals(transforms.updated(-EPS * e))) / (2 * EPS)
-        np.testing.assert_allclose(jac[:, col].toarray().ravel(), fd, atol=1e-7)
-    hess, grad, energy = term.normal_equations(transforms)
-    np.testing.assert_allclose(hess.toarray(), (jac.T @ jac).toarray(), atol=1e-10)
-    np.testing.assert_allclose(grad, jac.T @ r, atol=1e-10)
-    assert energy == pytest.approx(float(r @ r), rel=1e-12)
+    check_term(term, transforms, rng, transforms.dof * m)
 
 
 @pytest.mark.parametrize("seed", [0, 1])

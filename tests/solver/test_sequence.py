@@ -26,9 +26,9 @@ from solver.sequence.trajectory import (
     TranslationPriorTerm,
 )
 
+from .fd import check_term
 from .shapes import add_noise, bend, bumpy_bar, crop, error_percent, resample
 
-EPS = 1e-6
 FRAMES = 6
 
 
@@ -65,29 +65,11 @@ def _random_sequence(seed=0, frames=5, m=7):
     return rng, seq
 
 
-def _fd_check(term, state, rng, n):
-    r, jac = term.linearize(state)
-    np.testing.assert_allclose(r, term.residuals(state), atol=1e-12)
-    for _ in range(3):
-        d = rng.normal(size=n)
-        fd = (term.residuals(state.updated(EPS * d)) - term.residuals(state.updated(-EPS * d))) / (2 * EPS)
-        np.testing.assert_allclose(jac @ d, fd, rtol=1e-6, atol=1e-7 * max(1.0, np.abs(fd).max()))
-    for col in rng.choice(n, 12, replace=False):
-        e = np.zeros(n)
-        e[col] = 1.0
-        fd = (term.residuals(state.updated(EPS * e)) - term.residuals(state.updated(-EPS * e))) / (2 * EPS)
-        np.testing.assert_allclose(jac[:, col].toarray().ravel(), fd, atol=1e-7)
-    hess, grad, energy = term.normal_equations(state)
-    np.testing.assert_allclose(hess.toarray(), (jac.T @ jac).toarray(), atol=1e-10)
-    np.testing.assert_allclose(grad, jac.T @ r, atol=1e-10)
-    assert energy == pytest.approx(float(r @ r), rel=1e-12)
-
-
 @pytest.mark.parametrize("weights", [(2.0, 0.3), (1.0, 0.0), (0.0, 0.5)])
 def test_trajectory_term_jacobian(weights):
     rng, seq = _random_sequence(1)
     term = TrajectoryTerm(seq.num_frames, seq.num_nodes, *weights)
-    _fd_check(term, seq, rng, 6 * seq.num_nodes * seq.num_frames)
+    check_term(term, seq, rng, 6 * seq.num_nodes * seq.num_frames)
     # the energy is the sum of squared accelerations / velocities of g + t, per node over M
     p = seq.positions()
     acc = ((p[2:] - 2 * p[1:-1] + p[:-2]) ** 2).sum() * weights[0] / seq.num_nodes
@@ -120,9 +102,9 @@ def test_translation_prior_and_stacked_frame_terms_jacobian():
                                         rng.random(20), rng.random(20), m),
                           ArapTerm(edges, 2.0, 0.5, m),
                           TranslationPriorTerm(rng.normal(size=(m, 3)), 0.7)])
-    _fd_check(FramesTerm(per_frame), seq, rng, 6 * m * seq.num_frames)
+    check_term(FramesTerm(per_frame), seq, rng, 6 * m * seq.num_frames)
     prior = per_frame[0][2]
-    _fd_check(prior, seq.frames[0], rng, 6 * m)
+    check_term(prior, seq.frames[0], rng, 6 * m)
 
 
 def test_pcg_matches_the_direct_solve():
@@ -148,7 +130,7 @@ def test_pose_arap_jacobian_and_its_reference():
     reference, state = seq.frames
     edges = _random_edges(rng, seq.num_nodes)
     term = PoseArapTerm(edges, 1.5, 0.3, seq.num_nodes, reference)
-    _fd_check(term, state, rng, 6 * seq.num_nodes)
+    check_term(term, state, rng, 6 * seq.num_nodes)
     # zero at the reference pose, and any rigid motion of it
     np.testing.assert_allclose(term.residuals(reference), 0.0, atol=1e-12)
     rot = rodrigues(np.array([[0.3, -0.2, 0.5]]))[0]
