@@ -22,7 +22,7 @@ from ..registration import (
     _Source,
 )
 from .factor import StageFactors
-from .parallel import map_frames
+from .parallel import Helper, Prefetch, map_frames
 from .params import SequenceParams
 from .refine import refine
 from .result import FrameResult, SequenceProgress, SequenceResult
@@ -131,41 +131,11 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
     tracked = [transforms]
     final_terms = [frame_terms(transforms, sample, src, targets[0], graph, params, lm_of(0))]
     steps_per_frame = [first_steps]
-    last_energy = float("inf")
-    refits = 0
     linear = StageFactors()
-    for i in range(1, count):
-        tgt = target(i)
-        previous = tracked[-1]
-        before = tracked[-2] if len(tracked) >= 2 else None
-        start = extrapolate(previous, before) if params.extrapolate else previous.copy()
-        moved = start.apply(src.points, graph.point_nodes, graph.point_weights)
-        moved_n = start.rotate_normals(src.normals, graph.point_nodes, graph.point_weights)
-        _orient_target_like_source(tgt, _Source(moved, src.faces, moved_n, src.boundary, src.spacing))
-        priors = causal_priors(previous, before, params)
-        fitted, history, steps, last_terms = fit_frame(start, sample, src, tgt, graph, priors, params, lm_of(i), linear,
-                                                        previous)
-        # safeguard: the velocity extrapolation can feed a bad fit forward (measured: a bar bent over 50 frames
-        # diverged at frame 40); when the fit ends well above the last frame's energy, or uses every step and
-        # is still converging, refit from frame t-1 itself and keep the lower energy
-        budget = params.tracking_iterations * params.tracking_stages
-        if (params.extrapolate and before is not None and history
-                and (history[-1] > REFIT_ENERGY_RATIO * last_energy
-                     or (steps >= budget and len(history) >= 2
-                         and history[-1] < (1.0 - REFIT_MIN_PROGRESS) * history[-2]))):
-            alt = fit_frame(previous.copy(), sample, src, tgt, graph, priors, params, lm_of(i),
-                            linear, previous)
-            if alt[1] and alt[1][-1] < history[-1]:
-                fitted, history, steps, last_terms = alt
-            refits += 1
-        last_energy = history[-1] if history else last_energy
-        targets.append(tgt)
-        tracked.append(fitted)
-        final_terms.append(last_terms[:len(last_terms) - len(priors)])
-        steps_per_frame.append(steps)
-        if progress is not None:
-            progress(SequenceProgress("track", i, count, steps, history[-1] if history else float("nan"),
-                                      0.1 + 0.5 * i / max(count - 1, 1)))
+    with Helper() as helper, Prefetch(target, count, start=1) as upcoming:
+        tracked, targets, final_terms, steps_per_frame, refits = _track(
+            src, graph, sample, params, upcoming, helper, linear, lm_of, progress, tracked, targets, final_terms,
+            steps_per_frame, count)
     clock = _lap(timings, "tracking", clock)
     timings["cpu_tracking"] = time.process_time() - cpu_start - timings["cpu_first_frame"]
     timings["tracking_refits"] = refits
@@ -230,6 +200,46 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
         rigid_transform=rigid,
         template_origin=origin,
     )
+
+
+def _track(src, graph, sample, params, upcoming, helper, linear, lm_of, progress, tracked, targets, final_terms,
+           steps_per_frame, count):
+    """Frames 1 .. count-1, each from the ones before (targets from `upcoming`, a parallel.Prefetch)."""
+    last_energy = float("inf")
+    refits = 0
+    for i in range(1, count):
+        tgt = upcoming.get(i)
+        previous = tracked[-1]
+        before = tracked[-2] if len(tracked) >= 2 else None
+        start = extrapolate(previous, before) if params.extrapolate else previous.copy()
+        moved = start.apply(src.points, graph.point_nodes, graph.point_weights)
+        moved_n = start.rotate_normals(src.normals, graph.point_nodes, graph.point_weights)
+        _orient_target_like_source(tgt, _Source(moved, src.faces, moved_n, src.boundary, src.spacing))
+        priors = causal_priors(previous, before, params)
+        fitted, history, steps, last_terms = fit_frame(start, sample, src, tgt, graph, priors, params, lm_of(i), linear,
+                                                        previous, helper)
+        # safeguard: the velocity extrapolation can feed a bad fit forward (measured: a bar bent over 50 frames
+        # diverged at frame 40); when the fit ends well above the last frame's energy, or uses every step and
+        # is still converging, refit from frame t-1 itself and keep the lower energy
+        budget = params.tracking_iterations * params.tracking_stages
+        if (params.extrapolate and before is not None and history
+                and (history[-1] > REFIT_ENERGY_RATIO * last_energy
+                     or (steps >= budget and len(history) >= 2
+                         and history[-1] < (1.0 - REFIT_MIN_PROGRESS) * history[-2]))):
+            alt = fit_frame(previous.copy(), sample, src, tgt, graph, priors, params, lm_of(i),
+                            linear, previous, helper)
+            if alt[1] and alt[1][-1] < history[-1]:
+                fitted, history, steps, last_terms = alt
+            refits += 1
+        last_energy = history[-1] if history else last_energy
+        targets.append(tgt)
+        tracked.append(fitted)
+        final_terms.append(last_terms[:len(last_terms) - len(priors)])
+        steps_per_frame.append(steps)
+        if progress is not None:
+            progress(SequenceProgress("track", i, count, steps, history[-1] if history else float("nan"),
+                                      0.1 + 0.5 * i / max(count - 1, 1)))
+    return tracked, targets, final_terms, steps_per_frame, refits
 
 
 def _check_sequence_landmarks(landmarks, num_template: int, num_frames: int):

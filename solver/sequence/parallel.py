@@ -1,8 +1,13 @@
-"""Frames side by side: the refinement's per-frame work (matching, normal equations) on a few threads.
+"""Work of a sequence on a few threads: frames side by side, a tracking step split in two, frames prepared ahead.
 
-The frames' pieces are independent, and most of their time goes to numpy, scipy.sparse and cKDTree
-code that releases the GIL, so threads use the other cores without copying frames to processes.
-Results are the same as one after the other (each frame's work is its own; the order is kept).
+Most of the time goes to numpy, scipy.sparse and cKDTree code that releases the GIL, so threads use the other
+cores without copying frames to processes. Results are the same as one after the other: each piece is
+independent, the order of results is kept, and sums are taken in a fixed order.
+
+- map_frames: the refinement's per-frame matching and normal equations, and the final matching.
+- Helper: one extra thread for the half of a tracking step that does not wait on the other half
+  (backward matching; half of the data term's normal equations plus the ARAP terms), see tracking.fit_frame.
+- Prefetch: frame t+1's target (normals, KD-tree, outlier filter) prepared while frame t is tracked.
 """
 from __future__ import annotations
 
@@ -12,6 +17,10 @@ from concurrent.futures import ThreadPoolExecutor
 
 FRAME_THREADS = max(1, min(4, os.cpu_count() or 1))
 """Threads for per-frame work (1: in the calling thread)."""
+STEP_THREADS = 2 if (os.cpu_count() or 1) >= 2 else 1
+"""Threads of one tracking step (the caller and one helper; 1: in the calling thread)."""
+PREFETCH_AHEAD = 2
+"""Frames whose targets are prepared ahead of the one being tracked (0: prepared when needed)."""
 
 
 def map_frames(fn: Callable, *per_frame: Iterable) -> list:
@@ -21,3 +30,71 @@ def map_frames(fn: Callable, *per_frame: Iterable) -> list:
         return [fn(*item) for item in items]
     with ThreadPoolExecutor(max_workers=min(FRAME_THREADS, len(items))) as pool:
         return list(pool.map(lambda item: fn(*item), items))
+
+
+class _Done:
+    """A finished result with the Future interface used here."""
+
+    def __init__(self, value):
+        self.value = value
+
+    def result(self):
+        return self.value
+
+
+class Helper:
+    """One helper thread: submit(fn, *args) runs fn there (or at once in the caller when threads <= 1).
+
+    Use as a context manager; the thread ends on exit."""
+
+    def __init__(self, threads: int | None = None):
+        threads = STEP_THREADS if threads is None else threads
+        self.pool = ThreadPoolExecutor(max_workers=1) if threads > 1 else None
+
+    def submit(self, fn: Callable, *args):
+        if self.pool is None:
+            return _Done(fn(*args))
+        return self.pool.submit(fn, *args)
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
+
+    def __enter__(self) -> "Helper":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class Prefetch:
+    """get(i) = fn(i) for i = start .. count-1, asked for in increasing order; fn(i+1) .. fn(i+ahead) start on one
+    background thread as soon as fn(i) is asked for. fn runs on that one thread only, in index order, so it may
+    keep state from call to call (solver.sequence.tracking.TargetCache). An exception of fn(i) is raised by get(i).
+    Use as a context manager: on exit, work not started is dropped."""
+
+    def __init__(self, fn: Callable[[int], object], count: int, ahead: int | None = None, start: int = 0):
+        self.fn = fn
+        self.count = count
+        self.ahead = PREFETCH_AHEAD if ahead is None else ahead
+        self.pool = ThreadPoolExecutor(max_workers=1) if self.ahead > 0 else None
+        self.futures: dict = {}
+        self.next = start
+
+    def get(self, i: int):
+        if self.pool is None:
+            return self.fn(i)
+        while self.next <= min(i + self.ahead, self.count - 1):
+            self.futures[self.next] = self.pool.submit(self.fn, self.next)
+            self.next += 1
+        return self.futures.pop(i).result()
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
+
+    def __enter__(self) -> "Prefetch":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

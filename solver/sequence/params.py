@@ -65,8 +65,15 @@ class SequenceParams(BaseModel):
     # --- global refinement ------------------------------------------------------------
     refine_iterations: int = Field(
         3, ge=0, le=100,
-        description="Passes of the global refinement: each re-matches every frame, then takes one joint "
-                    "Gauss-Newton step over all frames; 0 keeps the tracking result.")
+        description="Passes of the global refinement, at most (see refine_tolerance): each re-matches every frame, "
+                    "then takes one joint Gauss-Newton step over all frames; 0 keeps the tracking result.")
+    refine_tolerance: float = Field(
+        0.0075, ge=0.0, le=1.0,
+        description="The refinement stops before refine_iterations passes when a pass lowered the energy by less "
+                    "than this fraction, or moved no node by more than registration.motion_tolerance; 0 always "
+                    "takes refine_iterations passes. Measured (bench/SEQUENCES.md): the clean crane stops after 1 "
+                    "pass, the noisy crane and the clean cow after 2, the gallop and the noisy cow take 3; errors "
+                    "within 0.005 % of 3 passes.")
     refine_solver: Literal["auto", "direct", "pcg"] = Field(
         "auto",
         description="Linear solver of the joint system: one sparse Cholesky of the whole ('direct'), or conjugate "

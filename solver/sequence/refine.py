@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import time
 
+import numpy as np
+
 from ..deformation import DOF
 from ..gauss_newton import LMState
 from .joint import JointPreconditioner, joint_lm_step
@@ -45,12 +47,27 @@ def refine(seq: SequenceTransforms, samples, src, targets, graph, params, landma
         per_frame = map_frames(lambda f, tgt, lm: frame_terms(f, samples, src, tgt, graph, params, lm),
                                seq.frames, targets, landmarks_per_frame)
         timings["refine_match"] += time.perf_counter() - t0
-        seq, _, energy = joint_lm_step([FramesTerm(per_frame), trajectory], seq, state, DOF * seq.num_nodes,
-                                       params.refine_solver, preconditioner)
+        start = seq
+        seq, before, energy = joint_lm_step([FramesTerm(per_frame), trajectory], seq, state, DOF * seq.num_nodes,
+                                            params.refine_solver, preconditioner)
         history.append(energy)
         if report is not None:
             report(it, energy)
+        if _levelled_off(start, seq, before, energy, params):
+            break
     for key, value in state.timings.items():
         timings["refine_" + key] = value
+    timings["refine_passes"] = len(history)
     timings["refine_block_factorizations"] = preconditioner.counts["refactors"]
     return seq, history, timings, trajectory, per_frame
+
+
+def _levelled_off(start: SequenceTransforms, end: SequenceTransforms, before: float, after: float, params) -> bool:
+    """A pass ends the refinement when its step lowered the energy by less than params.refine_tolerance
+    (relative), or moved no node by more than registration.motion_tolerance (the pair registration's tests)."""
+    if params.refine_tolerance <= 0:
+        return False
+    motion = max(float(np.abs(b.translations - a.translations).max(initial=0.0))
+                 for a, b in zip(start.frames, end.frames))
+    return (motion <= params.registration.motion_tolerance
+            or before - after <= params.refine_tolerance * max(before, 1e-300))

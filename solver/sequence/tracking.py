@@ -15,8 +15,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from scipy.spatial import cKDTree
+
+from ..correspondence import Matches, backward_matches, forward_matches
 from ..deformation import NodeTransforms
-from ..energies import ArapTerm
+from ..energies import ArapTerm, PointPairTerm, normal_equations_all
 from ..gauss_newton import LMState, lm_step
 from ..graph import DeformationGraph
 from ..registration import _data_term, _landmark_term, _match, _Source
@@ -41,16 +44,20 @@ class DataSample:
 
 def frame_terms(transforms: NodeTransforms, sample: DataSample, src: _Source, tgt: PreparedTarget,
                 graph: DeformationGraph, params: SequenceParams, landmarks=None, stiffness: float | None = None,
-                reference: NodeTransforms | None = None) -> list:
+                reference: NodeTransforms | None = None, helper=None) -> list:
     """Data (fresh correspondences at `transforms`), ARAP (at `stiffness`, default the frame stiffness) and
     landmark terms of one frame. With a `reference` pose (frame t-1, while tracking) and
     params.pose_stiffness_share = s > 0, the ARAP weight λ is split: (1 - s) λ against the template,
-    s λ against the reference (PoseArapTerm, appended last)."""
+    s λ against the reference (PoseArapTerm, appended last). With a `helper` (parallel.Helper), the backward
+    matches are found on its thread while this one finds the forward matches (same matches)."""
     reg = params.registration
     target_sample = tgt.usable_index[thin(len(tgt.usable_index), params.tracking_data_points)]
     spacing = max(src.spacing, tgt.spacing)
-    matches, pair_weight = _match(transforms, sample.rest, sample.normals, sample.nodes_of, sample.weights_of,
-                                  sample.boundary, tgt, target_sample, reg, spacing)
+    if helper is None or reg.symmetric_weight <= 0:
+        matches, pair_weight = _match(transforms, sample.rest, sample.normals, sample.nodes_of, sample.weights_of,
+                                      sample.boundary, tgt, target_sample, reg, spacing)
+    else:
+        matches, pair_weight = _match_two_threads(transforms, sample, tgt, target_sample, reg, spacing, helper)
     weight = params.frame_stiffness() if stiffness is None else stiffness
     share = params.pose_stiffness_share if reference is not None else 0.0
     terms = [_data_term(matches, pair_weight, sample.rest, sample.nodes_of, sample.weights_of, graph.num_nodes, reg)]
@@ -61,6 +68,57 @@ def frame_terms(transforms: NodeTransforms, sample: DataSample, src: _Source, tg
     if share > 0.0:
         terms.append(PoseArapTerm(graph.edges, share * weight, graph.spacing, graph.num_nodes, reference))
     return terms
+
+
+def _match_two_threads(transforms, sample: DataSample, tgt: PreparedTarget, target_sample, reg, spacing, helper):
+    """solver.registration._match (forward and backward matches, with their per-pair weights) with the
+    backward matches on the helper's thread."""
+    moved = transforms.apply(sample.rest, sample.nodes_of, sample.weights_of)
+    moved_normals = transforms.rotate_normals(sample.normals, sample.nodes_of, sample.weights_of)
+    local = np.arange(len(sample.rest))
+    tree = cKDTree(moved)
+    pending = helper.submit(backward_matches, tgt, target_sample, local, moved, moved_normals, sample.boundary,
+                            reg, spacing, tree)
+    forward = forward_matches(tgt, local, moved, moved_normals, reg, spacing, tree)
+    backward = pending.result()
+    weight = forward.weights / max(len(local), 1)
+    weight_back = backward.weights * reg.symmetric_weight / max(len(target_sample), 1)
+    return Matches.concatenate([forward, backward]), np.concatenate([weight, weight_back])
+
+
+def split_by_points(term: PointPairTerm, parts: int) -> list[PointPairTerm]:
+    """The pairs of `term` in `parts` terms by consecutive ranges of its source points (their normal
+    equations sum to the term's)."""
+    edges = np.linspace(0, len(term.points), parts + 1).astype(np.int64)
+    out = []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        pick = (term.pair_point >= lo) & (term.pair_point < hi)
+        out.append(PointPairTerm(term.points, term.point_nodes, term.point_weights, term.pair_point[pick],
+                                 term.targets[pick], term.normals[pick], term.plane_weight[pick],
+                                 term.point_weight[pick], term.num_nodes))
+    return out
+
+
+class TwoThreadTerms:
+    """A frame's terms as one term whose normal equations are summed on two threads: the data term split in
+    two by its points (split_by_points), the first half with the first regularizer on this thread, the
+    second half with the other terms on the helper's. Residuals and energies are the terms' own."""
+
+    def __init__(self, terms: list, helper):
+        data, *rest = terms
+        first, second = split_by_points(data, 2)
+        self.groups = [[first] + rest[:1], [second] + rest[1:]]
+        self.terms = terms
+        self.helper = helper
+
+    def normal_equations(self, transforms: NodeTransforms):
+        pending = self.helper.submit(normal_equations_all, self.groups[1], transforms)
+        hess, grad, energy = normal_equations_all(self.groups[0], transforms)
+        h, g, e = pending.result()
+        return hess + h, grad + g, energy + e
+
+    def residuals(self, transforms: NodeTransforms) -> np.ndarray:
+        return np.concatenate([term.residuals(transforms) for term in self.terms])
 
 
 def term_energies(terms: list, transforms: NodeTransforms) -> dict[str, float]:
@@ -99,13 +157,14 @@ def causal_priors(previous: NodeTransforms, before: NodeTransforms | None, param
 
 def fit_frame(transforms: NodeTransforms, sample: DataSample, src: _Source, tgt: PreparedTarget,
               graph: DeformationGraph, priors: list, params: SequenceParams, landmarks=None, solve=None,
-              reference: NodeTransforms | None = None):
+              reference: NodeTransforms | None = None, helper=None):
     """A few deformable-ICP steps on one frame from `transforms`, per stage of the short tracking schedule.
 
     solve : the linear solver of the steps (default: a fresh sparse Cholesky each step), or an object whose
             .stage(stiffness) gives it per stage; the tracking loop passes one solver.sequence.factor.StageFactors
             for the whole sequence.
     reference : frame t-1's pose, for the pose ARAP (see frame_terms)
+    helper : a parallel.Helper: each step's matching and normal equations on two threads (same steps)
     Returns transforms, energy history, steps, and the last step's terms (priors last).
     """
     reg = params.registration
@@ -116,10 +175,12 @@ def fit_frame(transforms: NodeTransforms, sample: DataSample, src: _Source, tgt:
     for stiffness in params.tracking_schedule():
         previous = None
         for _ in range(params.tracking_iterations):
-            terms = frame_terms(transforms, sample, src, tgt, graph, params, landmarks, stiffness, reference) + priors
+            terms = frame_terms(transforms, sample, src, tgt, graph, params, landmarks, stiffness, reference,
+                                helper) + priors
             before = transforms.translations
             stage_solve = solve.stage(stiffness) if hasattr(solve, "stage") else solve
-            transforms, _, energy = lm_step(terms, transforms, state,
+            step_terms = terms if helper is None or len(terms) < 2 else [TwoThreadTerms(terms, helper)]
+            transforms, _, energy = lm_step(step_terms, transforms, state,
                                             **({} if stage_solve is None else {"solve": stage_solve}))
             steps += 1
             history.append(energy)

@@ -154,8 +154,9 @@ class FramesTerm:
         self.frame_terms = frame_terms
 
     def residuals(self, transforms: SequenceTransforms) -> np.ndarray:
-        return np.concatenate([term.residuals(f) for terms, f in zip(self.frame_terms, transforms.frames)
-                               for term in terms])
+        per_frame = map_frames(lambda terms, f: np.concatenate([term.residuals(f) for term in terms]),
+                               self.frame_terms, transforms.frames)
+        return np.concatenate(per_frame)
 
     def linearize(self, transforms: SequenceTransforms):
         rs, js = [], []
@@ -167,7 +168,7 @@ class FramesTerm:
 
     def normal_equations(self, transforms: SequenceTransforms):
         per_frame = map_frames(normal_equations_all, self.frame_terms, transforms.frames)
-        return (sparse.block_diag([h for h, _, _ in per_frame], format="csr"),
+        return (block_diagonal([h for h, _, _ in per_frame]),
                 np.concatenate([g for _, g, _ in per_frame]), sum(e for _, _, e in per_frame))
 
     def per_frame_energy(self, transforms: SequenceTransforms) -> list[list[float]]:
@@ -176,3 +177,23 @@ class FramesTerm:
         for terms, f in zip(self.frame_terms, transforms.frames):
             out.append([float(np.dot(r, r)) for r in (term.residuals(f) for term in terms)])
         return out
+
+
+def block_diagonal(blocks: list) -> sparse.csr_matrix:
+    """scipy.sparse.block_diag(blocks, format="csr") for square sparse blocks (n_t, n_t), built by stacking
+    their CSR arrays with offsets (measured: ~90 ms -> a few ms for 16 frames of 1908 unknowns)."""
+    csr = [sparse.csr_matrix(b) for b in blocks]
+    offsets = np.concatenate([[0], np.cumsum([b.shape[0] for b in csr])])
+    nnz = np.concatenate([[0], np.cumsum([b.nnz for b in csr])])
+    index = np.int32 if max(offsets[-1], nnz[-1]) < np.iinfo(np.int32).max else np.int64
+    indptr = np.empty(offsets[-1] + 1, dtype=index)
+    indices = np.empty(nnz[-1], dtype=index)
+    indptr[0] = 0
+    for t, b in enumerate(csr):
+        np.add(b.indptr[1:], nnz[t], out=indptr[offsets[t] + 1:offsets[t + 1] + 1], casting="unsafe")
+        np.add(b.indices, offsets[t], out=indices[nnz[t]:nnz[t + 1]], casting="unsafe")
+    data = np.concatenate([b.data for b in csr])
+    n = int(offsets[-1])
+    out = sparse.csr_matrix((data, indices, indptr), shape=(n, n))
+    out.has_sorted_indices = all(b.has_sorted_indices for b in csr)
+    return out

@@ -1,0 +1,119 @@
+"""The sequence solver's speed machinery: pieces of a tracking step on two threads, frames prepared ahead,
+the block-diagonal assembly of the refinement, and the refinement stopping when a pass changes little.
+Each is checked against the plain computation it replaces."""
+import numpy as np
+import pytest
+import trimesh
+from scipy import sparse
+
+import solver
+import solver.sequence.parallel as parallel
+from solver.deformation import NodeTransforms, rodrigues
+from solver.energies import ArapTerm, PointPairTerm, normal_equations_all
+from solver.sequence.parallel import Helper, Prefetch
+from solver.sequence.tracking import TwoThreadTerms, split_by_points
+from solver.sequence.trajectory import block_diagonal
+
+from .shapes import bend, bumpy_bar
+
+
+def _pairs(seed=0, points=40, pairs=70, m=9):
+    rng = np.random.default_rng(seed)
+    pn = np.stack([rng.choice(m, 3, replace=False) for _ in range(points)])
+    w = rng.random((points, 3))
+    w /= w.sum(1, keepdims=True)
+    normals = rng.normal(size=(pairs, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    term = PointPairTerm(rng.normal(size=(points, 3)), pn, w, rng.integers(0, points, pairs),
+                         rng.normal(size=(pairs, 3)), normals, rng.random(pairs), rng.random(pairs), m)
+    transforms = NodeTransforms(rng.normal(size=(m, 3)), rodrigues(rng.normal(size=(m, 3)) * 0.4),
+                                rng.normal(size=(m, 3)) * 0.2)
+    edges = np.array([(i, j) for i in range(m) for j in range(m) if i != j and rng.random() < 0.5])
+    return term, transforms, edges
+
+
+def test_block_diagonal_is_scipys():
+    rng = np.random.default_rng(1)
+    blocks = []
+    for n in (5, 1, 8):
+        a = sparse.random(n, n, density=0.4, random_state=rng, format="csr")
+        blocks.append((a + a.T).tocsr())
+    blocks.append(sparse.csr_matrix((3, 3)))                       # an empty block keeps its place
+    ours = block_diagonal(blocks)
+    theirs = sparse.block_diag(blocks, format="csr")
+    assert ours.shape == theirs.shape == (17, 17)
+    assert abs(ours - theirs).max() == 0.0
+    np.testing.assert_array_equal(ours.toarray(), theirs.toarray())
+
+
+def test_data_term_split_by_points_sums_to_the_whole():
+    term, transforms, edges = _pairs()
+    parts = split_by_points(term, 2)
+    assert sum(len(p.targets) for p in parts) == len(term.targets)
+    h, g, e = term.normal_equations(transforms)
+    hs, gs, es = zip(*(p.normal_equations(transforms) for p in parts))
+    np.testing.assert_allclose((hs[0] + hs[1]).toarray(), h.toarray(), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(gs[0] + gs[1], g, rtol=1e-12, atol=1e-12)
+    assert np.isclose(es[0] + es[1], e, rtol=1e-12)
+    # with the regularizers, on two threads, as one term: the same normal equations and residuals
+    terms = [term, ArapTerm(edges, 0.3, 0.5, 9), ArapTerm(edges[::2], 0.2, 0.5, 9)]
+    with Helper(threads=2) as helper:
+        two = TwoThreadTerms(terms, helper)
+        h2, g2, e2 = two.normal_equations(transforms)
+    h1, g1, e1 = normal_equations_all(terms, transforms)
+    np.testing.assert_allclose(h2.toarray(), h1.toarray(), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(g2, g1, rtol=1e-12, atol=1e-12)
+    assert np.isclose(e2, e1, rtol=1e-12)
+    np.testing.assert_allclose(np.sort(two.residuals(transforms)),
+                               np.sort(np.concatenate([t.residuals(transforms) for t in terms])))
+
+
+def test_prefetch_runs_ahead_in_order_and_raises_where_asked():
+    calls = []
+
+    def fn(i):
+        calls.append(i)
+        if i == 4:
+            raise ValueError("frame 4")
+        return i * i
+
+    with Prefetch(fn, 6, ahead=2, start=1) as ahead:
+        assert ahead.get(1) == 1
+        assert sorted(ahead.futures) == [2, 3]                         # the next two already under way
+        assert [ahead.get(i) for i in (2, 3)] == [4, 9]
+        with pytest.raises(ValueError, match="frame 4"):
+            ahead.get(4)
+    assert calls == sorted(calls) and calls[:4] == [1, 2, 3, 4]         # one thread, in index order
+    with Prefetch(fn, 3, ahead=0) as inline:                           # ahead 0: computed when asked
+        assert inline.get(2) == 4
+
+
+@pytest.fixture(scope="module")
+def bar_frames():
+    bar = bumpy_bar(3)
+    truth = [bend(bar.vertices, a) if a > 0 else bar.vertices.copy() for a in np.linspace(0.0, 0.5, 4)]
+    return bar, [trimesh.Trimesh(v, bar.faces, process=False) for v in truth]
+
+
+def test_threads_give_the_results_of_one_thread(bar_frames, monkeypatch):
+    bar, frames = bar_frames
+    params = solver.SequenceParams(refine_iterations=1)
+    threaded = solver.register_sequence(bar, frames, params)
+    monkeypatch.setattr(parallel, "STEP_THREADS", 1)
+    monkeypatch.setattr(parallel, "PREFETCH_AHEAD", 0)
+    monkeypatch.setattr(parallel, "FRAME_THREADS", 1)
+    single = solver.register_sequence(bar, frames, params)
+    diag = np.linalg.norm(bar.vertices.max(0) - bar.vertices.min(0))
+    for a, b in zip(threaded.frames, single.frames):
+        np.testing.assert_allclose(a.vertices, b.vertices, atol=1e-9 * diag)
+        assert a.iterations == b.iterations
+
+
+def test_refinement_stops_when_a_pass_changes_little(bar_frames):
+    bar, frames = bar_frames
+    every = solver.register_sequence(bar, frames, {"refine_iterations": 3, "refine_tolerance": 0.0})
+    assert every.timings["refine_passes"] == 3 and len(every.energy_history) == 3
+    # a pass that lowers the energy by less than half of it ends the refinement: one pass
+    early = solver.register_sequence(bar, frames, {"refine_iterations": 3, "refine_tolerance": 0.5})
+    assert early.timings["refine_passes"] == 1 and len(early.energy_history) == 1
+    assert early.energy_history[0] >= every.energy_history[-1] * (1 - 1e-9)
