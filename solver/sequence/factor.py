@@ -17,8 +17,10 @@ from scipy import sparse
 
 from ..linear import HAVE_CHOLESPY
 
-REUSE_TOLERANCE = 1e-6
-"""CG on a reused factor stops at ‖r‖ ≤ this x ‖b‖ (Gauss-Newton steps need no more)."""
+REUSE_TOLERANCE = 1e-4
+"""CG on a reused factor stops at ‖r‖ ≤ this x ‖b‖ (Gauss-Newton steps need no more; measured against 1e-6 on
+the crane, gallop and cow: errors the same to ±0.003 %, noisy crane 1752 -> 1296 CG iterations and 6 -> 2
+factorizations)."""
 REUSE_MAX_ITERATIONS = 25
 """Above this many CG iterations the factor is stale: it is rebuilt on the current matrix."""
 

@@ -26,6 +26,10 @@ DIRECT_MAX_UNKNOWNS = 3000
 PCG_TOLERANCE = 1e-8
 """CG stops when ‖r‖ ≤ this x ‖b‖."""
 PCG_MAX_ITERATIONS = 300
+REFINE_TOLERANCE = 1e-5
+"""CG of the refinement's joint step (JointPreconditioner) stops at ‖r‖ ≤ this x ‖b‖: a Gauss-Newton step needs no
+more (measured against 1e-8: errors the same to the digit on the crane, gallop and cow; the noisy crane's step
+converges on the shared factor, without the 16 block factorizations)."""
 SHARED_MAX_ITERATIONS = 60
 """CG preconditioned by one shared factor gives up after this many iterations (then the blocks are factored)."""
 
@@ -76,8 +80,9 @@ class JointPreconditioner:
     needed them (BlockJacobi). Each is kept while CG on it converges within SHARED_MAX_ITERATIONS, and
     replaced by BlockJacobi of the current matrix when it does not."""
 
-    def __init__(self, block: int, shared=None):
+    def __init__(self, block: int, shared=None, tolerance: float = REFINE_TOLERANCE):
         self.block = block
+        self.tolerance = tolerance
         self.current = None if shared is None else SharedBlock(shared, block)
         self.counts = {"refactors": 0}
 
@@ -85,12 +90,12 @@ class JointPreconditioner:
         """x and the CG iterations taken."""
         taken = 0
         if self.current is not None:
-            x, taken, ok = pcg_with(matrix, rhs, self.current.solve, PCG_TOLERANCE, SHARED_MAX_ITERATIONS)
+            x, taken, ok = pcg_with(matrix, rhs, self.current.solve, self.tolerance, SHARED_MAX_ITERATIONS)
             if ok:
                 return x, taken
         self.current = BlockJacobi(matrix, self.block)
         self.counts["refactors"] += 1
-        x, more = pcg(matrix, rhs, self.block, preconditioner=self.current)
+        x, more = pcg(matrix, rhs, self.block, self.tolerance, preconditioner=self.current)
         return x, taken + more
 
 

@@ -181,12 +181,13 @@ def test_joint_pcg_with_a_shared_block_factor_matches_the_direct_solve():
     matrix = (sparse.block_diag(blocks) + coupling).tocsr()
     rhs = rng.normal(size=frames * block)
     direct, _ = solve_joint(matrix, rhs, block, "direct")
-    pre = JointPreconditioner(block, factor_spd(blocks[0]))
+    # (tight CG tolerances: this checks the solver, not a Gauss-Newton step's needs)
+    pre = JointPreconditioner(block, factor_spd(blocks[0]), tolerance=1e-10)
     shared, iterations = solve_joint(matrix, rhs, block, "pcg", pre)
     np.testing.assert_allclose(shared, direct, rtol=1e-6, atol=1e-8)
     assert 0 < iterations and pre.counts["refactors"] == 0
     # a useless shared factor (of a very different matrix): the blocks are factored, and kept for the next call
-    pre = JointPreconditioner(block, factor_spd(_spd(rng, block, 30.0)))
+    pre = JointPreconditioner(block, factor_spd(_spd(rng, block, 30.0)), tolerance=1e-10)
     again = solve_joint(matrix, rhs, block, "pcg", pre)[0]
     np.testing.assert_allclose(again, direct, rtol=1e-6, atol=1e-8)
     assert pre.counts["refactors"] == 1 and isinstance(pre.current, BlockJacobi)
