@@ -8,6 +8,7 @@ from scipy.spatial import cKDTree
 
 from ..correspondence import forward_matches
 from ..deformation import NodeTransforms
+from ..energies import total_energy
 from ..errors import InvalidGeometryError, InvalidLandmarksError
 from ..geometry import Surface, as_surface
 from ..params import coerce_params
@@ -219,13 +220,18 @@ def _track(src, graph, sample, params, upcoming, helper, linear, lm_of, progress
         fitted, history, steps, last_terms = fit_frame(start, sample, src, tgt, graph, priors, params, lm_of(i), linear,
                                                         previous, helper)
         # safeguard: the velocity extrapolation can feed a bad fit forward (measured: a bar bent over 50 frames
-        # diverged at frame 40); when the fit ends well above the last frame's energy, or uses every step and
-        # is still converging, refit from frame t-1 itself and keep the lower energy
+        # diverged at frame 40); when the fit ends well above the last frame's energy and frame t-1's pose is a
+        # better start than the extrapolated one, or the fit uses every step and is still converging, refit from
+        # frame t-1 itself and keep the lower energy. (A frame that only differs, e.g. cropped, also ends well
+        # above the last frame's energy: the start test spares it the refit; measured on the cropped crane, the
+        # refit from frame t-1 ended within 1 % of the first fit's energy in all 5 cropped frames.)
         budget = params.tracking_iterations * params.tracking_stages
-        if (params.extrapolate and before is not None and history
-                and (history[-1] > REFIT_ENERGY_RATIO * last_energy
-                     or (steps >= budget and len(history) >= 2
-                         and history[-1] < (1.0 - REFIT_MIN_PROGRESS) * history[-2]))):
+
+        def previous_is_better_start():
+            return (_start_energy(previous, sample, src, tgt, graph, priors, params, lm_of(i), previous)
+                    < _start_energy(start, sample, src, tgt, graph, priors, params, lm_of(i), previous))
+        if (params.extrapolate and before is not None
+                and refit_needed(history, steps, budget, last_energy, previous_is_better_start)):
             alt = fit_frame(previous.copy(), sample, src, tgt, graph, priors, params, lm_of(i),
                             linear, previous, helper)
             if alt[1] and alt[1][-1] < history[-1]:
@@ -240,6 +246,24 @@ def _track(src, graph, sample, params, upcoming, helper, linear, lm_of, progress
             progress(SequenceProgress("track", i, count, steps, history[-1] if history else float("nan"),
                                       0.1 + 0.5 * i / max(count - 1, 1)))
     return tracked, targets, final_terms, steps_per_frame, refits
+
+
+def refit_needed(history: list[float], steps: int, budget: int, last_energy: float, previous_is_better_start) -> bool:
+    """Whether a tracked frame is refit from frame t-1's pose: its fit used every step of the budget and was still
+    converging (REFIT_MIN_PROGRESS), or it ended above REFIT_ENERGY_RATIO x the last frame's energy and
+    previous_is_better_start() (called only then) says frame t-1's pose starts lower than the extrapolation."""
+    if not history:
+        return False
+    if steps >= budget and len(history) >= 2 and history[-1] < (1.0 - REFIT_MIN_PROGRESS) * history[-2]:
+        return True
+    return history[-1] > REFIT_ENERGY_RATIO * last_energy and bool(previous_is_better_start())
+
+
+def _start_energy(transforms, sample, src, tgt, graph, priors, params, landmarks, reference) -> float:
+    """The tracking energy of a frame at `transforms` with fresh matches (as a fit from there would start)."""
+    terms = frame_terms(transforms, sample, src, tgt, graph, params, landmarks, params.tracking_schedule()[0],
+                        reference) + priors
+    return total_energy(terms, transforms)
 
 
 def _check_sequence_landmarks(landmarks, num_template: int, num_frames: int):

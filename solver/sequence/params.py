@@ -64,16 +64,18 @@ class SequenceParams(BaseModel):
 
     # --- global refinement ------------------------------------------------------------
     refine_iterations: int = Field(
-        3, ge=0, le=100,
+        5, ge=0, le=100,
         description="Passes of the global refinement, at most (see refine_tolerance): each re-matches every frame, "
-                    "then takes one joint Gauss-Newton step over all frames; 0 keeps the tracking result.")
+                    "then takes one joint Gauss-Newton step over all frames; 0 keeps the tracking result. Measured "
+                    "(bench/SEQUENCES.md), 3 -> 5 with refine_tolerance: gallop 0.543 -> 0.531 % (4 passes), noisy "
+                    "gallop 1.18 -> 1.15 (5), noisy cow 1.69 -> 1.68 (4); the crane stops after 1-2 passes.")
     refine_tolerance: float = Field(
         0.0075, ge=0.0, le=1.0,
         description="The refinement stops before refine_iterations passes when a pass lowered the energy by less "
                     "than this fraction, or moved no node by more than registration.motion_tolerance; 0 always "
                     "takes refine_iterations passes. Measured (bench/SEQUENCES.md): the clean crane stops after 1 "
-                    "pass, the noisy crane and the clean cow after 2, the gallop and the noisy cow take 3; errors "
-                    "within 0.005 % of 3 passes.")
+                    "pass, the noisy crane and the clean cow after 2; against 3 fixed passes the errors are within "
+                    "0.005 %.")
     refine_solver: Literal["auto", "direct", "pcg"] = Field(
         "auto",
         description="Linear solver of the joint system: one sparse Cholesky of the whole ('direct'), or conjugate "

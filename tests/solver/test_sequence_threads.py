@@ -117,3 +117,23 @@ def test_refinement_stops_when_a_pass_changes_little(bar_frames):
     early = solver.register_sequence(bar, frames, {"refine_iterations": 3, "refine_tolerance": 0.5})
     assert early.timings["refine_passes"] == 1 and len(early.energy_history) == 1
     assert early.energy_history[0] >= every.energy_history[-1] * (1 - 1e-9)
+
+
+def test_a_frame_ending_high_is_refit_only_when_frame_t_minus_1_starts_lower():
+    from solver.sequence.api import REFIT_ENERGY_RATIO, refit_needed
+    asked = []
+
+    def better(answer):
+        def ask():
+            asked.append(answer)
+            return answer
+        return ask
+
+    high = [5.0, 4.0 * REFIT_ENERGY_RATIO]                     # well above the last frame's energy 1.0
+    assert not refit_needed(high, 2, 8, 1.0, better(False))     # e.g. a cropped frame: same start, same end
+    assert refit_needed(high, 2, 8, 1.0, better(True))          # a poor extrapolated start
+    assert asked == [False, True]
+    # a fit that used its budget and is still converging is refit without the start test; a levelled-off one not
+    assert refit_needed([3.0, 2.0, 1.5], 8, 8, 1.0, better(False)) and asked == [False, True]
+    assert not refit_needed([3.0, 1.5, 1.499], 8, 8, 1.0, better(False))
+    assert not refit_needed([], 0, 8, 1.0, better(True))
