@@ -75,6 +75,12 @@ class RegistrationParams(BaseModel):
     max_normal_angle: float = Field(
         60.0, gt=0.0, le=180.0, description="Reject matches whose normals differ by more than this angle, in degrees.")
     reject_boundary: bool = Field(True, description="Reject matches that land on the target's boundary.")
+    global_matching: bool = Field(
+        True,
+        description="After the registration, compare it with pose-invariant matches (geodesic distances to "
+                    "reliably matched anchor points); when a part locked onto the wrong target part (a limb "
+                    "that swung past another), register again guided by those matches and keep whichever "
+                    "fits the target better. Costs a few tenths of a second when nothing is wrong.")
     reject_many_to_one: bool = Field(
         True, description="Reject matches whose target point maps back to a distant part of the source.")
     max_data_points: int = Field(

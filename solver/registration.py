@@ -26,6 +26,7 @@ from .correspondence import Matches, backward_matches, forward_matches
 from .deformation import NodeTransforms
 from .energies import PointPairTerm
 from .errors import InvalidGeometryError, InvalidLandmarksError
+from .geodesic_match import ANCHOR_CANDIDATES, GeodesicMatches, GeodesicSide, geodesic_matches, spread_sample
 from .gauss_newton import LMState, lm_step
 from .geometry import Surface, as_surface
 from .graph import DeformationGraph, build_graph, per_point_graph
@@ -91,10 +92,12 @@ def register(source, target, params: RegistrationParams | dict | None = None,
     landmarks_n = (lm_index, lm_points) if lm_points is not None else None
     clock = _lap(timings, "prepare", clock)
 
+    global_on = params.global_matching
+    first_progress = _scaled(progress, 0.0, 0.7 if global_on else 1.0)
     rot, trans = np.eye(3), np.zeros(3)
     if params.rigid_prealign and params.rigid_iterations > 0:
         rot, trans, _ = rigid_icp(src.points, tgt, params.rigid_iterations, landmarks_n, params.landmark_weight)
-        _report(progress, Progress("rigid", 0, params.stiffness_stages, 0, float("nan"), 0.05))
+        _report(first_progress, Progress("rigid", 0, params.stiffness_stages, 0, float("nan"), 0.05))
     points = src.points @ rot.T + trans
     normals = src.normals @ rot.T
     src = _Source(points, src.faces, normals, src.boundary, src.spacing)
@@ -104,25 +107,16 @@ def register(source, target, params: RegistrationParams | dict | None = None,
     graphs = _graph_levels(src, params)
     clock = _lap(timings, "graph", clock)
 
-    transforms = initial_transforms(params.regularizer, graphs[0].nodes)
-    history: list[float] = []
-    iterations, converged = 0, False
-    solve_times: dict[str, float] = {}
-    for level, graph in enumerate(graphs):
-        if level > 0:  # carry the coarser level's deformation onto this graph's nodes
-            coarse = graphs[level - 1]
-            transforms = transforms.resampled(graph.nodes, coarse.point_nodes[graph.node_index],
-                                              coarse.point_weights[graph.node_index])
-        transforms, level_history, steps, converged, level_times = _deform(
-            src, tgt, graph, transforms, landmarks_n, params, progress, level, len(graphs),
-            schedule=_level_schedule(params, level, len(graphs)))
-        history += level_history
-        iterations += steps
-        for key, value in level_times.items():
-            solve_times[key] = solve_times.get(key, 0.0) + value
-    graph = graphs[-1]
-    timings.update(solve_times)
+    solve = _solve(src, tgt, graphs, landmarks_n, None, params, first_progress)
+    timings.update(solve.timings)
     clock = _lap(timings, "deform", clock)
+    global_report: dict = {}
+    if global_on:
+        solve, global_report = _global_pass(src, tgt, graphs, landmarks_n, params, solve,
+                                            _scaled(progress, 0.7, 0.99))
+        clock = _lap(timings, "global", clock)
+    transforms, history, iterations, converged = solve.transforms, solve.history, solve.iterations, solve.converged
+    graph = graphs[-1]
 
     deformed = transforms.apply(src.points, graph.point_nodes, graph.point_weights)
     deformed_normals = transforms.rotate_normals(src.normals, graph.point_nodes, graph.point_weights)
@@ -148,6 +142,7 @@ def register(source, target, params: RegistrationParams | dict | None = None,
         rigid_transform=rigid,
         num_nodes=graph.num_nodes,
         node_positions=frame.back(transforms.nodes + transforms.translations),
+        global_matching=global_report,
     )
 
 
@@ -185,11 +180,152 @@ def _level_schedule(params: RegistrationParams, level: int, num_levels: int) -> 
     return schedule
 
 
+@dataclass(frozen=True)
+class _Solve:
+    """One deformable-ICP run over all graph levels: final transforms (on the finest graph) and statistics."""
+
+    transforms: NodeTransforms
+    history: list[float]
+    iterations: int
+    converged: bool
+    timings: dict[str, float]
+
+
+def _solve(src: _Source, tgt: PreparedTarget, graphs: list[DeformationGraph], landmarks, guides,
+           params: RegistrationParams, progress) -> _Solve:
+    """Deformable ICP from f = id on every graph level, coarse to fine (guides: see _deform)."""
+    transforms = initial_transforms(params.regularizer, graphs[0].nodes)
+    history: list[float] = []
+    iterations, converged = 0, False
+    timings: dict[str, float] = {}
+    for level, graph in enumerate(graphs):
+        if level > 0:  # carry the coarser level's deformation onto this graph's nodes
+            coarse = graphs[level - 1]
+            transforms = transforms.resampled(graph.nodes, coarse.point_nodes[graph.node_index],
+                                              coarse.point_weights[graph.node_index])
+        transforms, level_history, steps, converged, level_times = _deform(
+            src, tgt, graph, transforms, landmarks, params, progress, level, len(graphs),
+            schedule=_level_schedule(params, level, len(graphs)), guides=guides)
+        history += level_history
+        iterations += steps
+        for key, value in level_times.items():
+            timings[key] = timings.get(key, 0.0) + value
+    return _Solve(transforms, history, iterations, converged, timings)
+
+
+def _global_pass(src: _Source, tgt: PreparedTarget, graphs: list[DeformationGraph], landmarks,
+                 params: RegistrationParams, first: _Solve, progress) -> tuple[_Solve, dict]:
+    """Check `first` against geodesic matches; where they disagree, solve again guided by them.
+
+    Returns the solve kept and a report: anchors, the share of sampled points whose geodesic match lies
+    over DISAGREEMENT_DISTANCE from where `first` put them, whether a guided solve ran, which was kept,
+    and the two coverage scores (_coverage_score).
+    """
+    graph = graphs[-1]
+    deformed = first.transforms.apply(src.points, graph.point_nodes, graph.point_weights)
+    guides = _geodesic_guides(src, tgt, deformed, params)
+    report: dict = {"anchors": guides.anchors, "guides": int(len(guides.source_index)), "disagreement": 0.0,
+                    "guided_solve": False, "kept": "first"}
+    if len(guides.source_index) == 0:
+        return first, report
+    off = np.linalg.norm(deformed[guides.source_index] - guides.points, axis=1) > DISAGREEMENT_DISTANCE
+    report["disagreement"] = float(off.mean())
+    if off.mean() <= DISAGREEMENT_SHARE:
+        return first, report
+    second = _solve(src, tgt, graphs, landmarks, (guides.source_index, guides.points), params, progress)
+    score_first = _coverage_score(deformed, tgt)
+    score_second = _coverage_score(second.transforms.apply(src.points, graph.point_nodes, graph.point_weights), tgt)
+    report.update(guided_solve=True, score_first=score_first, score_guided=score_second)
+    if score_second < GUIDED_MARGIN * score_first:
+        report["kept"] = "guided"
+        timings = dict(second.timings)
+        for key, value in first.timings.items():
+            timings[key] = timings.get(key, 0.0) + value
+        return _Solve(second.transforms, second.history, first.iterations + second.iterations, second.converged,
+                      timings), report
+    return _Solve(first.transforms, first.history, first.iterations + second.iterations, first.converged,
+                  first.timings), report
+
+
+DISAGREEMENT_DISTANCE = 0.1
+"""A geodesic match this far (fraction of the source diagonal) from the registered position disagrees."""
+
+DISAGREEMENT_SHARE = 0.02
+"""A guided solve runs when more than this share of the sampled points disagree."""
+
+GUIDE_SAMPLES = 200
+"""Source points matched by geodesic descriptors (farthest-point sample)."""
+
+GUIDE_WEIGHT = 0.1
+"""Weight of the geodesic guides in the guided solve, relative to the data term; halved after every stage."""
+
+RELIABLE_RESIDUAL = 0.01
+"""A registered point is an anchor candidate when its match weight exceeds 1/2 and its residual is under this
+(or twice the sample spacing, whichever is larger)."""
+
+MAX_DESCRIPTOR_GAP = 0.06
+"""A sampled point whose nearest target descriptor is farther than this (rms per anchor, solver units) is not
+guided: it may have no counterpart (a cropped target). Bent limbs reach 0.04-0.05 on the horse gallop."""
+
+COVERAGE_CAP = 0.1
+"""Distances are capped at this in the coverage score, so a few far outliers do not decide it."""
+
+GUIDED_MARGIN = 0.8
+"""The guided solve is kept when its coverage score is below this x the first solve's (measured: 0.3 on
+the horse gallop's swapped legs, 0.6 on the elastic cow 2-8, 2 on a cropped crane where it is worse)."""
+
+
+def _geodesic_guides(src: _Source, tgt: PreparedTarget, deformed: np.ndarray, params: RegistrationParams):
+    """Geodesic descriptor matches of GUIDE_SAMPLES source points, anchored on the reliable matches of
+    `deformed` (N, 3)."""
+    spacing = max(src.spacing, tgt.spacing)
+    normals = np.zeros_like(deformed)  # the anchors' test is distance and weight only
+    matches = forward_matches(tgt, np.arange(len(deformed)), deformed, normals,
+                              params.model_copy(update={"max_normal_angle": 180.0}), spacing, None)
+    residual = np.linalg.norm(deformed - matches.points, axis=1)
+    reliable = (matches.weights > 0.5) & (residual < max(RELIABLE_RESIDUAL, 2 * spacing))
+    src_side = GeodesicSide.build(src.points, src.faces, src.spacing)
+    usable = tgt.usable_index
+    tgt_side = GeodesicSide.build(tgt.points[usable], tgt.faces if len(usable) == len(tgt.points) else None,
+                                  tgt.spacing)
+    candidates = np.flatnonzero(reliable[src_side.index])  # positions in src_side
+    empty = GeodesicMatches(np.zeros(0, dtype=np.int64), np.zeros((0, 3)), 0)
+    if len(candidates) < ANCHOR_CANDIDATES:
+        return empty
+    anchor_src = candidates[spread_sample(src_side.points[candidates], ANCHOR_CANDIDATES)]
+    _, anchor_tgt = cKDTree(tgt_side.points).query(matches.points[src_side.index[anchor_src]], k=1)
+    queries = spread_sample(src_side.points, GUIDE_SAMPLES)
+    return geodesic_matches(src_side, tgt_side, anchor_src, anchor_tgt, queries, max_descriptor_gap=MAX_DESCRIPTOR_GAP)
+
+
+def _coverage_score(deformed: np.ndarray, tgt: PreparedTarget) -> float:
+    """Mean distance (capped at COVERAGE_CAP) from the usable target points to the deformed source (N, 3):
+    a part left on the wrong target part leaves target points unexplained and raises it. The other
+    direction is not counted: on a partial target the source has parts with no counterpart."""
+    usable = tgt.usable_index[thin(len(tgt.usable_index), 20000)]
+    backward, _ = cKDTree(deformed).query(tgt.points[usable], k=1, workers=query_workers(len(usable)))
+    return float(np.minimum(backward, COVERAGE_CAP).mean())
+
+
+def _scaled(progress, low: float, high: float):
+    """A progress callback mapping a pass's fraction in [0, 1] onto [low, high] of the whole solve."""
+    if progress is None:
+        return None
+
+    def report(record: Progress) -> None:
+        progress(Progress(record.stage, record.stage_index, record.num_stages, record.iteration, record.energy,
+                          low + (high - low) * record.fraction))
+    return report
+
+
 def _deform(src: _Source, tgt: PreparedTarget, graph: DeformationGraph, transforms: NodeTransforms, landmarks,
-            params: RegistrationParams, progress, level: int, num_levels: int, schedule: list[float] | None = None):
+            params: RegistrationParams, progress, level: int, num_levels: int, schedule: list[float] | None = None,
+            guides=None):
     """The stiff-to-soft deformable ICP loop on one graph, from `transforms`.
 
     schedule : stiffness per stage; None takes the parameters' (its stiff half on a coarse level)
+    guides   : (source_indices (G,), target_points (G, 3)) soft landmarks of weight GUIDE_WEIGHT, halved after
+               every stage, or None
     Returns transforms, energy history, steps, converged, timings.
     """
     data_idx = thin(len(src.points), params.max_data_points)
@@ -215,6 +351,7 @@ def _deform(src: _Source, tgt: PreparedTarget, graph: DeformationGraph, transfor
     iterations = 0
     converged = False
     lm_weight = params.landmark_weight
+    guide_weight = GUIDE_WEIGHT
     for stage, stiffness in enumerate(schedule):
         previous = None
         converged = False
@@ -230,6 +367,8 @@ def _deform(src: _Source, tgt: PreparedTarget, graph: DeformationGraph, transfor
             terms = [_data_term(matches, pair_weight, rest, nodes_of, weights_of, graph.num_nodes, params)]
             if landmarks is not None and lm_weight > 0:
                 terms.append(_landmark_term(landmarks, src, graph, lm_weight))
+            if guides is not None:
+                terms.append(_landmark_term(guides, src, graph, guide_weight))
             terms += regularizer_terms(params.regularizer, graph, stiffness, rigidities[stage])
             before = transforms.translations
             transforms, _, energy = lm_step(terms, transforms, state)
@@ -246,6 +385,7 @@ def _deform(src: _Source, tgt: PreparedTarget, graph: DeformationGraph, transfor
             previous = energy
         if params.landmark_decay:
             lm_weight *= 0.5
+        guide_weight *= 0.5
     timings.update(state.timings)
     return transforms, history, iterations, converged, timings
 

@@ -39,6 +39,9 @@ class RegistrationResult:
     timings        : seconds per phase
     rigid_transform: (4, 4) the rigid pre-alignment applied to the source
     num_nodes      : deformation-graph size
+    node_positions : (M, 3) deformed node positions
+    global_matching: the geodesic check's report (empty when off): anchors, guides, disagreement,
+                     guided_solve, kept ("first" or "guided"), and the two coverage scores when it ran
     """
 
     vertices: np.ndarray
@@ -51,6 +54,7 @@ class RegistrationResult:
     rigid_transform: np.ndarray
     num_nodes: int
     node_positions: np.ndarray = field(repr=False, default_factory=lambda: np.zeros((0, 3)))
+    global_matching: dict = field(default_factory=dict)
 
     def metrics(self) -> dict:
         """A JSON-ready summary: residuals in absolute units and the solve's statistics."""
@@ -67,4 +71,5 @@ class RegistrationResult:
             "final_energy": float(self.energy_history[-1]) if self.energy_history else None,
             "energy_history": [float(e) for e in self.energy_history],
             "timings": {k: float(v) for k, v in self.timings.items()},
+            "global_matching": dict(self.global_matching),
         }

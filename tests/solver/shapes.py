@@ -79,3 +79,36 @@ def error_percent(result_vertices: np.ndarray, truth: np.ndarray) -> np.ndarray:
     """(N,) distance to the true positions in % of the true shape's bounding-box diagonal."""
     diag = np.linalg.norm(truth.max(0) - truth.min(0))
     return np.linalg.norm(result_vertices - truth, axis=1) / diag * 100
+
+
+
+def legged_body(swing: float = 0.0, max_edge: float = 0.1) -> trimesh.Trimesh:
+    """A box body (0.4 x 0.3 x 1.4) with two legs (cylinders of length 1, separate closed meshes touching its
+    underside): leg A front-left (x < 0, z > 0), leg B back-right. The legs swing about their tops by +swing
+    and -swing radians about x; at 0.75 each foot ends beside where the other foot was, the case where
+    closest-point matching puts each leg on the other. The same vertices for every swing (the truth is the
+    identity; the subdivision depends on edge lengths only)."""
+    from trimesh.transformations import rotation_matrix
+
+    parts = [trimesh.creation.box(extents=[0.4, 0.3, 1.4])]
+    for x, z, angle in [(-0.08, 0.35, swing), (0.08, -0.35, -swing)]:
+        leg = trimesh.creation.cylinder(radius=0.05, height=1.0, sections=12)
+        leg.apply_transform(rotation_matrix(np.pi / 2, [1, 0, 0]))
+        leg.apply_translation([0.0, -0.65, 0.0])  # top on the body's underside (y = -0.15)
+        leg.apply_transform(rotation_matrix(angle, [1, 0, 0], point=[0.0, -0.15, 0.0]))
+        leg.apply_translation([x, 0.0, z])
+        parts.append(leg)
+    vertices, faces, offset = [], [], 0
+    for part in parts:
+        v, f = trimesh.remesh.subdivide_to_size(part.vertices, part.faces, max_edge=max_edge)
+        vertices.append(v)
+        faces.append(f + offset)
+        offset += len(v)
+    return trimesh.Trimesh(np.concatenate(vertices), np.concatenate(faces), process=False)
+
+
+def legged_body_feet(rest: trimesh.Trimesh) -> list[np.ndarray]:
+    """Vertex indices of leg A's and leg B's foot (the lowest 0.2 of each leg) on the unswung body."""
+    v = rest.vertices
+    low = v[:, 1] < v[:, 1].min() + 0.2
+    return [np.flatnonzero(low & (v[:, 0] < 0)), np.flatnonzero(low & (v[:, 0] > 0))]
