@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import time
+from functools import partial
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -227,9 +228,8 @@ def _track(src, graph, sample, params, upcoming, helper, linear, lm_of, progress
         # refit from frame t-1 ended within 1 % of the first fit's energy in all 5 cropped frames.)
         budget = params.tracking_iterations * params.tracking_stages
 
-        def previous_is_better_start():
-            return (_start_energy(previous, sample, src, tgt, graph, priors, params, lm_of(i), previous)
-                    < _start_energy(start, sample, src, tgt, graph, priors, params, lm_of(i), previous))
+        previous_is_better_start = partial(_lower_start, previous, start, sample, src, tgt, graph, priors, params,
+                                           lm_of(i))
         if (params.extrapolate and before is not None
                 and refit_needed(history, steps, budget, last_energy, previous_is_better_start)):
             alt = fit_frame(previous.copy(), sample, src, tgt, graph, priors, params, lm_of(i),
@@ -257,6 +257,13 @@ def refit_needed(history: list[float], steps: int, budget: int, last_energy: flo
     if steps >= budget and len(history) >= 2 and history[-1] < (1.0 - REFIT_MIN_PROGRESS) * history[-2]:
         return True
     return history[-1] > REFIT_ENERGY_RATIO * last_energy and bool(previous_is_better_start())
+
+
+def _lower_start(first, second, sample, src, tgt, graph, priors, params, landmarks) -> bool:
+    """Whether a fit from `first` (frame t-1's pose, also the pose ARAP's reference) starts at a lower energy than
+    one from `second`."""
+    return (_start_energy(first, sample, src, tgt, graph, priors, params, landmarks, first)
+            < _start_energy(second, sample, src, tgt, graph, priors, params, landmarks, first))
 
 
 def _start_energy(transforms, sample, src, tgt, graph, priors, params, landmarks, reference) -> float:

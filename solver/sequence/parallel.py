@@ -14,6 +14,7 @@ from __future__ import annotations
 import os
 from collections.abc import Callable, Iterable
 from concurrent.futures import ThreadPoolExecutor
+from typing import Self
 
 FRAME_THREADS = max(1, min(4, os.cpu_count() or 1))
 """Threads for per-frame work (1: in the calling thread)."""
@@ -60,7 +61,7 @@ class Helper:
         if self.pool is not None:
             self.pool.shutdown(wait=True, cancel_futures=True)
 
-    def __enter__(self) -> "Helper":
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -93,7 +94,7 @@ class Prefetch:
         if self.pool is not None:
             self.pool.shutdown(wait=True, cancel_futures=True)
 
-    def __enter__(self) -> "Prefetch":
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc) -> None:

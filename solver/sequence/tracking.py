@@ -13,8 +13,9 @@ steps are solved by CG on one reused Cholesky factor (factor.py).
 """
 from __future__ import annotations
 
-import numpy as np
+from itertools import pairwise
 
+import numpy as np
 from scipy.spatial import cKDTree
 
 from ..correspondence import Matches, backward_matches, forward_matches
@@ -24,13 +25,14 @@ from ..gauss_newton import LMState, lm_step
 from ..graph import DeformationGraph
 from ..registration import _data_term, _landmark_term, _match, _Source
 from ..target import PreparedTarget, prepare_target, thin
+from .arap_pattern import ArapPattern, PatternArapTerm, PatternPoseArapTerm
 from .params import SequenceParams
-from .pose_arap import PoseArapTerm
 from .trajectory import TranslationPriorTerm
 
 
 class DataSample:
-    """The template points that take part in the data terms (a fixed subsample), with their blend nodes."""
+    """The template points that take part in the data terms (a fixed subsample), with their blend nodes, and the
+    graph's ARAP pattern (arap_pattern.ArapPattern) for the regularizers of every frame."""
 
     def __init__(self, src: _Source, graph: DeformationGraph, count: int):
         idx = thin(len(src.points), count)
@@ -40,6 +42,7 @@ class DataSample:
         self.nodes_of = graph.point_nodes[idx]
         self.weights_of = graph.point_weights[idx]
         self.boundary = src.boundary[idx]
+        self.arap = ArapPattern(graph.edges, graph.num_nodes)
 
 
 def frame_terms(transforms: NodeTransforms, sample: DataSample, src: _Source, tgt: PreparedTarget,
@@ -62,11 +65,12 @@ def frame_terms(transforms: NodeTransforms, sample: DataSample, src: _Source, tg
     share = params.pose_stiffness_share if reference is not None else 0.0
     terms = [_data_term(matches, pair_weight, sample.rest, sample.nodes_of, sample.weights_of, graph.num_nodes, reg)]
     if share < 1.0:
-        terms.append(ArapTerm(graph.edges, (1.0 - share) * weight, graph.spacing, graph.num_nodes))
+        terms.append(PatternArapTerm(graph.edges, (1.0 - share) * weight, graph.spacing, graph.num_nodes, sample.arap))
     if landmarks is not None and reg.landmark_weight > 0:
         terms.append(_landmark_term(landmarks, src, graph, reg.landmark_weight))
     if share > 0.0:
-        terms.append(PoseArapTerm(graph.edges, share * weight, graph.spacing, graph.num_nodes, reference))
+        terms.append(PatternPoseArapTerm(graph.edges, share * weight, graph.spacing, graph.num_nodes, reference,
+                                         sample.arap))
     return terms
 
 
@@ -91,7 +95,7 @@ def split_by_points(term: PointPairTerm, parts: int) -> list[PointPairTerm]:
     equations sum to the term's)."""
     edges = np.linspace(0, len(term.points), parts + 1).astype(np.int64)
     out = []
-    for lo, hi in zip(edges[:-1], edges[1:]):
+    for lo, hi in pairwise(edges):
         pick = (term.pair_point >= lo) & (term.pair_point < hi)
         out.append(PointPairTerm(term.points, term.point_nodes, term.point_weights, term.pair_point[pick],
                                  term.targets[pick], term.normals[pick], term.plane_weight[pick],

@@ -7,9 +7,9 @@ import trimesh
 from scipy import sparse
 
 import solver
-import solver.sequence.parallel as parallel
 from solver.deformation import NodeTransforms, rodrigues
 from solver.energies import ArapTerm, PointPairTerm, normal_equations_all
+from solver.sequence import parallel
 from solver.sequence.parallel import Helper, Prefetch
 from solver.sequence.tracking import TwoThreadTerms, split_by_points
 from solver.sequence.trajectory import block_diagonal
@@ -137,3 +137,21 @@ def test_a_frame_ending_high_is_refit_only_when_frame_t_minus_1_starts_lower():
     assert refit_needed([3.0, 2.0, 1.5], 8, 8, 1.0, better(False)) and asked == [False, True]
     assert not refit_needed([3.0, 1.5, 1.499], 8, 8, 1.0, better(False))
     assert not refit_needed([], 0, 8, 1.0, better(True))
+
+
+def test_arap_normal_equations_on_the_fixed_pattern_are_the_generic_ones():
+    from solver.sequence.arap_pattern import ArapPattern, PatternArapTerm, PatternPoseArapTerm
+    from solver.sequence.pose_arap import PoseArapTerm
+    _, transforms, edges = _pairs(3, m=9)
+    rng = np.random.default_rng(4)
+    reference = NodeTransforms(transforms.nodes, rodrigues(rng.normal(size=(9, 3)) * 0.3), rng.normal(size=(9, 3)))
+    pattern = ArapPattern(edges, 9)
+    for generic, ours in ((ArapTerm(edges, 0.4, 0.05, 9), PatternArapTerm(edges, 0.4, 0.05, 9, pattern)),
+                          (PoseArapTerm(edges, 0.2, 0.05, 9, reference),
+                           PatternPoseArapTerm(edges, 0.2, 0.05, 9, reference, pattern))):
+        h1, g1, e1 = generic.normal_equations(transforms)
+        h2, g2, e2 = ours.normal_equations(transforms)
+        np.testing.assert_allclose(h2.toarray(), h1.toarray(), rtol=1e-12, atol=1e-12 * abs(h1).max())
+        np.testing.assert_allclose(g2, g1, rtol=1e-12, atol=1e-12 * np.abs(g1).max())
+        assert np.isclose(e2, e1, rtol=1e-12)
+        np.testing.assert_array_equal(ours.residuals(transforms), generic.residuals(transforms))
