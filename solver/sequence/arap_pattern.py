@@ -21,6 +21,7 @@ from scipy import sparse
 from ..deformation import DOF, NodeTransforms, skew
 from ..energies import ArapTerm
 from .pose_arap import PoseArapTerm
+from .trajectory import TranslationPriorTerm
 
 
 class ArapPattern:
@@ -48,19 +49,32 @@ class ArapPattern:
         self._grad_index = np.concatenate([(DOF * j[:, None] + np.arange(6)), DOF * l[:, None] + 3 + np.arange(3)],
                                           axis=1).ravel()                         # (E * 9,)
         self.edges = edges
+        # where the diagonal entries (u, u) of the translation unknowns sit (-1: not in the pattern)
+        translations = (DOF * np.arange(num_nodes)[:, None] + 3 + np.arange(3)).ravel()
+        where = np.minimum(np.searchsorted(keys, translations * n + translations), len(keys) - 1)
+        self.translation_diagonal = np.where(keys[where] == translations * n + translations, where, -1)
+        self.translation_unknowns = translations
+
+    def matrix(self, data: np.ndarray) -> sparse.csr_matrix:
+        """The (6M, 6M) CSR matrix with the pattern's entries `data`."""
+        return sparse.csr_matrix((data, self.indices, self.indptr), shape=(self.size, self.size))
 
     def normal_equations(self, scale: float, arms: np.ndarray, residuals: np.ndarray):
         """JᵀJ (6M, 6M) CSR, Jᵀr (6M,) and r·r of an ARAP term with scale c, arms (E, 3) and residuals (E, 3)."""
+        data, grad, energy = self.values(scale, arms, residuals)
+        return self.matrix(data), grad, energy
+
+    def values(self, scale: float, arms: np.ndarray, residuals: np.ndarray):
+        """normal_equations with JᵀJ as its pattern entries (nnz,)."""
         cross = skew(arms)                                                        # (E, 3, 3)
         top = -cross @ cross                                                      # [a]×ᵀ[a]× = |a|² I - a aᵀ
         varying = np.concatenate([top.ravel(), cross.ravel(), -cross.ravel(), -cross.ravel(), cross.ravel()])
         data = np.bincount(self._varying, weights=varying, minlength=len(self.indices))
         data += self._constant
         data *= scale * scale
-        hess = sparse.csr_matrix((data, self.indices, self.indptr), shape=(self.size, self.size))
         grad_blocks = np.concatenate([np.cross(arms, residuals), residuals, -residuals], axis=1)   # (E, 9)
         grad = scale * np.bincount(self._grad_index, weights=grad_blocks.ravel(), minlength=self.size)
-        return hess, grad, float(np.einsum("ei,ei->", residuals, residuals))
+        return data, grad, float(np.einsum("ei,ei->", residuals, residuals))
 
 
 class _OnPattern:
@@ -68,12 +82,58 @@ class _OnPattern:
 
     pattern: ArapPattern
 
-    def normal_equations(self, transforms: NodeTransforms):
+    def pattern_values(self, transforms: NodeTransforms):
+        """JᵀJ as pattern entries, Jᵀr and r·r."""
         j, l = self.edges[:, 0], self.edges[:, 1]
         arms = self._arms(transforms)
         nodes, t = transforms.nodes, transforms.translations
         residuals = self.scale * (arms + nodes[j] + t[j] - nodes[l] - t[l])
-        return self.pattern.normal_equations(self.scale, arms, residuals)
+        return self.pattern.values(self.scale, arms, residuals)
+
+    def normal_equations(self, transforms: NodeTransforms):
+        data, grad, energy = self.pattern_values(transforms)
+        return self.pattern.matrix(data), grad, energy
+
+
+class PatternSum:
+    """The normal equations of a frame's regularizers summed on one ArapPattern: the ARAP terms on that pattern
+    and the translation priors (trajectory.TranslationPriorTerm: JᵀJ = c² on the translation diagonal,
+    Jᵀr = c r there) add their entries to one array, so the sum is one CSR matrix built once instead of one
+    sparse addition per term; other terms (landmarks) are added as matrices."""
+
+    def __init__(self, terms: list, pattern: ArapPattern):
+        diagonal_ok = bool((pattern.translation_diagonal >= 0).all())
+        self.on_pattern = [t for t in terms if isinstance(t, _OnPattern) and t.pattern is pattern]
+        self.priors = [t for t in terms if diagonal_ok and isinstance(t, TranslationPriorTerm)]
+        self.others = [t for t in terms if not any(t is u for u in self.on_pattern + self.priors)]
+        self.pattern = pattern
+        self.terms = terms
+
+    def normal_equations(self, transforms: NodeTransforms):
+        p = self.pattern
+        data = np.zeros(len(p.indices))
+        grad = np.zeros(p.size)
+        energy = 0.0
+        for term in self.on_pattern:
+            d, g, e = term.pattern_values(transforms)
+            data += d
+            grad += g
+            energy += e
+        for term in self.priors:
+            r = term.residuals(transforms)                                        # (3M,), row 3j + d
+            data[p.translation_diagonal] += term.scale ** 2
+            grad[p.translation_unknowns] += term.scale * r
+            energy += float(r @ r)
+        hess = p.matrix(data)
+        for term in self.others:
+            h, g, e = term.normal_equations(transforms)
+            hess = hess + h
+            grad = grad + g
+            energy += e
+        return hess, grad, energy
+
+    def residuals(self, transforms: NodeTransforms) -> np.ndarray:
+        return np.concatenate([term.residuals(transforms) for term in self.terms])
 
 
 class PatternArapTerm(_OnPattern, ArapTerm):

@@ -25,7 +25,7 @@ from ..gauss_newton import LMState, lm_step
 from ..graph import DeformationGraph
 from ..registration import _data_term, _landmark_term, _match, _Source
 from ..target import PreparedTarget, prepare_target, thin
-from .arap_pattern import ArapPattern, PatternArapTerm, PatternPoseArapTerm
+from .arap_pattern import ArapPattern, PatternArapTerm, PatternPoseArapTerm, PatternSum
 from .params import SequenceParams
 from .trajectory import TranslationPriorTerm
 
@@ -105,13 +105,15 @@ def split_by_points(term: PointPairTerm, parts: int) -> list[PointPairTerm]:
 
 class TwoThreadTerms:
     """A frame's terms as one term whose normal equations are summed on two threads: the data term split in
-    two by its points (split_by_points), the first half with the first regularizer on this thread, the
-    second half with the other terms on the helper's. Residuals and energies are the terms' own."""
+    two by its points (split_by_points), the first half on this thread, the second half with the other terms
+    (summed on the ARAP pattern, arap_pattern.PatternSum, when `pattern` is given) on the helper's. Residuals
+    and energies are the terms' own."""
 
-    def __init__(self, terms: list, helper):
+    def __init__(self, terms: list, helper, pattern=None):
         data, *rest = terms
         first, second = split_by_points(data, 2)
-        self.groups = [[first] + rest[:1], [second] + rest[1:]]
+        others = [PatternSum(rest, pattern)] if pattern is not None and rest else rest
+        self.groups = [[first], [second] + others]
         self.terms = terms
         self.helper = helper
 
@@ -183,7 +185,7 @@ def fit_frame(transforms: NodeTransforms, sample: DataSample, src: _Source, tgt:
                                 helper) + priors
             before = transforms.translations
             stage_solve = solve.stage(stiffness) if hasattr(solve, "stage") else solve
-            step_terms = terms if helper is None or len(terms) < 2 else [TwoThreadTerms(terms, helper)]
+            step_terms = terms if helper is None or len(terms) < 2 else [TwoThreadTerms(terms, helper, sample.arap)]
             transforms, _, energy = lm_step(step_terms, transforms, state,
                                             **({} if stage_solve is None else {"solve": stage_solve}))
             steps += 1

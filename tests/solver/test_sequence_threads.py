@@ -155,3 +155,24 @@ def test_arap_normal_equations_on_the_fixed_pattern_are_the_generic_ones():
         np.testing.assert_allclose(g2, g1, rtol=1e-12, atol=1e-12 * np.abs(g1).max())
         assert np.isclose(e2, e1, rtol=1e-12)
         np.testing.assert_array_equal(ours.residuals(transforms), generic.residuals(transforms))
+
+
+def test_regularizers_summed_on_the_pattern_are_the_sum_of_their_normal_equations():
+    from solver.sequence.arap_pattern import ArapPattern, PatternArapTerm, PatternPoseArapTerm, PatternSum
+    from solver.sequence.trajectory import TranslationPriorTerm
+    landmarks, transforms, edges = _pairs(5, m=9)
+    rng = np.random.default_rng(6)
+    reference = NodeTransforms(transforms.nodes, rodrigues(rng.normal(size=(9, 3)) * 0.3), rng.normal(size=(9, 3)))
+    pattern = ArapPattern(edges, 9)
+    terms = [PatternArapTerm(edges, 0.4, 0.05, 9, pattern), landmarks,
+             PatternPoseArapTerm(edges, 0.2, 0.05, 9, reference, pattern),
+             TranslationPriorTerm(rng.normal(size=(9, 3)), 0.3), TranslationPriorTerm(rng.normal(size=(9, 3)), 0.01)]
+    summed = PatternSum(terms, pattern)
+    assert len(summed.on_pattern) == 2 and len(summed.priors) == 2 and summed.others == [landmarks]
+    h1, g1, e1 = normal_equations_all(terms, transforms)
+    h2, g2, e2 = summed.normal_equations(transforms)
+    np.testing.assert_allclose(h2.toarray(), h1.toarray(), rtol=1e-12, atol=1e-12 * abs(h1).max())
+    np.testing.assert_allclose(g2, g1, rtol=1e-12, atol=1e-12 * np.abs(g1).max())
+    assert np.isclose(e2, e1, rtol=1e-12)
+    np.testing.assert_array_equal(summed.residuals(transforms),
+                                  np.concatenate([t.residuals(transforms) for t in terms]))
