@@ -70,12 +70,12 @@ class SequenceParams(BaseModel):
                     "(bench/SEQUENCES.md), 3 -> 5 with refine_tolerance: gallop 0.543 -> 0.531 % (4 passes), noisy "
                     "gallop 1.18 -> 1.15 (5), noisy cow 1.69 -> 1.68 (4); the crane stops after 1-2 passes.")
     refine_tolerance: float = Field(
-        0.0075, ge=0.0, le=1.0,
+        0.006, ge=0.0, le=1.0,
         description="The refinement stops before refine_iterations passes when a pass lowered the energy by less "
                     "than this fraction, or moved no node by more than registration.motion_tolerance; 0 always "
                     "takes refine_iterations passes. Measured (bench/SEQUENCES.md): the clean crane stops after 1 "
-                    "pass, the noisy crane and the clean cow after 2; against 3 fixed passes the errors are within "
-                    "0.005 %.")
+                    "pass (its nodes move < motion_tolerance), the noisy crane after 2 (its second pass lowers the "
+                    "energy by 0.50 %); the cow's second pass lowers it by 0.62 %, the gallop's by 1.6 %.")
     refine_solver: Literal["auto", "direct", "pcg"] = Field(
         "auto",
         description="Linear solver of the joint system: one sparse Cholesky of the whole ('direct'), or conjugate "
