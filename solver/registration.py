@@ -26,7 +26,7 @@ from .correspondence import Matches, backward_matches, forward_matches
 from .deformation import NodeTransforms
 from .energies import PointPairTerm
 from .errors import InvalidGeometryError, InvalidLandmarksError
-from .geodesic_match import ANCHOR_CANDIDATES, GeodesicMatches, GeodesicSide, geodesic_matches, spread_sample
+from .geodesic_match import ANCHOR_CANDIDATES, GeodesicMatches, geodesic_matches, geodesic_sides, spread_sample
 from .gauss_newton import LMState, lm_step
 from .geometry import Surface, as_surface
 from .graph import DeformationGraph, build_graph, per_point_graph
@@ -114,6 +114,7 @@ def register(source, target, params: RegistrationParams | dict | None = None,
     if global_on:
         solve, global_report = _global_pass(src, tgt, graphs, landmarks_n, params, solve,
                                             _scaled(progress, 0.7, 0.99))
+        timings.update(solve.timings)  # adds the guided solve's phases as guided_*
         clock = _lap(timings, "global", clock)
     transforms, history, iterations, converged = solve.transforms, solve.history, solve.iterations, solve.converged
     graph = graphs[-1]
@@ -217,93 +218,102 @@ def _global_pass(src: _Source, tgt: PreparedTarget, graphs: list[DeformationGrap
                  params: RegistrationParams, first: _Solve, progress) -> tuple[_Solve, dict]:
     """Check `first` against geodesic matches; where they disagree, solve again guided by them.
 
-    Returns the solve kept and a report: anchors, the share of sampled points whose geodesic match lies
-    over DISAGREEMENT_DISTANCE from where `first` put them, whether a guided solve ran, which was kept,
-    and the two coverage scores (_coverage_score).
+    Returns the solve kept and a report: anchors, guides (sampled points that found a geodesic match),
+    disagreement (the share of the sampled points whose geodesic match lies over DISAGREEMENT_DISTANCE
+    from where `first` put them), guided_solve, kept ("first" or "guided"), and, when the guided solve
+    ran, its steps and the two coverage scores (_coverage_score).
     """
     graph = graphs[-1]
     deformed = first.transforms.apply(src.points, graph.point_nodes, graph.point_weights)
-    guides = _geodesic_guides(src, tgt, deformed, params)
+    guides, samples = _geodesic_guides(src, tgt, deformed, params)
     report: dict = {"anchors": guides.anchors, "guides": int(len(guides.source_index)), "disagreement": 0.0,
                     "guided_solve": False, "kept": "first"}
     if len(guides.source_index) == 0:
         return first, report
-    off = np.linalg.norm(deformed[guides.source_index] - guides.points, axis=1) > DISAGREEMENT_DISTANCE
-    report["disagreement"] = float(off.mean())
-    if off.mean() <= DISAGREEMENT_SHARE:
+    off = int(np.sum(np.linalg.norm(deformed[guides.source_index] - guides.points, axis=1) > DISAGREEMENT_DISTANCE))
+    report["disagreement"] = off / samples
+    if off < max(MIN_DISAGREEING, DISAGREEMENT_SHARE * samples):
         return first, report
     second = _solve(src, tgt, graphs, landmarks, (guides.source_index, guides.points), params, progress)
-    score_first = _coverage_score(deformed, tgt)
-    score_second = _coverage_score(second.transforms.apply(src.points, graph.point_nodes, graph.point_weights), tgt)
-    report.update(guided_solve=True, score_first=score_first, score_guided=score_second)
-    if score_second < GUIDED_MARGIN * score_first:
-        report["kept"] = "guided"
-        timings = dict(second.timings)
-        for key, value in first.timings.items():
-            timings[key] = timings.get(key, 0.0) + value
-        return _Solve(second.transforms, second.history, first.iterations + second.iterations, second.converged,
-                      timings), report
-    return _Solve(first.transforms, first.history, first.iterations + second.iterations, first.converged,
-                  first.timings), report
+    score_first = _coverage_score(deformed, src.faces, tgt)
+    score_second = _coverage_score(second.transforms.apply(src.points, graph.point_nodes, graph.point_weights),
+                                   src.faces, tgt)
+    report.update(guided_solve=True, guided_iterations=second.iterations, score_first=score_first,
+                  score_guided=score_second)
+    timings = dict(first.timings)
+    for key, value in second.timings.items():
+        timings["guided_" + key] = value
+    kept = second if score_second < GUIDED_MARGIN * score_first else first
+    report["kept"] = "guided" if kept is second else "first"
+    return _Solve(kept.transforms, kept.history, kept.iterations, kept.converged, timings), report
 
 
 DISAGREEMENT_DISTANCE = 0.1
 """A geodesic match this far (fraction of the source diagonal) from the registered position disagrees."""
 
 DISAGREEMENT_SHARE = 0.02
-"""A guided solve runs when more than this share of the sampled points disagree."""
+MIN_DISAGREEING = 5
+"""A guided solve runs when more than this share of the sampled points, and at least this many, disagree."""
 
 GUIDE_SAMPLES = 200
 """Source points matched by geodesic descriptors (farthest-point sample)."""
 
 GUIDE_WEIGHT = 0.1
-"""Weight of the geodesic guides in the guided solve, relative to the data term; halved after every stage."""
+"""Weight of the geodesic guides in the guided solve, relative to the data term; halved after every stage
+(and, like the landmarks' weight, back at its start on each finer graph level)."""
 
 RELIABLE_RESIDUAL = 0.01
 """A registered point is an anchor candidate when its match weight exceeds 1/2 and its residual is under this
 (or twice the sample spacing, whichever is larger)."""
 
-MAX_DESCRIPTOR_GAP = 0.06
-"""A sampled point whose nearest target descriptor is farther than this (rms per anchor, solver units) is not
-guided: it may have no counterpart (a cropped target). Bent limbs reach 0.04-0.05 on the horse gallop."""
-
 COVERAGE_CAP = 0.1
 """Distances are capped at this in the coverage score, so a few far outliers do not decide it."""
+
+COVERAGE_SURFACE_SAMPLES = 20000
+"""Points on a mesh source's triangles added to its vertices in the coverage score (uniform per triangle)."""
 
 GUIDED_MARGIN = 0.8
 """The guided solve is kept when its coverage score is below this x the first solve's (measured: 0.3 on
 the horse gallop's swapped legs, 0.6 on the elastic cow 2-8, 2 on a cropped crane where it is worse)."""
 
 
-def _geodesic_guides(src: _Source, tgt: PreparedTarget, deformed: np.ndarray, params: RegistrationParams):
-    """Geodesic descriptor matches of GUIDE_SAMPLES source points, anchored on the reliable matches of
-    `deformed` (N, 3)."""
+def _geodesic_guides(src: _Source, tgt: PreparedTarget, deformed: np.ndarray,
+                     params: RegistrationParams) -> tuple[GeodesicMatches, int]:
+    """Geodesic descriptor matches of up to GUIDE_SAMPLES spread source points, anchored on the reliable
+    matches of `deformed` (N, 3); and the number of points sampled. No matches when fewer than
+    ANCHOR_CANDIDATES points are reliable."""
     spacing = max(src.spacing, tgt.spacing)
-    normals = np.zeros_like(deformed)  # the anchors' test is distance and weight only
+    normals = np.zeros_like(deformed)  # anchors are judged by distance, weight and boundary, not by normals
     matches = forward_matches(tgt, np.arange(len(deformed)), deformed, normals,
                               params.model_copy(update={"max_normal_angle": 180.0}), spacing, None)
     residual = np.linalg.norm(deformed - matches.points, axis=1)
     reliable = (matches.weights > 0.5) & (residual < max(RELIABLE_RESIDUAL, 2 * spacing))
-    src_side = GeodesicSide.build(src.points, src.faces, src.spacing)
     usable = tgt.usable_index
-    tgt_side = GeodesicSide.build(tgt.points[usable], tgt.faces if len(usable) == len(tgt.points) else None,
-                                  tgt.spacing)
+    src_side, tgt_side = geodesic_sides(src.points, src.faces, tgt.points[usable],
+                                        tgt.faces if len(usable) == len(tgt.points) else None)
+    queries = spread_sample(src_side.points, GUIDE_SAMPLES)
     candidates = np.flatnonzero(reliable[src_side.index])  # positions in src_side
-    empty = GeodesicMatches(np.zeros(0, dtype=np.int64), np.zeros((0, 3)), 0)
     if len(candidates) < ANCHOR_CANDIDATES:
-        return empty
+        return GeodesicMatches(np.zeros(0, dtype=np.int64), np.zeros((0, 3)), 0), len(queries)
     anchor_src = candidates[spread_sample(src_side.points[candidates], ANCHOR_CANDIDATES)]
     _, anchor_tgt = cKDTree(tgt_side.points).query(matches.points[src_side.index[anchor_src]], k=1)
-    queries = spread_sample(src_side.points, GUIDE_SAMPLES)
-    return geodesic_matches(src_side, tgt_side, anchor_src, anchor_tgt, queries, max_descriptor_gap=MAX_DESCRIPTOR_GAP)
+    return geodesic_matches(src_side, tgt_side, anchor_src, anchor_tgt, queries), len(queries)
 
 
-def _coverage_score(deformed: np.ndarray, tgt: PreparedTarget) -> float:
-    """Mean distance (capped at COVERAGE_CAP) from the usable target points to the deformed source (N, 3):
-    a part left on the wrong target part leaves target points unexplained and raises it. The other
-    direction is not counted: on a partial target the source has parts with no counterpart."""
+def _coverage_score(deformed: np.ndarray, faces: np.ndarray | None, tgt: PreparedTarget) -> float:
+    """Mean distance (capped at COVERAGE_CAP) from the usable target points to the deformed source surface
+    (its vertices (N, 3), plus COVERAGE_SURFACE_SAMPLES fixed points on its triangles when it is a mesh, so
+    a coarse source is not charged for its vertex spacing): a part left on the wrong target part leaves
+    target points unexplained and raises it. The other direction is not counted: on a partial target the
+    source has parts with no counterpart."""
+    surface = deformed
+    if faces is not None and len(faces):
+        rng = np.random.default_rng(0)
+        face = rng.integers(0, len(faces), COVERAGE_SURFACE_SAMPLES)
+        bary = rng.dirichlet(np.ones(3), COVERAGE_SURFACE_SAMPLES)
+        surface = np.concatenate([deformed, np.einsum("sk,skd->sd", bary, deformed[faces[face]])])
     usable = tgt.usable_index[thin(len(tgt.usable_index), 20000)]
-    backward, _ = cKDTree(deformed).query(tgt.points[usable], k=1, workers=query_workers(len(usable)))
+    backward, _ = cKDTree(surface).query(tgt.points[usable], k=1, workers=query_workers(len(usable)))
     return float(np.minimum(backward, COVERAGE_CAP).mean())
 
 

@@ -1,11 +1,15 @@
 """The global matching step: geodesic descriptors from anchor pairs (solver.geodesic_match), and the
 registration's guided second solve when a part locked onto the wrong target part."""
+import json
+
 import numpy as np
 import pytest
 import trimesh
+from scipy.sparse import csgraph
 
 import solver
 from solver.geodesic_match import (
+    GEODESIC_MAX_POINTS,
     GeodesicSide,
     bridge_pieces,
     consistent_anchors,
@@ -47,27 +51,47 @@ def test_geodesic_matches_recover_an_isometric_roll():
     sheet = _sheet()
     target = _rolled(sheet)
     spacing = 1 / 39
-    src = GeodesicSide.build(sheet.vertices, sheet.faces, spacing)
-    tgt = GeodesicSide.build(target, sheet.faces, spacing)
+    src = GeodesicSide.build(sheet.vertices, sheet.faces)
+    tgt = GeodesicSide.build(target, sheet.faces)
     anchors = spread_sample(sheet.vertices, 32)  # exact pairs: the roll keeps vertex order
     queries = spread_sample(sheet.vertices, 200)
-    found = geodesic_matches(src, tgt, anchors, anchors, queries, max_descriptor_gap=0.05)
+    found = geodesic_matches(src, tgt, anchors, anchors, queries)
     assert found.anchors == 32 and len(found.source_index) == len(queries)
     error = np.linalg.norm(found.points - target[found.source_index], axis=1)
     # graph geodesics overestimate diagonal paths; the match stays within about two grid steps
     assert error.mean() < 1.5 * spacing and error.max() < 4 * spacing
 
 
-def test_bridge_pieces_reach_a_separate_piece_through_where_it_touches():
-    a = trimesh.creation.box(extents=[1, 1, 1])
-    b = trimesh.creation.box(extents=[1, 1, 1])
-    b.apply_translation([1.0, 0.0, 0.0])  # touches a along the face x = 0.5
-    both = trimesh.util.concatenate([a, b])
-    graph = surface_graph(both.vertices, both.faces, 1.0)
-    bridged = bridge_pieces(both.vertices, graph)
-    from scipy.sparse import csgraph
-    assert csgraph.connected_components(graph, directed=False)[0] == 2
+def test_geodesics_on_a_point_sample_follow_the_surface():
+    """A point cloud over GEODESIC_MAX_POINTS is thinned and joined by k-NN edges: one piece, and graph
+    distances from a pole follow the great circle up to one ratio (k-NN paths zig-zag)."""
+    sphere = trimesh.creation.icosphere(6)  # 40962 points on the unit sphere
+    side = GeodesicSide.build(np.asarray(sphere.vertices), None)
+    assert len(side.points) == GEODESIC_MAX_POINTS
+    pole = int(np.argmax(side.points[:, 2]))
+    graph_distance = side.distances(np.array([pole]))[0]
+    great_circle = np.arccos(np.clip(side.points @ side.points[pole], -1, 1))
+    far = great_circle > 0.5
+    ratio = graph_distance[far] / great_circle[far]
+    assert np.isfinite(graph_distance).all()
+    assert 1.0 <= np.median(ratio) < 1.3 and np.percentile(ratio, 95) / np.percentile(ratio, 5) < 1.15
+
+
+def test_bridge_pieces_join_every_piece_where_they_come_closest():
+    """Four spheres in two far-apart pairs: each piece's nearest is its partner, so a single round of
+    nearest links would leave two groups; the pieces end as one, through their closest points."""
+    spheres = []
+    for x in [0.0, 0.3, 2.0, 2.3]:
+        s = trimesh.creation.icosphere(2, radius=0.1)
+        s.apply_translation([x, 0.0, 0.0])
+        spheres.append(s)
+    mesh = trimesh.util.concatenate(spheres)
+    graph = surface_graph(mesh.vertices, mesh.faces, 0.05)
+    bridged = bridge_pieces(mesh.vertices, graph)
+    assert csgraph.connected_components(graph, directed=False)[0] == 4
     assert csgraph.connected_components(bridged, directed=False)[0] == 1
+    added = bridged - graph
+    assert added.nnz == 6 and np.allclose(sorted(set(np.round(added.data, 6))), [0.1, 1.5], atol=0.02)
 
 
 @pytest.fixture(scope="module")
@@ -95,10 +119,12 @@ def test_global_matching_puts_the_legs_back(swung_legs):
     result = solver.register(rest, swung)
     report = result.global_matching
     assert report["guided_solve"] and report["kept"] == "guided", report
-    assert report["score_guided"] < report["score_first"]
+    assert report["score_guided"] < 0.8 * report["score_first"]
     assert max(foot_errors(result)) < 8  # measured 5.1 and 4.6 %; the legs are cylinders, free to twist
     assert error_percent(result.vertices, swung.vertices).mean() < 4.5  # measured 3.0 (9.4 without)
-    assert result.metrics()["global_matching"] == report
+    assert result.iterations == len(result.energy_history) == report["guided_iterations"]
+    assert "guided_assembly" in result.timings
+    assert json.loads(json.dumps(result.metrics()))["global_matching"] == report
 
 
 def test_global_matching_leaves_a_good_registration_alone():
@@ -109,3 +135,5 @@ def test_global_matching_leaves_a_good_registration_alone():
     assert report["anchors"] >= 8 and report["guides"] > 150 and not report["guided_solve"], report
     assert report["disagreement"] <= 0.02
     assert error_percent(result.vertices, bent.vertices).mean() < 0.5
+    unchecked = solver.register(bar, bent, {"global_matching": False})
+    np.testing.assert_array_equal(result.vertices, unchecked.vertices)
