@@ -43,7 +43,24 @@ class _Done:
         return self.value
 
 
-class Helper:
+class _OneThread:
+    """Owns an optional one-thread pool (self.pool, None to run in the caller); a context manager that
+    shuts it down on exit, dropping work not started."""
+
+    pool: ThreadPoolExecutor | None = None
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class Helper(_OneThread):
     """One helper thread: submit(fn, *args) runs fn there (or at once in the caller when threads <= 1).
 
     Use as a context manager; the thread ends on exit."""
@@ -57,18 +74,8 @@ class Helper:
             return _Done(fn(*args))
         return self.pool.submit(fn, *args)
 
-    def close(self) -> None:
-        if self.pool is not None:
-            self.pool.shutdown(wait=True, cancel_futures=True)
 
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-
-class Prefetch:
+class Prefetch(_OneThread):
     """get(i) = fn(i) for i = start .. count-1, asked for in increasing order; fn(i+1) .. fn(i+ahead) start on one
     background thread as soon as fn(i) is asked for. fn runs on that one thread only, in index order, so it may
     keep state from call to call (solver.sequence.tracking.TargetCache). An exception of fn(i) is raised by get(i).
@@ -89,13 +96,3 @@ class Prefetch:
             self.futures[self.next] = self.pool.submit(self.fn, self.next)
             self.next += 1
         return self.futures.pop(i).result()
-
-    def close(self) -> None:
-        if self.pool is not None:
-            self.pool.shutdown(wait=True, cancel_futures=True)
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
