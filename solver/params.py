@@ -81,7 +81,7 @@ class RegistrationParams(BaseModel):
                     "reliably matched anchor points); when a part locked onto the wrong target part (a limb "
                     "that swung past another), register again guided by those matches and keep whichever "
                     "covers the target clearly better. The check costs ~0.2 s on 10k vertices; a second solve "
-                    "doubles the time. The sequence solver's first frame does not run it.")
+                    "doubles the time. Sequences run it for the template-to-first-frame registration.")
     reject_many_to_one: bool = Field(
         True, description="Reject matches whose target point maps back to a distant part of the source.")
     max_data_points: int = Field(

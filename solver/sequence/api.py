@@ -8,7 +8,6 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..correspondence import forward_matches
-from ..deformation import NodeTransforms
 from ..energies import total_energy
 from ..errors import InvalidGeometryError, InvalidLandmarksError
 from ..geometry import Surface, as_surface
@@ -16,11 +15,13 @@ from ..params import coerce_params
 from ..prealign import rigid_icp
 from ..registration import (
     _check_landmarks,
-    _deform,
     _Frame,
+    _global_pass,
     _graph_levels,
     _orient_target_like_source,
     _prepare_source,
+    _scaled,
+    _solve,
     _Source,
 )
 from .factor import StageFactors
@@ -111,19 +112,13 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
     if progress is not None:
         def first_progress(p):
             progress(SequenceProgress("first", 0, count, p.iteration, p.energy, 0.1 * p.fraction))
-    transforms = None
-    coarse = graphs[0]
-    first_steps = 0
-    for level, graph in enumerate(graphs):
-        if transforms is None:
-            transforms = NodeTransforms.identity(graph.nodes)
-        else:
-            transforms = transforms.resampled(graph.nodes, coarse.point_nodes[graph.node_index],
-                                              coarse.point_weights[graph.node_index])
-        transforms, _, steps, _, _ = _deform(src, targets[0], graph, transforms, lm_of(0), reg, first_progress,
-                                             level, len(graphs))
-        first_steps += steps
-        coarse = graph
+    first = _solve(src, targets[0], graphs, lm_of(0), None, reg,
+                   _scaled(first_progress, 0.0, 0.7 if reg.global_matching else 1.0))
+    first_global: dict = {}
+    if reg.global_matching:  # the template may be in another pose than frame 0 (issue 2's leg swap)
+        first, first_global = _global_pass(src, targets[0], graphs, lm_of(0), reg, first,
+                                           _scaled(first_progress, 0.7, 0.99))
+    transforms, first_steps = first.transforms, first.iterations
     graph = graphs[-1]
     clock = _lap(timings, "first_frame", clock)
     timings["cpu_first_frame"] = time.process_time() - cpu_start
@@ -201,6 +196,7 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
         energy_history=history,
         rigid_transform=rigid,
         template_origin=origin,
+        first_frame_global_matching=first_global,
     )
 
 

@@ -77,6 +77,8 @@ class SequenceResult:
     rigid_transform: np.ndarray
     template_origin: np.ndarray | None = field(default=None, repr=False)
     """(N, 2) for an urshape: the frame and the vertex of that frame each template point came from."""
+    first_frame_global_matching: dict = field(default_factory=dict)
+    """The global matching report of the template-to-first-frame registration (RegistrationResult's)."""
 
     @property
     def num_frames(self) -> int:
@@ -89,4 +91,5 @@ class SequenceResult:
             "timings": {k: float(v) for k, v in self.timings.items()},
             "energy_history": [float(e) for e in self.energy_history],
             "frames": [f.metrics() for f in self.frames],
+            "first_frame_global_matching": dict(self.first_frame_global_matching),
         }

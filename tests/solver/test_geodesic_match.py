@@ -137,3 +137,15 @@ def test_global_matching_leaves_a_good_registration_alone():
     assert error_percent(result.vertices, bent.vertices).mean() < 0.5
     unchecked = solver.register(bar, bent, {"global_matching": False})
     np.testing.assert_array_equal(result.vertices, unchecked.vertices)
+
+
+def test_a_sequence_whose_template_is_in_another_pose_gets_the_global_step(swung_legs):
+    """The template (legs hanging) against frames with the legs swung past each other: the sequence's
+    first-frame registration runs the same check and guided solve as a pair registration."""
+    rest, swung, foot_errors = swung_legs
+    frames = [swung, legged_body(0.7)]
+    result = solver.register_sequence(rest, frames)
+    report = result.first_frame_global_matching
+    assert report["guided_solve"] and report["kept"] == "guided", report
+    assert max(foot_errors(result.frames[0])) < 8
+    assert json.loads(json.dumps(result.metrics()))["first_frame_global_matching"] == report
