@@ -28,6 +28,7 @@ from .energies import PointPairTerm
 from .errors import InvalidGeometryError, InvalidLandmarksError
 from .geodesic_match import ANCHOR_CANDIDATES, GeodesicMatches, geodesic_matches, geodesic_sides, spread_sample
 from .gauss_newton import LMState, lm_step
+from .reused_factor import StageFactors
 from .geometry import Surface, as_surface
 from .graph import DeformationGraph, build_graph, per_point_graph
 from .normals import mesh_boundary_vertices, mesh_vertex_normals, point_cloud_normals
@@ -362,6 +363,7 @@ def _deform(src: _Source, tgt: PreparedTarget, graph: DeformationGraph, transfor
     converged = False
     lm_weight = params.landmark_weight
     guide_weight = GUIDE_WEIGHT
+    factors = StageFactors()
     for stage, stiffness in enumerate(schedule):
         previous = None
         converged = False
@@ -381,7 +383,7 @@ def _deform(src: _Source, tgt: PreparedTarget, graph: DeformationGraph, transfor
                 terms.append(_landmark_term(guides, src, graph, guide_weight))
             terms += regularizer_terms(params.regularizer, graph, stiffness, rigidities[stage])
             before = transforms.translations
-            transforms, _, energy = lm_step(terms, transforms, state)
+            transforms, _, energy = lm_step(terms, transforms, state, solve=factors.stage(stage))
             motion = float(np.abs(transforms.translations - before).max(initial=0.0))
             history.append(energy)
             iterations += 1

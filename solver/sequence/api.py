@@ -24,7 +24,7 @@ from ..registration import (
     _solve,
     _Source,
 )
-from .factor import StageFactors
+from ..reused_factor import StageFactors
 from .parallel import Helper, Prefetch, map_frames
 from .params import SequenceParams
 from .refine import refine

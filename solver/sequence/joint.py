@@ -19,7 +19,7 @@ from scipy import sparse
 
 from ..gauss_newton import LMState, lm_step
 from ..linear import solve_spd
-from .factor import factor_spd, pcg_with
+from ..reused_factor import factor_spd, pcg_with
 
 DIRECT_MAX_UNKNOWNS = 3000
 """Above this many unknowns (all frames) "auto" solves the joint system by block-preconditioned CG."""

@@ -167,7 +167,7 @@ def fit_frame(transforms: NodeTransforms, sample: DataSample, src: _Source, tgt:
     """A few deformable-ICP steps on one frame from `transforms`, per stage of the short tracking schedule.
 
     solve : the linear solver of the steps (default: a fresh sparse Cholesky each step), or an object whose
-            .stage(stiffness) gives it per stage; the tracking loop passes one solver.sequence.factor.StageFactors
+            .stage(stiffness) gives it per stage; the tracking loop passes one solver.reused_factor.StageFactors
             for the whole sequence.
     reference : frame t-1's pose, for the pose ARAP (see frame_terms)
     helper : a parallel.Helper: each step's matching and normal equations on two threads (same steps)

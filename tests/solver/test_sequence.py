@@ -15,7 +15,7 @@ import solver
 from solver import InvalidGeometryError, InvalidLandmarksError
 from solver.deformation import NodeTransforms, rodrigues
 from solver.energies import ArapTerm, PointPairTerm
-from solver.sequence.factor import ReusedFactor, StageFactors, factor_spd
+from solver.reused_factor import ReusedFactor, StageFactors, factor_spd
 from solver.sequence.joint import BlockJacobi, JointPreconditioner, pcg, solve_joint
 from solver.sequence.pose_arap import PoseArapTerm
 from solver.sequence.tracking import extrapolate

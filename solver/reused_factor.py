@@ -1,5 +1,9 @@
 """A sparse Cholesky factor reused over many similar systems, as the preconditioner of conjugate gradients.
 
+Used by the pair registration (one StageFactors per graph level: measured over the 43 benchmark cases, wall
+time x0.66 for the defaults, x0.77 for RegistrationParams.fast(), errors the same but for the chaotic
+cow 2-8, 2.03 -> 2.22 %) and by sequence tracking.
+
 Tracking solves one normal-equation system per Gauss-Newton step, A_k δ = b, and consecutive systems differ
 little (same graph, same data sample, slightly moved correspondences and rotations). Factoring A_k costs
 ~20 ms at 318 nodes; one CG iteration preconditioned by the factor L of an earlier A_0,
@@ -15,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import sparse
 
-from ..linear import HAVE_CHOLESPY
+from .linear import HAVE_CHOLESPY
 
 REUSE_TOLERANCE = 1e-4
 """CG on a reused factor stops at ‖r‖ ≤ this x ‖b‖ (Gauss-Newton steps need no more; measured against 1e-6 on
