@@ -26,7 +26,9 @@ MEDIUM = {"stiffness_stages": 4, "max_iterations": 10, "tolerance": 1e-9, "motio
 """A few seconds of solving: long enough to be caught running."""
 ENDLESS = {"stiffness_stages": 50, "max_iterations": 1000, "tolerance": 1e-12, "motion_tolerance": 1e-12,
            "node_count": 100}
-"""Many minutes of solving: only ever cancelled or killed."""
+"""Settings that never stop early: the default small sphere pair still converges to machine precision in a few
+seconds (3-5 s on 2 cores; Gauss-Newton stalls there), long enough for the tests that cancel or kill it at
+once. A job that must outlive a longer wait runs them on `long_pair` (over 40 s)."""
 PROBLEM_JSON = "application/problem+json"
 REPO = Path(__file__).resolve().parents[2]
 
@@ -139,6 +141,12 @@ def ply_bytes(mesh: trimesh.Trimesh | trimesh.PointCloud) -> bytes:
 
 def upload(client: httpx.Client, data: bytes, filename: str = "mesh.ply") -> httpx.Response:
     return client.post("/v1/geometries", files={"file": (filename, data)})
+
+
+def long_pair(client: httpx.Client) -> tuple[str, str]:
+    """A 10 242-vertex sphere and its squashed copy: with ENDLESS, well over 40 s of solving."""
+    big = sphere(5)
+    return upload_pair(client, big, squashed(big))
 
 
 def upload_pair(client: httpx.Client, source=None, target=None) -> tuple[str, str]:

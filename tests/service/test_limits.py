@@ -8,7 +8,8 @@ import httpx
 
 from service.store import JobStore
 
-from .helpers import ENDLESS, FAST, ply_bytes, run_app, sphere, squashed, submit, upload, upload_pair, wait_for
+from .helpers import (ENDLESS, FAST, long_pair, ply_bytes, run_app, sphere, squashed, submit, upload, upload_pair,
+                      wait_for)
 
 
 def test_a_job_over_the_memory_cap_fails_and_the_service_stays_up(make_server):
@@ -32,7 +33,7 @@ def test_retention_deletes_old_results_and_geometries_but_nothing_in_use(make_se
     server = make_server(DEFORMREG_WORKERS=1, DEFORMREG_RESULT_TTL_S=3, DEFORMREG_KILL_GRACE_S=2)
     geometries = server.data_dir / "geometries"
     with server.client() as c:
-        busy_src, busy_tgt = upload_pair(c)
+        busy_src, busy_tgt = long_pair(c)  # still running when the TTL has passed
         running = submit(c, busy_src, busy_tgt, ENDLESS)
         queued_geom = upload(c, ply_bytes(sphere(2))).json()["id"]
         queued = submit(c, queued_geom, queued_geom, FAST)
