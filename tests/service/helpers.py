@@ -28,7 +28,7 @@ ENDLESS = {"stiffness_stages": 50, "max_iterations": 1000, "tolerance": 1e-12, "
            "node_count": 100}
 """Settings that never stop early: the default small sphere pair still converges to machine precision in a few
 seconds (3-5 s on 2 cores; Gauss-Newton stalls there), long enough for the tests that cancel or kill it at
-once. A job that must outlive a longer wait runs them on `long_pair` (over 40 s)."""
+once. A job that must outlive a longer wait runs them on `long_pair`."""
 PROBLEM_JSON = "application/problem+json"
 REPO = Path(__file__).resolve().parents[2]
 
@@ -143,9 +143,11 @@ def upload(client: httpx.Client, data: bytes, filename: str = "mesh.ply") -> htt
     return client.post("/v1/geometries", files={"file": (filename, data)})
 
 
-def long_pair(client: httpx.Client) -> tuple[str, str]:
-    """A 10 242-vertex sphere and its squashed copy: with ENDLESS, well over 40 s of solving."""
-    big = sphere(5)
+def long_pair(client: httpx.Client, subdivisions: int = 5) -> tuple[str, str]:
+    """A bigger sphere and its squashed copy for ENDLESS jobs that must stay running: subdivisions 5 (10 242
+    vertices, 490 KB PLY) solve for well over 40 s, 4 (2562 vertices, 98 KB, under the shared server's 200 KB
+    upload limit) for about 10 s."""
+    big = sphere(subdivisions)
     return upload_pair(client, big, squashed(big))
 
 

@@ -17,7 +17,7 @@ import pytest
 import trimesh
 
 from .browser import Browser, find_chromium
-from .helpers import ENDLESS, FAST, REPO, ply_bytes, sphere, submit, upload, upload_pair, wait_for
+from .helpers import ENDLESS, FAST, REPO, long_pair, ply_bytes, sphere, submit, upload, upload_pair, wait_for
 
 ARTIFACTS = REPO / "tests" / "artifacts"
 VIEWER_BACKGROUND = (244, 245, 247)
@@ -144,7 +144,8 @@ def test_viewer_shows_a_finished_job(make_server, browser):
 def test_viewer_waits_for_a_queued_job_then_shows_it(shared_server, browser):
     with shared_server.client() as c:
         src_id, tgt_id = upload_pair(c)
-        blockers = [submit(c, src_id, tgt_id, ENDLESS)["id"] for _ in range(2)]  # both workers busy
+        busy_src, busy_tgt = long_pair(c, 4)  # still running while the browser starts and the page loads
+        blockers = [submit(c, busy_src, busy_tgt, ENDLESS)["id"] for _ in range(2)]  # both workers busy
         job_id = submit(c, src_id, tgt_id, FAST)["id"]
         page = browser.page(allowed_origin=shared_server.url)
         page.goto(f"{shared_server.url}/viewer/jobs/{job_id}")

@@ -7,7 +7,8 @@ import struct
 import numpy as np
 import trimesh
 
-from .helpers import FAST, ENDLESS, load_glb, ply_bytes, sphere, squashed, submit, upload, upload_pair, wait_for
+from .helpers import (FAST, ENDLESS, load_glb, long_pair, ply_bytes, sphere, squashed, submit, upload, upload_pair,
+                      wait_for)
 
 
 def _glb_json_chunk(data: bytes) -> dict:
@@ -127,7 +128,7 @@ def test_landmarks_idempotency_and_listing(shared_server):
 
 def test_status_calls_stay_fast_while_workers_are_busy(shared_server):
     with shared_server.client() as c:
-        src_id, tgt_id = upload_pair(c)
+        src_id, tgt_id = long_pair(c, 4)  # still running when the latencies are measured and the jobs cancelled
         jobs = [submit(c, src_id, tgt_id, ENDLESS)["id"] for _ in range(2)]
         for job_id in jobs:
             wait_for(c, job_id, ("running",), predicate=lambda j: j["progress"] is not None)
