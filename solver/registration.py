@@ -236,9 +236,10 @@ def _global_pass(src: _Source, tgt: PreparedTarget, graphs: list[DeformationGrap
     if off < max(MIN_DISAGREEING, DISAGREEMENT_SHARE * samples):
         return first, report
     second = _solve(src, tgt, graphs, landmarks, (guides.source_index, guides.points), params, progress)
-    score_first = _coverage_score(deformed, src.faces, tgt)
-    score_second = _coverage_score(second.transforms.apply(src.points, graph.point_nodes, graph.point_weights),
-                                   src.faces, tgt)
+    surface = _SurfaceSample.of(src.faces)
+    score_first = _coverage_score(surface.points(deformed), tgt)
+    score_second = _coverage_score(surface.points(second.transforms.apply(src.points, graph.point_nodes,
+                                                                          graph.point_weights)), tgt)
     report.update(guided_solve=True, guided_iterations=second.iterations, score_first=score_first,
                   score_guided=score_second)
     timings = dict(first.timings)
@@ -301,18 +302,36 @@ def _geodesic_guides(src: _Source, tgt: PreparedTarget, deformed: np.ndarray,
     return geodesic_matches(src_side, tgt_side, anchor_src, anchor_tgt, queries), len(queries)
 
 
-def _coverage_score(deformed: np.ndarray, faces: np.ndarray | None, tgt: PreparedTarget) -> float:
-    """Mean distance (capped at COVERAGE_CAP) from the usable target points to the deformed source surface
-    (its vertices (N, 3), plus COVERAGE_SURFACE_SAMPLES fixed points on its triangles when it is a mesh, so
-    a coarse source is not charged for its vertex spacing): a part left on the wrong target part leaves
-    target points unexplained and raises it. The other direction is not counted: on a partial target the
-    source has parts with no counterpart."""
-    surface = deformed
-    if faces is not None and len(faces):
+@dataclass(frozen=True)
+class _SurfaceSample:
+    """COVERAGE_SURFACE_SAMPLES fixed points on a mesh's triangles: face ids (S,) and barycentric weights (S, 3);
+    none for a point cloud."""
+
+    faces: np.ndarray | None
+    face: np.ndarray | None = None
+    bary: np.ndarray | None = None
+
+    @classmethod
+    def of(cls, faces: np.ndarray | None) -> "_SurfaceSample":
+        if faces is None or not len(faces):
+            return cls(None)
         rng = np.random.default_rng(0)
-        face = rng.integers(0, len(faces), COVERAGE_SURFACE_SAMPLES)
-        bary = rng.dirichlet(np.ones(3), COVERAGE_SURFACE_SAMPLES)
-        surface = np.concatenate([deformed, np.einsum("sk,skd->sd", bary, deformed[faces[face]])])
+        return cls(faces, rng.integers(0, len(faces), COVERAGE_SURFACE_SAMPLES),
+                   rng.dirichlet(np.ones(3), COVERAGE_SURFACE_SAMPLES))
+
+    def points(self, vertices: np.ndarray) -> np.ndarray:
+        """The vertices (N, 3) followed by the sample points on the triangles they span."""
+        if self.faces is None:
+            return vertices
+        return np.concatenate([vertices, np.einsum("sk,skd->sd", self.bary, vertices[self.faces[self.face]])])
+
+
+def _coverage_score(surface: np.ndarray, tgt: PreparedTarget) -> float:
+    """Mean distance (capped at COVERAGE_CAP) from the usable target points to the deformed source surface
+    (points (P, 3): its vertices plus, for a mesh, fixed points on its triangles — _SurfaceSample — so a coarse
+    source is not charged for its vertex spacing): a part left on the wrong target part leaves target points
+    unexplained and raises it. The other direction is not counted: on a partial target the source has parts
+    with no counterpart."""
     usable = tgt.usable_index[thin(len(tgt.usable_index), 20000)]
     backward, _ = cKDTree(surface).query(tgt.points[usable], k=1, workers=query_workers(len(usable)))
     return float(np.minimum(backward, COVERAGE_CAP).mean())
@@ -330,11 +349,11 @@ def _scaled(progress, low: float, high: float):
 
 
 def _deform(src: _Source, tgt: PreparedTarget, graph: DeformationGraph, transforms: NodeTransforms, landmarks,
-            params: RegistrationParams, progress, level: int, num_levels: int, schedule: list[float] | None = None,
+            params: RegistrationParams, progress, level: int, num_levels: int, schedule: list[float],
             guides=None):
     """The stiff-to-soft deformable ICP loop on one graph, from `transforms`.
 
-    schedule : stiffness per stage; None takes the parameters' (its stiff half on a coarse level)
+    schedule : stiffness per stage (_level_schedule: the stiff half on a coarse level)
     guides   : (source_indices (G,), target_points (G, 3)) soft landmarks of weight GUIDE_WEIGHT, halved after
                every stage, or None
     Returns transforms, energy history, steps, converged, timings.
@@ -351,10 +370,6 @@ def _deform(src: _Source, tgt: PreparedTarget, graph: DeformationGraph, transfor
     history: list[float] = []
     full = params.stiffness_schedule()
     scales = kernel_scales(params.robust_scale_start, params.robust_scale_end, len(full), graph.spacing, spacing)
-    if schedule is None:
-        schedule = full
-        if level < num_levels - 1:  # a coarse level only finds the large motion: its stiff half of the schedule
-            schedule = schedule[: max(1, (len(schedule) + 1) // 2)]
     # the kernel scale follows the stage's place in the full schedule (a refinement's softest stage is narrowest)
     first = len(full) - len(schedule) if schedule[0] != full[0] else 0
     scales = scales[first:first + len(schedule)]
