@@ -122,6 +122,14 @@ class RegistrationParams(BaseModel):
         0.01, gt=0.0, le=1e4,
         description="For regularizer='elastic': the same weight in the last stage (smaller lets the shape "
                     "stretch); geometric in between.")
+    arap_robust_strain: float | None = Field(
+        0.3, gt=0.0, le=100.0,
+        description="For regularizer='arap': robust ARAP. In the stages with stiffness at most 1, the graph edges "
+                    "are reweighted by a Cauchy kernel on their mismatch (IRLS, at every Gauss-Newton step), "
+                    "with this strain times the node spacing as the scale: edges that must bend or stretch much "
+                    "more than this count less, so the deformation concentrates at joints instead of spreading "
+                    "over (and sliding along) whole limbs. None: plain least squares (better for shapes that "
+                    "stretch smoothly all over, like the elastic cow; regularizer='elastic' is better still).")
     stiffness_start: float = Field(
         10.0, gt=0.0, le=1e8, description="Regularizer weight in the first (stiffest) stage.")
     stiffness_end: float = Field(

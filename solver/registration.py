@@ -25,6 +25,7 @@ from .spatial import query_workers
 from .correspondence import Matches, backward_matches, forward_matches
 from .deformation import NodeTransforms
 from .energies import PointPairTerm
+from .energies.arap import arap_edge_mismatch
 from .errors import InvalidGeometryError, InvalidLandmarksError
 from .geodesic_match import ANCHOR_CANDIDATES, GeodesicMatches, geodesic_matches, geodesic_sides, spread_sample
 from .gauss_newton import LMState, lm_step
@@ -35,7 +36,7 @@ from .normals import mesh_boundary_vertices, mesh_vertex_normals, point_cloud_no
 from .params import RegistrationParams, coerce_params
 from .prealign import rigid_icp
 from .regularizers import initial_transforms, regularizer_terms
-from .robust import kernel_scales, kernel_weights
+from .robust import arap_edge_weights, kernel_scales, kernel_weights
 from .result import Progress, RegistrationResult
 from .target import PreparedTarget, prepare_target, thin
 
@@ -250,6 +251,12 @@ def _global_pass(src: _Source, tgt: PreparedTarget, graphs: list[DeformationGrap
     return _Solve(kept.transforms, kept.history, kept.iterations, kept.converged, timings), report
 
 
+ROBUST_ARAP_MAX_STIFFNESS = 1.0
+"""Robust ARAP (RegistrationParams.arap_robust_strain) reweights the edges only in stages this soft or softer:
+the stiff stages find the large motion with plain least squares, where a robust regularizer let wrong early
+matches fold a limb (measured, all stages robust: FAUST 000-007 with landmarks 0.90 -> 2.55 %, the cropped
+elbow bar 0.98 -> 1.78 %; from stiffness 1 on: 0.79 and 0.38 %)."""
+
 DISAGREEMENT_DISTANCE = 0.1
 """A geodesic match this far (fraction of the source diagonal) from the registered position disagrees."""
 
@@ -379,6 +386,7 @@ def _deform(src: _Source, tgt: PreparedTarget, graph: DeformationGraph, transfor
     lm_weight = params.landmark_weight
     guide_weight = GUIDE_WEIGHT
     factors = StageFactors()
+    robust_arap = params.regularizer == "arap" and params.arap_robust_strain is not None
     for stage, stiffness in enumerate(schedule):
         previous = None
         converged = False
@@ -396,7 +404,11 @@ def _deform(src: _Source, tgt: PreparedTarget, graph: DeformationGraph, transfor
                 terms.append(_landmark_term(landmarks, src, graph, lm_weight))
             if guides is not None:
                 terms.append(_landmark_term(guides, src, graph, guide_weight))
-            terms += regularizer_terms(params.regularizer, graph, stiffness, rigidities[stage])
+            edge_weights = None
+            if robust_arap and stiffness <= ROBUST_ARAP_MAX_STIFFNESS * (1 + 1e-9):
+                edge_weights = arap_edge_weights(arap_edge_mismatch(graph.edges, transforms),
+                                                 params.arap_robust_strain, graph.spacing)
+            terms += regularizer_terms(params.regularizer, graph, stiffness, rigidities[stage], edge_weights)
             before = transforms.translations
             transforms, _, energy = lm_step(terms, transforms, state, solve=factors.stage(stage))
             motion = float(np.abs(transforms.translations - before).max(initial=0.0))

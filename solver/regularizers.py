@@ -28,11 +28,12 @@ def initial_transforms(regularizer: str, nodes: np.ndarray):
     return AffineNodeTransforms.identity(nodes)
 
 
-def regularizer_terms(regularizer: str, graph: DeformationGraph, stiffness: float, rigidity: float) -> list:
-    """The regularizer's energy terms at stiffness λ on `graph`."""
+def regularizer_terms(regularizer: str, graph: DeformationGraph, stiffness: float, rigidity: float,
+                      edge_weights: np.ndarray | None = None) -> list:
+    """The regularizer's energy terms at stiffness λ on `graph`; edge_weights (E,) only for 'arap' (robust ARAP)."""
     m = graph.num_nodes
     if regularizer == "arap":
-        return [ArapTerm(graph.edges, stiffness, graph.spacing, m)]
+        return [ArapTerm(graph.edges, stiffness, graph.spacing, m, edge_weights)]
     if regularizer == "elastic":
         return [AffineConsistencyTerm(graph.edges, stiffness, graph.spacing, m),
                 OrthogonalityTerm(stiffness, rigidity, m)]

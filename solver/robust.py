@@ -6,6 +6,7 @@ Gauss-Newton step already re-matches, so the loop is IRLS as it stands). With sc
 
     welsch         ρ(d) = σ² (1 - exp(-d²/2σ²)),     w(d) = exp(-d²/2σ²)
     geman_mcclure  ρ(d) = (d²/2) / (1 + d²/σ²),      w(d) = 1 / (1 + d²/σ²)²
+    cauchy         ρ(d) = (σ²/2) log(1 + d²/σ²),     w(d) = 1 / (1 + d²/σ²)
 
 The weights multiply the match weights, after the hard rejections (distance, normals,
 boundary, many-to-one), which still remove what is clearly wrong.
@@ -18,6 +19,9 @@ target with 50 % sparse noise the median residual is the noise), while the node 
 the length the graph can resolve: a residual much larger than it cannot be a detail the
 current graph is about to fit. σ never falls below ROBUST_FLOOR_SPACINGS sample spacings,
 so a target's own sampling noise keeps its weight.
+
+The same kernels reweight the ARAP regularizer's edges (arap_edge_weights, RegistrationParams.
+arap_robust_strain): there the distance is an edge's mismatch and σ a strain times the node spacing.
 """
 from __future__ import annotations
 
@@ -36,6 +40,8 @@ def kernel_weights(kind: str, distance: np.ndarray, scale: float) -> np.ndarray:
         return np.exp(-0.5 * z)
     if kind == "geman_mcclure":
         return 1.0 / (1.0 + z) ** 2
+    if kind == "cauchy":
+        return 1.0 / (1.0 + z)
     raise ValueError(f"unknown robust kernel {kind!r}")
 
 
@@ -48,3 +54,16 @@ def kernel_scales(start: float, end: float, stages: int, node_spacing: float, sa
         factors = [start * ratio**i for i in range(stages)]
     floor = ROBUST_FLOOR_SPACINGS * sample_spacing
     return [max(f * node_spacing, floor) for f in factors]
+
+
+def arap_edge_weights(mismatch: np.ndarray, strain: float, node_spacing: float) -> np.ndarray:
+    """(E,) Cauchy IRLS weights of the ARAP edges for their mismatches (E,) at σ = strain · h, scaled to mean 1.
+
+    Least-squares ARAP spreads a bend over every edge near it (and the surface slides along with the
+    spread); with these weights the few edges that must strain (at a joint) count less than the rigid
+    rest, so the deformation concentrates where the data demands it. The mean-1 scaling keeps the stage's
+    stiffness meaning the same total rigidity.
+    """
+    weights = kernel_weights("cauchy", mismatch, strain * node_spacing)
+    mean = float(weights.mean()) if len(weights) else 1.0
+    return weights / mean if mean > 0 else np.ones_like(weights)

@@ -12,6 +12,9 @@ h_ref, and a stretch costs the same at any graph resolution; s² = λ / E for E 
 
 This is the seeds' thin-shell approximation, Σ Σ ‖A_i (s_i - s_ij) - (s'_i - s'_ij)‖², with
 A_i the per-node rigid frame.
+
+Optional per-edge weights w_jl (E,) multiply each edge's squared residual (r_jl ← √w_jl r_jl); the
+robust ARAP of the registration sets them by IRLS from the current residuals (arap_edge_weights).
 """
 from __future__ import annotations
 
@@ -26,12 +29,20 @@ REFERENCE_SPACING = 0.04
 
 
 class ArapTerm:
-    """edges (E, 2) directed node pairs; weight λ; spacing h."""
+    """edges (E, 2) directed node pairs; weight λ; spacing h; edge_weights (E,) or None (all 1)."""
 
-    def __init__(self, edges: np.ndarray, weight: float, spacing: float, num_nodes: int):
+    def __init__(self, edges: np.ndarray, weight: float, spacing: float, num_nodes: int,
+                 edge_weights: np.ndarray | None = None):
         self.edges = edges
         self.num_nodes = num_nodes
         self.scale = np.sqrt(weight / max(len(edges), 1)) * REFERENCE_SPACING / spacing
+        self.edge_factor = None if edge_weights is None else np.sqrt(np.asarray(edge_weights, dtype=np.float64))
+
+    def _weighted(self, per_edge: np.ndarray) -> np.ndarray:
+        """per_edge (E, ...) times √w_jl along its first axis (unchanged without edge weights)."""
+        if self.edge_factor is None:
+            return per_edge
+        return per_edge * self.edge_factor.reshape((-1,) + (1,) * (per_edge.ndim - 1))
 
     def _arms(self, transforms: NodeTransforms) -> np.ndarray:
         j, l = self.edges[:, 0], self.edges[:, 1]
@@ -42,16 +53,16 @@ class ArapTerm:
         j, l = self.edges[:, 0], self.edges[:, 1]
         arms = self._arms(transforms)
         nodes, t = transforms.nodes, transforms.translations
-        return (self.scale * (arms + nodes[j] + t[j] - nodes[l] - t[l])).ravel()
+        return self._weighted(self.scale * (arms + nodes[j] + t[j] - nodes[l] - t[l])).ravel()
 
     def linearize(self, transforms: NodeTransforms):
         j, l = self.edges[:, 0], self.edges[:, 1]
         arms = self._arms(transforms)
         nodes, t = transforms.nodes, transforms.translations
-        r = (self.scale * (arms + nodes[j] + t[j] - nodes[l] - t[l])).ravel()
+        r = self._weighted(self.scale * (arms + nodes[j] + t[j] - nodes[l] - t[l])).ravel()
         e = len(self.edges)
         eye = np.broadcast_to(np.eye(3), (e, 3, 3))
-        blocks = np.concatenate([-skew(arms), eye, -eye], axis=2) * self.scale   # (E, 3, 9)
+        blocks = self._weighted(np.concatenate([-skew(arms), eye, -eye], axis=2) * self.scale)   # (E, 3, 9)
         cols_j = j[:, None] * DOF + np.arange(DOF)                                 # (E, 6)
         cols_l = l[:, None] * DOF + 3 + np.arange(3)                               # (E, 3)
         cols = np.broadcast_to(np.concatenate([cols_j, cols_l], axis=1)[:, None, :], blocks.shape)
@@ -65,3 +76,11 @@ class ArapTerm:
         r, jac = self.linearize(transforms)
         jt = jac.T.tocsr()
         return (jt @ jac).tocsr(), jt @ r, float(r @ r)
+
+
+def arap_edge_mismatch(edges: np.ndarray, transforms: NodeTransforms) -> np.ndarray:
+    """(E,) ‖R_j (g_l - g_j) + g_j + t_j - (g_l + t_l)‖: how far node j's transform misplaces node l."""
+    j, l = edges[:, 0], edges[:, 1]
+    arms = np.einsum("eij,ej->ei", transforms.rotations[j], transforms.nodes[l] - transforms.nodes[j])
+    t = transforms.translations
+    return np.linalg.norm(arms + transforms.nodes[j] + t[j] - transforms.nodes[l] - t[l], axis=1)

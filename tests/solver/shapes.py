@@ -112,3 +112,12 @@ def legged_body_feet(rest: trimesh.Trimesh) -> list[np.ndarray]:
     v = rest.vertices
     low = v[:, 1] < v[:, 1].min() + 0.2
     return [np.flatnonzero(low & (v[:, 0] < 0)), np.flatnonzero(low & (v[:, 0] > 0))]
+
+
+def elbow(v: np.ndarray, angle: float = 1.05, blend: float = 0.15) -> np.ndarray:
+    """Rotate the half x > 0 about the y axis through the origin by `angle` radians, blended by a smoothstep
+    over |x| < blend: a rigid upper and lower arm and a short joint, the way an animation rig bends."""
+    t = np.clip((v[:, 0] + blend) / (2 * blend), 0.0, 1.0)
+    a = angle * t * t * (3 - 2 * t)
+    c, s = np.cos(a), np.sin(a)
+    return np.stack([c * v[:, 0] - s * v[:, 2], v[:, 1], s * v[:, 0] + c * v[:, 2]], axis=1)

@@ -6,6 +6,8 @@ from scipy.linalg import expm
 from solver.affine import AffineNodeTransforms, cofactor
 from solver.deformation import NodeTransforms, rodrigues, skew
 from solver.energies import AffineConsistencyTerm, ArapTerm, LaplacianTerm, OrthogonalityTerm, PointPairTerm
+from solver.energies.arap import arap_edge_mismatch
+from solver.robust import arap_edge_weights
 
 from .fd import check_term
 
@@ -56,6 +58,25 @@ def test_arap_jacobian():
     m = len(transforms.nodes)
     pairs = np.array([(i, j) for i in range(m) for j in range(m) if i != j and rng.random() < 0.4])
     term = ArapTerm(pairs, weight=3.0, spacing=0.5, num_nodes=m)
+    _check(term, transforms, rng, m)
+
+
+def test_weighted_arap_jacobian_and_edge_weights():
+    """Robust ARAP: per-edge weights w scale each edge's squared residual; the Cauchy IRLS weights
+    1/(1 + (d/σ)²) of the edge mismatches d are scaled to mean 1."""
+    rng, transforms, *_ = _random_state(3)
+    m = len(transforms.nodes)
+    pairs = np.array([(i, j) for i in range(m) for j in range(m) if i != j and rng.random() < 0.4])
+    mismatch = arap_edge_mismatch(pairs, transforms)
+    plain = ArapTerm(pairs, weight=3.0, spacing=0.5, num_nodes=m)
+    np.testing.assert_allclose(np.linalg.norm(plain.residuals(transforms).reshape(-1, 3), axis=1),
+                               plain.scale * mismatch, rtol=1e-12)
+    weights = arap_edge_weights(mismatch, strain=0.3, node_spacing=0.5)
+    expected = 1.0 / (1.0 + (mismatch / 0.15) ** 2)
+    np.testing.assert_allclose(weights, expected / expected.mean(), rtol=1e-12)
+    term = ArapTerm(pairs, weight=3.0, spacing=0.5, num_nodes=m, edge_weights=weights)
+    np.testing.assert_allclose(term.residuals(transforms).reshape(-1, 3),
+                               plain.residuals(transforms).reshape(-1, 3) * np.sqrt(weights)[:, None], rtol=1e-12)
     _check(term, transforms, rng, m)
 
 

@@ -13,7 +13,7 @@ import solver
 from solver import InvalidGeometryError
 from solver.robust import ROBUST_FLOOR_SPACINGS, kernel_scales, kernel_weights
 
-from .shapes import add_outliers, bend, bumpy_bar, error_percent, resample, smooth_warp
+from .shapes import add_outliers, bend, bumpy_bar, elbow, error_percent, resample, smooth_warp
 
 
 @pytest.fixture(scope="module")
@@ -46,6 +46,20 @@ def test_elastic_on_a_resampled_point_cloud(source, warp):
     result = solver.register(source, resample(target, 3 * len(truth), seed=5), params={"regularizer": "elastic"})
     err = error_percent(result.vertices, truth)
     assert err.mean() < 1.4 and np.percentile(err, 95) < 2.5
+
+
+@pytest.mark.parametrize("kind, bound", [("mesh", 1.2), ("points", 1.6)])
+def test_robust_arap_bends_at_the_joint(source, kind, bound):
+    """An elbow (rigid arms, a short joint): least-squares ARAP spreads the bend over the arms and the surface
+    slides (measured 1.64 % mean on the mesh, 2.15 % on a resampled cloud); robust ARAP concentrates it
+    (0.94 / 1.30 %)."""
+    truth = elbow(source.vertices)
+    target = trimesh.Trimesh(truth, source.faces, process=False)
+    if kind == "points":
+        target = resample(target, 3 * len(truth), seed=5)
+    plain = error_percent(solver.register(source, target, {"arap_robust_strain": None}).vertices, truth).mean()
+    robust = error_percent(solver.register(source, target).vertices, truth).mean()   # the default: 0.3
+    assert robust < bound and robust < 0.7 * plain, f"robust {robust:.3f} %, plain {plain:.3f} %"
 
 
 def test_elastic_keeps_an_isometric_bend(small):

@@ -31,10 +31,11 @@ BOUNDS = {
     "outliers": (1.5, 3.0),
     "crop": (1.5, 5.0),
 }
-# The warp stretches the bar by up to ~10%, which ARAP resists; it ends near 1.1 % (same
-# vertices; 0.13 % with blend_neighbors=6, which the real shapes do not need) and 1.6-2 % on
-# point clouds. regularizer="elastic" fits it (tests/solver/test_models.py); ARAP, the default, keeps this bound.
-WARP_BOUNDS = {"same": (1.6, 4.5)}
+# The warp stretches the bar by up to ~10%, which ARAP resists; measured (mean / p95 %) with the default
+# robust ARAP: same vertices 1.74 / 4.47, resampled 1.87 / 3.12, noise 2.10 / 3.56, outliers 1.79 / 2.88,
+# crop 0.89 / 4.46 (least-squares ARAP, arap_robust_strain=None: 1.58 / 4.02, 1.73, 1.93, 1.71, 0.76: an even
+# stretch is where the robust kernel costs a little). regularizer="elastic" fits it (tests/solver/test_models.py).
+WARP_BOUNDS = {"same": (2.0, 5.5)}
 WARP_DEFAULT = (2.5, 5.0)
 
 
