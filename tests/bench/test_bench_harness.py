@@ -159,3 +159,26 @@ def test_model_table_bolds_the_best_variant_and_variants_set_their_fields():
     import solver
     for name, fields in MODEL_VARIANTS.items():
         assert name in METHODS and fields and solver.RegistrationParams(**fields)
+
+
+def test_limits_split_errors_and_measure_stretch():
+    from bench.limits import error_split, vertex_stretch
+    v, f = _sphere()
+    normals = np.asarray(trimesh.Trimesh(v, f, process=False).vertex_normals)
+    case = _case(v, f, v, f)
+    # moved 1 % of the diagonal along the true normals: all of the error is normal
+    err, normal, tangential = error_split(v + 0.01 * case.diagonal * normals, case)
+    np.testing.assert_allclose(err, 1.0, rtol=1e-9)
+    np.testing.assert_allclose(normal, 1.0, rtol=1e-9)
+    np.testing.assert_allclose(tangential, 0.0, atol=1e-9)
+    # a tangential move: perpendicular to each normal
+    side = np.cross(normals, [0.0, 0.0, 1.0])
+    side[np.linalg.norm(side, axis=1) < 1e-6] = [1.0, 0.0, 0.0]
+    side /= np.linalg.norm(side, axis=1, keepdims=True)
+    err, normal, tangential = error_split(v + 0.02 * case.diagonal * side, case)
+    np.testing.assert_allclose(tangential, 2.0, rtol=1e-9)
+    np.testing.assert_allclose(normal, 0.0, atol=1e-9)
+    # stretch: 0 for a rotation, log(1.1) everywhere for a uniform 10 % scaling
+    rot = trimesh.transformations.rotation_matrix(0.7, [1, 2, 3])[:3, :3]
+    np.testing.assert_allclose(vertex_stretch(v, v @ rot.T, f), 0.0, atol=1e-12)
+    np.testing.assert_allclose(vertex_stretch(v, 1.1 * v, f), np.log(1.1), rtol=1e-9)
