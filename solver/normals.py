@@ -44,11 +44,19 @@ def mesh_vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 
 def mesh_boundary_vertices(num_vertices: int, faces: np.ndarray) -> np.ndarray:
-    """(V,) bool: vertex lies on an edge that belongs to exactly one face."""
-    edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    uniq, counts = np.unique(edges, axis=0, return_counts=True)
+    """(V,) bool: vertex lies on an edge that belongs to exactly one face.
+
+    Edges are counted by one int64 key each, lo * V + hi (np.unique on the (E, 2) rows with axis=0 sorts
+    structured rows: measured ~15x slower at 20k faces)."""
+    edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1).astype(np.int64)
+    keys = np.sort(edges[:, 0] * max(num_vertices, 1) + edges[:, 1])
+    new = np.ones(len(keys) + 1, dtype=bool)
+    new[1:-1] = keys[1:] != keys[:-1]
+    starts = np.flatnonzero(new)
+    once = keys[starts[:-1][np.diff(starts) == 1]]
     flag = np.zeros(num_vertices, dtype=bool)
-    flag[uniq[counts == 1].ravel()] = True
+    flag[once // max(num_vertices, 1)] = True
+    flag[once % max(num_vertices, 1)] = True
     return flag
 
 

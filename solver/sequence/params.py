@@ -42,6 +42,14 @@ class SequenceParams(BaseModel):
                     "frames. Measured (0 -> 0.5, bench/SEQUENCES.md): elastic cow 0.60 -> 0.41 % mean error, "
                     "noisy cow 2.02 -> 1.72, crane 0.041 -> 0.041, noisy crane 0.288 -> 0.298, gallop "
                     "0.68 -> 0.69, noisy gallop 1.18 -> 1.18.")
+    tracking_rms_motion: float | None = Field(
+        5e-4, gt=0.0, lt=1.0,
+        description="A stage of a frame fit also ends after a step whose root-mean-square node motion is at most "
+                    "this (fraction of the diagonal, 1e-4 to 1e-2) and which lowered the energy by less than 1 % "
+                    "(tracking.settled); None: only the registration's tests (energy change, largest node motion), "
+                    "which noisy point clouds never pass. Measured (bench/SEQUENCES.md), None -> 5e-4: noisy crane "
+                    "115 -> 97 Gauss-Newton steps over 15 frames, 0.295 -> 0.285 % mean error; gallop and cow "
+                    "unchanged; 1e-3 takes 86 steps on the noisy crane but a noisy bent bar from 0.63 to 0.68 %.")
     tracking_data_points: int = Field(
         3000, ge=100, le=10_000_000,
         description="Template points in the data term of each frame fit (a fixed subsample).")

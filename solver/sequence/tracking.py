@@ -186,12 +186,15 @@ def fit_frame(transforms: NodeTransforms, sample: DataSample, src: _Source, tgt:
             before = transforms.translations
             stage_solve = solve.stage(stiffness) if hasattr(solve, "stage") else solve
             step_terms = terms if helper is None or len(terms) < 2 else [TwoThreadTerms(terms, helper, sample.arap)]
-            transforms, _, energy = lm_step(step_terms, transforms, state,
-                                            **({} if stage_solve is None else {"solve": stage_solve}))
+            transforms, start_energy, energy = lm_step(step_terms, transforms, state,
+                                                       **({} if stage_solve is None else {"solve": stage_solve}))
             steps += 1
             history.append(energy)
-            motion = float(np.abs(transforms.translations - before).max(initial=0.0))
+            moved = transforms.translations - before
+            motion = float(np.abs(moved).max(initial=0.0))
             if motion <= reg.motion_tolerance:
+                break
+            if settled(moved, start_energy, energy, params.tracking_rms_motion):
                 break
             if previous is not None and abs(previous - energy) <= reg.tolerance * max(previous, 1e-300):
                 break
@@ -199,37 +202,71 @@ def fit_frame(transforms: NodeTransforms, sample: DataSample, src: _Source, tgt:
     return transforms, history, steps, terms
 
 
+SETTLED_ENERGY_DROP = 0.01
+"""settled(): a step that lowered the energy (at its own matches) by at least this fraction is still converging, whatever
+its node motion (as solver.sequence.api.REFIT_MIN_PROGRESS: a frame stopped by settled() would not have been refit)."""
+
+
+def settled(moved: np.ndarray, start_energy: float, energy: float, rms_motion: float | None) -> bool:
+    """Whether a tracking stage ends after a step that moved the nodes by `moved` (M, 3) and took the energy from
+    `start_energy` to `energy`: the root-mean-square node motion is at most `rms_motion` (None: never) and the step
+    lowered the energy by less than SETTLED_ENERGY_DROP.
+
+    On noisy point clouds a few nodes keep jittering by more than registration.motion_tolerance and the energy
+    keeps falling by 0.2-0.6 % per step, so neither of the registration's tests ends a stage while the fit as a whole
+    has stopped moving (bench/SEQUENCES.md: noisy crane, RMS motion 3.3, 0.9, 0.5, 0.3 x 1e-3 over a stage's 4
+    steps, largest node motion 1-2 x 1e-3 throughout). The energy condition spares frames still converging with small
+    steps (measured: the RMS test alone took the gallop from 0.52 to 0.76 %)."""
+    if rms_motion is None or len(moved) == 0:
+        return False
+    rms = float(np.sqrt(np.einsum("mi,mi->", moved, moved) / len(moved)))
+    return rms <= rms_motion and start_energy - energy < SETTLED_ENERGY_DROP * max(start_energy, 1e-300)
+
+
+CACHED_CONNECTIVITIES = 2
+"""Mesh connectivities TargetCache keeps (the most recently used): a cropped frame between full ones then does not
+evict the full frames' connectivity."""
+
+
 class TargetCache:
     """Frames are often meshes with one connectivity: their boundary flags and vertex-face table are
-    computed once (solver.target.prepare_target does the rest, and everything for other frames)."""
+    computed once per connectivity, for the CACHED_CONNECTIVITIES most recently used (solver.target.prepare_target
+    does the rest, and everything for other frames)."""
 
-    def __init__(self, params: SequenceParams):
+    def __init__(self, params: SequenceParams, size: int = CACHED_CONNECTIVITIES):
         self.reg = params.registration
-        self.faces = None
-        self.boundary = None
-        self.vertex_faces = None
+        self.size = size
+        self.entries: list[tuple] = []          # (faces, boundary, vertex_faces), most recently used last
+
+    def _lookup(self, num_points: int, faces: np.ndarray):
+        for k, entry in enumerate(self.entries):
+            cached, boundary, _ = entry
+            if cached.shape == faces.shape and len(boundary) == num_points and np.array_equal(cached, faces):
+                self.entries.append(self.entries.pop(k))
+                return entry
+        return None
 
     def prepare(self, surface) -> PreparedTarget:
         from scipy.spatial import cKDTree
 
         from ..normals import mesh_vertex_normals
         pts, faces = surface.vertices, surface.faces
-        same = (surface.is_mesh and self.faces is not None and faces.shape == self.faces.shape
-                and len(pts) <= self.reg.max_target_points and len(pts) == len(self.boundary)
-                and np.array_equal(faces, self.faces))
-        if not same:
+        entry = None
+        if surface.is_mesh and len(pts) <= self.reg.max_target_points:
+            entry = self._lookup(len(pts), faces)
+        if entry is None:
             tgt = prepare_target(surface, self.reg.normal_neighbors, self.reg.max_target_points)
             used = np.zeros(len(pts), dtype=bool)
             if surface.is_mesh:
                 used[faces.ravel()] = True
-            if surface.is_mesh and used.all() and tgt.faces is not None:
-                self.faces, self.boundary, self.vertex_faces = faces, tgt.boundary.copy(), tgt.vertex_faces
-            else:
-                self.faces = None
+            if self.size > 0 and surface.is_mesh and used.all() and tgt.faces is not None:
+                self.entries.append((faces, tgt.boundary.copy(), tgt.vertex_faces))
+                del self.entries[:-self.size]
             return tgt
+        _, boundary, vertex_faces = entry
         normals = mesh_vertex_normals(pts, faces)
         edge = pts[faces[:, [1, 2, 0]]] - pts[faces]
         spacing = float(np.linalg.norm(edge, axis=2).mean())
-        return PreparedTarget(points=pts, normals=normals, boundary=self.boundary.copy(),
+        return PreparedTarget(points=pts, normals=normals, boundary=boundary.copy(),
                               usable_index=np.arange(len(pts)), tree=cKDTree(pts), spacing=spacing, faces=faces,
-                              vertex_faces=self.vertex_faces)
+                              vertex_faces=vertex_faces)

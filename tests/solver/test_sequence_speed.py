@@ -1,0 +1,92 @@
+"""The sequence's shortcuts for speed (issue 6): they must give the results of the long way, or measurably no
+worse ones against the ground truth.
+
+- TargetCache: a mesh frame's boundary flags and vertex-face table come from a cache of recent connectivities.
+- mesh_boundary_vertices: edges counted by integer keys.
+- tracking.settled: a stage of a frame fit ends when the nodes have stopped moving as a whole (noisy frames).
+"""
+from __future__ import annotations
+
+from collections import Counter
+
+import numpy as np
+import pytest
+import trimesh
+
+import solver
+from solver.geometry import Surface
+from solver.normals import mesh_boundary_vertices
+from solver.sequence import tracking
+from solver.sequence.tracking import TargetCache, settled
+from solver.target import prepare_target
+
+from .shapes import add_noise, bend, bumpy_bar, crop, error_percent, resample
+
+
+@pytest.fixture(scope="module")
+def bar():
+    return bumpy_bar(3)
+
+
+def test_mesh_boundary_vertices_counts_edges_used_once():
+    mesh = trimesh.creation.icosphere(3)
+    rng = np.random.default_rng(0)
+    faces = mesh.faces[rng.random(len(mesh.faces)) < 0.6]           # holes everywhere
+    counts = Counter(tuple(sorted(e)) for f in faces for e in ((f[0], f[1]), (f[1], f[2]), (f[2], f[0])))
+    expected = np.zeros(len(mesh.vertices), dtype=bool)
+    for (a, b), c in counts.items():
+        if c == 1:
+            expected[[a, b]] = True
+    assert 0 < expected.sum() < len(expected)
+    np.testing.assert_array_equal(mesh_boundary_vertices(len(mesh.vertices), faces), expected)
+    assert not mesh_boundary_vertices(len(mesh.vertices), mesh.faces).any()     # closed
+    assert not mesh_boundary_vertices(4, np.zeros((0, 3), dtype=np.int64)).any()
+
+
+def test_target_cache_keeps_the_full_connectivity_across_cropped_frames(bar, monkeypatch):
+    full = [trimesh.Trimesh(bend(bar.vertices, a), bar.faces, process=False) for a in (0.2, 0.4, 0.6, 0.8)]
+    frames = [full[0], crop(full[1], 0.7), full[2], crop(full[3], 0.6), full[3]]
+    calls = []
+    real = tracking.prepare_target
+    monkeypatch.setattr(tracking, "prepare_target", lambda *a: calls.append(1) or real(*a))
+    cache = TargetCache(solver.SequenceParams())
+    reg = solver.SequenceParams().registration
+    for frame in frames:
+        surface = Surface(np.asarray(frame.vertices), np.asarray(frame.faces))
+        got = cache.prepare(surface)
+        want = real(surface, reg.normal_neighbors, reg.max_target_points)
+        for field in ("points", "normals", "boundary", "usable_index", "faces", "vertex_faces"):
+            np.testing.assert_array_equal(getattr(got, field), getattr(want, field), err_msg=field)
+        assert got.spacing == want.spacing
+        np.testing.assert_array_equal(got.tree.data, want.tree.data)
+    # full, crop 1, (full from the cache), crop 2, (full from the cache: crop 1 was evicted, not the full one)
+    assert len(calls) == 3
+    assert frames[1].vertices.shape != frames[0].vertices.shape
+
+
+def test_settled_needs_small_motion_and_a_small_energy_drop():
+    moved = np.full((100, 3), 1e-4)
+    moved[0] = 3e-3                                   # one node jitters (above motion_tolerance), the rest are still
+    assert settled(moved, 1.0, 0.995, 1e-3)
+    assert not settled(moved, 1.0, 0.98, 1e-3)        # still converging
+    assert not settled(10 * moved, 1.0, 0.995, 1e-3)  # still moving
+    assert not settled(moved, 1.0, 0.995, None)
+    assert not settled(np.zeros((0, 3)), 1.0, 1.0, 1e-3)
+
+
+def test_settled_stages_take_fewer_steps_on_noisy_frames_at_no_loss(bar):
+    truth = [bend(bar.vertices, a) if a > 0 else bar.vertices.copy() for a in np.linspace(0.0, 0.4, 8)]
+    frames = [add_noise(resample(trimesh.Trimesh(v, bar.faces, process=False), 3 * len(v), seed=t), 0.005, seed=t)
+              for t, v in enumerate(truth)]
+    runs = {}
+    for rms in (None, solver.SequenceParams().tracking_rms_motion):
+        result = solver.register_sequence(bar, frames, solver.SequenceParams(keep_tracking=True,
+                                                                             tracking_rms_motion=rms))
+        err = np.mean([error_percent(f.vertices, g).mean() for f, g in zip(result.frames, truth)])
+        tracked = np.mean([error_percent(f.tracked_vertices, g).mean() for f, g in zip(result.frames, truth)])
+        runs[rms] = (result.timings["tracking_solves"], err, tracked)
+    (steps_all, err_all, _), (steps, err, tracked) = runs[None], runs[5e-4]
+    # measured: 50 -> 48 steps, 0.632 -> 0.624 % (tracked 0.647 %)
+    assert steps < steps_all, runs
+    assert err < err_all + 0.02, runs
+    assert err < tracked < 0.75, runs
