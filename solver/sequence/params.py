@@ -84,6 +84,14 @@ class SequenceParams(BaseModel):
                     "takes refine_iterations passes. Measured (bench/SEQUENCES.md): the clean crane stops after 1 "
                     "pass (its nodes move < motion_tolerance), the noisy crane after 2 (its second pass lowers the "
                     "energy by 0.50 %); the cow's second pass lowers it by 0.62 %, the gallop's by 1.6 %.")
+    refine_rms_motion: float | None = Field(
+        3e-4, gt=0.0, lt=1.0,
+        description="The refinement also stops after a pass whose root-mean-square node motion over all frames is at "
+                    "most this (fraction of the diagonal, 1e-5 to 1e-2; not when refine_tolerance is 0); None: only "
+                    "the energy and largest-motion tests. Measured (bench/SEQUENCES.md): the cropped crane's first "
+                    "pass moves its nodes by 0.24e-3 RMS (largest 1.8e-3, near the cropped parts) and its second "
+                    "lowers the energy by 0.02 %: 2 -> 1 passes, 0.050 % either way; the smallest RMS motion of a "
+                    "pass the gallop and cow take is 0.42e-3.")
     refine_solver: Literal["auto", "direct", "pcg"] = Field(
         "auto",
         description="Linear solver of the joint system: one sparse Cholesky of the whole ('direct'), or conjugate "

@@ -64,10 +64,14 @@ def refine(seq: SequenceTransforms, samples, src, targets, graph, params, landma
 
 def _levelled_off(start: SequenceTransforms, end: SequenceTransforms, before: float, after: float, params) -> bool:
     """A pass ends the refinement when its step lowered the energy by less than params.refine_tolerance
-    (relative), or moved no node by more than registration.motion_tolerance (the pair registration's tests)."""
+    (relative), or moved no node by more than registration.motion_tolerance (the pair registration's tests), or
+    moved the nodes of all frames by at most params.refine_rms_motion in root-mean-square (a few poorly constrained
+    nodes, e.g. where a frame is cropped, keep the largest motion above motion_tolerance)."""
     if params.refine_tolerance <= 0:
         return False
-    motion = max(float(np.abs(b.translations - a.translations).max(initial=0.0))
-                 for a, b in zip(start.frames, end.frames))
+    moved = np.concatenate([b.translations - a.translations for a, b in zip(start.frames, end.frames)])
+    motion = float(np.abs(moved).max(initial=0.0))
+    rms = float(np.sqrt(np.einsum("mi,mi->", moved, moved) / max(len(moved), 1)))
     return (motion <= params.registration.motion_tolerance
+            or (params.refine_rms_motion is not None and rms <= params.refine_rms_motion)
             or before - after <= params.refine_tolerance * max(before, 1e-300))

@@ -90,3 +90,31 @@ def test_settled_stages_take_fewer_steps_on_noisy_frames_at_no_loss(bar):
     assert steps < steps_all, runs
     assert err < err_all + 0.02, runs
     assert err < tracked < 0.75, runs
+
+
+def test_refinement_stops_when_the_nodes_stop_moving_as_a_whole():
+    from solver.deformation import NodeTransforms
+    from solver.sequence.refine import _levelled_off
+    from solver.sequence.trajectory import SequenceTransforms
+
+    rng = np.random.default_rng(0)
+    nodes = rng.normal(size=(200, 3))
+    eye = np.broadcast_to(np.eye(3), (200, 3, 3)).copy()
+    start = SequenceTransforms([NodeTransforms(nodes, eye, np.zeros((200, 3))) for _ in range(3)])
+
+    def moved(rms, jitter):
+        steps = []
+        for _ in range(3):
+            d = rng.normal(size=(200, 3))
+            d *= rms / np.sqrt((d ** 2).sum(axis=1).mean())
+            d[0] = jitter                                    # one poorly constrained node
+            steps.append(NodeTransforms(nodes, eye, d))
+        return SequenceTransforms(steps)
+
+    params = solver.SequenceParams()
+    assert params.refine_rms_motion == 3e-4
+    # a 5 % energy drop, one node moving 2e-3 (above motion_tolerance 1e-3): only the RMS motion can stop it
+    assert _levelled_off(start, moved(1e-4, 2e-3), 1.0, 0.95, params)
+    assert not _levelled_off(start, moved(1e-3, 2e-3), 1.0, 0.95, params)
+    assert not _levelled_off(start, moved(1e-4, 2e-3), 1.0, 0.95, params.model_copy(update={"refine_rms_motion": None}))
+    assert not _levelled_off(start, moved(1e-4, 2e-3), 1.0, 0.95, params.model_copy(update={"refine_tolerance": 0.0}))
