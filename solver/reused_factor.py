@@ -80,24 +80,47 @@ def pcg_with(matrix, rhs: np.ndarray, precondition, tolerance: float, max_iterat
 class ReusedFactor:
     """solve(matrix, rhs): CG preconditioned by the factor of an earlier matrix; refactors when that is stale.
 
+    slots : factors kept (of the most recent matrices that needed one). With more than one, each solve takes the
+            factor whose matrix diagonal is nearest the current one (relative 2-norm), and a refactor replaces the
+            least recently used. Sequence tracking keeps 2: a cropped frame between full ones needs its own factor,
+            and the full frames after it go back to theirs instead of refactoring again (measured on the cropped
+            crane: 12 -> 3 factorizations while tracking, the same results to 4 digits).
     counts: "factorizations", "cg_iterations", "solves".
     """
 
-    def __init__(self, tolerance: float = REUSE_TOLERANCE, max_iterations: int = REUSE_MAX_ITERATIONS):
+    def __init__(self, tolerance: float = REUSE_TOLERANCE, max_iterations: int = REUSE_MAX_ITERATIONS,
+                 slots: int = 1):
         self.tolerance = tolerance
         self.max_iterations = max_iterations
-        self.factor = None
-        self.size = -1
+        self.slots = max(int(slots), 1)
+        self.kept: list[tuple] = []        # (factor, diagonal (n,)), most recently used last
         self.counts = {"factorizations": 0, "cg_iterations": 0, "solves": 0}
 
+    @property
+    def factor(self):
+        """The most recently used factor (None before the first solve)."""
+        return self.kept[-1][0] if self.kept else None
+
     def refactor(self, matrix) -> None:
-        self.factor = factor_spd(matrix)
-        self.size = matrix.shape[0]
+        if len(self.kept) >= self.slots:
+            self.kept.pop(0)
+        self.kept.append((factor_spd(matrix), np.asarray(matrix.diagonal(), dtype=np.float64)))
         self.counts["factorizations"] += 1
+
+    def _nearest(self, matrix):
+        """Index in self.kept of the factor to try for `matrix` (None: none of its size)."""
+        n = matrix.shape[0]
+        same = [k for k, (_, d) in enumerate(self.kept) if len(d) == n]
+        if len(same) <= 1:
+            return same[0] if same else None
+        diag = np.asarray(matrix.diagonal(), dtype=np.float64)
+        return min(same, key=lambda k: float(np.linalg.norm(self.kept[k][1] - diag)))
 
     def __call__(self, matrix, rhs: np.ndarray) -> np.ndarray:
         self.counts["solves"] += 1
-        if self.factor is not None and self.size == matrix.shape[0]:
+        k = self._nearest(matrix)
+        if k is not None:
+            self.kept.append(self.kept.pop(k))
             x, iterations, ok = pcg_with(matrix, rhs, self.factor, self.tolerance, self.max_iterations)
             self.counts["cg_iterations"] += iterations
             if ok:
@@ -109,14 +132,15 @@ class ReusedFactor:
 class StageFactors:
     """One ReusedFactor per stiffness stage: the stages' systems differ by their ARAP weight (a factor 10), so a
     factor from one stage preconditions the other poorly (measured: gallop refactored 37 times in 94 solves
-    with one shared factor)."""
+    with one shared factor). slots: each ReusedFactor's."""
 
-    def __init__(self):
+    def __init__(self, slots: int = 1):
+        self.slots = slots
         self.by_stage: dict = {}
 
     def stage(self, key) -> ReusedFactor:
         if key not in self.by_stage:
-            self.by_stage[key] = ReusedFactor()
+            self.by_stage[key] = ReusedFactor(slots=self.slots)
         return self.by_stage[key]
 
     @property
@@ -128,6 +152,6 @@ class StageFactors:
         return out
 
     def last_factor(self, key):
-        """The factor of stage `key` (None if that stage never factored)."""
+        """The most recently used factor of stage `key` (None if that stage never factored)."""
         solver = self.by_stage.get(key)
         return None if solver is None else solver.factor

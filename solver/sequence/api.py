@@ -41,6 +41,8 @@ from .tracking import (
 from .trajectory import SequenceTransforms, TrajectoryTerm
 from .urshape import build_urshape
 
+TRACKING_FACTOR_SLOTS = 2
+"""Cholesky factors the tracking keeps per stage (solver.reused_factor.ReusedFactor's slots)."""
 REFIT_ENERGY_RATIO = 3.0
 """A tracked frame whose final energy exceeds this x the previous frame's is refit without extrapolation."""
 REFIT_MIN_PROGRESS = 0.01
@@ -128,7 +130,7 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
     tracked = [transforms]
     final_terms = [frame_terms(transforms, sample, src, targets[0], graph, params, lm_of(0))]
     steps_per_frame = [first_steps]
-    linear = StageFactors()
+    linear = StageFactors(slots=TRACKING_FACTOR_SLOTS)
     with Helper() as helper, Prefetch(target, count, start=1) as upcoming:
         tracked, targets, final_terms, steps_per_frame, refits = _track(
             src, graph, sample, params, upcoming, helper, linear, lm_of, progress, tracked, targets, final_terms,

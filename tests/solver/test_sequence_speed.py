@@ -118,3 +118,29 @@ def test_refinement_stops_when_the_nodes_stop_moving_as_a_whole():
     assert not _levelled_off(start, moved(1e-3, 2e-3), 1.0, 0.95, params)
     assert not _levelled_off(start, moved(1e-4, 2e-3), 1.0, 0.95, params.model_copy(update={"refine_rms_motion": None}))
     assert not _levelled_off(start, moved(1e-4, 2e-3), 1.0, 0.95, params.model_copy(update={"refine_tolerance": 0.0}))
+
+
+def test_reused_factor_with_two_slots_goes_back_to_the_older_factor():
+    from scipy import sparse
+
+    from solver.reused_factor import ReusedFactor
+
+    rng = np.random.default_rng(3)
+    n = 60
+
+    def spd(scale):
+        a = rng.normal(size=(n, n)) * scale
+        return a @ a.T + n * np.eye(n)
+
+    full, cropped = spd(1.0), spd(1.0) + np.diag(np.r_[np.full(n // 2, 40.0 * n), np.zeros(n - n // 2)])
+    counts = {}
+    for slots in (1, 2):
+        solve = ReusedFactor(tolerance=1e-10, max_iterations=25, slots=slots)
+        for kind in ("full", "full", "cropped", "full", "full", "cropped", "full"):
+            base = full if kind == "full" else cropped
+            matrix = sparse.csr_matrix(base + 0.02 * spd(0.3))
+            rhs = rng.normal(size=n)
+            np.testing.assert_allclose(matrix @ solve(matrix, rhs), rhs, atol=1e-8)
+        counts[slots] = solve.counts["factorizations"]
+    # one slot: every switch between the kinds refactors (1 + 4); two: each kind is factored once
+    assert counts == {1: 5, 2: 2}, counts
