@@ -43,9 +43,9 @@ class SequenceParams(BaseModel):
                     "noisy cow 2.02 -> 1.72, crane 0.041 -> 0.041, noisy crane 0.288 -> 0.298, gallop "
                     "0.68 -> 0.69, noisy gallop 1.18 -> 1.18.")
     tracking_rms_motion: float | None = Field(
-        5e-4, gt=0.0, lt=1.0,
+        5e-4, ge=1e-5, le=1e-2,
         description="A stage of a frame fit also ends after a step whose root-mean-square node motion is at most "
-                    "this (fraction of the diagonal, 1e-4 to 1e-2) and which lowered the energy by less than 1 % "
+                    "this (fraction of the diagonal, 1e-5 to 1e-2) and which lowered the energy by less than 1 % "
                     "(tracking.settled); None: only the registration's tests (energy change, largest node motion), "
                     "which noisy point clouds never pass. Measured (bench/SEQUENCES.md), None -> 5e-4: noisy crane "
                     "115 -> 97 Gauss-Newton steps over 15 frames, 0.295 -> 0.285 % mean error; gallop and cow "
@@ -85,7 +85,7 @@ class SequenceParams(BaseModel):
                     "pass (its nodes move < motion_tolerance), the noisy crane after 2 (its second pass lowers the "
                     "energy by 0.50 %); the cow's second pass lowers it by 0.62 %, the gallop's by 1.6 %.")
     refine_rms_motion: float | None = Field(
-        3e-4, gt=0.0, lt=1.0,
+        3e-4, ge=1e-5, le=1e-2,
         description="The refinement also stops after a pass whose root-mean-square node motion over all frames is at "
                     "most this (fraction of the diagonal, 1e-5 to 1e-2; not when refine_tolerance is 0); None: only "
                     "the energy and largest-motion tests. Measured (bench/SEQUENCES.md): the cropped crane's first "
