@@ -49,7 +49,7 @@ class SequenceParams(BaseModel):
                     "(tracking.settled); None: only the registration's tests (energy change, largest node motion), "
                     "which noisy point clouds never pass. Measured (bench/SEQUENCES.md), None -> 5e-4: noisy crane "
                     "115 -> 97 Gauss-Newton steps over 15 frames, 0.295 -> 0.285 % mean error; gallop and cow "
-                    "unchanged; 1e-3 takes 86 steps on the noisy crane but a noisy bent bar from 0.63 to 0.68 %.")
+                    "errors unchanged (the clean cow refits 2 more frames: 88 -> 103 steps); 1e-3 takes 86 steps on the noisy crane but a noisy bent bar from 0.63 to 0.68 %.")
     tracking_data_points: int = Field(
         3000, ge=100, le=10_000_000,
         description="Template points in the data term of each frame fit (a fixed subsample).")
