@@ -42,6 +42,14 @@ class SequenceParams(BaseModel):
                     "frames. Measured (0 -> 0.5, bench/SEQUENCES.md): elastic cow 0.60 -> 0.41 % mean error, "
                     "noisy cow 2.02 -> 1.72, crane 0.041 -> 0.041, noisy crane 0.288 -> 0.298, gallop "
                     "0.68 -> 0.69, noisy gallop 1.18 -> 1.18.")
+    tracking_rms_motion: float | None = Field(
+        5e-4, ge=1e-5, le=1e-2,
+        description="A stage of a frame fit also ends after a step whose root-mean-square node motion is at most "
+                    "this (fraction of the diagonal, 1e-5 to 1e-2) and which lowered the energy by less than 1 % "
+                    "(tracking.settled); None: only the registration's tests (energy change, largest node motion), "
+                    "which noisy point clouds never pass. Measured (bench/SEQUENCES.md), None -> 5e-4: noisy crane "
+                    "115 -> 97 Gauss-Newton steps over 15 frames, 0.295 -> 0.285 % mean error; gallop and cow "
+                    "errors unchanged (the clean cow refits 2 more frames: 88 -> 103 steps); 1e-3 takes 86 steps on the noisy crane but a noisy bent bar from 0.63 to 0.68 %.")
     tracking_data_points: int = Field(
         3000, ge=100, le=10_000_000,
         description="Template points in the data term of each frame fit (a fixed subsample).")
@@ -76,6 +84,14 @@ class SequenceParams(BaseModel):
                     "takes refine_iterations passes. Measured (bench/SEQUENCES.md): the clean crane stops after 1 "
                     "pass (its nodes move < motion_tolerance), the noisy crane after 2 (its second pass lowers the "
                     "energy by 0.50 %); the cow's second pass lowers it by 0.62 %, the gallop's by 1.6 %.")
+    refine_rms_motion: float | None = Field(
+        3e-4, ge=1e-5, le=1e-2,
+        description="The refinement also stops after a pass whose root-mean-square node motion over all frames is at "
+                    "most this (fraction of the diagonal, 1e-5 to 1e-2; not when refine_tolerance is 0); None: only "
+                    "the energy and largest-motion tests. Measured (bench/SEQUENCES.md): the cropped crane's first "
+                    "pass moves its nodes by 0.24e-3 RMS (largest 1.8e-3, near the cropped parts) and its second "
+                    "lowers the energy by 0.02 %: 2 -> 1 passes, 0.050 % either way; the smallest RMS motion of a "
+                    "pass the gallop and cow take is 0.42e-3.")
     refine_solver: Literal["auto", "direct", "pcg"] = Field(
         "auto",
         description="Linear solver of the joint system: one sparse Cholesky of the whole ('direct'), or conjugate "
