@@ -77,9 +77,12 @@ def test_request_limits_landmarks_and_parameter_ranges(tmp_path):
         assert (await client.post("/v1/jobs", content=b"{" + b" " * 5000 + b"}",
                                   headers={"content-type": "application/json"})).status_code == 413
         for field, value in (("max_iterations", 10**6), ("node_count", 10**7), ("stiffness_stages", 1000),
-                             ("max_data_points", 10**9), ("node_spacing", 0), ("tolerance", 2)):
+                             ("max_data_points", 10**9), ("node_spacing", 0), ("tolerance", 2),
+                             ("arap_robust_strain", 0), ("arap_robust_strain", -1)):
             r = await client.post("/v1/jobs", json={**base, "params": {field: value}})
             assert r.status_code == 422 and field in r.text, (field, r.text)
+        r = await client.post("/v1/jobs", json={**base, "params": {**FAST, "arap_robust_strain": None}})
+        assert r.status_code == 202, r.text          # null: least-squares ARAP
 
     run_app(tmp_path, scenario, max_landmarks=2, max_request_bytes=4096)
 
