@@ -72,8 +72,10 @@ def _inputs(case: Case):
 
 
 def study(case: Case, params: dict, landmark_counts: list[int]) -> dict:
+    """The split for `case` registered as the benchmark does (with the case's own landmarks, if any), then with
+    each count of exact landmarks instead."""
     src, tgt = _inputs(case)
-    row = _split_row(case, solver.register(src, tgt, params).vertices)
+    row = _split_row(case, solver.register(src, tgt, params, landmarks=case.landmarks).vertices)
     for count in landmark_counts:
         if count <= 0:
             continue
@@ -109,7 +111,7 @@ def _split_row(case: Case, vertices: np.ndarray) -> dict:
         "over_normal": float(normal[over].mean()) if over.any() else 0.0,
         "over_tangential": float(tangential[over].mean()) if over.any() else 0.0,
         "stretch_over": float(stretch[over].mean()) if over.any() else 0.0,
-        "stretch_rest": float(stretch[~over].mean()), "landmarks": {},
+        "stretch_rest": float(stretch[~over].mean()) if (~over).any() else 0.0, "landmarks": {},
     }
 
 
@@ -130,7 +132,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[1].parent / "shared" / "data")
     ap.add_argument("--cases", nargs="*", default=list(DEFAULT_CASES), help="case names or fnmatch patterns")
-    ap.add_argument("--params", default=None, help="RegistrationParams as JSON")
+    ap.add_argument("--params", default=None,
+                    help="RegistrationParams as JSON; with --sequence, SequenceParams (pair fields go under "
+                         "\"registration\")")
     ap.add_argument("--landmarks", default="50,200", help="comma-separated exact landmark counts (0: none)")
     ap.add_argument("--sequence", default=None, help="a bench.sequences animation (crane, gallop, cow) instead")
     ap.add_argument("--variant", default="clean", help="with --sequence: clean, noise or crop")

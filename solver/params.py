@@ -128,8 +128,8 @@ class RegistrationParams(BaseModel):
                     "are reweighted by a Cauchy kernel on their mismatch (IRLS, at every Gauss-Newton step), "
                     "with this strain times the node spacing as the scale: edges that must bend or stretch much "
                     "more than this count less, so the deformation concentrates at joints instead of spreading "
-                    "over (and sliding along) whole limbs. None: plain least squares (better for shapes that "
-                    "stretch smoothly all over, like the elastic cow; regularizer='elastic' is better still).")
+                    "over (and sliding along) whole limbs. None: plain least squares (better on a strong uneven "
+                    "stretch, like the elastic cow's frames 2 to 8; regularizer='elastic' is better still there).")
     stiffness_start: float = Field(
         10.0, gt=0.0, le=1e8, description="Regularizer weight in the first (stiffest) stage.")
     stiffness_end: float = Field(

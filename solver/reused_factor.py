@@ -81,8 +81,8 @@ class ReusedFactor:
     """solve(matrix, rhs): CG preconditioned by the factor of an earlier matrix; refactors when that is stale.
 
     slots : factors kept (of the most recent matrices that needed one). With more than one, each solve takes the
-            factor whose matrix diagonal is nearest the current one (relative 2-norm), and a refactor replaces the
-            least recently used. Sequence tracking keeps 2: a cropped frame between full ones needs its own factor,
+            factor whose matrix diagonal is nearest the current one (2-norm of the difference), and a refactor
+            replaces the factor that just failed, else the least recently used. Sequence tracking keeps 2: a cropped frame between full ones needs its own factor,
             and the full frames after it go back to theirs instead of refactoring again (measured on the cropped
             crane: 12 -> 3 factorizations while tracking, the same results to 4 digits).
     counts: "factorizations", "cg_iterations", "solves".
@@ -125,6 +125,8 @@ class ReusedFactor:
             self.counts["cg_iterations"] += iterations
             if ok:
                 return x
+            if len(self.kept) >= self.slots:
+                self.kept.pop()    # slots full: the factor that just failed makes room, the other one stays
         self.refactor(matrix)
         return self.factor(rhs)
 

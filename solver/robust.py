@@ -6,7 +6,8 @@ Gauss-Newton step already re-matches, so the loop is IRLS as it stands). With sc
 
     welsch         ρ(d) = σ² (1 - exp(-d²/2σ²)),     w(d) = exp(-d²/2σ²)
     geman_mcclure  ρ(d) = (d²/2) / (1 + d²/σ²),      w(d) = 1 / (1 + d²/σ²)²
-    cauchy         ρ(d) = (σ²/2) log(1 + d²/σ²),     w(d) = 1 / (1 + d²/σ²)
+    cauchy         ρ(d) = (σ²/2) log(1 + d²/σ²),     w(d) = 1 / (1 + d²/σ²)   (for the ARAP edges only; not a
+                                                         robust_kernel choice)
 
 The weights multiply the match weights, after the hard rejections (distance, normals,
 boundary, many-to-one), which still remove what is clearly wrong.

@@ -80,7 +80,8 @@ class SequenceParams(BaseModel):
     refine_tolerance: float = Field(
         0.006, ge=0.0, le=1.0,
         description="The refinement stops before refine_iterations passes when a pass lowered the energy by less "
-                    "than this fraction, or moved no node by more than registration.motion_tolerance; 0 always "
+                    "than this fraction, or moved no node by more than registration.motion_tolerance, or moved the nodes by at "
+                    "most refine_rms_motion in root-mean-square; 0 always "
                     "takes refine_iterations passes. Measured (bench/SEQUENCES.md): the clean crane stops after 1 "
                     "pass (its nodes move < motion_tolerance), the noisy crane after 2 (its second pass lowers the "
                     "energy by 0.50 %); the cow's second pass lowers it by 0.62 %, the gallop's by 1.6 %.")

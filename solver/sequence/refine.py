@@ -66,7 +66,9 @@ def _levelled_off(start: SequenceTransforms, end: SequenceTransforms, before: fl
     """A pass ends the refinement when its step lowered the energy by less than params.refine_tolerance
     (relative), or moved no node by more than registration.motion_tolerance (the pair registration's tests), or
     moved the nodes of all frames by at most params.refine_rms_motion in root-mean-square (a few poorly constrained
-    nodes, e.g. where a frame is cropped, keep the largest motion above motion_tolerance)."""
+    nodes, e.g. where a frame is cropped, keep the largest motion above motion_tolerance). Pooled over all frames,
+    like the relative energy test: a long sequence with one frame still moving can stop (the per-frame maximum
+    instead kept the cropped crane at 2 passes, 5.2 -> 4.8 frames/s, errors the same to 0.001 %)."""
     if params.refine_tolerance <= 0:
         return False
     moved = np.concatenate([b.translations - a.translations for a, b in zip(start.frames, end.frames)])

@@ -74,15 +74,18 @@ def test_settled_needs_small_motion_and_a_small_energy_drop():
     assert not settled(np.zeros((0, 3)), 1.0, 1.0, 1e-3)
 
 
-def test_settled_stages_take_fewer_steps_on_noisy_frames_at_no_loss(bar):
+@pytest.mark.parametrize("first_frame, margin", [("least squares", 0.02), ("default", 0.05)])
+def test_settled_stages_take_fewer_steps_on_noisy_frames_at_little_loss(bar, first_frame, margin):
+    """tracking_rms_motion on a noisy bent bar, with the first frame registered by least-squares ARAP (as when the
+    rule was tuned; measured 50 -> 48 steps, 0.632 -> 0.624 %, tracked 0.647 %) and by the default robust ARAP
+    (measured 50 -> 49 steps, 0.615 -> 0.653 %: on this bar the rule moves the error by up to +0.04 %; on the
+    crane, gallop and cow benchmarks by at most 0.003 % or for the better, bench/SEQUENCES.md)."""
     truth = [bend(bar.vertices, a) if a > 0 else bar.vertices.copy() for a in np.linspace(0.0, 0.4, 8)]
     frames = [add_noise(resample(trimesh.Trimesh(v, bar.faces, process=False), 3 * len(v), seed=t), 0.005, seed=t)
               for t, v in enumerate(truth)]
+    first = solver.RegistrationParams(arap_robust_strain=None if first_frame == "least squares" else 0.3)
+    assert first_frame == "least squares" or first == solver.RegistrationParams()
     runs = {}
-    # the first frame's registration with least-squares ARAP, as when the rule was measured: with the default
-    # robust ARAP the first frame differs a little and the sequence with it (measured 50 -> 49 steps, 0.615 ->
-    # 0.653 %: on this noisy bar the rule's effect on the error is within +-0.04 %)
-    first = solver.RegistrationParams(arap_robust_strain=None)
     for rms in (None, solver.SequenceParams().tracking_rms_motion):
         result = solver.register_sequence(bar, frames, solver.SequenceParams(keep_tracking=True, registration=first,
                                                                              tracking_rms_motion=rms))
@@ -90,9 +93,8 @@ def test_settled_stages_take_fewer_steps_on_noisy_frames_at_no_loss(bar):
         tracked = np.mean([error_percent(f.tracked_vertices, g).mean() for f, g in zip(result.frames, truth)])
         runs[rms] = (result.timings["tracking_solves"], err, tracked)
     (steps_all, err_all, _), (steps, err, tracked) = runs[None], runs[5e-4]
-    # measured: 50 -> 48 steps, 0.632 -> 0.624 % (tracked 0.647 %)
     assert steps < steps_all, runs
-    assert err < err_all + 0.02, runs
+    assert err < err_all + margin, runs
     assert err < tracked < 0.75, runs
 
 
@@ -148,3 +150,27 @@ def test_reused_factor_with_two_slots_goes_back_to_the_older_factor():
         counts[slots] = solve.counts["factorizations"]
     # one slot: every switch between the kinds refactors (1 + 4); two: each kind is factored once
     assert counts == {1: 5, 2: 2}, counts
+
+
+def test_reused_factor_replaces_the_factor_that_failed():
+    """A, B, then A2 (near A's diagonal, but A's factor no longer preconditions it): A2's new factor takes A's
+    slot and B's stays, so B again needs no factorization (3 in all; evicting B instead gave 4)."""
+    from scipy import sparse
+
+    from solver.reused_factor import ReusedFactor
+
+    rng = np.random.default_rng(5)
+    n = 60
+    a = rng.normal(size=(n, n))
+    full = a @ a.T + n * np.eye(n)
+    other = full + np.diag(np.r_[np.full(n // 2, 40.0 * n), np.zeros(n - n // 2)])
+    shake = rng.normal(size=(n, n)) * 2.5
+    shake = np.triu(shake, 1) + np.triu(shake, 1).T                  # symmetric, zero diagonal: same diagonal
+    changed = full + shake
+    assert np.linalg.eigvalsh(changed).min() > 0
+    solve = ReusedFactor(tolerance=1e-10, max_iterations=10, slots=2)
+    for matrix in (full, other, changed, other):
+        matrix = sparse.csr_matrix(matrix)
+        rhs = rng.normal(size=n)
+        np.testing.assert_allclose(matrix @ solve(matrix, rhs), rhs, atol=1e-8)
+    assert solve.counts["factorizations"] == 3, solve.counts
