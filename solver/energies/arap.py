@@ -49,17 +49,17 @@ class ArapTerm:
         rest = transforms.nodes[l] - transforms.nodes[j]
         return np.einsum("eij,ej->ei", transforms.rotations[j], rest)
 
+    def _mismatch(self, transforms: NodeTransforms, arms: np.ndarray) -> np.ndarray:
+        """(E, 3) a_jl + x_j - x_l with x = g + t: the unscaled residual of every edge, for its arms (E, 3)."""
+        return edge_mismatch_vectors(self.edges, arms, transforms)
+
     def residuals(self, transforms: NodeTransforms) -> np.ndarray:
-        j, l = self.edges[:, 0], self.edges[:, 1]
-        arms = self._arms(transforms)
-        nodes, t = transforms.nodes, transforms.translations
-        return self._weighted(self.scale * (arms + nodes[j] + t[j] - nodes[l] - t[l])).ravel()
+        return self._weighted(self.scale * self._mismatch(transforms, self._arms(transforms))).ravel()
 
     def linearize(self, transforms: NodeTransforms):
         j, l = self.edges[:, 0], self.edges[:, 1]
         arms = self._arms(transforms)
-        nodes, t = transforms.nodes, transforms.translations
-        r = self._weighted(self.scale * (arms + nodes[j] + t[j] - nodes[l] - t[l])).ravel()
+        r = self._weighted(self.scale * self._mismatch(transforms, arms)).ravel()
         e = len(self.edges)
         eye = np.broadcast_to(np.eye(3), (e, 3, 3))
         blocks = self._weighted(np.concatenate([-skew(arms), eye, -eye], axis=2) * self.scale)   # (E, 3, 9)
@@ -78,9 +78,15 @@ class ArapTerm:
         return (jt @ jac).tocsr(), jt @ r, float(r @ r)
 
 
+def edge_mismatch_vectors(edges: np.ndarray, arms: np.ndarray, transforms: NodeTransforms) -> np.ndarray:
+    """(E, 3) a_jl + x_j - x_l, x = g + t: where node j's transform puts node l, minus where l's own puts it."""
+    j, l = edges[:, 0], edges[:, 1]
+    nodes, t = transforms.nodes, transforms.translations
+    return arms + nodes[j] + t[j] - nodes[l] - t[l]       # this order of sums, as the terms always had
+
+
 def arap_edge_mismatch(edges: np.ndarray, transforms: NodeTransforms) -> np.ndarray:
     """(E,) ‖R_j (g_l - g_j) + g_j + t_j - (g_l + t_l)‖: how far node j's transform misplaces node l."""
     j, l = edges[:, 0], edges[:, 1]
     arms = np.einsum("eij,ej->ei", transforms.rotations[j], transforms.nodes[l] - transforms.nodes[j])
-    t = transforms.translations
-    return np.linalg.norm(arms + transforms.nodes[j] + t[j] - transforms.nodes[l] - t[l], axis=1)
+    return np.linalg.norm(edge_mismatch_vectors(edges, arms, transforms), axis=1)

@@ -84,10 +84,8 @@ class _OnPattern:
 
     def pattern_values(self, transforms: NodeTransforms):
         """JᵀJ as pattern entries, Jᵀr and r·r."""
-        j, l = self.edges[:, 0], self.edges[:, 1]
         arms = self._arms(transforms)
-        nodes, t = transforms.nodes, transforms.translations
-        residuals = self.scale * (arms + nodes[j] + t[j] - nodes[l] - t[l])
+        residuals = self.scale * self._mismatch(transforms, arms)
         return self.pattern.values(self.scale, arms, residuals)
 
     def normal_equations(self, transforms: NodeTransforms):
