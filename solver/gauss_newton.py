@@ -38,14 +38,16 @@ class LMState:
 
 
 def lm_step(terms, transforms: NodeTransforms, state: LMState,
-            solve=solve_spd) -> tuple[NodeTransforms, float, float]:
+            solve=solve_spd, assemble=normal_equations_all) -> tuple[NodeTransforms, float, float]:
     """Take one accepted LM step (or none, if no retry lowers the energy).
 
     solve : callable(matrix (n, n) sparse SPD, rhs (n,)) -> (n,), the linear solver
+    assemble : callable(terms, transforms) -> (JᵀJ, Jᵀr, r·r): normal_equations_all, or
+               solver.energies.normal_operator_all for a solver that takes a NormalOperator (reused_factor)
     Returns (new transforms, energy before, energy after).
     """
     t0 = time.perf_counter()
-    hess, grad, energy0 = normal_equations_all(terms, transforms)
+    hess, grad, energy0 = assemble(terms, transforms)
     diag = hess.diagonal()
     floor = DIAG_FLOOR * max(float(diag.mean()), 1e-300)
     t1 = time.perf_counter()

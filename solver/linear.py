@@ -11,6 +11,8 @@ import numpy as np
 from scipy import sparse
 from scipy.sparse import linalg as splinalg
 
+from .energies.operator import as_matrix
+
 try:  # optional: a real sparse Cholesky
     from cholespy import CholeskySolverD, MatrixType  # type: ignore
 
@@ -20,7 +22,9 @@ except ImportError:  # pragma: no cover - depends on the environment
 
 
 def solve_spd(matrix: sparse.spmatrix, rhs: np.ndarray, backend: str = "auto") -> np.ndarray:
-    """x with matrix @ x = rhs, for a symmetric positive-definite sparse matrix (n, n)."""
+    """x with matrix @ x = rhs, for a symmetric positive-definite sparse matrix (n, n) (or a
+    solver.energies.NormalOperator, assembled here)."""
+    matrix = as_matrix(matrix)
     if backend == "auto":
         backend = "cholespy" if HAVE_CHOLESPY else "splu"
     if backend == "cholespy":

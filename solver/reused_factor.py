@@ -19,6 +19,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import sparse
 
+from .energies.operator import as_matrix
 from .linear import HAVE_CHOLESPY
 
 REUSE_TOLERANCE = 1e-4
@@ -30,7 +31,9 @@ REUSE_MAX_ITERATIONS = 25
 
 
 def factor_spd(matrix: sparse.spmatrix):
-    """A callable rhs (n,) -> (n,) solving with the sparse Cholesky (or LU) factorization of `matrix` (n, n)."""
+    """A callable rhs (n,) -> (n,) solving with the sparse Cholesky (or LU) factorization of `matrix` (n, n)
+    (a sparse matrix, or a solver.energies.NormalOperator, assembled for it)."""
+    matrix = as_matrix(matrix)
     if HAVE_CHOLESPY:
         from cholespy import CholeskySolverD, MatrixType  # type: ignore
         coo = sparse.coo_matrix(matrix)
@@ -48,7 +51,8 @@ def factor_spd(matrix: sparse.spmatrix):
 
 
 def pcg_with(matrix, rhs: np.ndarray, precondition, tolerance: float, max_iterations: int, start=None):
-    """Preconditioned CG on matrix @ x = rhs (matrix SPD, (n, n)); precondition: callable r -> M⁻¹ r.
+    """Preconditioned CG on matrix @ x = rhs (matrix SPD, (n, n): anything with `@`, e.g. a NormalOperator);
+    precondition: callable r -> M⁻¹ r.
 
     Starts from `start` (default M⁻¹ rhs). Returns x, iterations taken and whether ‖r‖ ≤ tolerance ‖b‖.
     """

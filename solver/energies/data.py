@@ -30,7 +30,8 @@ import numpy as np
 from scipy import sparse
 
 from ..affine import AFFINE_DOF
-from ..deformation import DOF, NodeTransforms
+from ..deformation import DOF, NodeTransforms, skew
+from .operator import FactoredPart, NormalOperator, block_metrics, metric_product
 
 
 class PointPairTerm:
@@ -139,22 +140,48 @@ class PointPairTerm:
             shape=(4 * pairs, 3 * len(self.points)))
         return r, (mix @ b).tocsr()
 
-    def normal_equations(self, transforms: NodeTransforms):
-        """JᵀJ (6M, 6M), Jᵀr (6M,) and r·r, assembled as Bᵀ Q B and Bᵀ Q (f - c)."""
+    def _metrics(self, transforms: NodeTransforms):
+        """arms (U, K, 3), the per-point metrics Q (U, 3, 3), Q (f - c) summed per point (U, 3), and r·r."""
         arms, p = self._deformed(transforms)
-        b = self._jacobian(transforms, arms)
         u = len(self.points)
         diff = p[self.pair_point] - self.targets                                 # (P, 3)
-        nn = np.einsum("pi,pj->pij", self.normals, self.normals)
-        metric = self.plane_weight[:, None, None] * nn + self.point_weight[:, None, None] * np.eye(3)
+        scaled = self.plane_weight[:, None] * self.normals                       # α n
+        metric = scaled[:, :, None] * self.normals[:, None, :]                    # α n nᵀ + β I
+        metric[:, [0, 1, 2], [0, 1, 2]] += self.point_weight[:, None]
+        metric_diff = (metric @ diff[:, :, None])[:, :, 0]                        # (P, 3)
         q = _sum_by(self.pair_point, metric.reshape(-1, 9), u).reshape(u, 3, 3)
-        qr = _sum_by(self.pair_point, np.einsum("pij,pj->pi", metric, diff), u)    # (U, 3)
-        energy = float(np.einsum("pi,pij,pj->", diff, metric, diff))
-        rows = np.repeat(np.arange(3 * u), 3)
-        cols = (3 * np.arange(u)[:, None, None] + np.zeros((1, 3, 1), dtype=np.int64) + np.arange(3)).ravel()
-        qmat = sparse.csr_matrix((q.ravel(), (rows, cols)), shape=(3 * u, 3 * u))
-        bt = b.T.tocsr()
-        return (bt @ (qmat @ b)).tocsr(), bt @ qr.ravel(), energy
+        qr = _sum_by(self.pair_point, metric_diff, u)                             # (U, 3)
+        energy = float(np.einsum("pi,pi->", diff, metric_diff))
+        return arms, q, qr, energy
+
+    def normal_equations(self, transforms: NodeTransforms):
+        """JᵀJ (6M, 6M), Jᵀr (6M,) and r·r, assembled as Bᵀ Q B and Bᵀ Q (f - c)."""
+        arms, q, qr, energy = self._metrics(transforms)
+        b = self._jacobian(transforms, arms)
+        return metric_product(b, q), b.T @ qr.ravel(), energy
+
+    def normal_operator(self, transforms: NodeTransforms):
+        """normal_equations with JᵀJ as a NormalOperator (Bᵀ Q B kept factored: products with vectors, its
+        diagonal, assembled on demand; solver.energies.operator), Jᵀr and r·r."""
+        arms, q, qr, energy = self._metrics(transforms)
+        b = self._jacobian(transforms, arms)
+        if getattr(transforms, "dof", DOF) == DOF:
+            diagonal = self._diagonal(arms, q)
+        else:
+            diagonal = np.asarray(b.multiply(block_metrics(q) @ b).sum(axis=0)).ravel()
+        part = FactoredPart(b, q, diagonal)
+        return NormalOperator(b.shape[1], (part,)), b.T @ qr.ravel(), energy
+
+    def _diagonal(self, arms: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """diag(Bᵀ Q B) (6M,) for rotation nodes: per point u and blend node j with weight w, the ω entries
+        w² s_cᵀ Q s_c for the columns s_c = e_c × a of -[a]×, and the t entries w² Q_cc."""
+        w2 = self.point_weights ** 2                                                # (U, K)
+        s = -skew(arms)                                                             # (U, K, 3, 3): [.., d, c]
+        omega = (s * (q[:, None] @ s)).sum(axis=2) * w2[:, :, None]                  # Σ_de s_dc Q_de s_ec
+        trans = np.diagonal(q, axis1=1, axis2=2)[:, None, :] * w2[:, :, None]        # (U, K, 3)
+        values = np.concatenate([omega, trans], axis=2)                             # (U, K, 6)
+        cols = self.point_nodes[:, :, None] * DOF + np.arange(DOF)
+        return np.bincount(cols.ravel(), weights=values.ravel(), minlength=DOF * self.num_nodes)
 
 
 def _sum_by(index: np.ndarray, values: np.ndarray, size: int) -> np.ndarray:

@@ -20,9 +20,10 @@ from scipy.spatial import cKDTree
 
 from ..correspondence import Matches, backward_matches, forward_matches
 from ..deformation import NodeTransforms
-from ..energies import ArapTerm, PointPairTerm, normal_equations_all
+from ..energies import ArapTerm, PointPairTerm, normal_equations_all, normal_operator_all
 from ..gauss_newton import LMState, lm_step
 from ..graph import DeformationGraph
+from ..reused_factor import ReusedFactor
 from ..registration import _data_term, _landmark_term, _match, _Source
 from ..target import PreparedTarget, prepare_target, thin
 from .arap_pattern import ArapPattern, PatternArapTerm, PatternPoseArapTerm, PatternSum
@@ -106,20 +107,25 @@ def split_by_points(term: PointPairTerm, parts: int) -> list[PointPairTerm]:
 class TwoThreadTerms:
     """A frame's terms as one term whose normal equations are summed on two threads: the data term split in
     two by its points (split_by_points), the first half on this thread, the second half with the other terms
-    (summed on the ARAP pattern, arap_pattern.PatternSum, when `pattern` is given) on the helper's. Residuals
-    and energies are the terms' own."""
+    (summed on the ARAP pattern, arap_pattern.PatternSum, when `pattern` is given) on the helper's; the same
+    split for JᵀJ as a NormalOperator (normal_operator). Residuals and energies are the terms' own."""
 
     def __init__(self, terms: list, helper, pattern=None):
-        data, *rest = terms
-        first, second = split_by_points(data, 2)
-        others = [PatternSum(rest, pattern)] if pattern is not None and rest else rest
-        self.groups = [[first], [second] + others]
+        self.data, *rest = terms
+        self.others = [PatternSum(rest, pattern)] if pattern is not None and rest else rest
         self.terms = terms
         self.helper = helper
 
     def normal_equations(self, transforms: NodeTransforms):
-        pending = self.helper.submit(normal_equations_all, self.groups[1], transforms)
-        hess, grad, energy = normal_equations_all(self.groups[0], transforms)
+        return self._on_two_threads(normal_equations_all, transforms)
+
+    def normal_operator(self, transforms: NodeTransforms):
+        return self._on_two_threads(normal_operator_all, transforms)
+
+    def _on_two_threads(self, assemble, transforms: NodeTransforms):
+        first, second = split_by_points(self.data, 2)
+        pending = self.helper.submit(assemble, [second] + self.others, transforms)
+        hess, grad, energy = assemble([first], transforms)
         h, g, e = pending.result()
         return hess + h, grad + g, energy + e
 
@@ -186,8 +192,10 @@ def fit_frame(transforms: NodeTransforms, sample: DataSample, src: _Source, tgt:
             before = transforms.translations
             stage_solve = solve.stage(stiffness) if hasattr(solve, "stage") else solve
             step_terms = terms if helper is None or len(terms) < 2 else [TwoThreadTerms(terms, helper, sample.arap)]
-            transforms, start_energy, energy = lm_step(step_terms, transforms, state,
-                                                       **({} if stage_solve is None else {"solve": stage_solve}))
+            # with a reused factor the data term's JᵀJ stays factored (CG needs only products with it)
+            solver_args = ({} if stage_solve is None else {"solve": stage_solve} if not isinstance(stage_solve, ReusedFactor)
+                           else {"solve": stage_solve, "assemble": normal_operator_all})
+            transforms, start_energy, energy = lm_step(step_terms, transforms, state, **solver_args)
             steps += 1
             history.append(energy)
             moved = transforms.translations - before

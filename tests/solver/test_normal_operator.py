@@ -1,0 +1,89 @@
+"""NormalOperator (JᵀJ with the data terms kept factored) against the assembled normal equations, and the
+Gauss-Newton step on a reused factor with it against the step on the assembled matrix."""
+import numpy as np
+import pytest
+from scipy import sparse
+
+from solver.deformation import NodeTransforms, rodrigues
+from solver.energies import ArapTerm, NormalOperator, PointPairTerm, normal_equations_all, normal_operator_all
+from solver.gauss_newton import LMState, lm_step
+from solver.linear import solve_spd
+from solver.reused_factor import ReusedFactor, factor_spd
+
+
+def _problem(seed=0, m=12, p=120, k=4):
+    rng = np.random.default_rng(seed)
+    nodes = rng.normal(size=(m, 3))
+    transforms = NodeTransforms(nodes, rodrigues(rng.normal(size=(m, 3)) * 0.3), rng.normal(size=(m, 3)) * 0.1)
+    points = rng.normal(size=(p, 3))
+    point_nodes = np.stack([rng.choice(m, k, replace=False) for _ in range(p)])
+    weights = rng.random((p, k))
+    weights /= weights.sum(1, keepdims=True)
+    pairs = 2 * p
+    normals = rng.normal(size=(pairs, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    data = PointPairTerm(points, point_nodes, weights, rng.integers(0, p, pairs),
+                         points[rng.integers(0, p, pairs)] + 0.05 * rng.normal(size=(pairs, 3)), normals,
+                         rng.random(pairs), 0.1 * rng.random(pairs), m)
+    edges = np.array([(i, j) for i in range(m) for j in range(m) if i != j and rng.random() < 0.4])
+    return rng, transforms, [data, ArapTerm(edges, weight=0.5, spacing=0.7, num_nodes=m)]
+
+
+def test_operator_of_all_terms_matches_the_assembled_sum():
+    rng, transforms, terms = _problem()
+    hess, grad, energy = normal_equations_all(terms, transforms)
+    operator, grad_op, energy_op = normal_operator_all(terms, transforms)
+    assert isinstance(operator, NormalOperator) and len(operator.parts) == 1
+    x = rng.normal(size=hess.shape[0])
+    np.testing.assert_allclose(operator @ x, hess @ x, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(operator.diagonal(), hess.diagonal(), rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(operator.tocsr().toarray(), hess.toarray(), atol=1e-12)
+    np.testing.assert_allclose(grad_op, grad, atol=1e-12)
+    assert energy_op == pytest.approx(energy, rel=1e-12)
+
+
+def test_operator_sums():
+    """A diagonal matrix goes into the operator's diagonal, other sparse matrices into its matrix; operators add."""
+    rng, transforms, terms = _problem(1)
+    operator, _, _ = normal_operator_all(terms[:1], transforms)
+    n = operator.shape[0]
+    d = rng.random(n)
+    other = sparse.random(n, n, density=0.05, random_state=2, format="csr")
+    other = other + other.T
+    dense = operator.tocsr().toarray()
+    x = rng.normal(size=n)
+    damped = operator + sparse.diags(d, format="csr")
+    assert damped.matrix is None and damped.parts == operator.parts
+    np.testing.assert_allclose(damped @ x, dense @ x + d * x, atol=1e-12)
+    np.testing.assert_allclose((other + operator) @ x, dense @ x + other @ x, atol=1e-12)
+    np.testing.assert_allclose((operator + operator).diagonal(), 2 * np.diag(dense), atol=1e-12)
+    with pytest.raises(ValueError):
+        operator + sparse.eye(n + 1, format="csr")
+
+
+def test_solvers_take_an_operator():
+    rng, transforms, terms = _problem(2)
+    operator, grad, _ = normal_operator_all(terms, transforms)
+    damped = operator + sparse.diags(np.full(operator.shape[0], 1e-3), format="csr")
+    expected = np.linalg.solve(damped.tocsr().toarray(), grad)
+    np.testing.assert_allclose(solve_spd(damped, grad), expected, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(factor_spd(damped)(grad), expected, rtol=1e-8, atol=1e-10)
+
+
+def test_lm_steps_on_a_reused_factor_match_the_assembled_ones():
+    """Five Gauss-Newton steps with the data term kept factored (CG on a reused factor) against the same steps on
+    the assembled matrix: the same energies to CG's tolerance, and the factor is built from the operator."""
+    _, start, terms = _problem(3)
+    runs = {}
+    for name, assemble in (("assembled", normal_equations_all), ("operator", normal_operator_all)):
+        transforms, state, solver = start.copy(), LMState(), ReusedFactor(tolerance=1e-10, max_iterations=200)
+        energies = []
+        for _ in range(5):
+            transforms, _, energy = lm_step(terms, transforms, state, solve=solver, assemble=assemble)
+            energies.append(energy)
+        runs[name] = (energies, transforms, solver.counts)
+    (e_a, t_a, c_a), (e_o, t_o, c_o) = runs["assembled"], runs["operator"]
+    np.testing.assert_allclose(e_o, e_a, rtol=1e-8)
+    np.testing.assert_allclose(t_o.translations, t_a.translations, atol=1e-8)
+    assert e_o[-1] < 0.5 * e_o[0]
+    assert c_o["factorizations"] == c_a["factorizations"] >= 1 and c_o["cg_iterations"] > 0
