@@ -43,9 +43,10 @@ class ArapPattern:
         # the blocks that vary with the arms: (0,0) |a|²I - aaᵀ, (0,1) [a]×, (0,2) -[a]×, (1,0) -[a]×, (2,0) [a]×
         self._varying = np.concatenate([position[:, a, b].ravel() for a, b in ((0, 0), (0, 1), (0, 2), (1, 0), (2, 0))])
         # the constant ones: (1,1) I, (1,2) -I, (2,1) -I, (2,2) I
-        eye = np.broadcast_to(np.eye(3), (e, 3, 3)).ravel()
-        self._constant = sum(sign * np.bincount(position[:, a, b].ravel(), weights=eye, minlength=len(keys))
-                             for (a, b), sign in (((1, 1), 1.0), ((1, 2), -1.0), ((2, 1), -1.0), ((2, 2), 1.0)))
+        blocks = ((1, 1), (1, 2), (2, 1), (2, 2))
+        self._constant_position = np.concatenate([position[:, a, b].reshape(e, 9) for a, b in blocks], axis=1)
+        self._constant_value = np.concatenate([sign * np.eye(3).ravel() for sign in (1.0, -1.0, -1.0, 1.0)])  # (36,)
+        self._constant = self._constants(None)
         self._grad_index = np.concatenate([(DOF * j[:, None] + np.arange(6)), DOF * l[:, None] + 3 + np.arange(3)],
                                           axis=1).ravel()                         # (E * 9,)
         self.edges = edges
@@ -64,15 +65,29 @@ class ArapPattern:
         data, grad, energy = self.values(scale, arms, residuals)
         return self.matrix(data), grad, energy
 
-    def values(self, scale: float, arms: np.ndarray, residuals: np.ndarray):
-        """normal_equations with JᵀJ as its pattern entries (nnz,)."""
+    def _constants(self, edge_weights: np.ndarray | None) -> np.ndarray:
+        """The arm-independent entries (the ±I blocks), each edge's times its weight (E,) when given."""
+        values = np.broadcast_to(self._constant_value, self._constant_position.shape)
+        if edge_weights is not None:
+            values = values * edge_weights[:, None]
+        return np.bincount(self._constant_position.ravel(), weights=values.ravel(), minlength=len(self.indices))
+
+    def values(self, scale: float, arms: np.ndarray, residuals: np.ndarray, edge_weights: np.ndarray | None = None):
+        """normal_equations with JᵀJ as its pattern entries (nnz,). With edge_weights w (E,), edge e's rows of J
+        are scaled by √w_e (ArapTerm's edge weights): its JᵀJ block by w_e, its Jᵀr by √w_e, and `residuals`
+        are the weighted ones."""
         cross = skew(arms)                                                        # (E, 3, 3)
         top = -cross @ cross                                                      # [a]×ᵀ[a]× = |a|² I - a aᵀ
+        if edge_weights is not None:
+            cross = cross * edge_weights[:, None, None]
+            top = top * edge_weights[:, None, None]
         varying = np.concatenate([top.ravel(), cross.ravel(), -cross.ravel(), -cross.ravel(), cross.ravel()])
         data = np.bincount(self._varying, weights=varying, minlength=len(self.indices))
-        data += self._constant
+        data += self._constant if edge_weights is None else self._constants(edge_weights)
         data *= scale * scale
         grad_blocks = np.concatenate([np.cross(arms, residuals), residuals, -residuals], axis=1)   # (E, 9)
+        if edge_weights is not None:
+            grad_blocks = grad_blocks * np.sqrt(edge_weights)[:, None]
         grad = scale * np.bincount(self._grad_index, weights=grad_blocks.ravel(), minlength=self.size)
         return data, grad, float(np.einsum("ei,ei->", residuals, residuals))
 
@@ -85,8 +100,9 @@ class _OnPattern:
     def pattern_values(self, transforms: NodeTransforms):
         """JᵀJ as pattern entries, Jᵀr and r·r."""
         arms = self._arms(transforms)
-        residuals = self.scale * self._mismatch(transforms, arms)
-        return self.pattern.values(self.scale, arms, residuals)
+        residuals = self._weighted(self.scale * self._mismatch(transforms, arms))
+        weights = None if self.edge_factor is None else self.edge_factor ** 2
+        return self.pattern.values(self.scale, arms, residuals, weights)
 
     def normal_equations(self, transforms: NodeTransforms):
         data, grad, energy = self.pattern_values(transforms)
@@ -135,10 +151,11 @@ class PatternSum:
 
 
 class PatternArapTerm(_OnPattern, ArapTerm):
-    """solver.energies.ArapTerm with its normal equations assembled on `pattern` (an ArapPattern of the same edges)."""
+    """solver.energies.ArapTerm (with optional edge weights) with its normal equations assembled on `pattern` (an
+    ArapPattern of the same edges)."""
 
-    def __init__(self, edges, weight, spacing, num_nodes, pattern: ArapPattern):
-        super().__init__(edges, weight, spacing, num_nodes)
+    def __init__(self, edges, weight, spacing, num_nodes, pattern: ArapPattern, edge_weights=None):
+        super().__init__(edges, weight, spacing, num_nodes, edge_weights)
         self.pattern = pattern
 
 

@@ -72,11 +72,13 @@ class SequenceParams(BaseModel):
 
     # --- global refinement ------------------------------------------------------------
     refine_iterations: int = Field(
-        5, ge=0, le=100,
+        10, ge=0, le=100,
         description="Passes of the global refinement, at most (see refine_tolerance): each re-matches every frame, "
                     "then takes one joint Gauss-Newton step over all frames; 0 keeps the tracking result. Measured "
-                    "(bench/SEQUENCES.md), 3 -> 5 with refine_tolerance: gallop 0.543 -> 0.531 % (4 passes), noisy "
-                    "gallop 1.18 -> 1.15 (5), noisy cow 1.69 -> 1.68 (4); the crane stops after 1-2 passes.")
+                    "(bench/SEQUENCES.md) with the robust refinement, 5 -> 10: gallop 0.463 -> 0.409 % (10 passes; "
+                    "the robust edge weights keep improving, the least-squares refinement stopped after 5 at "
+                    "0.520), cropped gallop 0.514 -> 0.462, noisy gallop 1.178 -> 1.161, noisy cow "
+                    "1.684 -> 1.701; the cow stops after 5, the crane after 1-2.")
     refine_tolerance: float = Field(
         0.006, ge=0.0, le=1.0,
         description="The refinement stops before refine_iterations passes when a pass lowered the energy by less "
@@ -93,6 +95,16 @@ class SequenceParams(BaseModel):
                     "pass moves its nodes by 0.24e-3 RMS (largest 1.8e-3, near the cropped parts) and its second "
                     "lowers the energy by 0.02 %: 2 -> 1 passes, 0.050 % either way; the smallest RMS motion of a "
                     "pass the gallop and cow take is 0.42e-3.")
+    refine_robust_arap: bool = Field(
+        True,
+        description="The refinement's ARAP is robust: at the start of every pass each frame's graph edges are "
+                    "reweighted by the Cauchy kernel of their mismatch at registration.arap_robust_strain (as the "
+                    "pair registration's soft stages; least squares when that is null). Tracking stays least "
+                    "squares (robust in every frame fit, measured: gallop 0.58 -> 0.95 % tracked). Measured "
+                    "(bench/SEQUENCES.md, least squares -> robust, 10 passes at most): gallop 0.520 -> 0.409 % "
+                    "mean error (worst frame 0.891 -> 0.784), cropped gallop 0.574 -> 0.462, cow 0.410 -> 0.375, "
+                    "cropped cow 0.863 -> 0.841, crane 0.041 / 0.050 (clean / cropped) unchanged; noisy point "
+                    "clouds a little worse: crane 0.285 -> 0.288, gallop 1.169 -> 1.161, cow 1.653 -> 1.701.")
     refine_solver: Literal["auto", "direct", "pcg"] = Field(
         "auto",
         description="Linear solver of the joint system: one sparse Cholesky of the whole ('direct'), or conjugate "

@@ -3,7 +3,8 @@
     E = Σ_t [E_data,t + λ E_arap,t (+ landmarks)] + α Σ_t ‖x(t+1) - 2x(t) + x(t-1)‖² / M
         + β Σ_t ‖x(t+1) - x(t)‖² / M
 
-(ARAP against the template only: tracking's ARAP against the previous pose is not part of it.)
+(ARAP against the template only: tracking's ARAP against the previous pose is not part of it; robust by
+default, its edges reweighted at the start of every pass: robust_edge_weights.)
 
 Each pass re-matches every frame at the current deformation (correspondences then stay fixed),
 assembles the normal equations of all frames, block-diagonal per frame plus the trajectory terms'
@@ -21,6 +22,8 @@ import time
 import numpy as np
 
 from ..deformation import DOF
+from ..energies.arap import arap_edge_mismatch
+from ..robust import arap_edge_weights
 from ..gauss_newton import LMState
 from .joint import JointPreconditioner, joint_lm_step
 from .parallel import map_frames
@@ -44,7 +47,8 @@ def refine(seq: SequenceTransforms, samples, src, targets, graph, params, landma
         # template ARAP only: the pose ARAP of tracking is left out here (measured, with it in the refinement:
         # noisy crane 0.298 -> 0.310 %, noisy gallop 1.180 -> 1.185, noisy cow 1.700 -> 1.711; elastic cow
         # clean 0.409 -> 0.385)
-        per_frame = map_frames(lambda f, tgt, lm: frame_terms(f, samples, src, tgt, graph, params, lm),
+        per_frame = map_frames(lambda f, tgt, lm: frame_terms(f, samples, src, tgt, graph, params, lm,
+                                                              edge_weights=robust_edge_weights(f, graph, params)),
                                seq.frames, targets, landmarks_per_frame)
         timings["refine_match"] += time.perf_counter() - t0
         start = seq
@@ -60,6 +64,18 @@ def refine(seq: SequenceTransforms, samples, src, targets, graph, params, landma
     timings["refine_passes"] = len(history)
     timings["refine_block_factorizations"] = preconditioner.counts["refactors"]
     return seq, history, timings, trajectory, per_frame
+
+
+def robust_edge_weights(transforms, graph, params) -> np.ndarray | None:
+    """A frame's template-ARAP edge weights for one refinement pass (None: least squares): with
+    params.refine_robust_arap and registration.arap_robust_strain set, the pair registration's robust ARAP
+    (solver.robust.arap_edge_weights: Cauchy IRLS on the edge mismatches at the pass's start, σ = strain x node
+    spacing, mean 1), so a bend concentrates at the few edges of a joint instead of spreading (and sliding the
+    surface) over all edges near it."""
+    strain = params.registration.arap_robust_strain
+    if not params.refine_robust_arap or strain is None:
+        return None
+    return arap_edge_weights(arap_edge_mismatch(graph.edges, transforms), strain, graph.spacing)
 
 
 def _levelled_off(start: SequenceTransforms, end: SequenceTransforms, before: float, after: float, params) -> bool:

@@ -48,12 +48,13 @@ class DataSample:
 
 def frame_terms(transforms: NodeTransforms, sample: DataSample, src: _Source, tgt: PreparedTarget,
                 graph: DeformationGraph, params: SequenceParams, landmarks=None, stiffness: float | None = None,
-                reference: NodeTransforms | None = None, helper=None) -> list:
+                reference: NodeTransforms | None = None, helper=None, edge_weights: np.ndarray | None = None) -> list:
     """Data (fresh correspondences at `transforms`), ARAP (at `stiffness`, default the frame stiffness) and
     landmark terms of one frame. With a `reference` pose (frame t-1, while tracking) and
     params.pose_stiffness_share = s > 0, the ARAP weight λ is split: (1 - s) λ against the template,
     s λ against the reference (PoseArapTerm, appended last). With a `helper` (parallel.Helper), the backward
-    matches are found on its thread while this one finds the forward matches (same matches)."""
+    matches are found on its thread while this one finds the forward matches (same matches). edge_weights (E,):
+    the template ARAP's per-edge weights (robust ARAP, refine.robust_edge_weights), None for all 1."""
     reg = params.registration
     target_sample = tgt.usable_index[thin(len(tgt.usable_index), params.tracking_data_points)]
     spacing = max(src.spacing, tgt.spacing)
@@ -66,7 +67,8 @@ def frame_terms(transforms: NodeTransforms, sample: DataSample, src: _Source, tg
     share = params.pose_stiffness_share if reference is not None else 0.0
     terms = [_data_term(matches, pair_weight, sample.rest, sample.nodes_of, sample.weights_of, graph.num_nodes, reg)]
     if share < 1.0:
-        terms.append(PatternArapTerm(graph.edges, (1.0 - share) * weight, graph.spacing, graph.num_nodes, sample.arap))
+        terms.append(PatternArapTerm(graph.edges, (1.0 - share) * weight, graph.spacing, graph.num_nodes, sample.arap,
+                                     edge_weights))
     if landmarks is not None and reg.landmark_weight > 0:
         terms.append(_landmark_term(landmarks, src, graph, reg.landmark_weight))
     if share > 0.0:

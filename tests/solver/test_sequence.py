@@ -27,7 +27,7 @@ from solver.sequence.trajectory import (
 )
 
 from .fd import check_term
-from .shapes import add_noise, bend, bumpy_bar, crop, error_percent, resample
+from .shapes import add_noise, bend, bumpy_bar, crop, elbow, error_percent, resample
 
 FRAMES = 6
 
@@ -258,6 +258,20 @@ def test_refinement_is_better_than_tracking_on_noisy_frames(bar, truth):
     refined, tracked = _errors(result, truth).mean(), _errors(result, truth, tracked=True).mean()
     assert refined < tracked, (refined, tracked)
     assert refined < 2.5
+
+
+def test_robust_refinement_bends_at_the_joint(bar):
+    """An elbow bending over 6 frames (rigid arms, a short joint): the least-squares refinement spreads the bend
+    and makes the tracked frames worse (measured 0.396 % tracked -> 0.442 refined, worst frame 1.30); the robust
+    one (the default, refine_robust_arap) concentrates it: 0.302 %, worst frame 1.05."""
+    truth = [elbow(bar.vertices, a) for a in np.linspace(0.0, 1.2, 6)]
+    frames = [trimesh.Trimesh(v, bar.faces, process=False) for v in truth]
+    runs = {robust: solver.register_sequence(bar, frames, solver.SequenceParams(keep_tracking=True,
+                                                                                 refine_robust_arap=robust))
+            for robust in (True, False)}
+    robust, plain = (_errors(runs[k], truth).mean() for k in (True, False))
+    tracked = _errors(runs[True], truth, tracked=True).mean()
+    assert robust < 0.8 * plain and robust < 0.9 * tracked and robust < 0.36, (robust, plain, tracked)
 
 
 def test_no_template_takes_the_first_frame_and_direct_equals_pcg(bar, truth):

@@ -157,6 +157,26 @@ def test_arap_normal_equations_on_the_fixed_pattern_are_the_generic_ones():
         np.testing.assert_array_equal(ours.residuals(transforms), generic.residuals(transforms))
 
 
+def test_weighted_arap_on_the_fixed_pattern_is_the_generic_weighted_term():
+    """The refinement's robust ARAP: PatternArapTerm with edge weights against ArapTerm with the same weights
+    (whose Jacobian the finite-difference test checks) and against its own stacked rows."""
+    from solver.sequence.arap_pattern import ArapPattern, PatternArapTerm
+    _, transforms, edges = _pairs(5, m=9)
+    weights = np.random.default_rng(6).uniform(0.05, 2.0, len(edges))
+    generic = ArapTerm(edges, 0.4, 0.05, 9, edge_weights=weights)
+    ours = PatternArapTerm(edges, 0.4, 0.05, 9, ArapPattern(edges, 9), edge_weights=weights)
+    h1, g1, e1 = generic.normal_equations(transforms)
+    h2, g2, e2 = ours.normal_equations(transforms)
+    r, jac = ours.linearize(transforms)
+    np.testing.assert_allclose(h2.toarray(), h1.toarray(), rtol=1e-12, atol=1e-12 * abs(h1).max())
+    np.testing.assert_allclose(h2.toarray(), (jac.T @ jac).toarray(), atol=1e-12 * abs(h1).max())
+    np.testing.assert_allclose(g2, g1, rtol=1e-12, atol=1e-12 * np.abs(g1).max())
+    np.testing.assert_allclose(g2, jac.T @ r, atol=1e-12 * np.abs(g1).max())
+    assert np.isclose(e2, e1, rtol=1e-12) and np.isclose(e2, float(r @ r), rtol=1e-12)
+    plain = PatternArapTerm(edges, 0.4, 0.05, 9, ArapPattern(edges, 9))
+    assert not np.allclose(plain.normal_equations(transforms)[0].toarray(), h2.toarray())
+
+
 def test_regularizers_summed_on_the_pattern_are_the_sum_of_their_normal_equations():
     from solver.sequence.arap_pattern import ArapPattern, PatternArapTerm, PatternPoseArapTerm, PatternSum
     from solver.sequence.trajectory import TranslationPriorTerm
