@@ -26,10 +26,13 @@ DIRECT_MAX_UNKNOWNS = 3000
 PCG_TOLERANCE = 1e-8
 """CG stops when ‖r‖ ≤ this x ‖b‖."""
 PCG_MAX_ITERATIONS = 300
-REFINE_TOLERANCE = 1e-5
+REFINE_TOLERANCE = 1e-4
 """CG of the refinement's joint step (JointPreconditioner) stops at ‖r‖ ≤ this x ‖b‖: a Gauss-Newton step needs no
 more (measured against 1e-8: errors the same to the digit on the crane, gallop and cow; the noisy crane's step
-converges on the shared factor, without the 16 block factorizations)."""
+converges on the shared factor, without the 16 block factorizations). 1e-5 -> 1e-4 with the robust refinement
+(whose edge weights change every pass, so the kept block factors go stale more often): noisy cow 665 -> 573 CG
+iterations and 8 -> 5 rounds of block factorizations (linear solves 5.3 -> 3.9 s), noisy crane 102 -> 82
+iterations, gallop 310 -> 262; errors the same to 0.001 % (the tracking's REUSE_TOLERANCE is 1e-4 too)."""
 SHARED_MAX_ITERATIONS = 60
 """CG preconditioned by one shared factor gives up after this many iterations (then the blocks are factored)."""
 
