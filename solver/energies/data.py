@@ -145,13 +145,11 @@ class PointPairTerm:
         arms, p = self._deformed(transforms)
         u = len(self.points)
         diff = p[self.pair_point] - self.targets                                 # (P, 3)
-        scaled = self.plane_weight[:, None] * self.normals                       # α n
-        metric = scaled[:, :, None] * self.normals[:, None, :]                    # α n nᵀ + β I
-        metric[:, [0, 1, 2], [0, 1, 2]] += self.point_weight[:, None]
-        metric_diff = (metric @ diff[:, :, None])[:, :, 0]                        # (P, 3)
+        nn = np.einsum("pi,pj->pij", self.normals, self.normals)
+        metric = self.plane_weight[:, None, None] * nn + self.point_weight[:, None, None] * np.eye(3)
         q = _sum_by(self.pair_point, metric.reshape(-1, 9), u).reshape(u, 3, 3)
-        qr = _sum_by(self.pair_point, metric_diff, u)                             # (U, 3)
-        energy = float(np.einsum("pi,pi->", diff, metric_diff))
+        qr = _sum_by(self.pair_point, np.einsum("pij,pj->pi", metric, diff), u)    # (U, 3)
+        energy = float(np.einsum("pi,pij,pj->", diff, metric, diff))
         return arms, q, qr, energy
 
     def normal_equations(self, transforms: NodeTransforms):
