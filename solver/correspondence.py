@@ -111,13 +111,16 @@ def normal_keep(n_query: np.ndarray, n_match: np.ndarray, max_angle_deg: float) 
 
 def forward_matches(target: PreparedTarget, source_index: np.ndarray, points: np.ndarray,
                     normals: np.ndarray, params: RegistrationParams, spacing: float,
-                    source_tree: cKDTree | None = None) -> Matches:
+                    source_tree: cKDTree | None = None, closest=None) -> Matches:
     """Match deformed source points (P, 3) with normals (P, 3) to the target.
 
     spacing     : typical sample spacing (max of source and target), in solver units
     source_tree : KD-tree over the same `points`, for the many-to-one test
+    closest     : closest_on_target(target, points, params.surface_projection), if already computed
     """
-    tpts, tnrm, tvert, dist = closest_on_target(target, points, params.surface_projection)
+    if closest is None:
+        closest = closest_on_target(target, points, params.surface_projection)
+    tpts, tnrm, tvert, dist = closest
     keep = distance_keep(dist, params, spacing) & normal_keep(normals, tnrm, params.max_normal_angle)
     if params.reject_boundary:
         keep &= ~target.boundary[tvert]
@@ -129,11 +132,14 @@ def forward_matches(target: PreparedTarget, source_index: np.ndarray, points: np
 
 def backward_matches(target: PreparedTarget, target_sample: np.ndarray, source_index: np.ndarray,
                      points: np.ndarray, normals: np.ndarray, source_boundary: np.ndarray,
-                     params: RegistrationParams, spacing: float, source_tree: cKDTree) -> Matches:
+                     params: RegistrationParams, spacing: float, source_tree: cKDTree,
+                     nearest_target: np.ndarray | None = None) -> Matches:
     """Match target points (indices target_sample (S,)) to the deformed source points (P, 3).
 
     The residual uses the target point and its normal, so it is the same data term as the
-    forward one with the roles of query and match swapped.
+    forward one with the roles of query and match swapped. nearest_target (P,): the target vertex nearest each
+    source point (closest_on_target's third result, which the forward matches have found), for the many-to-one
+    test instead of querying the target's tree again (the same query, the same result).
     """
     q = target.points[target_sample]
     qn = target.normals[target_sample]
@@ -141,6 +147,10 @@ def backward_matches(target: PreparedTarget, target_sample: np.ndarray, source_i
     keep = distance_keep(dist, params, spacing) & normal_keep(normals[j], qn, params.max_normal_angle)
     keep &= ~source_boundary[j]
     if params.reject_many_to_one:
-        _, back = target.tree.query(points[j], k=1, workers=query_workers(len(j)))
-        keep &= np.linalg.norm(target.points[target.usable_index[back]] - q, axis=1) <= RECIPROCAL_SPACINGS * spacing + RECIPROCAL_SLACK * dist
+        if nearest_target is None:
+            _, back = target.tree.query(points[j], k=1, workers=query_workers(len(j)))
+            reverse = target.usable_index[back]
+        else:
+            reverse = nearest_target[j]
+        keep &= np.linalg.norm(target.points[reverse] - q, axis=1) <= RECIPROCAL_SPACINGS * spacing + RECIPROCAL_SLACK * dist
     return Matches(source_index[j], q, qn, keep.astype(np.float64))

@@ -22,7 +22,7 @@ from scipy.spatial import cKDTree
 
 from .spatial import query_workers
 
-from .correspondence import Matches, backward_matches, forward_matches
+from .correspondence import Matches, backward_matches, closest_on_target, forward_matches
 from .deformation import NodeTransforms
 from .energies import PointPairTerm
 from .energies.arap import arap_edge_mismatch
@@ -439,11 +439,13 @@ def _match(transforms, rest, rest_normals, nodes_of, weights_of, boundary, tgt, 
     moved_normals = transforms.rotate_normals(rest_normals, nodes_of, weights_of)
     local = np.arange(len(rest))
     tree = cKDTree(moved)
-    forward = forward_matches(tgt, local, moved, moved_normals, params, spacing, tree)
+    closest = closest_on_target(tgt, moved, params.surface_projection)
+    forward = forward_matches(tgt, local, moved, moved_normals, params, spacing, tree, closest)
     weight = forward.weights / max(len(local), 1)
     if params.symmetric_weight <= 0:
         return forward, weight
-    backward = backward_matches(tgt, target_sample, local, moved, moved_normals, boundary, params, spacing, tree)
+    backward = backward_matches(tgt, target_sample, local, moved, moved_normals, boundary, params, spacing, tree,
+                                closest[2])
     weight_back = backward.weights * params.symmetric_weight / max(len(target_sample), 1)
     return Matches.concatenate([forward, backward]), np.concatenate([weight, weight_back])
 

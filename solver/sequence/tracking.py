@@ -18,7 +18,7 @@ from itertools import pairwise
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..correspondence import Matches, backward_matches, forward_matches
+from ..correspondence import Matches, backward_matches, closest_on_target, forward_matches
 from ..deformation import NodeTransforms
 from ..energies import ArapTerm, PointPairTerm, normal_equations_all, normal_operator_all
 from ..gauss_newton import LMState, lm_step
@@ -84,9 +84,10 @@ def _match_two_threads(transforms, sample: DataSample, tgt: PreparedTarget, targ
     moved_normals = transforms.rotate_normals(sample.normals, sample.nodes_of, sample.weights_of)
     local = np.arange(len(sample.rest))
     tree = cKDTree(moved)
+    closest = closest_on_target(tgt, moved, reg.surface_projection)
     pending = helper.submit(backward_matches, tgt, target_sample, local, moved, moved_normals, sample.boundary,
-                            reg, spacing, tree)
-    forward = forward_matches(tgt, local, moved, moved_normals, reg, spacing, tree)
+                            reg, spacing, tree, closest[2])
+    forward = forward_matches(tgt, local, moved, moved_normals, reg, spacing, tree, closest)
     backward = pending.result()
     weight = forward.weights / max(len(local), 1)
     weight_back = backward.weights * reg.symmetric_weight / max(len(target_sample), 1)
