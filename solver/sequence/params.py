@@ -78,7 +78,7 @@ class SequenceParams(BaseModel):
                     "(bench/SEQUENCES.md) with the robust refinement, 5 -> 10: gallop 0.463 -> 0.409 % (10 passes; "
                     "the robust edge weights keep improving, the least-squares refinement stopped after 5 at "
                     "0.520), cropped gallop 0.514 -> 0.462, noisy gallop 1.178 -> 1.161, noisy cow "
-                    "1.684 -> 1.701; the cow stops after 5, the crane after 1-2.")
+                    "1.75 -> 1.77 (9 passes, 1.0 -> 0.9 frames/s); the clean cow stops after 5, the crane after 1-2.")
     refine_tolerance: float = Field(
         0.006, ge=0.0, le=1.0,
         description="The refinement stops before refine_iterations passes when a pass lowered the energy by less "
@@ -103,8 +103,9 @@ class SequenceParams(BaseModel):
                     "squares (robust in every frame fit, measured: gallop 0.58 -> 0.95 % tracked). Measured "
                     "(bench/SEQUENCES.md, least squares -> robust, 10 passes at most): gallop 0.520 -> 0.409 % "
                     "mean error (worst frame 0.891 -> 0.784), cropped gallop 0.574 -> 0.462, cow 0.410 -> 0.375, "
-                    "cropped cow 0.863 -> 0.841, crane 0.041 / 0.050 (clean / cropped) unchanged; noisy point "
-                    "clouds a little worse: crane 0.285 -> 0.288, gallop 1.169 -> 1.161, cow 1.653 -> 1.701.")
+                    "cropped cow 0.863 -> 0.808, crane 0.041 / 0.050 (clean / cropped) unchanged; noisy point "
+                    "clouds the same or a little worse: crane 0.285 -> 0.288, gallop 1.169 -> 1.163, cow 1.70 -> "
+                    "1.77 (mean of 5 runs with the template jittered by 1e-9: the noisy cow varies by ±0.03).")
     refine_solver: Literal["auto", "direct", "pcg"] = Field(
         "auto",
         description="Linear solver of the joint system: one sparse Cholesky of the whole ('direct'), or conjugate "
