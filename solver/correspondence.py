@@ -151,6 +151,8 @@ def backward_matches(target: PreparedTarget, target_sample: np.ndarray, source_i
             _, back = target.tree.query(points[j], k=1, workers=query_workers(len(j)))
             reverse = target.usable_index[back]
         else:
+            if nearest_target.shape != (len(points),):
+                raise ValueError(f"nearest_target must have one vertex per source point: {nearest_target.shape}")
             reverse = nearest_target[j]
         keep &= np.linalg.norm(target.points[reverse] - q, axis=1) <= RECIPROCAL_SPACINGS * spacing + RECIPROCAL_SLACK * dist
     return Matches(source_index[j], q, qn, keep.astype(np.float64))

@@ -82,6 +82,15 @@ class RegistrationParams(BaseModel):
                     "that swung past another), register again guided by those matches and keep whichever "
                     "covers the target clearly better. The check costs ~0.2 s on 10k vertices; a second solve "
                     "doubles the time. Sequences run it for the template-to-first-frame registration.")
+    guided_polish_stages: int = Field(
+        2, ge=0, le=20,
+        description="After a guided solve (global_matching), run this many of the softest stiffness stages again "
+                    "from its result without the guides (0: keep the guided result as it is). The geodesic guides "
+                    "fix which target part a limb belongs to but are each ~2 % of the diagonal off, and pull the "
+                    "end result. Measured on the benchmark's pairs that take a guided solve (bench/LIMITS.md): "
+                    "gallop 1-4 0.509 -> 0.454 % (84.6 -> 87.2 % of the vertices under 1 %), gallop 6-9 "
+                    "0.329 -> 0.320, cow 2-8 3.78 -> 3.61, at +1-1.5 s; the other cases do not run it. fast() "
+                    "takes 1 (gallop 1-4 1.04 -> 0.95, 6-9 0.91 -> 0.80 at +0.2 s; 2 stages: 1.01 / 0.79).")
     reject_many_to_one: bool = Field(
         True, description="Reject matches whose target point maps back to a distant part of the source.")
     max_data_points: int = Field(
@@ -192,5 +201,6 @@ FAST_SETTINGS = {
     "max_data_points": 2000,
     "symmetric_weight": 0.0,
     "node_spacing": 0.04,
+    "guided_polish_stages": 1,
 }
 """The fields RegistrationParams.fast() changes from the defaults."""

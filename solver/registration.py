@@ -236,7 +236,13 @@ def _global_pass(src: _Source, tgt: PreparedTarget, graphs: list[DeformationGrap
     report["disagreement"] = off / samples
     if off < max(MIN_DISAGREEING, DISAGREEMENT_SHARE * samples):
         return first, report
-    second = _solve(src, tgt, graphs, landmarks, (guides.source_index, guides.points), params, progress)
+    polish = params.guided_polish_stages > 0
+    second = _solve(src, tgt, graphs, landmarks, (guides.source_index, guides.points), params,
+                    _scaled(progress, 0.0, 0.85) if polish else progress)
+    if polish:
+        guided_steps = second.iterations
+        second = _polish(src, tgt, graphs, landmarks, params, second, _scaled(progress, 0.85, 1.0))
+        report["polish_iterations"] = second.iterations - guided_steps
     surface = _SurfaceSample.of(src.faces)
     score_first = _coverage_score(surface.points(deformed), tgt)
     score_second = _coverage_score(surface.points(second.transforms.apply(src.points, graph.point_nodes,
@@ -249,6 +255,21 @@ def _global_pass(src: _Source, tgt: PreparedTarget, graphs: list[DeformationGrap
     kept = second if score_second < GUIDED_MARGIN * score_first else first
     report["kept"] = "guided" if kept is second else "first"
     return _Solve(kept.transforms, kept.history, kept.iterations, kept.converged, timings), report
+
+
+def _polish(src: _Source, tgt: PreparedTarget, graphs: list[DeformationGraph], landmarks,
+            params: RegistrationParams, guided: _Solve, progress) -> _Solve:
+    """The softest params.guided_polish_stages stages of the finest graph's schedule again, from the guided solve's
+    result and without its guides: they fixed the large-scale mistake (a limb on the wrong target part), but each
+    is ~2 % off, and even at the weight they end with (halved every stage) they pull the surface off the data."""
+    level = len(graphs) - 1
+    schedule = _level_schedule(params, level, len(graphs))[-params.guided_polish_stages:]
+    transforms, history, steps, converged, times = _deform(src, tgt, graphs[level], guided.transforms, landmarks,
+                                                           params, progress, level, len(graphs), schedule=schedule)
+    timings = dict(guided.timings)
+    for key, value in times.items():
+        timings["polish_" + key] = value
+    return _Solve(transforms, guided.history + history, guided.iterations + steps, converged, timings)
 
 
 ROBUST_ARAP_MAX_STIFFNESS = 1.0

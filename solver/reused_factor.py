@@ -92,6 +92,10 @@ class ReusedFactor:
     counts: "factorizations", "cg_iterations", "solves".
     """
 
+    accepts_operator = True
+    """Solves with a solver.energies.NormalOperator as well as a sparse matrix (CG needs only its products; a
+    refactor assembles it): lm_step may then keep the data terms' JᵀJ factored (normal_operator_all)."""
+
     def __init__(self, tolerance: float = REUSE_TOLERANCE, max_iterations: int = REUSE_MAX_ITERATIONS,
                  slots: int = 1):
         self.tolerance = tolerance

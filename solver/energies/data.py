@@ -163,16 +163,24 @@ class PointPairTerm:
         diagonal, assembled on demand; solver.energies.operator), Jᵀr and r·r."""
         arms, q, qr, energy = self._metrics(transforms)
         b = self._jacobian(transforms, arms)
-        if getattr(transforms, "dof", DOF) == DOF:
+        if getattr(transforms, "dof", DOF) == DOF and not self._repeated_nodes():
             diagonal = self._diagonal(arms, q)
         else:
             diagonal = np.asarray(b.multiply(block_metrics(q) @ b).sum(axis=0)).ravel()
         part = FactoredPart(b, q, diagonal)
         return NormalOperator(b.shape[1], (part,)), b.T @ qr.ravel(), energy
 
+    def _repeated_nodes(self) -> bool:
+        """Whether a point lists one node twice with non-zero weights (then its two blocks share columns and the
+        per-node _diagonal misses their cross terms; graph-built points never do: padding nodes have weight 0)."""
+        k = self.point_nodes.shape[1]
+        nodes = np.sort(np.where(self.point_weights != 0, self.point_nodes, -1 - np.arange(k)), axis=1)
+        return bool(np.any((nodes[:, 1:] == nodes[:, :-1]) & (nodes[:, 1:] >= 0)))
+
     def _diagonal(self, arms: np.ndarray, q: np.ndarray) -> np.ndarray:
-        """diag(Bᵀ Q B) (6M,) for rotation nodes: per point u and blend node j with weight w, the ω entries
-        w² s_cᵀ Q s_c for the columns s_c = e_c × a of -[a]×, and the t entries w² Q_cc."""
+        """diag(Bᵀ Q B) (6M,) for rotation nodes with distinct blend nodes per point (_repeated_nodes): per point u
+        and blend node j with weight w, the ω entries w² s_cᵀ Q s_c for the columns s_c = e_c × a of -[a]×, and
+        the t entries w² Q_cc."""
         w2 = self.point_weights ** 2                                                # (U, K)
         s = -skew(arms)                                                             # (U, K, 3, 3): [.., d, c]
         omega = (s * (q[:, None] @ s)).sum(axis=2) * w2[:, :, None]                  # Σ_de s_dc Q_de s_ec

@@ -99,7 +99,10 @@ class NormalOperator:
             return NormalOperator(self.size, self.parts, _sum(self.matrix, other), self.added)
         return NotImplemented
 
-    __radd__ = __add__
+    def __radd__(self, other) -> "NormalOperator":
+        if isinstance(other, (int, float)) and other == 0:      # sum([...]) starts from 0
+            return self
+        return self.__add__(other)
 
     def tocsr(self) -> sparse.csr_matrix:
         total = sparse.diags(self.added, format="csr")

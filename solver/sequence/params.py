@@ -99,8 +99,9 @@ class SequenceParams(BaseModel):
         True,
         description="The refinement's ARAP is robust: at the start of every pass each frame's graph edges are "
                     "reweighted by the Cauchy kernel of their mismatch at registration.arap_robust_strain (as the "
-                    "pair registration's soft stages; least squares when that is null). Tracking stays least "
-                    "squares (robust in every frame fit, measured: gallop 0.58 -> 0.95 % tracked). Measured "
+                    "pair registration's soft stages: least squares when that is null or the frame stiffness is "
+                    "above 1). Tracking stays least squares (robust in the tracking fits' soft stage as well, "
+                    "measured: gallop 0.58 -> 0.95 % tracked). Measured "
                     "(bench/SEQUENCES.md, least squares -> robust, 10 passes at most): gallop 0.520 -> 0.409 % "
                     "mean error (worst frame 0.891 -> 0.784), cropped gallop 0.574 -> 0.462, cow 0.410 -> 0.375, "
                     "cropped cow 0.863 -> 0.808, crane 0.041 / 0.050 (clean / cropped) unchanged; noisy point "

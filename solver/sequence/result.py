@@ -34,7 +34,8 @@ class FrameResult:
     target_points : (N, 3) matched frame point per template vertex
     weights       : (N,) in [0, 1]; 0 where the match was rejected (no data there, e.g. a cropped part)
     energies      : final energies of this frame: "data", "arap", "trajectory" (its share of the
-                    acceleration and velocity terms), "total"
+                    acceleration and velocity terms), "total"; after a robust refinement
+                    (SequenceParams.refine_robust_arap) "arap" is the reweighted ARAP of its last pass
     iterations    : Gauss-Newton steps of this frame's tracking fit
     tracked_vertices : (N, 3) before the global refinement, when SequenceParams.keep_tracking
     """

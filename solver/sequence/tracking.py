@@ -23,7 +23,6 @@ from ..deformation import NodeTransforms
 from ..energies import ArapTerm, PointPairTerm, normal_equations_all, normal_operator_all
 from ..gauss_newton import LMState, lm_step
 from ..graph import DeformationGraph
-from ..reused_factor import ReusedFactor
 from ..registration import _data_term, _landmark_term, _match, _Source
 from ..target import PreparedTarget, prepare_target, thin
 from .arap_pattern import ArapPattern, PatternArapTerm, PatternPoseArapTerm, PatternSum
@@ -195,9 +194,12 @@ def fit_frame(transforms: NodeTransforms, sample: DataSample, src: _Source, tgt:
             before = transforms.translations
             stage_solve = solve.stage(stiffness) if hasattr(solve, "stage") else solve
             step_terms = terms if helper is None or len(terms) < 2 else [TwoThreadTerms(terms, helper, sample.arap)]
-            # with a reused factor the data term's JᵀJ stays factored (CG needs only products with it)
-            solver_args = ({} if stage_solve is None else {"solve": stage_solve} if not isinstance(stage_solve, ReusedFactor)
-                           else {"solve": stage_solve, "assemble": normal_operator_all})
+            solver_args = {}
+            if stage_solve is not None:
+                solver_args["solve"] = stage_solve
+                if getattr(stage_solve, "accepts_operator", False):
+                    # a reused factor: the data term's JᵀJ stays factored (CG needs only products with it)
+                    solver_args["assemble"] = normal_operator_all
             transforms, start_energy, energy = lm_step(step_terms, transforms, state, **solver_args)
             steps += 1
             history.append(energy)

@@ -123,8 +123,14 @@ def test_global_matching_puts_the_legs_back(swung_legs):
     assert max(foot_errors(result)) < 8  # measured 5.1 and 4.6 %; the legs are cylinders, free to twist
     assert error_percent(result.vertices, swung.vertices).mean() < 4.5  # measured 3.0 (9.4 without)
     assert result.iterations == len(result.energy_history) == report["guided_iterations"]
-    assert "guided_assembly" in result.timings
+    assert "guided_assembly" in result.timings and "guided_polish_assembly" in result.timings
     assert json.loads(json.dumps(result.metrics()))["global_matching"] == report
+    # the polish (the softest stages again without the guides) ran and did not lose: measured 2.863 -> 2.828 %
+    assert report["polish_iterations"] > 0
+    unpolished = solver.register(rest, swung, {"guided_polish_stages": 0})
+    assert "polish_iterations" not in unpolished.global_matching
+    assert (error_percent(result.vertices, swung.vertices).mean()
+            <= error_percent(unpolished.vertices, swung.vertices).mean() + 0.005)
 
 
 def test_global_matching_leaves_a_good_registration_alone():

@@ -163,34 +163,41 @@ def test_large_targets_are_thinned_keeping_face_normals():
 
 def test_backward_matches_reuse_the_forward_nearest_vertices():
     """backward_matches' many-to-one test with the forward query's nearest target vertices (nearest_target) gives
-    the matches of its own query, on a mesh target (projected) and on a noisy cloud with outliers (usable_index
-    a subset of the points)."""
+    the matches of its own query: on a mesh target (projected) and on a shuffled noisy cloud with outliers
+    (usable_index a scattered subset), both with a flap off the surface whose points the test rejects."""
     from scipy.spatial import cKDTree
 
     from solver.correspondence import backward_matches, closest_on_target, forward_matches
     from solver.params import RegistrationParams
     rng = np.random.default_rng(7)
-    mesh = trimesh.creation.icosphere(3)
-    cloud = mesh.vertices + 0.01 * rng.normal(size=mesh.vertices.shape)
-    cloud = np.concatenate([cloud, rng.uniform(-3, 3, size=(40, 3))])            # outliers: not usable
+    sphere = trimesh.creation.icosphere(3)
+    flap = sphere.vertices[sphere.vertices[:, 2] > 0.8] * 1.12                 # 0.12 outside the cap
+    cloud = np.concatenate([sphere.vertices + 0.005 * rng.normal(size=sphere.vertices.shape), flap,
+                            rng.uniform(-3, 3, size=(40, 3))])                    # + outliers: not usable
+    cloud = cloud[rng.permutation(len(cloud))]
+    mesh = trimesh.util.concatenate([sphere, trimesh.Trimesh(sphere.vertices * 1.12, sphere.faces).submesh(
+        [np.flatnonzero(sphere.vertices[sphere.faces][:, :, 2].min(axis=1) > 0.8)], append=True)])
+    src = sphere.vertices[::2] * 1.01
+    normals = src / np.linalg.norm(src, axis=1, keepdims=True)
+    local = np.arange(len(src))
+    tree = cKDTree(src)
+    boundary = np.zeros(len(src), dtype=bool)
     for surface, project in ((Surface(mesh.vertices, mesh.faces), True), (Surface(cloud, None), False)):
         tgt = prepare_target(surface, 10, 10**6)
         if not project:
-            assert len(tgt.usable_index) < len(tgt.points)
-        params = RegistrationParams(surface_projection=project)
-        src = mesh.vertices[::2] * 1.03 + 0.02 * rng.normal(size=(len(mesh.vertices[::2]), 3))
-        normals = src / np.linalg.norm(src, axis=1, keepdims=True)
-        local = np.arange(len(src))
-        tree = cKDTree(src)
-        sample = tgt.usable_index[::3]
-        boundary = np.zeros(len(src), dtype=bool)
+            assert len(tgt.usable_index) < len(tgt.points) and not np.array_equal(
+                tgt.usable_index, np.arange(len(tgt.usable_index)))
+        params = RegistrationParams(surface_projection=project, max_distance=1.0, max_distance_median_factor=100.0)
+        sample = tgt.usable_index[::2]
         closest = closest_on_target(tgt, src, project)
-        plain = backward_matches(tgt, sample, local, src, normals, boundary, params, 0.05, tree)
-        reused = backward_matches(tgt, sample, local, src, normals, boundary, params, 0.05, tree, closest[2])
+        plain = backward_matches(tgt, sample, local, src, normals, boundary, params, 0.01, tree)
+        reused = backward_matches(tgt, sample, local, src, normals, boundary, params, 0.01, tree, closest[2])
         for field in ("source_index", "points", "normals", "weights"):
             np.testing.assert_array_equal(getattr(reused, field), getattr(plain, field))
-        assert 0 < plain.weights.sum() < len(sample)        # the test rejects some pairs and keeps most
-        fwd = forward_matches(tgt, local, src, normals, params, 0.05, tree)
-        fwd_reused = forward_matches(tgt, local, src, normals, params, 0.05, tree, closest)
+        loose = backward_matches(tgt, sample, local, src, normals, boundary,
+                                 params.model_copy(update={"reject_many_to_one": False}), 0.01, tree)
+        assert loose.weights.sum() > plain.weights.sum() > 0       # the many-to-one test rejects (the flap, and more)
+        fwd = forward_matches(tgt, local, src, normals, params, 0.01, tree)
+        fwd_reused = forward_matches(tgt, local, src, normals, params, 0.01, tree, closest)
         np.testing.assert_array_equal(fwd.weights, fwd_reused.weights)
         np.testing.assert_array_equal(fwd.points, fwd_reused.points)

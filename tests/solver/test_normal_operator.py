@@ -57,6 +57,7 @@ def test_operator_sums():
     np.testing.assert_allclose(damped @ x, dense @ x + d * x, atol=1e-12)
     np.testing.assert_allclose((other + operator) @ x, dense @ x + other @ x, atol=1e-12)
     np.testing.assert_allclose((operator + operator).diagonal(), 2 * np.diag(dense), atol=1e-12)
+    np.testing.assert_allclose(sum([operator, operator]) @ x, 2 * dense @ x, atol=1e-12)
     with pytest.raises(ValueError):
         operator + sparse.eye(n + 1, format="csr")
 
@@ -87,3 +88,18 @@ def test_lm_steps_on_a_reused_factor_match_the_assembled_ones():
     np.testing.assert_allclose(t_o.translations, t_a.translations, atol=1e-8)
     assert e_o[-1] < 0.5 * e_o[0]
     assert c_o["factorizations"] == c_a["factorizations"] >= 1 and c_o["cg_iterations"] > 0
+
+
+def test_diagonal_with_a_node_listed_twice():
+    """A point may list one node twice (its two blocks then share columns): the operator's diagonal is still the
+    assembled one (the per-node formula would miss the cross terms)."""
+    rng, transforms, terms = _problem(4)
+    data = terms[0]
+    nodes = data.point_nodes.copy()
+    nodes[::3, 1] = nodes[::3, 0]
+    twice = PointPairTerm(data.points, nodes, data.point_weights, data.pair_point, data.targets, data.normals,
+                          data.plane_weight, data.point_weight, data.num_nodes)
+    assert twice._repeated_nodes() and not data._repeated_nodes()
+    hess, _, _ = twice.normal_equations(transforms)
+    operator, _, _ = twice.normal_operator(transforms)
+    np.testing.assert_allclose(operator.diagonal(), hess.diagonal(), rtol=1e-12, atol=1e-14)

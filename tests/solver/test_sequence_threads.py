@@ -66,6 +66,21 @@ def test_data_term_split_by_points_sums_to_the_whole():
     assert np.isclose(e2, e1, rtol=1e-12)
     np.testing.assert_allclose(np.sort(two.residuals(transforms)),
                                np.sort(np.concatenate([t.residuals(transforms) for t in terms])))
+    # as tracking runs it: JᵀJ as a NormalOperator, the data term factored, regularizers on the ARAP pattern
+    from solver.energies import normal_operator_all
+    from solver.sequence.arap_pattern import ArapPattern, PatternArapTerm
+    pattern = ArapPattern(edges, 9)
+    weights = np.random.default_rng(3).uniform(0.2, 2.0, len(edges))
+    terms = [term, PatternArapTerm(edges, 0.3, 0.5, 9, pattern, weights), ArapTerm(edges[::2], 0.2, 0.5, 9)]
+    h1, g1, e1 = normal_equations_all(terms, transforms)
+    with Helper(threads=2) as helper:
+        op, g2, e2 = TwoThreadTerms(terms, helper, pattern).normal_operator(transforms)
+    x = np.random.default_rng(4).normal(size=h1.shape[0])
+    np.testing.assert_allclose(op @ x, h1 @ x, rtol=1e-12, atol=1e-12 * np.abs(h1 @ x).max())
+    np.testing.assert_allclose(op.diagonal(), h1.diagonal(), rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(op.tocsr().toarray(), h1.toarray(), atol=1e-12 * abs(h1).max())
+    np.testing.assert_allclose(g2, g1, rtol=1e-12, atol=1e-12 * np.abs(g1).max())
+    assert np.isclose(e2, e1, rtol=1e-12) and len(op.parts) == 2      # one factored part per half
 
 
 def test_prefetch_runs_ahead_in_order_and_raises_where_asked():
@@ -159,7 +174,7 @@ def test_arap_normal_equations_on_the_fixed_pattern_are_the_generic_ones():
 
 def test_weighted_arap_on_the_fixed_pattern_is_the_generic_weighted_term():
     """The refinement's robust ARAP: PatternArapTerm with edge weights against ArapTerm with the same weights
-    (whose Jacobian the finite-difference test checks) and against its own stacked rows."""
+    (whose weighted Jacobian tests/solver/test_jacobians.py checks against finite differences)."""
     from solver.sequence.arap_pattern import ArapPattern, PatternArapTerm
     _, transforms, edges = _pairs(5, m=9)
     weights = np.random.default_rng(6).uniform(0.05, 2.0, len(edges))
@@ -167,12 +182,9 @@ def test_weighted_arap_on_the_fixed_pattern_is_the_generic_weighted_term():
     ours = PatternArapTerm(edges, 0.4, 0.05, 9, ArapPattern(edges, 9), edge_weights=weights)
     h1, g1, e1 = generic.normal_equations(transforms)
     h2, g2, e2 = ours.normal_equations(transforms)
-    r, jac = ours.linearize(transforms)
     np.testing.assert_allclose(h2.toarray(), h1.toarray(), rtol=1e-12, atol=1e-12 * abs(h1).max())
-    np.testing.assert_allclose(h2.toarray(), (jac.T @ jac).toarray(), atol=1e-12 * abs(h1).max())
     np.testing.assert_allclose(g2, g1, rtol=1e-12, atol=1e-12 * np.abs(g1).max())
-    np.testing.assert_allclose(g2, jac.T @ r, atol=1e-12 * np.abs(g1).max())
-    assert np.isclose(e2, e1, rtol=1e-12) and np.isclose(e2, float(r @ r), rtol=1e-12)
+    assert np.isclose(e2, e1, rtol=1e-12)
     plain = PatternArapTerm(edges, 0.4, 0.05, 9, ArapPattern(edges, 9))
     assert not np.allclose(plain.normal_equations(transforms)[0].toarray(), h2.toarray())
 
