@@ -18,7 +18,6 @@ from solver.geometry import Surface
 from solver.normals import mesh_boundary_vertices
 from solver.sequence import tracking
 from solver.sequence.tracking import TargetCache, settled
-from solver.target import prepare_target
 
 from .shapes import add_noise, bend, bumpy_bar, crop, error_percent, resample
 
