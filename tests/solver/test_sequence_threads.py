@@ -67,7 +67,6 @@ def test_data_term_split_by_points_sums_to_the_whole():
     np.testing.assert_allclose(np.sort(two.residuals(transforms)),
                                np.sort(np.concatenate([t.residuals(transforms) for t in terms])))
     # as tracking runs it: JᵀJ as a NormalOperator, the data term factored, regularizers on the ARAP pattern
-    from solver.energies import normal_operator_all
     from solver.sequence.arap_pattern import ArapPattern, PatternArapTerm
     pattern = ArapPattern(edges, 9)
     weights = np.random.default_rng(3).uniform(0.2, 2.0, len(edges))
