@@ -36,7 +36,7 @@ class SequenceParams(BaseModel):
                     "(measured: on the stretching cow 1.0 doubles the error of 0.1; on a noisy bent bar 1.0 is better). "
                     "Noisy point-cloud frames want it stiffer (bench/SEQUENCES.md, 0.1 -> 0.3 with 0.5 % noise: "
                     "crane 0.288 -> 0.239 %, gallop 1.163 -> 1.066, cow 1.81 -> 1.82; 1.0: crane 0.216 but gallop "
-                    "2.35), clean frames softer (0.3 on clean meshes: crane 0.041 -> 0.060, gallop 0.41 -> 0.53).")
+                    "2.35), clean frames softer (on clean meshes 0.3: crane 0.041 -> 0.060; 0.2: gallop 0.41 -> 0.53).")
     pose_stiffness_share: float = Field(
         0.5, ge=0.0, le=1.0,
         description="Share of the frame stiffness that tracking puts on ARAP against the previous frame's pose "
