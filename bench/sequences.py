@@ -60,7 +60,9 @@ def load_sequence(root: Path, name: str, frames: int | None):
     return [np.asarray(m.vertices, dtype=np.float64) for m in meshes], faces
 
 
-def make_frames(truth, faces, variant: str, seed: int = 0):
+def make_frames(truth, faces, variant: str, seed: int = 0, noise: float = NOISE):
+    """The frames of one variant: 'clean' meshes, 'noise' (point clouds resampled per frame with Gaussian noise of
+    `noise` x the diagonal per coordinate), 'crop' (every CROP_EVERY-th frame cropped)."""
     out = []
     for t, v in enumerate(truth):
         diag = float(np.linalg.norm(v.max(0) - v.min(0)))
@@ -69,7 +71,7 @@ def make_frames(truth, faces, variant: str, seed: int = 0):
         elif variant == "noise":
             pts, _ = trimesh.sample.sample_surface(trimesh.Trimesh(v, faces, process=False), len(v), seed=seed + t)
             rng = np.random.default_rng(seed + 100 + t)
-            out.append(trimesh.PointCloud(np.asarray(pts) + rng.normal(scale=NOISE * diag, size=pts.shape)))
+            out.append(trimesh.PointCloud(np.asarray(pts) + rng.normal(scale=noise * diag, size=pts.shape)))
         elif variant == "crop":
             if t % CROP_EVERY == CROP_EVERY - 1:
                 cv, cf = crop_mesh(v, faces, CROP)
@@ -91,10 +93,10 @@ def drift(errs) -> float:
     return float(np.polyfit(t, errs, 1)[0]) if len(errs) > 1 else 0.0
 
 
-def run_case(root, name, variant, frames, pairwise, params):
+def run_case(root, name, variant, frames, pairwise, params, noise: float = NOISE):
     truth, faces = load_sequence(root, name, frames)
     template = trimesh.Trimesh(truth[0], faces, process=False)
-    data = make_frames(truth, faces, variant)
+    data = make_frames(truth, faces, variant, noise=noise)
     t0 = time.perf_counter()
     res = solver.register_sequence(template, data, params)
     total = time.perf_counter() - t0
@@ -104,6 +106,9 @@ def run_case(root, name, variant, frames, pairwise, params):
     row = {
         "sequence": name, "variant": variant, "frames": len(truth), "vertices": len(truth[0]),
         "nodes": int(res.node_trajectories.shape[1]),
+        "noise": noise if variant == "noise" else 0.0,
+        "frame_noise": res.frame_noise / float(np.linalg.norm(np.ptp(truth[0], axis=0))),
+        "frame_stiffness": res.frame_stiffness,
         "error_mean": float(np.mean(refined)), "error_max_frame": float(np.max(refined)),
         "error_first": refined[0], "error_last": refined[-1], "drift": drift(refined),
         "tracked_mean": float(np.mean(tracked)), "tracked_drift": drift(tracked),
@@ -211,8 +216,9 @@ def run_urshape(root, name, frames, params):
 def markdown(rows) -> str:
     out = [("| sequence | variant | frames | verts | nodes | mean err % | tracked % | first / last / worst frame % | "
             "drift %/frame | cropped frames: refined / tracked % | frames/s after 1st | CPU frames/s after 1st | "
-            "tracking frames/s: wall / CPU | load | pairwise % (frames) | sequence % same frames | pairwise s/frame |"),
-           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+            "tracking frames/s: wall / CPU | load | pairwise % (frames) | sequence % same frames | pairwise s/frame | "
+            "measured noise / frame stiffness |"),
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         crop = (f"{r['cropped_frames_refined']:.3f} / {r['cropped_frames_tracked']:.3f}"
                 if r.get("cropped_frames_refined") is not None else "")
@@ -225,7 +231,8 @@ def markdown(rows) -> str:
                    f"{r.get('cpu_fps_after_first', float('nan')):.2f} | {r.get('tracking_fps', float('nan')):.2f} / "
                    f"{r.get('cpu_tracking_fps', float('nan')):.2f} | "
                    f"{r.get('load', float('nan')):.1f} | "
-                   f"{pw} | {same} | {pws} |")
+                   f"{pw} | {same} | {pws} | {r.get('frame_noise', float('nan')):.4f} / "
+                   f"{r.get('frame_stiffness', float('nan')):.3f} |")
     return "\n".join(out)
 
 
@@ -235,6 +242,8 @@ def main(argv=None):
     ap.add_argument("--sequences", default="crane,gallop,cow")
     ap.add_argument("--variants", default="clean,noise,crop")
     ap.add_argument("--frames", type=int, default=None, help="only the first N frames of each sequence")
+    ap.add_argument("--noise", type=float, default=NOISE,
+                    help="Gaussian noise of the noise variant, x the diagonal per coordinate (default %(default)s)")
     ap.add_argument("--no-pairwise", action="store_true", help="skip the independent pairwise baseline")
     ap.add_argument("--params", default=None, help="SequenceParams as JSON")
     ap.add_argument("--json", default=None, help="write the rows (with per-frame errors) here")
@@ -269,7 +278,7 @@ def main(argv=None):
     rows = []
     for name in args.sequences.split(","):
         for variant in args.variants.split(","):
-            row = run_case(root, name, variant, args.frames, not args.no_pairwise, params)
+            row = run_case(root, name, variant, args.frames, not args.no_pairwise, params, args.noise)
             rows.append(row)
             brief = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()
                      if k not in ("per_frame", "per_frame_tracked", "timings")}

@@ -112,6 +112,12 @@ class PointPairTerm:
             return self.affine_point_jacobian(transforms.offsets(self.points, self.point_nodes))
         return self.point_jacobian(arms)
 
+    def plane_offsets(self, transforms: NodeTransforms) -> np.ndarray:
+        """(P,) signed distances nᵀ(f(v) - c) of the deformed source points from their targets' tangent planes
+        (unweighted; pairs with a zero plane weight included)."""
+        _, p = self._deformed(transforms)
+        return np.einsum("pi,pi->p", self.normals, p[self.pair_point] - self.targets)
+
     # -- the term interface -----------------------------------------------------
     def residuals(self, transforms: NodeTransforms) -> np.ndarray:
         _, p = self._deformed(transforms)

@@ -27,6 +27,7 @@ from ..registration import (
 from ..reused_factor import StageFactors
 from .parallel import Helper, Prefetch, map_frames
 from .params import SequenceParams
+from .noise import noise_stiffness, residual_noise
 from .refine import refine
 from .result import FrameResult, SequenceProgress, SequenceResult
 from .tracking import (
@@ -128,7 +129,14 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
     # --- tracking ------------------------------------------------------------------------
     sample = DataSample(src, graph, params.tracking_data_points)
     tracked = [transforms]
-    final_terms = [frame_terms(transforms, sample, src, targets[0], graph, params, lm_of(0))]
+    first_terms = frame_terms(transforms, sample, src, targets[0], graph, params, lm_of(0))
+    noise = residual_noise(first_terms[0], transforms)
+    if params.tracking_stiffness is None and params.noise_stiffness:
+        stiffness = noise_stiffness(params.frame_stiffness(), noise)
+        if stiffness != params.frame_stiffness():
+            params = params.model_copy(update={"tracking_stiffness": stiffness})
+            first_terms = frame_terms(transforms, sample, src, targets[0], graph, params, lm_of(0))
+    final_terms = [first_terms]
     steps_per_frame = [first_steps]
     linear = StageFactors(slots=TRACKING_FACTOR_SLOTS)
     with Helper() as helper, Prefetch(target, count, start=1) as upcoming:
@@ -199,6 +207,8 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
         rigid_transform=rigid,
         template_origin=origin,
         first_frame_global_matching=first_global,
+        frame_noise=noise * frame.scale,
+        frame_stiffness=params.frame_stiffness(),
     )
 
 

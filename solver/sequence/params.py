@@ -32,11 +32,19 @@ class SequenceParams(BaseModel):
                     "stiffness (1: the frame stiffness only).")
     tracking_stiffness: float | None = Field(
         None, gt=0.0, le=1e8,
-        description="ARAP weight of the frame fits and the refinement; None takes the registration's stiffness_end "
-                    "(measured: on the stretching cow 1.0 doubles the error of 0.1; on a noisy bent bar 1.0 is better). "
-                    "Noisy point-cloud frames want it stiffer (bench/SEQUENCES.md, 0.1 -> 0.3 with 0.5 % noise: "
-                    "crane 0.288 -> 0.239 %, gallop 1.163 -> 1.066, cow 1.81 -> 1.82; 1.0: crane 0.216 but gallop "
-                    "2.35), clean frames softer (on clean meshes 0.3: crane 0.041 -> 0.060; 0.2: gallop 0.41 -> 0.53).")
+        description="ARAP weight of the frame fits and the refinement; None takes the registration's stiffness_end, "
+                    "raised with the frames' measured noise (noise_stiffness). Measured: on the stretching cow 1.0 "
+                    "doubles the error of 0.1; noisy point-cloud frames want it stiffer (bench/SEQUENCES.md, 0.1 -> "
+                    "0.3 with 0.5 % noise: crane 0.288 -> 0.239 %, gallop 1.163 -> 1.066, cow 1.81 -> 1.82; 1.0: "
+                    "crane 0.216 but gallop 2.35), clean frames softer (on clean meshes 0.3: crane 0.041 -> 0.060; "
+                    "0.2: gallop 0.41 -> 0.53).")
+    noise_stiffness: bool = Field(
+        True,
+        description="With tracking_stiffness None: raise the frame stiffness with the noise of the frames, measured "
+                    "once on the first frame's converged fit (the robust σ of its point-to-plane offsets, "
+                    "solver.sequence.noise): stiffness_end while σ is at most 0.0012 of the diagonal (clean "
+                    "surfaces), up to 3x stiffness_end for noisy point clouds. The result reports σ and the "
+                    "stiffness used (frame_noise, frame_stiffness).")
     pose_stiffness_share: float = Field(
         0.5, ge=0.0, le=1.0,
         description="Share of the frame stiffness that tracking puts on ARAP against the previous frame's pose "

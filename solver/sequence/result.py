@@ -80,6 +80,11 @@ class SequenceResult:
     """(N, 2) for an urshape: the frame and the vertex of that frame each template point came from."""
     first_frame_global_matching: dict = field(default_factory=dict)
     """The global matching report of the template-to-first-frame registration (RegistrationResult's)."""
+    frame_noise: float = 0.0
+    """σ of the first frame's point-to-plane offsets after its fit, in the caller's units (solver.sequence.noise)."""
+    frame_stiffness: float = 0.0
+    """The ARAP weight of the frame fits and the refinement (SequenceParams.tracking_stiffness, or the one chosen
+    from frame_noise)."""
 
     @property
     def num_frames(self) -> int:
@@ -93,4 +98,6 @@ class SequenceResult:
             "energy_history": [float(e) for e in self.energy_history],
             "frames": [f.metrics() for f in self.frames],
             "first_frame_global_matching": dict(self.first_frame_global_matching),
+            "frame_noise": float(self.frame_noise),
+            "frame_stiffness": float(self.frame_stiffness),
         }

@@ -17,6 +17,7 @@ from solver.deformation import NodeTransforms, rodrigues
 from solver.energies import ArapTerm, PointPairTerm
 from solver.reused_factor import ReusedFactor, StageFactors, factor_spd
 from solver.sequence.joint import BlockJacobi, JointPreconditioner, pcg, solve_joint
+from solver.sequence.noise import NOISE_CLEAN, NOISE_MAX_FACTOR, NOISE_NOISY, noise_stiffness, residual_noise
 from solver.sequence.pose_arap import PoseArapTerm
 from solver.sequence.tracking import extrapolate
 from solver.sequence.trajectory import (
@@ -258,6 +259,51 @@ def test_refinement_is_better_than_tracking_on_noisy_frames(bar, truth):
     refined, tracked = _errors(result, truth).mean(), _errors(result, truth, tracked=True).mean()
     assert refined < tracked, (refined, tracked)
     assert refined < 2.5
+
+
+def test_residual_noise_is_the_robust_sigma_of_plane_offsets():
+    rng = np.random.default_rng(0)
+    count, sigma = 20000, 0.01
+    nodes = np.zeros((1, 3))
+    flat = np.c_[rng.uniform(-1, 1, (count, 2)), np.zeros(count)]
+    offsets = rng.normal(scale=sigma, size=count)
+    offsets[:500] = 1.0                                           # 2.5 % outliers: the median ignores them
+    plane_weight = np.ones(count)
+    plane_weight[500:1000] = 0.0                                  # point-to-point pairs only: they do not count
+    point_weight = np.zeros(count)
+    point_weight[500:1000] = 1.0
+    offsets[500:1000] = 5.0
+    term = PointPairTerm(flat + offsets[:, None] * [0.0, 0.0, 1.0], np.zeros((count, 1), dtype=np.int64),
+                         np.ones((count, 1)), np.arange(count), flat + rng.uniform(-1, 1, (count, 1)) * [1.0, 1.0, 0.0],
+                         np.tile([0.0, 0.0, 1.0], (count, 1)), plane_weight, point_weight, 1)
+    identity = NodeTransforms(nodes, np.eye(3)[None], np.zeros((1, 3)))
+    np.testing.assert_allclose(term.plane_offsets(identity), offsets, atol=1e-12)
+    assert residual_noise(term, identity) == pytest.approx(sigma, rel=0.06)
+    assert noise_stiffness(0.1, 0.0) == noise_stiffness(0.1, NOISE_CLEAN) == 0.1
+    assert noise_stiffness(0.1, 0.5 * (NOISE_CLEAN + NOISE_NOISY)) == pytest.approx(0.05 * (1 + NOISE_MAX_FACTOR))
+    assert noise_stiffness(0.1, NOISE_NOISY) == pytest.approx(0.1 * NOISE_MAX_FACTOR)
+    assert noise_stiffness(0.1, 1.0) == pytest.approx(0.1 * NOISE_MAX_FACTOR)
+
+
+def test_frame_stiffness_follows_the_noise_of_the_frames(bar, truth, clean_result):
+    """Clean frames keep stiffness_end; noisy point clouds get a stiffer graph, and a better result for it
+    (measured on this bar, 0.5 % noise: 0.818 % with stiffness_end 0.1, 0.673 with the 0.3 chosen)."""
+    result, _ = clean_result
+    diag = float(np.linalg.norm(np.ptp(bar.vertices, axis=0)))
+    assert result.frame_stiffness == pytest.approx(solver.RegistrationParams().stiffness_end)
+    assert result.frame_noise < 1e-3 * diag
+    assert result.metrics()["frame_stiffness"] == result.frame_stiffness
+    frames = [add_noise(resample(trimesh.Trimesh(v, bar.faces, process=False), 3 * len(v), seed=t), 0.005, seed=t)
+              for t, v in enumerate(truth)]
+    adaptive = solver.register_sequence(bar, frames)
+    assert 0.003 * diag < adaptive.frame_noise < 0.005 * diag
+    assert adaptive.frame_stiffness == pytest.approx(0.1 * NOISE_MAX_FACTOR)
+    fixed = solver.register_sequence(bar, frames, solver.SequenceParams(noise_stiffness=False))
+    assert fixed.frame_stiffness == pytest.approx(0.1)
+    assert _errors(adaptive, truth).mean() < 0.9 * _errors(fixed, truth).mean()
+    chosen = solver.register_sequence(bar, frames[:3], solver.SequenceParams(tracking_stiffness=0.5,
+                                                                             refine_iterations=0))
+    assert chosen.frame_stiffness == 0.5
 
 
 def test_robust_refinement_bends_at_the_joint(bar):

@@ -1,0 +1,57 @@
+"""The frame stiffness raised with the noise of the frames, measured on the first frame's fit.
+
+Noisy frames want a stiffer ARAP than clean ones: the data term of a noisy point cloud pulls the surface
+towards its noise, and a soft graph follows it (bench/SEQUENCES.md: with 0.5 % noise, frame stiffness 0.1 -> 0.3
+takes the crane from 0.288 to 0.239 % and the gallop from 1.163 to 1.066, while on clean meshes 0.3 is worse).
+The noise is read off the first frame, once its pair registration has converged: the robust standard deviation
+of the point-to-plane offsets of its data pairs,
+
+    σ = 1.4826 median_p |n_pᵀ (f(v_p) - c_p)|          (fraction of the template's diagonal)
+
+(about 0 when frame 0 is the template, 0.0012-0.0013 for points resampled from the surface with 0.1 % noise,
+0.0023 / 0.0036 / 0.005 for Gaussian noise of 0.25 / 0.5 / 1 % of the diagonal per coordinate, on the crane,
+gallop and cow alike: nearest-neighbour matches pick the closer of the noisy points, so σ grows slower than the
+noise), and the frame stiffness rises linearly in σ from NOISE_CLEAN to NOISE_NOISY,
+
+    λ = λ_0 (1 + (NOISE_MAX_FACTOR - 1) clip((σ - NOISE_CLEAN) / (NOISE_NOISY - NOISE_CLEAN), 0, 1))
+
+with λ_0 the registration's stiffness_end. Measured (`python -m bench.sequences --variants noise --noise N
+--params '{"tracking_stiffness": λ}'`, mean error % crane / gallop / cow, λ = 0.1 / 0.2 / 0.3 / 0.6):
+
+- 0.25 % noise: crane 0.169 / 0.160 / 0.157 / 0.160, gallop 0.801 / 0.746 / 0.819 / 0.861, cow 1.765 / 1.753 /
+  1.769 / 1.892 (the ramp takes ~0.18);
+- 0.5 %: crane 0.288 / 0.255 / 0.239 / 0.223, gallop 1.163 / 1.021 / 1.066 / 1.219, cow 1.806 / 1.867 / 1.822 / (not run)
+  (the ramp takes 0.3);
+- 1 %: crane 0.628 / 0.513 / 0.473 / 0.436, gallop 2.322 / 2.283 / 1.913 / 2.338, cow 2.365 / 2.351 / 2.405 /
+  2.365 (capped at 0.3: the gallop's fast legs want no more);
+- 0.1 %: σ is below NOISE_CLEAN, λ stays 0.1 (at 0.111 the cow went from 1.594 to 1.682 %).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..energies.data import PointPairTerm
+
+NOISE_CLEAN = 0.0014
+"""σ (fraction of the diagonal) up to which frames count as clean (λ = λ_0): sampling and curvature alone leave
+0.0012-0.0013 (points resampled from the surface, with 0.1 % noise)."""
+NOISE_NOISY = 0.0036
+"""σ at which the frame stiffness reaches NOISE_MAX_FACTOR x λ_0 (0.5 % noise per coordinate)."""
+NOISE_MAX_FACTOR = 3.0
+"""The frame stiffness is at most this x λ_0 (0.3: the best or near it at 0.5 % and 1 % noise on the gallop; the
+crane alone would take more)."""
+MAD_TO_SIGMA = 1.4826
+"""median |x| of a zero-mean Gaussian x, times this, is its standard deviation."""
+
+
+def residual_noise(term: PointPairTerm, transforms) -> float:
+    """σ of a converged data term's point-to-plane offsets (robust: 1.4826 x the median absolute offset) over its
+    pairs with a plane weight; 0 for a term without such pairs."""
+    offsets = np.abs(term.plane_offsets(transforms))[term.plane_weight > 0]
+    return float(MAD_TO_SIGMA * np.median(offsets)) if len(offsets) else 0.0
+
+
+def noise_stiffness(base: float, noise: float) -> float:
+    """The frame stiffness for frames whose first fit left point-to-plane noise σ = `noise`."""
+    ramp = np.clip((noise - NOISE_CLEAN) / (NOISE_NOISY - NOISE_CLEAN), 0.0, 1.0)
+    return float(base * (1.0 + (NOISE_MAX_FACTOR - 1.0) * ramp))
