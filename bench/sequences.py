@@ -217,7 +217,7 @@ def markdown(rows) -> str:
     out = [("| sequence | variant | frames | verts | nodes | mean err % | tracked % | first / last / worst frame % | "
             "drift %/frame | cropped frames: refined / tracked % | frames/s after 1st | CPU frames/s after 1st | "
             "tracking frames/s: wall / CPU | load | pairwise % (frames) | sequence % same frames | pairwise s/frame | "
-            "measured noise / frame stiffness |"),
+            "measured noise σ % / frame stiffness |"),
            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         crop = (f"{r['cropped_frames_refined']:.3f} / {r['cropped_frames_tracked']:.3f}"
@@ -231,7 +231,7 @@ def markdown(rows) -> str:
                    f"{r.get('cpu_fps_after_first', float('nan')):.2f} | {r.get('tracking_fps', float('nan')):.2f} / "
                    f"{r.get('cpu_tracking_fps', float('nan')):.2f} | "
                    f"{r.get('load', float('nan')):.1f} | "
-                   f"{pw} | {same} | {pws} | {r.get('frame_noise', float('nan')):.4f} / "
+                   f"{pw} | {same} | {pws} | {100 * r.get('frame_noise', float('nan')):.2f} / "
                    f"{r.get('frame_stiffness', float('nan')):.3f} |")
     return "\n".join(out)
 

@@ -41,6 +41,8 @@ def run(args: argparse.Namespace) -> int:
     import solver
     from solver import DeformregError
 
+    from .export import json_safe
+
     try:
         params = (solver.SequenceParams.model_validate_json(Path(args.params).read_bytes()) if args.params
                   else solver.SequenceParams())
@@ -66,9 +68,9 @@ def run(args: argparse.Namespace) -> int:
     out = {
         "frames": [{"vertices": f.vertices.tolist(),
                     "correspondences": {"target_points": f.target_points.tolist(), "weights": f.weights.tolist()},
-                    "metrics": f.metrics()} for f in result.frames],
+                    "metrics": json_safe(f.metrics())} for f in result.frames],
         "node_trajectories": result.node_trajectories.tolist(),
-        "metrics": {k: v for k, v in result.metrics().items() if k != "frames"},
+        "metrics": json_safe({k: v for k, v in result.metrics().items() if k != "frames"}),   # NaN -> null
     }
     Path(args.output).write_text(json.dumps(out))
     if args.npz:

@@ -26,8 +26,8 @@ from ..registration import (
 )
 from ..reused_factor import StageFactors
 from .parallel import Helper, Prefetch, map_frames
+from .noise import residual_noise, stiffness_for_noise
 from .params import SequenceParams
-from .noise import noise_stiffness, residual_noise
 from .refine import refine
 from .result import FrameResult, SequenceProgress, SequenceResult
 from .tracking import (
@@ -130,10 +130,13 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
     sample = DataSample(src, graph, params.tracking_data_points)
     tracked = [transforms]
     first_terms = frame_terms(transforms, sample, src, targets[0], graph, params, lm_of(0))
-    noise = residual_noise(first_terms[0], transforms)
-    if params.tracking_stiffness is None and params.noise_stiffness:
-        stiffness = noise_stiffness(params.frame_stiffness(), noise)
+    # the noise of the frames, on frame 0's converged fit; not measurable when frame 0 is the template itself
+    frame0_is_template = template is None
+    noise = float("nan") if frame0_is_template else residual_noise(first_terms[0], transforms)
+    if params.tracking_stiffness is None and params.noise_stiffness and count > 1 and not frame0_is_template:
+        stiffness = stiffness_for_noise(params.frame_stiffness(), noise)
         if stiffness != params.frame_stiffness():
+            # a copy with the frame stiffness set (model_copy does not validate: the value is positive)
             params = params.model_copy(update={"tracking_stiffness": stiffness})
             first_terms = frame_terms(transforms, sample, src, targets[0], graph, params, lm_of(0))
     final_terms = [first_terms]

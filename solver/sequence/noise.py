@@ -8,7 +8,8 @@ of the point-to-plane offsets of its data pairs,
 
     σ = 1.4826 median_p |n_pᵀ (f(v_p) - c_p)|          (fraction of the template's diagonal)
 
-(about 0 when frame 0 is the template, 0.0012-0.0013 for points resampled from the surface with 0.1 % noise,
+(about 0 when frame 0 is the template: then, i.e. with no template given or an urshape, which keeps frame 0's
+points, nothing is measured and the stiffness is not raised; 0.0012-0.0013 for points resampled from the surface with 0.1 % noise,
 0.0023 / 0.0036 / 0.005 for Gaussian noise of 0.25 / 0.5 / 1 % of the diagonal per coordinate, on the crane,
 gallop and cow alike: nearest-neighbour matches pick the closer of the noisy points, so σ grows slower than the
 noise), and the frame stiffness rises linearly in σ from NOISE_CLEAN to NOISE_NOISY,
@@ -30,7 +31,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..deformation import NodeTransforms
 from ..energies.data import PointPairTerm
+from ..registration import ROBUST_ARAP_MAX_STIFFNESS
 
 NOISE_CLEAN = 0.0014
 """σ (fraction of the diagonal) up to which frames count as clean (λ = λ_0): sampling and curvature alone leave
@@ -44,14 +47,22 @@ MAD_TO_SIGMA = 1.4826
 """median |x| of a zero-mean Gaussian x, times this, is its standard deviation."""
 
 
-def residual_noise(term: PointPairTerm, transforms) -> float:
+def residual_noise(term: PointPairTerm, transforms: NodeTransforms) -> float:
     """σ of a converged data term's point-to-plane offsets (robust: 1.4826 x the median absolute offset) over its
-    pairs with a plane weight; 0 for a term without such pairs."""
+    pairs with a plane weight (forward and symmetric); 0 for a term without such pairs (e.g. point_to_plane_weight 0).
+
+    Besides the noise, σ holds what the fit leaves (misfit, sampling: NOISE_CLEAN) and depends a little on the
+    target's density; the thresholds were calibrated with the default 3000 data points on 3k-10k-point frames."""
     offsets = np.abs(term.plane_offsets(transforms))[term.plane_weight > 0]
     return float(MAD_TO_SIGMA * np.median(offsets)) if len(offsets) else 0.0
 
 
-def noise_stiffness(base: float, noise: float) -> float:
-    """The frame stiffness for frames whose first fit left point-to-plane noise σ = `noise`."""
+def stiffness_for_noise(base: float, noise: float) -> float:
+    """The frame stiffness for frames whose first fit left point-to-plane noise σ = `noise`: `base` raised by the
+    ramp above, but not past ROBUST_ARAP_MAX_STIFFNESS when `base` is at most that (a raise must not switch the
+    refinement's robust ARAP off, solver.sequence.refine.robust_edge_weights)."""
     ramp = np.clip((noise - NOISE_CLEAN) / (NOISE_NOISY - NOISE_CLEAN), 0.0, 1.0)
-    return float(base * (1.0 + (NOISE_MAX_FACTOR - 1.0) * ramp))
+    raised = base * (1.0 + (NOISE_MAX_FACTOR - 1.0) * ramp)
+    if base <= ROBUST_ARAP_MAX_STIFFNESS:
+        raised = min(raised, ROBUST_ARAP_MAX_STIFFNESS)
+    return float(raised)

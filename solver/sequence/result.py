@@ -66,7 +66,8 @@ class SequenceResult:
     positions g_j + t_j(t) per frame; node_rest (M, 3) the nodes on the (rigidly pre-aligned) template;
     template_vertices / template_faces: the template used (the given one, the first frame, or the urshape,
     whose points' provenance is template_origin); timings in seconds;
-    energy_history: the total energy after each refinement step."""
+    energy_history: the total energy after each refinement step; frame_noise / frame_stiffness: the noise measured
+    on frame 0 and the frame stiffness used (SequenceParams.noise_stiffness)."""
 
     frames: list[FrameResult]
     node_trajectories: np.ndarray
@@ -80,9 +81,10 @@ class SequenceResult:
     """(N, 2) for an urshape: the frame and the vertex of that frame each template point came from."""
     first_frame_global_matching: dict = field(default_factory=dict)
     """The global matching report of the template-to-first-frame registration (RegistrationResult's)."""
-    frame_noise: float = 0.0
-    """σ of the first frame's point-to-plane offsets after its fit, in the caller's units (solver.sequence.noise)."""
-    frame_stiffness: float = 0.0
+    frame_noise: float = float("nan")
+    """σ of the first frame's point-to-plane offsets after its fit, in the caller's units (solver.sequence.noise);
+    NaN when frame 0 is the template (none given, or an urshape)."""
+    frame_stiffness: float = float("nan")
     """The ARAP weight of the frame fits and the refinement (SequenceParams.tracking_stiffness, or the one chosen
     from frame_noise)."""
 

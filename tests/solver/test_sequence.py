@@ -17,7 +17,14 @@ from solver.deformation import NodeTransforms, rodrigues
 from solver.energies import ArapTerm, PointPairTerm
 from solver.reused_factor import ReusedFactor, StageFactors, factor_spd
 from solver.sequence.joint import BlockJacobi, JointPreconditioner, pcg, solve_joint
-from solver.sequence.noise import NOISE_CLEAN, NOISE_MAX_FACTOR, NOISE_NOISY, noise_stiffness, residual_noise
+from solver.sequence.noise import (
+    MAD_TO_SIGMA,
+    NOISE_CLEAN,
+    NOISE_MAX_FACTOR,
+    NOISE_NOISY,
+    residual_noise,
+    stiffness_for_noise,
+)
 from solver.sequence.pose_arap import PoseArapTerm
 from solver.sequence.tracking import extrapolate
 from solver.sequence.trajectory import (
@@ -267,7 +274,7 @@ def test_residual_noise_is_the_robust_sigma_of_plane_offsets():
     nodes = np.zeros((1, 3))
     flat = np.c_[rng.uniform(-1, 1, (count, 2)), np.zeros(count)]
     offsets = rng.normal(scale=sigma, size=count)
-    offsets[:500] = 1.0                                           # 2.5 % outliers: the median ignores them
+    offsets[:500] = 1.0                                           # 2.5 % outliers: they move the median little
     plane_weight = np.ones(count)
     plane_weight[500:1000] = 0.0                                  # point-to-point pairs only: they do not count
     point_weight = np.zeros(count)
@@ -278,11 +285,15 @@ def test_residual_noise_is_the_robust_sigma_of_plane_offsets():
                          np.tile([0.0, 0.0, 1.0], (count, 1)), plane_weight, point_weight, 1)
     identity = NodeTransforms(nodes, np.eye(3)[None], np.zeros((1, 3)))
     np.testing.assert_allclose(term.plane_offsets(identity), offsets, atol=1e-12)
+    plane = plane_weight > 0
+    assert residual_noise(term, identity) == pytest.approx(MAD_TO_SIGMA * np.median(np.abs(offsets[plane])), rel=1e-12)
     assert residual_noise(term, identity) == pytest.approx(sigma, rel=0.06)
-    assert noise_stiffness(0.1, 0.0) == noise_stiffness(0.1, NOISE_CLEAN) == 0.1
-    assert noise_stiffness(0.1, 0.5 * (NOISE_CLEAN + NOISE_NOISY)) == pytest.approx(0.05 * (1 + NOISE_MAX_FACTOR))
-    assert noise_stiffness(0.1, NOISE_NOISY) == pytest.approx(0.1 * NOISE_MAX_FACTOR)
-    assert noise_stiffness(0.1, 1.0) == pytest.approx(0.1 * NOISE_MAX_FACTOR)
+    assert stiffness_for_noise(0.1, 0.0) == stiffness_for_noise(0.1, NOISE_CLEAN) == 0.1
+    assert stiffness_for_noise(0.1, 0.5 * (NOISE_CLEAN + NOISE_NOISY)) == pytest.approx(0.05 * (1 + NOISE_MAX_FACTOR))
+    assert stiffness_for_noise(0.1, NOISE_NOISY) == pytest.approx(0.1 * NOISE_MAX_FACTOR)
+    assert stiffness_for_noise(0.1, 1.0) == pytest.approx(0.1 * NOISE_MAX_FACTOR)
+    assert stiffness_for_noise(0.5, 1.0) == 1.0            # not past ROBUST_ARAP_MAX_STIFFNESS (robust refinement)
+    assert stiffness_for_noise(2.0, 1.0) == pytest.approx(2.0 * NOISE_MAX_FACTOR)
 
 
 def test_frame_stiffness_follows_the_noise_of_the_frames(bar, truth, clean_result):
@@ -304,6 +315,15 @@ def test_frame_stiffness_follows_the_noise_of_the_frames(bar, truth, clean_resul
     chosen = solver.register_sequence(bar, frames[:3], solver.SequenceParams(tracking_stiffness=0.5,
                                                                              refine_iterations=0))
     assert chosen.frame_stiffness == 0.5
+    # clean points resampled from the surface (measured sigma 0.0006 of the diagonal) count as clean
+    clean_points = [resample(trimesh.Trimesh(v, bar.faces, process=False), 3 * len(v), seed=t)
+                    for t, v in enumerate(truth[:3])]
+    resampled = solver.register_sequence(bar, clean_points, solver.SequenceParams(refine_iterations=0))
+    assert 0 < resampled.frame_noise < NOISE_CLEAN * diag
+    assert resampled.frame_stiffness == pytest.approx(0.1)
+    # no template: frame 0 is the template, nothing to measure (NaN, null in the metrics' JSON)
+    untemplated = solver.register_sequence(None, frames[:3], solver.SequenceParams(refine_iterations=0))
+    assert np.isnan(untemplated.frame_noise) and untemplated.frame_stiffness == pytest.approx(0.1)
 
 
 def test_robust_refinement_bends_at_the_joint(bar):

@@ -86,8 +86,10 @@ def test_settled_stages_take_fewer_steps_on_noisy_frames_at_little_loss(bar, fir
     assert first_frame == "least squares" or first == solver.RegistrationParams()
     runs = {}
     for rms in (None, solver.SequenceParams().tracking_rms_motion):
+        # at the stiffness it was tuned at (0.1; the noise-adaptive default would take 0.3 on these frames)
         result = solver.register_sequence(bar, frames, solver.SequenceParams(keep_tracking=True, registration=first,
-                                                                             tracking_rms_motion=rms))
+                                                                             tracking_rms_motion=rms,
+                                                                             noise_stiffness=False))
         err = np.mean([error_percent(f.vertices, g).mean() for f, g in zip(result.frames, truth)])
         tracked = np.mean([error_percent(f.tracked_vertices, g).mean() for f, g in zip(result.frames, truth)])
         runs[rms] = (result.timings["tracking_solves"], err, tracked)
