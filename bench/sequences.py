@@ -62,13 +62,14 @@ def load_sequence(root: Path, name: str, frames: int | None):
 
 def make_frames(truth, faces, variant: str, seed: int = 0, noise: float = NOISE):
     """The frames of one variant: 'clean' meshes, 'noise' (point clouds resampled per frame with Gaussian noise of
-    `noise` x the diagonal per coordinate), 'crop' (every CROP_EVERY-th frame cropped)."""
+    `noise` x the diagonal per coordinate), 'noise_self' (the same frames, registered with no template: the first
+    noisy frame is the template, see noisy_template_truth), 'crop' (every CROP_EVERY-th frame cropped)."""
     out = []
     for t, v in enumerate(truth):
         diag = float(np.linalg.norm(v.max(0) - v.min(0)))
         if variant == "clean":
             out.append(trimesh.Trimesh(v, faces, process=False))
-        elif variant == "noise":
+        elif variant in ("noise", "noise_self"):
             pts, _ = trimesh.sample.sample_surface(trimesh.Trimesh(v, faces, process=False), len(v), seed=seed + t)
             rng = np.random.default_rng(seed + 100 + t)
             out.append(trimesh.PointCloud(np.asarray(pts) + rng.normal(scale=noise * diag, size=pts.shape)))
@@ -83,6 +84,16 @@ def make_frames(truth, faces, variant: str, seed: int = 0, noise: float = NOISE)
     return out
 
 
+def noisy_template_truth(truth, faces, seed: int = 0) -> list[np.ndarray]:
+    """Ground truth per frame for the points of the first 'noise_self' frame taken as the template: each point
+    sampled on frame 0 (before its noise) keeps its barycentric coordinates in its face in every frame."""
+    pts, face_index = trimesh.sample.sample_surface(trimesh.Trimesh(truth[0], faces, process=False), len(truth[0]),
+                                                    seed=seed)
+    corners = faces[face_index]                                                       # (P, 3)
+    bary = trimesh.triangles.points_to_barycentric(truth[0][corners], np.asarray(pts))  # (P, 3)
+    return [np.einsum("pk,pkd->pd", bary, v[corners]) for v in truth]
+
+
 def errors(vertices, truth) -> float:
     diag = float(np.linalg.norm(truth.max(0) - truth.min(0)))
     return float(100.0 * np.linalg.norm(vertices - truth, axis=1).mean() / diag)
@@ -95,8 +106,10 @@ def drift(errs) -> float:
 
 def run_case(root, name, variant, frames, pairwise, params, noise: float = NOISE):
     truth, faces = load_sequence(root, name, frames)
-    template = trimesh.Trimesh(truth[0], faces, process=False)
     data = make_frames(truth, faces, variant, noise=noise)
+    template = trimesh.Trimesh(truth[0], faces, process=False)
+    if variant == "noise_self":           # no template: frame 0's noisy points, measured against their own truth
+        template, truth = None, noisy_template_truth(truth, faces)
     t0 = time.perf_counter()
     res = solver.register_sequence(template, data, params)
     total = time.perf_counter() - t0
@@ -106,7 +119,7 @@ def run_case(root, name, variant, frames, pairwise, params, noise: float = NOISE
     row = {
         "sequence": name, "variant": variant, "frames": len(truth), "vertices": len(truth[0]),
         "nodes": int(res.node_trajectories.shape[1]),
-        "noise": noise if variant == "noise" else 0.0,
+        "noise": noise if variant in ("noise", "noise_self") else 0.0,
         "frame_noise": res.frame_noise / float(np.linalg.norm(np.ptp(truth[0], axis=0))),
         "frame_stiffness": res.frame_stiffness,
         "error_mean": float(np.mean(refined)), "error_max_frame": float(np.max(refined)),
@@ -130,7 +143,7 @@ def run_case(root, name, variant, frames, pairwise, params, noise: float = NOISE
         pe, ps = [], []
         for t in picks:
             t1 = time.perf_counter()
-            r = solver.register(template, data[t], params.registration)
+            r = solver.register(data[0] if template is None else template, data[t], params.registration)
             ps.append(time.perf_counter() - t1)
             pe.append(errors(r.vertices, truth[t]))
         row["pairwise_frames"] = picks

@@ -130,22 +130,26 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
     sample = DataSample(src, graph, params.tracking_data_points)
     tracked = [transforms]
     first_terms = frame_terms(transforms, sample, src, targets[0], graph, params, lm_of(0))
-    # the noise of the frames, on frame 0's converged fit; not measurable when frame 0 is the template itself
+    # the noise of the frames, on frame 0's converged fit; when frame 0 is the template itself (its offsets are 0),
+    # on frame 1's, by the tracking (_track)
+    adapt = params.tracking_stiffness is None and params.noise_stiffness and count > 1
     frame0_is_template = template is None
-    noise = float("nan") if frame0_is_template else residual_noise(first_terms[0], transforms)
-    if params.tracking_stiffness is None and params.noise_stiffness and count > 1 and not frame0_is_template:
-        stiffness = stiffness_for_noise(params.frame_stiffness(), noise)
-        if stiffness != params.frame_stiffness():
-            # a copy with the frame stiffness set (model_copy does not validate: the value is positive)
-            params = params.model_copy(update={"tracking_stiffness": stiffness})
-            first_terms = frame_terms(transforms, sample, src, targets[0], graph, params, lm_of(0))
+    noise = float("nan")
+    if not frame0_is_template:
+        noise = residual_noise(first_terms[0], transforms)
+        if adapt:
+            params = _with_noise_stiffness(params, noise)
+            if params.frame_stiffness() != reg.stiffness_end:
+                first_terms = frame_terms(transforms, sample, src, targets[0], graph, params, lm_of(0))
     final_terms = [first_terms]
     steps_per_frame = [first_steps]
     linear = StageFactors(slots=TRACKING_FACTOR_SLOTS)
     with Helper() as helper, Prefetch(target, count, start=1) as upcoming:
-        tracked, targets, final_terms, steps_per_frame, refits = _track(
+        tracked, targets, final_terms, steps_per_frame, refits, measured = _track(
             src, graph, sample, params, upcoming, helper, linear, lm_of, progress, tracked, targets, final_terms,
-            steps_per_frame, count)
+            steps_per_frame, count, adapt and frame0_is_template)
+    if measured is not None:
+        noise, params = measured
     clock = _lap(timings, "tracking", clock)
     timings["cpu_tracking"] = time.process_time() - cpu_start - timings["cpu_first_frame"]
     timings["tracking_refits"] = refits
@@ -215,11 +219,31 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
     )
 
 
+def _with_noise_stiffness(params: SequenceParams, noise: float) -> SequenceParams:
+    """params with the frame stiffness for frames of point-to-plane noise σ = `noise` (solver.sequence.noise); a
+    copy by model_copy, which does not validate (the value is positive)."""
+    stiffness = stiffness_for_noise(params.frame_stiffness(), noise)
+    if stiffness == params.frame_stiffness():
+        return params
+    return params.model_copy(update={"tracking_stiffness": stiffness})
+
+
+TEMPLATE_NOISE_SHARE = np.sqrt(0.5)
+"""When frame 0 is the template, frame 1's offsets hold the noise of two surfaces (the template's and frame 1's,
+alike and independent): σ of one is this x theirs (calibrated in solver.sequence.noise: λ 0.19-0.25 at 0.5 % noise,
+where a fixed 0.2 is the best of 0.1 / 0.2 / 0.3 / 0.6 on average over the crane, gallop and cow)."""
+
+
 def _track(src, graph, sample, params, upcoming, helper, linear, lm_of, progress, tracked, targets, final_terms,
-           steps_per_frame, count):
-    """Frames 1 .. count-1, each from the ones before (targets from `upcoming`, a parallel.Prefetch)."""
+           steps_per_frame, count, measure_on_frame1=False):
+    """Frames 1 .. count-1, each from the ones before (targets from `upcoming`, a parallel.Prefetch).
+
+    measure_on_frame1: when frame 0 is the template, the frames' noise is measured on frame 1's fit and the frame
+    stiffness raised from frame 2 on (and for the refinement); the last returned value is then (σ, the params
+    with that stiffness), else None."""
     last_energy = float("inf")
     refits = 0
+    measured = None
     for i in range(1, count):
         tgt = upcoming.get(i)
         previous = tracked[-1]
@@ -253,10 +277,14 @@ def _track(src, graph, sample, params, upcoming, helper, linear, lm_of, progress
         tracked.append(fitted)
         final_terms.append(last_terms[:len(last_terms) - len(priors)])
         steps_per_frame.append(steps)
+        if measure_on_frame1 and i == 1 and last_terms:
+            noise = TEMPLATE_NOISE_SHARE * residual_noise(last_terms[0], fitted)
+            params = _with_noise_stiffness(params, noise)
+            measured = (noise, params)
         if progress is not None:
             progress(SequenceProgress("track", i, count, steps, history[-1] if history else float("nan"),
                                       0.1 + 0.5 * i / max(count - 1, 1)))
-    return tracked, targets, final_terms, steps_per_frame, refits
+    return tracked, targets, final_terms, steps_per_frame, refits, measured
 
 
 def refit_needed(history: list[float], steps: int, budget: int, last_energy: float, previous_is_better_start) -> bool:

@@ -8,8 +8,9 @@ of the point-to-plane offsets of its data pairs,
 
     σ = 1.4826 median_p |n_pᵀ (f(v_p) - c_p)|          (fraction of the template's diagonal)
 
-(about 0 when frame 0 is the template: then, i.e. with no template given or an urshape, which keeps frame 0's
-points, nothing is measured and the stiffness is not raised; 0.0012-0.0013 for points resampled from the surface with 0.1 % noise,
+(about 0 when frame 0 is the template: then, with no template given or an urshape, which keeps frame 0's points,
+σ is measured on frame 1's fit instead, as sqrt(1/2) x its offsets' σ, which hold the noise of two noisy surfaces,
+and the raised stiffness applies from frame 2 on; calibrated below; 0.0012-0.0013 for points resampled from the surface with 0.1 % noise,
 0.0023 / 0.0036 / 0.005 for Gaussian noise of 0.25 / 0.5 / 1 % of the diagonal per coordinate, on the crane,
 gallop and cow alike: nearest-neighbour matches pick the closer of the noisy points, so σ grows slower than the
 noise), and the frame stiffness rises linearly in σ from NOISE_CLEAN to NOISE_NOISY,
@@ -26,6 +27,15 @@ with λ_0 the registration's stiffness_end. Measured (`python -m bench.sequences
 - 1 %: crane 0.628 / 0.513 / 0.473 / 0.436, gallop 2.322 / 2.283 / 1.913 / 2.338, cow 2.365 / 2.351 / 2.405 /
   2.365 (capped at 0.3: the gallop's fast legs want no more);
 - 0.1 %: σ is below NOISE_CLEAN, λ stays 0.1 (at 0.111 the cow went from 1.594 to 1.682 %).
+
+With no template (`--variants noise_self`: frame 0's noisy points are the template, measured against their own
+ground truth, so every frame's error holds the template's noise, 0.80 % at 0.5 % noise, 0.40 % at 0.25 %), at
+λ = 0.1 / 0.2 / 0.3 / 0.6 and with the rule:
+
+- 0.5 %: crane 0.882 / 0.854 / 0.848 / 0.840, gallop 1.895 / 1.898 / 1.921 / 1.987, cow 1.804 / 1.731 / 1.781 /
+  1.936; the rule (σ 0.0024-0.0031, λ 0.19-0.25): 0.857 / 1.865 / 1.760, all three better than 0.1;
+- 0.25 %: crane 0.454 / 0.445 / 0.443 / 0.442, gallop 1.234 / 1.117 / 1.128 / 1.290, cow 1.576 / 1.629 / 1.553 /
+  1.545; the rule (σ 0.0018-0.0020, λ 0.14-0.16): 0.449 / 1.138 / 1.608.
 """
 from __future__ import annotations
 

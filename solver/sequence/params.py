@@ -44,9 +44,10 @@ class SequenceParams(BaseModel):
                     "once on the first frame's converged fit (the robust σ of its point-to-plane offsets, "
                     "solver.sequence.noise): stiffness_end while σ is at most 0.0014 of the diagonal (clean "
                     "surfaces), rising linearly to 3x stiffness_end at 0.0036 (0.5 % noise per coordinate; "
-                    "measured 0.1 -> 0.3: noisy crane 0.288 -> 0.239 %, noisy gallop 1.163 -> 1.066). Not when "
-                    "frame 0 is the template (none given, or an urshape): its offsets are then zero. The result "
-                    "reports σ and the stiffness used (frame_noise, frame_stiffness).")
+                    "measured 0.1 -> 0.3: noisy crane 0.288 -> 0.239 %, noisy gallop 1.163 -> 1.066). When frame "
+                    "0 is the template (none given, or an urshape) σ is measured on frame 1's fit instead and the "
+                    "stiffness raised from frame 2 on. The result reports σ and the stiffness used (frame_noise, "
+                    "frame_stiffness).")
     pose_stiffness_share: float = Field(
         0.5, ge=0.0, le=1.0,
         description="Share of the frame stiffness that tracking puts on ARAP against the previous frame's pose "

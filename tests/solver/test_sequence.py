@@ -321,9 +321,17 @@ def test_frame_stiffness_follows_the_noise_of_the_frames(bar, truth, clean_resul
     resampled = solver.register_sequence(bar, clean_points, solver.SequenceParams(refine_iterations=0))
     assert 0 < resampled.frame_noise < NOISE_CLEAN * diag
     assert resampled.frame_stiffness == pytest.approx(0.1)
-    # no template: frame 0 is the template, nothing to measure (NaN, null in the metrics' JSON)
+    # no template: frame 0 is the template, so the noise is measured on frame 1's fit (its offsets hold the noise of
+    # both noisy surfaces) and the stiffness raised from frame 2 on (measured 0.0030 x diagonal, 0.245)
     untemplated = solver.register_sequence(None, frames[:3], solver.SequenceParams(refine_iterations=0))
-    assert np.isnan(untemplated.frame_noise) and untemplated.frame_stiffness == pytest.approx(0.1)
+    assert 0.002 * diag < untemplated.frame_noise < 0.004 * diag
+    assert 0.15 < untemplated.frame_stiffness < 0.1 * NOISE_MAX_FACTOR
+    clean_meshes = [trimesh.Trimesh(v, bar.faces, process=False) for v in truth[:3]]
+    assert solver.register_sequence(None, clean_meshes, solver.SequenceParams(refine_iterations=0)
+                                    ).frame_stiffness == pytest.approx(0.1)
+    # one frame and no template: nothing to measure (NaN, null in the metrics' JSON)
+    single = solver.register_sequence(None, frames[:1])
+    assert np.isnan(single.frame_noise) and single.frame_stiffness == pytest.approx(0.1)
 
 
 def test_robust_refinement_bends_at_the_joint(bar):
