@@ -2,6 +2,7 @@
 
     python -m bench.sequences                          # all three sequences, clean / noise / crop
     python -m bench.sequences --sequences crane --variants noise --frames 8
+    python -m bench.sequences --variants noise_self --noise 0.0025   # no template, 0.25 % noise
     python -m bench.sequences --scaling                # joint-solve time against the frame count
     python -m bench.sequences --urshape --sequences cow   # first frame cropped: first-frame template vs urshape
 
@@ -10,9 +11,11 @@ sumner-horse/gallop (12 frames, 8431), elastic-cow-pcow (10 frames, 2904). Every
 template's vertex order, so template vertex i's true position in frame t is frame t's vertex i.
 
 Variants: "clean" (the frames as meshes), "noise" (each frame resampled as a point cloud of as many
-points as it has vertices, plus Gaussian noise of 0.5% of its diagonal), "crop" (every third frame,
-t = 2, 5, 8, ..., cut by a plane that removes 30% of its vertices). The template is always the clean
-first frame.
+points as it has vertices, plus Gaussian noise of 0.5% of its diagonal, --noise), "crop" (every third frame,
+t = 2, 5, 8, ..., cut by a plane that removes 30% of its vertices); the template is the clean first frame.
+"noise_self": the noise variant's frames with no template, so the first noisy frame is the template; its
+points are measured against their own truth (each sampled point keeps its barycentric coordinates in its
+face), so every frame's error includes the template's own noise (~0.8 % at 0.5 % noise).
 
 Measures, per frame: the mean over template vertices of |registered - true| in % of the frame's
 bounding-box diagonal (the full, clean frame's); drift = the least-squares slope of that error over
@@ -70,7 +73,7 @@ def make_frames(truth, faces, variant: str, seed: int = 0, noise: float = NOISE)
         if variant == "clean":
             out.append(trimesh.Trimesh(v, faces, process=False))
         elif variant in ("noise", "noise_self"):
-            pts, _ = trimesh.sample.sample_surface(trimesh.Trimesh(v, faces, process=False), len(v), seed=seed + t)
+            pts, _ = sample_frame(v, faces, seed + t)
             rng = np.random.default_rng(seed + 100 + t)
             out.append(trimesh.PointCloud(np.asarray(pts) + rng.normal(scale=noise * diag, size=pts.shape)))
         elif variant == "crop":
@@ -84,18 +87,27 @@ def make_frames(truth, faces, variant: str, seed: int = 0, noise: float = NOISE)
     return out
 
 
-def noisy_template_truth(truth, faces, seed: int = 0) -> list[np.ndarray]:
-    """Ground truth per frame for the points of the first 'noise_self' frame taken as the template: each point
-    sampled on frame 0 (before its noise) keeps its barycentric coordinates in its face in every frame."""
-    pts, face_index = trimesh.sample.sample_surface(trimesh.Trimesh(truth[0], faces, process=False), len(truth[0]),
+def sample_frame(vertices, faces, seed: int):
+    """As many points sampled on the mesh as it has vertices: points (P, 3) and their faces (P,)."""
+    pts, face_index = trimesh.sample.sample_surface(trimesh.Trimesh(vertices, faces, process=False), len(vertices),
                                                     seed=seed)
+    return np.asarray(pts), face_index
+
+
+def noisy_template_truth(truth, faces, seed: int = 0) -> list[np.ndarray]:
+    """Ground truth per frame for the points of the first 'noise_self' frame taken as the template (make_frames
+    with the same seed): each point sampled on frame 0 (before its noise) keeps its barycentric coordinates in its
+    face in every frame."""
+    pts, face_index = sample_frame(truth[0], faces, seed)
     corners = faces[face_index]                                                       # (P, 3)
     bary = trimesh.triangles.points_to_barycentric(truth[0][corners], np.asarray(pts))  # (P, 3)
     return [np.einsum("pk,pkd->pd", bary, v[corners]) for v in truth]
 
 
-def errors(vertices, truth) -> float:
-    diag = float(np.linalg.norm(truth.max(0) - truth.min(0)))
+def errors(vertices, truth, diag: float | None = None) -> float:
+    """Mean |vertices - truth| in % of `diag` (default: truth's bounding-box diagonal)."""
+    if diag is None:
+        diag = float(np.linalg.norm(truth.max(0) - truth.min(0)))
     return float(100.0 * np.linalg.norm(vertices - truth, axis=1).mean() / diag)
 
 
@@ -108,19 +120,20 @@ def run_case(root, name, variant, frames, pairwise, params, noise: float = NOISE
     truth, faces = load_sequence(root, name, frames)
     data = make_frames(truth, faces, variant, noise=noise)
     template = trimesh.Trimesh(truth[0], faces, process=False)
+    diags = [float(np.linalg.norm(np.ptp(v, axis=0))) for v in truth]     # of the meshes, for every variant
     if variant == "noise_self":           # no template: frame 0's noisy points, measured against their own truth
         template, truth = None, noisy_template_truth(truth, faces)
     t0 = time.perf_counter()
     res = solver.register_sequence(template, data, params)
     total = time.perf_counter() - t0
-    refined = [errors(f.vertices, g) for f, g in zip(res.frames, truth)]
-    tracked = [errors(f.tracked_vertices, g) for f, g in zip(res.frames, truth)]
+    refined = [errors(f.vertices, g, d) for f, g, d in zip(res.frames, truth, diags)]
+    tracked = [errors(f.tracked_vertices, g, d) for f, g, d in zip(res.frames, truth, diags)]
     after_first = total - res.timings.get("first_frame", 0.0) - res.timings.get("urshape", 0.0)
     row = {
         "sequence": name, "variant": variant, "frames": len(truth), "vertices": len(truth[0]),
         "nodes": int(res.node_trajectories.shape[1]),
         "noise": noise if variant in ("noise", "noise_self") else 0.0,
-        "frame_noise": res.frame_noise / float(np.linalg.norm(np.ptp(truth[0], axis=0))),
+        "frame_noise": res.frame_noise / diags[0],
         "frame_stiffness": res.frame_stiffness,
         "error_mean": float(np.mean(refined)), "error_max_frame": float(np.max(refined)),
         "error_first": refined[0], "error_last": refined[-1], "drift": drift(refined),
@@ -145,7 +158,7 @@ def run_case(root, name, variant, frames, pairwise, params, noise: float = NOISE
             t1 = time.perf_counter()
             r = solver.register(data[0] if template is None else template, data[t], params.registration)
             ps.append(time.perf_counter() - t1)
-            pe.append(errors(r.vertices, truth[t]))
+            pe.append(errors(r.vertices, truth[t], diags[t]))
         row["pairwise_frames"] = picks
         row["pairwise_error"] = float(np.mean(pe))
         row["sequence_error_same_frames"] = float(np.mean([refined[t] for t in picks]))
@@ -256,7 +269,8 @@ def main(argv=None):
     ap.add_argument("--variants", default="clean,noise,crop")
     ap.add_argument("--frames", type=int, default=None, help="only the first N frames of each sequence")
     ap.add_argument("--noise", type=float, default=NOISE,
-                    help="Gaussian noise of the noise variant, x the diagonal per coordinate (default %(default)s)")
+                    help="Gaussian noise of the noise and noise_self variants, x the diagonal per coordinate "
+                         "(default %(default)s)")
     ap.add_argument("--no-pairwise", action="store_true", help="skip the independent pairwise baseline")
     ap.add_argument("--params", default=None, help="SequenceParams as JSON")
     ap.add_argument("--json", default=None, help="write the rows (with per-frame errors) here")

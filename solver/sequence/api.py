@@ -147,9 +147,17 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
     with Helper() as helper, Prefetch(target, count, start=1) as upcoming:
         tracked, targets, final_terms, steps_per_frame, refits, measured = _track(
             src, graph, sample, params, upcoming, helper, linear, lm_of, progress, tracked, targets, final_terms,
-            steps_per_frame, count, adapt and frame0_is_template)
+            steps_per_frame, count, frame0_is_template, adapt)
     if measured is not None:
-        noise, params = measured
+        noise, raised = measured
+        if raised is not params:
+            params = raised
+            # frames 0 and 1 were fit at stiffness_end: their last terms (the reported energies when there is no
+            # refinement) at the raised stiffness, as every later frame's
+            final_terms[0] = frame_terms(tracked[0], sample, src, targets[0], graph, params, lm_of(0))
+            if count > 1:
+                final_terms[1] = frame_terms(tracked[1], sample, src, targets[1], graph, params, lm_of(1),
+                                             reference=tracked[0])
     clock = _lap(timings, "tracking", clock)
     timings["cpu_tracking"] = time.process_time() - cpu_start - timings["cpu_first_frame"]
     timings["tracking_refits"] = refits
@@ -229,18 +237,21 @@ def _with_noise_stiffness(params: SequenceParams, noise: float) -> SequenceParam
 
 
 TEMPLATE_NOISE_SHARE = np.sqrt(0.5)
-"""When frame 0 is the template, frame 1's offsets hold the noise of two surfaces (the template's and frame 1's,
-alike and independent): σ of one is this x theirs (calibrated in solver.sequence.noise: λ 0.19-0.25 at 0.5 % noise,
-where a fixed 0.2 is the best of 0.1 / 0.2 / 0.3 / 0.6 on average over the crane, gallop and cow)."""
+"""When frame 0 is the template, frame 1's offsets hold the noise of two noisy surfaces (the template's and frame
+1's): σ is this x theirs. Empirical (were the two noises independent and simply added, it would be the exact
+share; measured, the offsets' σ is only 0.9-1.2x one surface's, as nearest-neighbour matches pick the closer
+noisy points), calibrated in solver.sequence.noise: λ 0.19-0.25 at 0.5 % noise, where a fixed 0.2 is the best of
+0.1 / 0.2 / 0.3 / 0.6 on average over the crane, gallop and cow."""
 
 
 def _track(src, graph, sample, params, upcoming, helper, linear, lm_of, progress, tracked, targets, final_terms,
-           steps_per_frame, count, measure_on_frame1=False):
+           steps_per_frame, count, measure_on_frame1=False, adapt=False):
     """Frames 1 .. count-1, each from the ones before (targets from `upcoming`, a parallel.Prefetch).
 
-    measure_on_frame1: when frame 0 is the template, the frames' noise is measured on frame 1's fit and the frame
-    stiffness raised from frame 2 on (and for the refinement); the last returned value is then (σ, the params
-    with that stiffness), else None."""
+    measure_on_frame1: when frame 0 is the template, the frames' noise is measured on frame 1's fit (with fresh
+    matches at its result, as frame 0's), and with `adapt` the frame stiffness raised from frame 2 on (and for the
+    refinement); the last returned value is then (σ, the params for the rest: the same object when not raised),
+    else None."""
     last_energy = float("inf")
     refits = 0
     measured = None
@@ -277,9 +288,13 @@ def _track(src, graph, sample, params, upcoming, helper, linear, lm_of, progress
         tracked.append(fitted)
         final_terms.append(last_terms[:len(last_terms) - len(priors)])
         steps_per_frame.append(steps)
-        if measure_on_frame1 and i == 1 and last_terms:
-            noise = TEMPLATE_NOISE_SHARE * residual_noise(last_terms[0], fitted)
-            params = _with_noise_stiffness(params, noise)
+        if measure_on_frame1 and i == 1:
+            data = frame_terms(fitted, sample, src, tgt, graph, params, lm_of(i))[0]
+            noise = TEMPLATE_NOISE_SHARE * residual_noise(data, fitted)
+            raised = _with_noise_stiffness(params, noise) if adapt else params
+            if raised is not params:
+                params = raised
+                last_energy = float("inf")     # frame 1's energy is at the old stiffness: no refit test against it
             measured = (noise, params)
         if progress is not None:
             progress(SequenceProgress("track", i, count, steps, history[-1] if history else float("nan"),

@@ -8,12 +8,13 @@ of the point-to-plane offsets of its data pairs,
 
     σ = 1.4826 median_p |n_pᵀ (f(v_p) - c_p)|          (fraction of the template's diagonal)
 
-(about 0 when frame 0 is the template: then, with no template given or an urshape, which keeps frame 0's points,
-σ is measured on frame 1's fit instead, as sqrt(1/2) x its offsets' σ, which hold the noise of two noisy surfaces,
-and the raised stiffness applies from frame 2 on; calibrated below; 0.0012-0.0013 for points resampled from the surface with 0.1 % noise,
-0.0023 / 0.0036 / 0.005 for Gaussian noise of 0.25 / 0.5 / 1 % of the diagonal per coordinate, on the crane,
-gallop and cow alike: nearest-neighbour matches pick the closer of the noisy points, so σ grows slower than the
-noise), and the frame stiffness rises linearly in σ from NOISE_CLEAN to NOISE_NOISY,
+(0.0012-0.0013 for points resampled from the surface with 0.1 % noise, 0.0023 / 0.0036 / 0.005 for Gaussian noise
+of 0.25 / 0.5 / 1 % of the diagonal per coordinate, on the crane, gallop and cow alike: nearest-neighbour matches
+pick the closer of the noisy points, so σ grows slower than the noise; about 0 when frame 0 is the template
+itself, so with no template given, or an urshape, which keeps frame 0's points, σ is measured on frame 1's fit
+instead, as solver.sequence.api.TEMPLATE_NOISE_SHARE x its offsets' σ, and the raised stiffness applies from frame
+2 on; an urshape also holds frame 1's points where frame 0 has none, whose offsets are about 0, so σ reads low
+there), and the frame stiffness rises linearly in σ from NOISE_CLEAN to NOISE_NOISY,
 
     λ = λ_0 (1 + (NOISE_MAX_FACTOR - 1) clip((σ - NOISE_CLEAN) / (NOISE_NOISY - NOISE_CLEAN), 0, 1))
 
@@ -32,10 +33,12 @@ With no template (`--variants noise_self`: frame 0's noisy points are the templa
 ground truth, so every frame's error holds the template's noise, 0.80 % at 0.5 % noise, 0.40 % at 0.25 %), at
 λ = 0.1 / 0.2 / 0.3 / 0.6 and with the rule:
 
-- 0.5 %: crane 0.882 / 0.854 / 0.848 / 0.840, gallop 1.895 / 1.898 / 1.921 / 1.987, cow 1.804 / 1.731 / 1.781 /
-  1.936; the rule (σ 0.0024-0.0031, λ 0.19-0.25): 0.857 / 1.865 / 1.760, all three better than 0.1;
-- 0.25 %: crane 0.454 / 0.445 / 0.443 / 0.442, gallop 1.234 / 1.117 / 1.128 / 1.290, cow 1.576 / 1.629 / 1.553 /
-  1.545; the rule (σ 0.0018-0.0020, λ 0.14-0.16): 0.449 / 1.138 / 1.608.
+- 0.5 %: crane 0.881 / 0.852 / 0.846 / 0.838, gallop 1.888 / 1.891 / 1.915 / 1.980, cow 1.790 / 1.718 / 1.767 /
+  1.920 (means 1.520 / 1.487 / 1.509 / 1.579); the rule (σ 0.0024-0.0031, λ 0.19-0.25): 0.856 / 1.966 / 1.760,
+  mean 1.527 (the gallop is chaotic here: 1.865 at λ 0.194, 1.966 at 0.199);
+- 0.25 %: crane 0.453 / 0.445 / 0.442 / 0.442, gallop 1.229 / 1.113 / 1.124 / 1.285, cow 1.564 / 1.616 / 1.541 /
+  1.533 (means 1.082 / 1.058 / 1.036 / 1.087); the rule (σ 0.0018-0.0020, λ 0.14-0.16): 0.448 / 1.122 / 1.562,
+  mean 1.044.
 """
 from __future__ import annotations
 

@@ -67,7 +67,7 @@ class SequenceResult:
     template_vertices / template_faces: the template used (the given one, the first frame, or the urshape,
     whose points' provenance is template_origin); timings in seconds;
     energy_history: the total energy after each refinement step; frame_noise / frame_stiffness: the noise measured
-    on frame 0 and the frame stiffness used (SequenceParams.noise_stiffness)."""
+    on frame 0 (on frame 1 without a template) and the frame stiffness used (SequenceParams.noise_stiffness)."""
 
     frames: list[FrameResult]
     node_trajectories: np.ndarray
@@ -86,7 +86,7 @@ class SequenceResult:
     measured on frame 1 when frame 0 is the template (none given, or an urshape), NaN for one such frame alone."""
     frame_stiffness: float = float("nan")
     """The ARAP weight of the frame fits and the refinement (SequenceParams.tracking_stiffness, or the one chosen
-    from frame_noise)."""
+    from frame_noise; measured on frame 1, it applies from frame 2 on and in the refinement)."""
 
     @property
     def num_frames(self) -> int:

@@ -326,9 +326,17 @@ def test_frame_stiffness_follows_the_noise_of_the_frames(bar, truth, clean_resul
     untemplated = solver.register_sequence(None, frames[:3], solver.SequenceParams(refine_iterations=0))
     assert 0.002 * diag < untemplated.frame_noise < 0.004 * diag
     assert 0.15 < untemplated.frame_stiffness < 0.1 * NOISE_MAX_FACTOR
+    kept = solver.register_sequence(None, frames[:3], solver.SequenceParams(refine_iterations=0,
+                                                                             noise_stiffness=False))
+    assert kept.frame_noise == untemplated.frame_noise and kept.frame_stiffness == pytest.approx(0.1)
+    for t in (0, 1):         # fit at stiffness_end either way; the raised stiffness fits frame 2
+        np.testing.assert_array_equal(untemplated.frames[t].vertices, kept.frames[t].vertices)
+    assert np.abs(untemplated.frames[2].vertices - kept.frames[2].vertices).max() > 1e-4 * diag
+    # frames 0 and 1 report their energies at the raised stiffness too (their ARAP terms rebuilt)
+    assert untemplated.frames[1].energies["arap"] != kept.frames[1].energies["arap"]
     clean_meshes = [trimesh.Trimesh(v, bar.faces, process=False) for v in truth[:3]]
-    assert solver.register_sequence(None, clean_meshes, solver.SequenceParams(refine_iterations=0)
-                                    ).frame_stiffness == pytest.approx(0.1)
+    clean = solver.register_sequence(None, clean_meshes, solver.SequenceParams(refine_iterations=0))
+    assert 0 <= clean.frame_noise < NOISE_CLEAN * diag and clean.frame_stiffness == pytest.approx(0.1)
     # one frame and no template: nothing to measure (NaN, null in the metrics' JSON)
     single = solver.register_sequence(None, frames[:1])
     assert np.isnan(single.frame_noise) and single.frame_stiffness == pytest.approx(0.1)
