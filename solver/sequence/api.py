@@ -26,7 +26,7 @@ from ..registration import (
 )
 from ..reused_factor import StageFactors
 from .parallel import Helper, Prefetch, map_frames
-from .noise import residual_noise, stiffness_for_noise
+from .noise import noise_measurable, residual_noise, stiffness_for_noise
 from .params import SequenceParams
 from .refine import refine
 from .result import FrameResult, SequenceProgress, SequenceResult
@@ -135,7 +135,7 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
     adapt = params.tracking_stiffness is None and params.noise_stiffness and count > 1
     frame0_is_template = template is None
     noise = float("nan")
-    if not frame0_is_template:
+    if not frame0_is_template and noise_measurable(targets[0], graph):
         noise = residual_noise(first_terms[0], transforms)
         if adapt:
             params = _with_noise_stiffness(params, noise)
@@ -288,7 +288,7 @@ def _track(src, graph, sample, params, upcoming, helper, linear, lm_of, progress
         tracked.append(fitted)
         final_terms.append(last_terms[:len(last_terms) - len(priors)])
         steps_per_frame.append(steps)
-        if measure_on_frame1 and i == 1:
+        if measure_on_frame1 and i == 1 and noise_measurable(tgt, graph):
             data = frame_terms(fitted, sample, src, tgt, graph, params, lm_of(i))[0]
             noise = TEMPLATE_NOISE_SHARE * residual_noise(data, fitted)
             raised = _with_noise_stiffness(params, noise) if adapt else params

@@ -56,6 +56,10 @@ NOISE_NOISY = 0.0036
 NOISE_MAX_FACTOR = 3.0
 """The frame stiffness is at most this x λ_0 (0.3: the best or near it at 0.5 % and 1 % noise on the gallop; the
 crane alone would take more)."""
+MIN_POINTS_PER_NODE = 3.0
+"""σ is measured only on a frame with at least this many points per graph node: with about as many nodes as points
+the fit follows the noise and the offsets vanish (measured: noisy 642-point spheres on a 642-node graph read σ
+1.5e-5 for 0.14 % noise; the benchmark sequences have 8-31 points per node)."""
 MAD_TO_SIGMA = 1.4826
 """median |x| of a zero-mean Gaussian x, times this, is its standard deviation."""
 
@@ -68,6 +72,12 @@ def residual_noise(term: PointPairTerm, transforms: NodeTransforms) -> float:
     target's density; the thresholds were calibrated with the default 3000 data points on 3k-10k-point frames."""
     offsets = np.abs(term.plane_offsets(transforms))[term.plane_weight > 0]
     return float(MAD_TO_SIGMA * np.median(offsets)) if len(offsets) else 0.0
+
+
+def noise_measurable(target, graph) -> bool:
+    """Whether a frame (a solver.target.PreparedTarget) has enough points for the graph's fit not to follow its
+    noise (MIN_POINTS_PER_NODE)."""
+    return len(target.usable_index) >= MIN_POINTS_PER_NODE * graph.num_nodes
 
 
 def stiffness_for_noise(base: float, noise: float) -> float:

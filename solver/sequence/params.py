@@ -46,7 +46,8 @@ class SequenceParams(BaseModel):
                     "surfaces), rising linearly to 3x stiffness_end at 0.0036 (0.5 % noise per coordinate; "
                     "measured 0.1 -> 0.3: noisy crane 0.288 -> 0.239 %, noisy gallop 1.163 -> 1.066). When frame "
                     "0 is the template (none given, or an urshape) σ is measured on frame 1's fit instead and the "
-                    "stiffness raised from frame 2 on (an urshape holding frame 1's points reads it low). The result reports σ and the stiffness used (frame_noise, "
+                    "stiffness raised from frame 2 on (an urshape holding frame 1's points reads it low); not measured on frames with fewer than 3 points per graph "
+                    "node, where the fit follows the noise. The result reports σ and the stiffness used (frame_noise, "
                     "frame_stiffness).")
     pose_stiffness_share: float = Field(
         0.5, ge=0.0, le=1.0,

@@ -83,7 +83,8 @@ class SequenceResult:
     """The global matching report of the template-to-first-frame registration (RegistrationResult's)."""
     frame_noise: float = float("nan")
     """σ of the first frame's point-to-plane offsets after its fit, in the caller's units (solver.sequence.noise);
-    measured on frame 1 when frame 0 is the template (none given, or an urshape), NaN for one such frame alone."""
+    measured on frame 1 when frame 0 is the template (none given, or an urshape); NaN for one such frame alone, or
+    a frame with fewer than solver.sequence.noise.MIN_POINTS_PER_NODE points per graph node."""
     frame_stiffness: float = float("nan")
     """The ARAP weight of the frame fits and the refinement (SequenceParams.tracking_stiffness, or the one chosen
     from frame_noise; measured on frame 1, it applies from frame 2 on and in the refinement)."""

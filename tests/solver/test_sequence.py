@@ -19,6 +19,7 @@ from solver.reused_factor import ReusedFactor, StageFactors, factor_spd
 from solver.sequence.joint import BlockJacobi, JointPreconditioner, pcg, solve_joint
 from solver.sequence.noise import (
     MAD_TO_SIGMA,
+    MIN_POINTS_PER_NODE,
     NOISE_CLEAN,
     NOISE_MAX_FACTOR,
     NOISE_NOISY,
@@ -302,7 +303,7 @@ def test_frame_stiffness_follows_the_noise_of_the_frames(bar, truth, clean_resul
     result, _ = clean_result
     diag = float(np.linalg.norm(np.ptp(bar.vertices, axis=0)))
     assert result.frame_stiffness == pytest.approx(solver.RegistrationParams().stiffness_end)
-    assert result.frame_noise < 1e-3 * diag
+    assert np.isnan(result.frame_noise)     # 642-vertex frames on a 273-node graph: too few points per node to tell
     assert result.metrics()["frame_stiffness"] == result.frame_stiffness
     frames = [add_noise(resample(trimesh.Trimesh(v, bar.faces, process=False), 3 * len(v), seed=t), 0.005, seed=t)
               for t, v in enumerate(truth)]
@@ -334,12 +335,17 @@ def test_frame_stiffness_follows_the_noise_of_the_frames(bar, truth, clean_resul
     assert np.abs(untemplated.frames[2].vertices - kept.frames[2].vertices).max() > 1e-4 * diag
     # frames 0 and 1 report their energies at the raised stiffness too (their ARAP terms rebuilt)
     assert untemplated.frames[1].energies["arap"] != kept.frames[1].energies["arap"]
-    clean_meshes = [trimesh.Trimesh(v, bar.faces, process=False) for v in truth[:3]]
-    clean = solver.register_sequence(None, clean_meshes, solver.SequenceParams(refine_iterations=0))
+    clean = solver.register_sequence(None, clean_points, solver.SequenceParams(refine_iterations=0))
     assert 0 <= clean.frame_noise < NOISE_CLEAN * diag and clean.frame_stiffness == pytest.approx(0.1)
     # one frame and no template: nothing to measure (NaN, null in the metrics' JSON)
     single = solver.register_sequence(None, frames[:1])
     assert np.isnan(single.frame_noise) and single.frame_stiffness == pytest.approx(0.1)
+    # about a node per point: the fit would follow the noise, so it is not measured
+    sphere = trimesh.creation.icosphere(3)
+    sparse_frames = [add_noise(sphere.vertices * [1 + 0.05 * t, 1, 1], 0.005, seed=t) for t in range(3)]
+    dense_graph = solver.register_sequence(None, sparse_frames, solver.SequenceParams(refine_iterations=0))
+    assert dense_graph.node_trajectories.shape[1] > len(sphere.vertices) / MIN_POINTS_PER_NODE
+    assert np.isnan(dense_graph.frame_noise) and dense_graph.frame_stiffness == pytest.approx(0.1)
 
 
 def test_robust_refinement_bends_at_the_joint(bar):
