@@ -25,8 +25,8 @@ from ..registration import (
     _Source,
 )
 from ..reused_factor import StageFactors
-from .parallel import Helper, Prefetch, map_frames
 from .noise import noise_measurable, residual_noise, stiffness_for_noise
+from .parallel import Helper, Prefetch, map_frames
 from .params import SequenceParams
 from .refine import refine
 from .result import FrameResult, SequenceProgress, SequenceResult
@@ -155,9 +155,8 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
             # frames 0 and 1 were fit at stiffness_end: their last terms (the reported energies when there is no
             # refinement) at the raised stiffness, as every later frame's
             final_terms[0] = frame_terms(tracked[0], sample, src, targets[0], graph, params, lm_of(0))
-            if count > 1:
-                final_terms[1] = frame_terms(tracked[1], sample, src, targets[1], graph, params, lm_of(1),
-                                             reference=tracked[0])
+            final_terms[1] = frame_terms(tracked[1], sample, src, targets[1], graph, params, lm_of(1),
+                                         reference=tracked[0])
     clock = _lap(timings, "tracking", clock)
     timings["cpu_tracking"] = time.process_time() - cpu_start - timings["cpu_first_frame"]
     timings["tracking_refits"] = refits
