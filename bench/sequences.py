@@ -75,7 +75,7 @@ def make_frames(truth, faces, variant: str, seed: int = 0, noise: float = NOISE)
         elif variant in ("noise", "noise_self"):
             pts, _ = sample_frame(v, faces, seed + t)
             rng = np.random.default_rng(seed + 100 + t)
-            out.append(trimesh.PointCloud(np.asarray(pts) + rng.normal(scale=noise * diag, size=pts.shape)))
+            out.append(trimesh.PointCloud(pts + rng.normal(scale=noise * diag, size=pts.shape)))
         elif variant == "crop":
             if t % CROP_EVERY == CROP_EVERY - 1:
                 cv, cf = crop_mesh(v, faces, CROP)

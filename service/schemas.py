@@ -185,9 +185,10 @@ class SequenceJobOut(BaseModel):
     progress: SequenceProgressOut | None
     error: JobErrorOut | None = Field(description="Why the job failed, or why an earlier run was repeated.")
     metrics: dict[str, Any] | None = Field(description="num_frames, num_nodes, timings, energy_history, "
-                                                       "first_frame_global_matching, frame_noise (null for a single "
-                                                       "frame without a template), frame_stiffness, and per frame: residuals, "
-                                                       "matched fraction, energies.")
+                                                       "first_frame_global_matching, frame_noise (the frames' noise, "
+                                                       "null when not measurable: a single frame without a template, or "
+                                                       "under 3 points per graph node), frame_stiffness, and per frame: "
+                                                       "residuals, matched fraction, energies.")
     results_expired: bool
     links: SequenceJobLinks
 
