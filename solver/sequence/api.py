@@ -137,10 +137,10 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
     noise = float("nan")
     if not frame0_is_template and noise_measurable(targets[0], graph):
         noise = residual_noise(first_terms[0], transforms)
-        if adapt:
-            params = _with_noise_stiffness(params, noise)
-            if params.frame_stiffness() != reg.stiffness_end:
-                first_terms = frame_terms(transforms, sample, src, targets[0], graph, params, lm_of(0))
+        raised = _with_noise_stiffness(params, noise) if adapt else params
+        if raised is not params:        # frame 0's terms (its reported energies) at the raised stiffness
+            params = raised
+            first_terms = frame_terms(transforms, sample, src, targets[0], graph, params, lm_of(0))
     final_terms = [first_terms]
     steps_per_frame = [first_steps]
     linear = StageFactors(slots=TRACKING_FACTOR_SLOTS)
