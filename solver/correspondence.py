@@ -30,6 +30,9 @@ RECIPROCAL_SPACINGS = 4.0
 """Many-to-one test: the match's reverse closest point may lie this many spacings from the query."""
 RECIPROCAL_SLACK = 0.5
 """... plus this fraction of the match distance, so far but consistent matches survive."""
+SURE_PASS_MARGIN = 1.0 - 1e-6
+"""A forward match with 2 x its distance below this x its many-to-one bound passes the test without a query (far
+more than the rounding of the distances; see _reciprocal_keep)."""
 PROJECTION_CHUNK = 65536
 """Queries projected onto triangles per batch, to bound the temporary arrays."""
 
@@ -125,9 +128,27 @@ def forward_matches(target: PreparedTarget, source_index: np.ndarray, points: np
     if params.reject_boundary:
         keep &= ~target.boundary[tvert]
     if params.reject_many_to_one and source_tree is not None:
-        _, back = source_tree.query(tpts, k=1, workers=query_workers(len(tpts)))
-        keep &= np.linalg.norm(points[back] - points, axis=1) <= RECIPROCAL_SPACINGS * spacing + RECIPROCAL_SLACK * dist
+        keep &= _reciprocal_keep(points, tpts, dist, spacing, source_tree, keep)
     return Matches(source_index, tpts, tnrm, keep.astype(np.float64))
+
+
+def _reciprocal_keep(points: np.ndarray, matched: np.ndarray, dist: np.ndarray, spacing: float,
+                     source_tree: cKDTree, candidates: np.ndarray) -> np.ndarray:
+    """(P,) bool: the forward many-to-one test, |b - p| ≤ RECIPROCAL_SPACINGS spacing + RECIPROCAL_SLACK d, with
+    b the source point nearest the match c of p and d = |c - p| (`dist`). Only where `candidates` (the matches
+    kept so far: the others' result is not used).
+
+    b is no farther from c than p is, so |b - p| ≤ |b - c| + |c - p| ≤ 2 d: a match with 2 d inside the bound by
+    SURE_PASS_MARGIN passes whatever b is, and only the others are queried (the same result). Most matches are
+    that close: over whole register_sequence runs, 0 of the noisy crane's 411,704 matches kept by the other tests
+    were queried, 624 of the gallop's 811,611, 39 of the noisy cow's 319,636."""
+    bound = RECIPROCAL_SPACINGS * spacing + RECIPROCAL_SLACK * dist
+    keep = np.ones(len(points), dtype=bool)
+    doubt = np.flatnonzero(candidates & (2.0 * dist > SURE_PASS_MARGIN * bound))
+    if len(doubt):
+        _, back = source_tree.query(matched[doubt], k=1, workers=query_workers(len(doubt)))
+        keep[doubt] = np.linalg.norm(points[back] - points[doubt], axis=1) <= bound[doubt]
+    return keep
 
 
 def backward_matches(target: PreparedTarget, target_sample: np.ndarray, source_index: np.ndarray,

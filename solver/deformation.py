@@ -68,9 +68,14 @@ class NodeTransforms:
 
     def apply(self, points: np.ndarray, point_nodes: np.ndarray, point_weights: np.ndarray) -> np.ndarray:
         """(N, 3) deformed points f(v) for points (N, 3) with blend nodes/weights (N, K)."""
+        return self.deform(points, point_nodes, point_weights)[1]
+
+    def deform(self, points: np.ndarray, point_nodes: np.ndarray,
+               point_weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The arms (N, K, 3) of `arms` and the deformed points (N, 3) of `apply`, computed once."""
         arms = self.arms(points, point_nodes)
         moved = arms + self.nodes[point_nodes] + self.translations[point_nodes]
-        return np.einsum("nk,nki->ni", point_weights, moved)
+        return arms, np.einsum("nk,nki->ni", point_weights, moved)
 
     def rotate_normals(self, normals: np.ndarray, point_nodes: np.ndarray, point_weights: np.ndarray) -> np.ndarray:
         """(N, 3) unit normals turned by the blended rotation."""

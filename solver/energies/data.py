@@ -42,12 +42,20 @@ class PointPairTerm:
     pair_point    : (P,) index into points for each pair
     targets       : (P, 3) matched target positions;  normals (P, 3) unit target normals
     plane_weight  : (P,) α ≥ 0;  point_weight (P,) β ≥ 0
+
+    Only the points with a pair of non-zero weight are kept: `points` (U', 3) of them, `source_index` (U',) their
+    rows in the given points. `shared_deformation`, when set, is a callable(transforms) -> (arms (U, K, 3), deformed
+    points (U, 3)) of all the given points (e.g. a cache shared with the matching, solver.sequence.tracking.DataSample):
+    the term then takes its rows instead of deforming its points again (the same values).
     """
+
+    shared_deformation = None
 
     def __init__(self, points, point_nodes, point_weights, pair_point, targets, normals,
                  plane_weight, point_weight, num_nodes):
         keep = (plane_weight > 0) | (point_weight > 0)
         used, local = np.unique(pair_point[keep], return_inverse=True)
+        self.source_index = used
         self.points = points[used]
         self.point_nodes = point_nodes[used]
         self.point_weights = point_weights[used]
@@ -58,8 +66,30 @@ class PointPairTerm:
         self.point_weight = point_weight[keep]
         self.num_nodes = num_nodes
 
+    def point_range(self, lo: int, hi: int) -> "PointPairTerm":
+        """The pairs of points lo..hi-1 (of self.points) as a term of their own (the normal equations of the terms
+        of consecutive ranges sum to this term's); the same as constructing it from those pairs, without the
+        np.unique."""
+        part = object.__new__(PointPairTerm)
+        pick = (self.pair_point >= lo) & (self.pair_point < hi)
+        part.source_index = self.source_index[lo:hi]
+        part.points = self.points[lo:hi]
+        part.point_nodes = self.point_nodes[lo:hi]
+        part.point_weights = self.point_weights[lo:hi]
+        part.pair_point = self.pair_point[pick] - lo
+        part.targets = self.targets[pick]
+        part.normals = self.normals[pick]
+        part.plane_weight = self.plane_weight[pick]
+        part.point_weight = self.point_weight[pick]
+        part.num_nodes = self.num_nodes
+        part.shared_deformation = self.shared_deformation
+        return part
+
     # -- pieces ---------------------------------------------------------------
     def _deformed(self, transforms: NodeTransforms):
+        if self.shared_deformation is not None:
+            arms, moved = self.shared_deformation(transforms)
+            return arms[self.source_index], moved[self.source_index]
         arms = transforms.arms(self.points, self.point_nodes)
         moved = arms + transforms.nodes[self.point_nodes] + transforms.translations[self.point_nodes]
         return arms, np.einsum("uk,uki->ui", self.point_weights, moved)

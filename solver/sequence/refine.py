@@ -43,6 +43,9 @@ def refine(seq: SequenceTransforms, samples, src, targets, graph, params, landma
     history: list[float] = []
     per_frame: list[list] = []
     timings = {"refine_match": 0.0}
+    # each pass deforms the sample at every frame's transforms (matching, normal equations) and at its candidate
+    # (the energy, then the next pass's matching)
+    samples.keep_deformations(2 * seq.num_frames)
     for it in range(params.refine_iterations):
         t0 = time.perf_counter()
         # template ARAP only: the pose ARAP of tracking is left out here (measured, with it in the refinement:

@@ -13,6 +13,7 @@ steps are solved by CG on one reused Cholesky factor (factor.py).
 """
 from __future__ import annotations
 
+import threading
 from itertools import pairwise
 
 import numpy as np
@@ -30,6 +31,12 @@ from .params import SequenceParams
 from .trajectory import TranslationPriorTerm
 
 
+DEFORMATIONS_KEPT = 4
+"""DataSample.deformation keeps the deformed sample at this many transforms by default (the most recent): a
+tracking step deforms it at its start (matching, then the data term's normal equations) and at its candidate
+(the energy, then the next step's matching). The refinement keeps two per frame (DataSample.keep_deformations)."""
+
+
 class DataSample:
     """The template points that take part in the data terms (a fixed subsample), with their blend nodes, and the
     graph's ARAP pattern (arap_pattern.ArapPattern) for the regularizers of every frame."""
@@ -43,6 +50,36 @@ class DataSample:
         self.weights_of = graph.point_weights[idx]
         self.boundary = src.boundary[idx]
         self.arap = ArapPattern(graph.edges, graph.num_nodes)
+        self._deformations: dict[int, tuple] = {}       # id(transforms) -> (transforms, arms, deformed points)
+        self._kept = DEFORMATIONS_KEPT
+        self._lock = threading.Lock()
+
+    def keep_deformations(self, count: int) -> None:
+        """Keep the deformed sample at the `count` most recent transforms (at least DEFORMATIONS_KEPT)."""
+        with self._lock:
+            self._kept = max(int(count), DEFORMATIONS_KEPT)
+            while len(self._deformations) > self._kept:
+                del self._deformations[next(iter(self._deformations))]
+
+    def deformation(self, transforms: NodeTransforms) -> tuple[np.ndarray, np.ndarray]:
+        """NodeTransforms.deform of the sample at `transforms`: arms (S, K, 3) and deformed points (S, 3), kept for
+        the most recent transforms (DEFORMATIONS_KEPT, or keep_deformations; by identity: transforms are never changed in place), so the
+        matching, the data term's normal equations and its energy at one transforms share one computation
+        (measured: a third of the data term's time in a tracking step). Thread-safe; the arrays are read-only."""
+        key = id(transforms)
+        with self._lock:
+            hit = self._deformations.get(key)
+        if hit is not None and hit[0] is transforms:
+            return hit[1], hit[2]
+        arms, moved = transforms.deform(self.rest, self.nodes_of, self.weights_of)
+        arms.flags.writeable = False
+        moved.flags.writeable = False
+        with self._lock:
+            self._deformations.pop(key, None)
+            self._deformations[key] = (transforms, arms, moved)
+            while len(self._deformations) > self._kept:
+                del self._deformations[next(iter(self._deformations))]
+        return arms, moved
 
 
 def frame_terms(transforms: NodeTransforms, sample: DataSample, src: _Source, tgt: PreparedTarget,
@@ -64,7 +101,9 @@ def frame_terms(transforms: NodeTransforms, sample: DataSample, src: _Source, tg
         matches, pair_weight = _match_two_threads(transforms, sample, tgt, target_sample, reg, spacing, helper)
     weight = params.frame_stiffness() if stiffness is None else stiffness
     share = params.pose_stiffness_share if reference is not None else 0.0
-    terms = [_data_term(matches, pair_weight, sample.rest, sample.nodes_of, sample.weights_of, graph.num_nodes, reg)]
+    data = _data_term(matches, pair_weight, sample.rest, sample.nodes_of, sample.weights_of, graph.num_nodes, reg)
+    data.shared_deformation = sample.deformation
+    terms = [data]
     if share < 1.0:
         terms.append(PatternArapTerm(graph.edges, (1.0 - share) * weight, graph.spacing, graph.num_nodes, sample.arap,
                                      edge_weights))
@@ -79,7 +118,7 @@ def frame_terms(transforms: NodeTransforms, sample: DataSample, src: _Source, tg
 def _match_two_threads(transforms, sample: DataSample, tgt: PreparedTarget, target_sample, reg, spacing, helper):
     """solver.registration._match (forward and backward matches, with their per-pair weights) with the
     backward matches on the helper's thread."""
-    moved = transforms.apply(sample.rest, sample.nodes_of, sample.weights_of)
+    moved = sample.deformation(transforms)[1]
     moved_normals = transforms.rotate_normals(sample.normals, sample.nodes_of, sample.weights_of)
     local = np.arange(len(sample.rest))
     tree = cKDTree(moved)
@@ -97,13 +136,7 @@ def split_by_points(term: PointPairTerm, parts: int) -> list[PointPairTerm]:
     """The pairs of `term` in `parts` terms by consecutive ranges of its source points (their normal
     equations sum to the term's)."""
     edges = np.linspace(0, len(term.points), parts + 1).astype(np.int64)
-    out = []
-    for lo, hi in pairwise(edges):
-        pick = (term.pair_point >= lo) & (term.pair_point < hi)
-        out.append(PointPairTerm(term.points, term.point_nodes, term.point_weights, term.pair_point[pick],
-                                 term.targets[pick], term.normals[pick], term.plane_weight[pick],
-                                 term.point_weight[pick], term.num_nodes))
-    return out
+    return [term.point_range(int(lo), int(hi)) for lo, hi in pairwise(edges)]
 
 
 class TwoThreadTerms:

@@ -201,3 +201,39 @@ def test_backward_matches_reuse_the_forward_nearest_vertices():
         fwd_reused = forward_matches(tgt, local, src, normals, params, 0.01, tree, closest)
         np.testing.assert_array_equal(fwd.weights, fwd_reused.weights)
         np.testing.assert_array_equal(fwd.points, fwd_reused.points)
+
+
+def test_forward_many_to_one_test_queries_only_matches_it_could_reject():
+    """The forward many-to-one test (the source point b nearest the match c of p within RECIPROCAL_SPACINGS
+    spacings + RECIPROCAL_SLACK x |c - p| of p) gives the result of querying every match, while it queries only
+    the matches far enough from their point that it could fail (|b - p| ≤ 2 |c - p| always): near, far and piled-up
+    matches, some excluded beforehand."""
+    from scipy.spatial import cKDTree
+
+    from solver.correspondence import RECIPROCAL_SLACK, RECIPROCAL_SPACINGS, _reciprocal_keep
+    rng = np.random.default_rng(11)
+    src = trimesh.creation.icosphere(3).vertices                                  # (642, 3), spacing ~0.1
+    spacing = 0.02
+    directions = rng.normal(size=src.shape)
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    reach = rng.choice([0.001, 0.02, 0.05, 0.2, 0.6], size=len(src))              # up to 30 spacings
+    matched = src + directions * reach[:, None]
+    matched[:60] = src[0] + [0.0, 0.0, 0.3]                                       # a pile of far matches
+    dist = np.linalg.norm(matched - src, axis=1)
+    candidates = rng.random(len(src)) < 0.8
+
+    class CountingTree(cKDTree):
+        queried = 0
+
+        def query(self, x, *args, **kwargs):
+            CountingTree.queried += len(x)
+            return super().query(x, *args, **kwargs)
+
+    _, back = cKDTree(src).query(matched, k=1)
+    reference = np.linalg.norm(src[back] - src, axis=1) <= RECIPROCAL_SPACINGS * spacing + RECIPROCAL_SLACK * dist
+    ours = _reciprocal_keep(src, matched, dist, spacing, CountingTree(src), candidates)
+    np.testing.assert_array_equal(ours[candidates], reference[candidates])
+    assert ours[~candidates].all()                      # not asked: left to the other tests
+    assert reference[candidates].any() and not reference[candidates].all()
+    sure = 2.0 * dist <= RECIPROCAL_SPACINGS * spacing + RECIPROCAL_SLACK * dist
+    assert 0 < CountingTree.queried == np.count_nonzero(candidates & ~sure)

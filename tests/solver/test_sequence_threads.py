@@ -207,3 +207,60 @@ def test_regularizers_summed_on_the_pattern_are_the_sum_of_their_normal_equation
     assert np.isclose(e2, e1, rtol=1e-12)
     np.testing.assert_array_equal(summed.residuals(transforms),
                                   np.concatenate([t.residuals(transforms) for t in terms]))
+
+
+def test_point_ranges_and_a_shared_deformation_change_no_bit_of_the_data_term():
+    """split_by_points' parts (PointPairTerm.point_range) are the terms built from their pairs, and a data term
+    that takes its deformed points from a shared deformation of all the given points (DataSample.deformation) has
+    the residuals and normal equations of one that deforms its own, bit for bit."""
+    from types import SimpleNamespace
+
+    from solver.sequence.tracking import DEFORMATIONS_KEPT, DataSample
+    term, transforms, edges = _pairs(seed=5, points=60, pairs=90)
+    parts = split_by_points(term, 3)
+    lo = 0
+    for part in parts:
+        hi = lo + len(part.points)
+        pick = (term.pair_point >= lo) & (term.pair_point < hi)
+        built = PointPairTerm(term.points, term.point_nodes, term.point_weights, term.pair_point[pick],
+                              term.targets[pick], term.normals[pick], term.plane_weight[pick],
+                              term.point_weight[pick], term.num_nodes)
+        for field in ("points", "point_nodes", "point_weights", "pair_point", "targets", "normals", "plane_weight",
+                      "point_weight"):
+            np.testing.assert_array_equal(getattr(part, field), getattr(built, field))
+        np.testing.assert_array_equal(part.source_index, term.source_index[lo:hi])     # rows of the given points
+        lo = hi
+    assert lo == len(term.points)
+
+    rng = np.random.default_rng(6)
+    m, n = 9, 80
+    nodes_of = np.stack([rng.choice(m, 3, replace=False) for _ in range(n)])
+    weights_of = rng.random((n, 3))
+    weights_of /= weights_of.sum(1, keepdims=True)
+    src = SimpleNamespace(points=rng.normal(size=(n, 3)), normals=rng.normal(size=(n, 3)),
+                          boundary=np.zeros(n, dtype=bool))
+    graph = SimpleNamespace(point_nodes=nodes_of, point_weights=weights_of, edges=edges, num_nodes=m)
+    sample = DataSample(src, graph, n)
+    pairs = rng.integers(0, n, 150)
+    args = (sample.rest, sample.nodes_of, sample.weights_of, pairs, rng.normal(size=(150, 3)),
+            rng.normal(size=(150, 3)), rng.random(150) * (rng.random(150) > 0.2), rng.random(150), m)
+    own, shared = PointPairTerm(*args), PointPairTerm(*args)
+    shared.shared_deformation = sample.deformation
+    assert len(own.points) < n                                     # a subset of the sample takes part
+    np.testing.assert_array_equal(shared.residuals(transforms), own.residuals(transforms))
+    for a, b in zip(shared.normal_equations(transforms), own.normal_equations(transforms)):
+        np.testing.assert_array_equal(a.toarray() if sparse.issparse(a) else a, b.toarray() if sparse.issparse(b) else b)
+    x = rng.normal(size=6 * m)
+    np.testing.assert_array_equal(shared.normal_operator(transforms)[0] @ x, own.normal_operator(transforms)[0] @ x)
+    np.testing.assert_array_equal(sample.deformation(transforms)[1],
+                                  transforms.apply(sample.rest, sample.nodes_of, sample.weights_of))
+    # kept by identity, the most recent first out last
+    assert sample.deformation(transforms)[0] is sample.deformation(transforms)[0]
+    others = [transforms.updated(rng.normal(size=6 * m) * 0.01) for _ in range(DEFORMATIONS_KEPT)]
+    first = sample.deformation(transforms)[0]
+    for t in others:
+        sample.deformation(t)
+    assert sample.deformation(transforms)[0] is not first          # evicted, computed again
+    sample.keep_deformations(2 * DEFORMATIONS_KEPT)
+    kept = [sample.deformation(t)[0] for t in others]
+    assert all(sample.deformation(t)[0] is a for t, a in zip(others, kept))
