@@ -66,7 +66,8 @@ def _parser() -> argparse.ArgumentParser:
     sbm.add_argument("--landmarks", help="landmark file (as for register)")
     sbm.add_argument("--api-key", default=os.environ.get("DEFORMREG_API_KEY"))
     sbm.add_argument("--wait", action="store_true", help="wait for the job, showing progress, then download")
-    sbm.add_argument("-o", "--output", help="GLB to download to (with --wait; default: <source>-registered.glb)")
+    sbm.add_argument("-o", "--output", help="GLB to download to (with --wait; default: <source>-registered.glb, "
+                                            "with --sequence <first frame>-sequence.glb)")
     sbm.add_argument("--json", dest="json_out", help="result JSON to download to (with --wait)")
     sbm.set_defaults(run=_cmd_submit)
 

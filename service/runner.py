@@ -181,10 +181,12 @@ class Runner:
     def _spec(self, job: JobRecord) -> worker.JobSpec | worker.SequenceJobSpec:
         """The job's payload, inputs by value (blocking: reads the stored geometries)."""
         if job.kind == "sequence":
+            # each distinct geometry read once: a frame listed many times is one bytes object, pickled once
+            stored = {g: self._layout.geometry_path(g).read_bytes() for g in dict.fromkeys(job.frame_ids or ())}
             return worker.SequenceJobSpec(
                 job_id=job.id,
                 template_npz=self._layout.geometry_path(job.source_id).read_bytes() if job.source_id else None,
-                frame_npzs=tuple(self._layout.geometry_path(g).read_bytes() for g in job.frame_ids or ()),
+                frame_npzs=tuple(stored[g] for g in job.frame_ids or ()),
                 params=job.params, frame_rate=job.frame_rate or 10.0, landmarks=job.landmarks,
                 progress_interval_s=self._settings.progress_interval_s,
             )

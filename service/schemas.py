@@ -152,9 +152,10 @@ class JobOut(BaseModel):
 
 
 class SequenceProgressOut(BaseModel):
-    stage: str = Field(description='"first" (the full registration of the first frame), "track", "refine" or '
-                                   '"finalize"')
-    frames_done: int = Field(description="Frames tracked so far (all of them once the refinement runs).")
+    stage: str = Field(description='"urshape" (building one from the frames), "first" (the full registration '
+                                   'of the first frame), "track", "refine" or "finalize"')
+    frames_done: int = Field(description="Frames tracked so far (0 while the first frame registers; all of them "
+                                         "once the refinement runs).")
     num_frames: int
     refine_pass: int | None = Field(description='The refinement pass, during stage "refine".')
     iteration: int
@@ -237,13 +238,30 @@ class Problem(BaseModel):
 
 
 def stored_params(params: dict[str, Any], model: type[BaseModel] = RegistrationParams):
-    """A job's params as stored at submission; a job stored by an older solver version still shows
-    (fields the solver no longer has are dropped rather than failing the whole response)."""
+    """A job's params as stored at submission; a job stored by an older solver version still shows: fields the
+    solver no longer has, or no longer accepts, are dropped (in nested parameter models too, as a sequence job's
+    `registration`) and take their defaults, rather than failing the whole response (or a whole list page)."""
     try:
         return model.model_validate(params)
     except ValidationError:
-        known = {k: v for k, v in params.items() if k in model.model_fields}
-        return model.model_construct(**known)
+        pass
+    known: dict[str, Any] = {}
+    for name, field in model.model_fields.items():
+        if name not in params:
+            continue
+        value = params[name]
+        nested = field.annotation
+        if isinstance(nested, type) and issubclass(nested, BaseModel) and isinstance(value, dict):
+            value = stored_params(value, nested)
+        known[name] = value
+    try:
+        return model.model_validate(known)
+    except ValidationError as exc:
+        rejected = {error["loc"][0] for error in exc.errors() if error["loc"]}
+    try:
+        return model.model_validate({k: v for k, v in known.items() if k not in rejected})
+    except ValidationError:                 # a rule across fields fails: the defaults
+        return model()
 
 
 def _record_fields(rec: JobRecord) -> dict[str, Any]:

@@ -2,15 +2,14 @@
 --sequence`, the same on a server (a sequence job).
 
     deformreg register-sequence FRAME [FRAME ...] [--template T] [--urshape] [--params P.json]
-                                [-o OUT.json] [--npz OUT.npz]
+                                [-o OUT.json] [--glb OUT.glb] [--frame-rate F] [--npz OUT.npz]
 
 Frames are registered in the order given (sort your file names). Without --template the first frame is
-the template (or, with --urshape, an urshape built from all frames). OUT.json holds per frame the
-deformed template vertices (template order), the correspondences (target points, weights) and the
-energies, plus the node trajectories; --npz writes the same arrays compactly.
-
-Wire-up (one line in service/cli.py's _parser, after the other sub-commands):
-    from . import sequence_cli; sequence_cli.add_parser(sub)
+the template (or, with --urshape, an urshape built from all frames). OUT.json is the service's result.json
+(service.export.sequence_json_bytes): the template (and an urshape's origin of every point), per frame the
+deformed template vertices (template order), the correspondences (target points, weights) and the metrics,
+plus the node trajectories; --glb writes the animated GLB (a morph target per frame), --npz the arrays
+compactly.
 """
 from __future__ import annotations
 
@@ -30,9 +29,24 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--urshape", action="store_true", help="without --template: build an urshape from the frames")
     p.add_argument("--params", help="JSON file of SequenceParams fields (registration: RegistrationParams fields)")
     p.add_argument("-o", "--output", default="sequence.json", help="result JSON to write")
+    p.add_argument("--glb", help="also write the animated GLB (the template, a morph target per frame) here")
+    p.add_argument("--frame-rate", type=float, default=10.0, help="the GLB animation's frames per second")
     p.add_argument("--npz", help="also write the arrays to this .npz")
     p.set_defaults(run=run)
     return p
+
+
+def _unwritable(paths) -> str | None:
+    """Why one of the output paths cannot be written (checked before a long solve), or None."""
+    for path in paths:
+        if path is None:
+            continue
+        parent = Path(path).resolve().parent
+        if not parent.is_dir():
+            return f"{path}: the folder {parent} does not exist"
+        if Path(path).is_dir():
+            return f"{path} is a folder"
+    return None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -41,8 +55,20 @@ def run(args: argparse.Namespace) -> int:
     import solver
     from solver import DeformregError
 
-    from .export import json_safe
+    from .export import json_safe, sequence_json_bytes
+    from .gltf_animation import animated_glb_bytes
 
+    if args.urshape and args.template:
+        print("deformreg: --urshape builds the template from the frames: drop --template or --urshape",
+              file=sys.stderr)
+        return EXIT_USAGE
+    if not args.frame_rate > 0:
+        print("deformreg: --frame-rate must be positive", file=sys.stderr)
+        return EXIT_USAGE
+    problem = _unwritable([args.output, args.glb, args.npz])
+    if problem:
+        print(f"deformreg: {problem}", file=sys.stderr)
+        return EXIT_USAGE
     try:
         params = (solver.SequenceParams.model_validate_json(Path(args.params).read_bytes()) if args.params
                   else solver.SequenceParams())
@@ -64,22 +90,30 @@ def run(args: argparse.Namespace) -> int:
     except DeformregError as exc:
         print(f"\ndeformreg: {exc}", file=sys.stderr)
         return EXIT_ERROR
+    except KeyboardInterrupt:
+        print("\ndeformreg: interrupted", file=sys.stderr)
+        return 130
     print(file=sys.stderr)
-    out = {
-        "frames": [{"vertices": f.vertices.tolist(),
-                    "correspondences": {"target_points": f.target_points.tolist(), "weights": f.weights.tolist()},
-                    "metrics": json_safe(f.metrics())} for f in result.frames],
-        "node_trajectories": result.node_trajectories.tolist(),
-        "metrics": json_safe({k: v for k, v in result.metrics().items() if k != "frames"}),   # NaN -> null
-    }
-    Path(args.output).write_text(json.dumps(out))
-    if args.npz:
-        np.savez_compressed(args.npz, vertices=np.stack([f.vertices for f in result.frames]),
-                            target_points=np.stack([f.target_points for f in result.frames]),
-                            weights=np.stack([f.weights for f in result.frames]),
-                            node_trajectories=result.node_trajectories,
-                            template_vertices=result.template_vertices)
-    print(f"wrote {args.output}" + (f" and {args.npz}" if args.npz else ""))
+    try:
+        metrics = json_safe(result.metrics())                                          # NaN -> null
+        Path(args.output).write_bytes(sequence_json_bytes(result, metrics))
+        written = [args.output]
+        if args.glb:
+            Path(args.glb).write_bytes(animated_glb_bytes(result.template_vertices, result.template_faces,
+                                                          np.stack([f.vertices for f in result.frames]),
+                                                          args.frame_rate))
+            written.append(args.glb)
+        if args.npz:
+            np.savez_compressed(args.npz, vertices=np.stack([f.vertices for f in result.frames]),
+                                target_points=np.stack([f.target_points for f in result.frames]),
+                                weights=np.stack([f.weights for f in result.frames]),
+                                node_trajectories=result.node_trajectories,
+                                template_vertices=result.template_vertices)
+            written.append(args.npz)
+    except OSError as exc:
+        print(f"deformreg: could not write the result: {exc}", file=sys.stderr)
+        return EXIT_ERROR
+    print("wrote " + ", ".join(written))
     return 0
 
 
@@ -92,6 +126,18 @@ def submit(args: argparse.Namespace) -> int:
         params = json.loads(Path(args.params).read_text()) if args.params else {}
     except (OSError, ValueError) as exc:
         print(f"deformreg: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    if args.urshape and args.template:
+        print("deformreg: --urshape builds the template from the frames: drop --template or --urshape",
+              file=sys.stderr)
+        return EXIT_USAGE
+    if args.landmarks:
+        print("deformreg: --landmarks is for registration jobs; sequence jobs take landmarks in the API "
+              "(POST /v1/sequence-jobs)", file=sys.stderr)
+        return EXIT_USAGE
+    missing = [f for f in [*([args.template] if args.template else []), *args.inputs] if not Path(f).is_file()]
+    if missing:
+        print(f"deformreg: no such file: {', '.join(missing)}", file=sys.stderr)
         return EXIT_USAGE
     if args.urshape:
         params["urshape"] = True

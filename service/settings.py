@@ -36,9 +36,13 @@ class Settings(BaseSettings):
     max_vertices: int = Field(2_000_000, ge=4, description="Most vertices (or points) an uploaded geometry may have.")
     max_landmarks: int = Field(10_000, ge=0, description="Most landmark pairs in one job.")
     max_frames: int = Field(500, ge=1, description="Most frames in one sequence job.")
-    max_sequence_values: int = Field(50_000_000, ge=1, description=(
+    max_sequence_values: int = Field(20_000_000, ge=1, description=(
         "Most template vertices x frames in one sequence job (bounds the result's size: about 12 bytes in the "
-        "GLB and 60 in the JSON per value)."))
+        "GLB and 160 in the JSON per value, measured; the solver process building the JSON needs about 1 KB per "
+        "value at its peak)."))
+    max_sequence_input_vertices: int = Field(20_000_000, ge=4, description=(
+        "Most vertices of a sequence job's template plus its distinct frames (a frame listed twice counts once): "
+        "what its solver process reads and holds."))
     max_queued_jobs: int = Field(1000, ge=1, description="Queued jobs beyond which new submissions get 503.")
     job_timeout_s: float = Field(3600.0, gt=0, description="A running job is stopped after this many seconds.")
     kill_grace_s: float = Field(10.0, ge=0,

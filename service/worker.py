@@ -85,7 +85,9 @@ def _load(npz: bytes) -> solver.Surface:
 
 def _run_sequence(spec: SequenceJobSpec, channel: JobChannel) -> JobOutput:
     template = _load(spec.template_npz) if spec.template_npz is not None else None
-    frames = [_load(npz) for npz in spec.frame_npzs]
+    loaded: dict[int, solver.Surface] = {}       # a frame listed many times (one bytes object) is loaded once
+    frames = [loaded[id(npz)] if id(npz) in loaded else loaded.setdefault(id(npz), _load(npz))
+              for npz in spec.frame_npzs]
     params = solver.SequenceParams.model_validate(spec.params)
     landmarks = None
     if spec.landmarks is not None:  # rows of null (frames without landmarks) become NaN rows
@@ -157,10 +159,11 @@ class SequenceProgressReporter(ProgressReporter):
 
     def __call__(self, p: solver.SequenceProgress) -> None:
         self._check_stop()
-        tracking = p.stage in ("first", "track")
+        # "urshape" and "first" report before any frame is tracked, "track" after frame p.frame's fit
+        done = (0 if p.stage in ("urshape", "first") else int(p.frame) + 1 if p.stage == "track"
+                else int(p.num_frames))
         self._latest = {
-            "stage": p.stage, "num_frames": int(p.num_frames),
-            "frames_done": int(p.frame) + 1 if tracking else int(p.num_frames),
+            "stage": p.stage, "num_frames": int(p.num_frames), "frames_done": done,
             "refine_pass": int(p.frame) if p.stage == "refine" else None,
             "iteration": int(p.iteration), "energy": export.json_safe(float(p.energy)),
             "fraction": float(min(max(p.fraction, 0.0), 1.0)),

@@ -142,6 +142,8 @@ def _reciprocal_keep(points: np.ndarray, matched: np.ndarray, dist: np.ndarray, 
     SURE_PASS_MARGIN passes whatever b is, and only the others are queried (the same result). Most matches are
     that close: over whole register_sequence runs, 0 of the noisy crane's 411,704 matches kept by the other tests
     were queried, 624 of the gallop's 811,611, 39 of the noisy cow's 319,636."""
+    if source_tree.n != len(points):        # the bound holds for the nearest of these very points only
+        raise ValueError(f"source_tree must index the {len(points)} points, it has {source_tree.n}")
     bound = RECIPROCAL_SPACINGS * spacing + RECIPROCAL_SLACK * dist
     keep = np.ones(len(points), dtype=bool)
     doubt = np.flatnonzero(candidates & (2.0 * dist > SURE_PASS_MARGIN * bound))

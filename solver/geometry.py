@@ -14,6 +14,9 @@ import trimesh
 from .errors import InvalidGeometryError
 
 MIN_POINTS = 4
+MAX_COORDINATE = 1e100
+"""Largest accepted |coordinate|: the solver squares and sums distances, which overflow to inf near 1e154 (a
+frame at 1e160 crashed the nearest-neighbour queries before this test)."""
 """Fewest points a surface may have: a rigid fit needs at least three non-collinear ones."""
 
 
@@ -79,6 +82,10 @@ def validate_surface(vertices, faces=None, *, name: str = "geometry") -> Surface
     if not np.isfinite(vertices).all():
         bad = int((~np.isfinite(vertices)).any(axis=1).sum())
         raise InvalidGeometryError(f"{name}: {bad} vertices have NaN or infinite coordinates")
+    largest = float(np.abs(vertices).max())
+    if largest > MAX_COORDINATE:
+        raise InvalidGeometryError(f"{name}: coordinates up to {largest:.3g} exceed {MAX_COORDINATE:.0e} in "
+                                   "magnitude; rescale the geometry")
     extent = vertices.max(axis=0) - vertices.min(axis=0)
     if not np.linalg.norm(extent) > 0:
         raise InvalidGeometryError(f"{name}: all points coincide (zero extent)")

@@ -450,13 +450,16 @@ def _deform(src: _Source, tgt: PreparedTarget, graph: DeformationGraph, transfor
     return transforms, history, iterations, converged, timings
 
 
-def _match(transforms, rest, rest_normals, nodes_of, weights_of, boundary, tgt, target_sample, params, spacing):
+def _match(transforms, rest, rest_normals, nodes_of, weights_of, boundary, tgt, target_sample, params, spacing,
+           moved=None):
     """Forward (and, when on, backward) matches of the data points (U, 3) at the current deformation.
 
+    moved : the deformed data points (U, 3), if already computed (transforms.apply(rest, nodes_of, weights_of))
     Returns the matches, with source_index local to the data points, and per-pair weights
     (P,): the match weight over the number of queries, times symmetric_weight for backward pairs.
     """
-    moved = transforms.apply(rest, nodes_of, weights_of)
+    if moved is None:
+        moved = transforms.apply(rest, nodes_of, weights_of)
     moved_normals = transforms.rotate_normals(rest_normals, nodes_of, weights_of)
     local = np.arange(len(rest))
     tree = cKDTree(moved)

@@ -33,7 +33,13 @@ def _retry_header(response: Response, job: SequenceJobOut, retry_after: int) -> 
 
 
 @router.post("", status_code=202, response_model=SequenceJobOut, responses=_PROBLEMS,
-             summary="Submit a sequence job: a template deformed into every frame")
+             summary="Submit a sequence job: a template deformed into every frame",
+             description="The frames (uploaded geometry ids, in time order; one may repeat) and a template, or none "
+                         "(the first frame is the template, or with params.urshape one built from all frames; "
+                         "urshape with a template is a 422). Limits (422): at most MAX_FRAMES frames, "
+                         "MAX_SEQUENCE_VALUES template vertices x frames (an urshape counted as at most twice the "
+                         "largest frame), MAX_SEQUENCE_INPUT_VERTICES vertices in the template and the distinct "
+                         "frames together.")
 async def create_sequence_job(
     body: SequenceJobCreate, response: Response, services: ServicesDep, owner: OwnerDep,
     idempotency_key: Annotated[str | None, Header(max_length=200, description=(
@@ -46,9 +52,18 @@ async def create_sequence_job(
     wanted = list(dict.fromkeys([*([body.template] if body.template else []), *body.frames]))
     found = await asyncio.gather(*(asyncio.to_thread(store.get_geometry, g, owner=owner) for g in wanted))
     geometries = {g: existing("template" if g == body.template else "frame", g, rec) for g, rec in zip(wanted, found)}
+    if body.template is not None and body.params.urshape:
+        raise ProblemError(422, "params.urshape builds the template from the frames: submit no template with it, "
+                                "or leave urshape false to track the given template", title="Template and urshape")
+    distinct = [geometries[g].num_vertices for g in dict.fromkeys(body.frames)]
+    inputs = sum(distinct) + (geometries[body.template].num_vertices if body.template else 0)
+    if inputs > settings.max_sequence_input_vertices:
+        raise ProblemError(422, f"the template and the distinct frames hold {inputs} vertices, over the limit of "
+                                f"{settings.max_sequence_input_vertices} (what one solver process reads); use fewer "
+                                "or smaller frames", title="Sequence too large")
     template_vertices = geometries[body.template or body.frames[0]].num_vertices
-    if body.template is None and body.params.urshape:
-        template_vertices = sum(geometries[g].num_vertices for g in dict.fromkeys(body.frames))
+    if body.template is None and body.params.urshape:   # solver.sequence.urshape keeps at most 2 x the largest
+        template_vertices = min(sum(distinct), 2 * max(distinct))
     values = template_vertices * len(body.frames)
     if values > settings.max_sequence_values:
         raise ProblemError(422, f"{template_vertices} template vertices x {len(body.frames)} frames = {values} "
@@ -106,8 +121,9 @@ async def sequence_result_glb(job: SequenceJobDep, request: Request, services: S
 
 @router.get("/{job_id}/result.json", response_class=Response, responses={
     **_PROBLEMS, 200: {"content": {"application/json": {}}, "description": (
-        '{"template": {"vertices"}, "frames": [{"vertices", "correspondences": {"target_points", "weights"}, '
-        '"metrics"}], "node_trajectories" (T, M, 3), "node_rest" (M, 3), "metrics"}')},
+        '{"template": {"vertices", "origin" (an urshape\'s: [frame, vertex] of each point)}, "frames": '
+        '[{"vertices", "correspondences": {"target_points", "weights"}, "metrics"}], "node_trajectories" (T, M, 3), '
+        '"node_rest" (M, 3), "metrics"}')},
     304: {"description": "Not modified (If-None-Match)"}}, summary="Per-frame results and node trajectories")
 async def sequence_result_json(job: SequenceJobDep, request: Request, services: ServicesDep) -> Response:
     return await result_response(job, "json", request, services)

@@ -81,7 +81,9 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
     if template is not None:
         tpl = as_surface(template, name="template")
     elif params.urshape and len(surfaces) > 1:
-        tpl, origin = build_urshape(surfaces, reg)
+        def merging(done, merges, p):
+            progress(SequenceProgress("urshape", done, len(surfaces), p.iteration, p.energy, 0.0))
+        tpl, origin = build_urshape(surfaces, reg, progress=merging if progress is not None else None)
     else:
         tpl = surfaces[0]
     clock = _lap(timings, "urshape", clock)

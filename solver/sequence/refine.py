@@ -28,7 +28,7 @@ from ..robust import arap_edge_weights
 from ..gauss_newton import LMState
 from .joint import JointPreconditioner, joint_lm_step
 from .parallel import map_frames
-from .tracking import frame_terms
+from .tracking import DEFORMATIONS_KEPT, frame_terms
 from .trajectory import FramesTerm, SequenceTransforms, TrajectoryTerm
 
 
@@ -44,25 +44,28 @@ def refine(seq: SequenceTransforms, samples, src, targets, graph, params, landma
     per_frame: list[list] = []
     timings = {"refine_match": 0.0}
     # each pass deforms the sample at every frame's transforms (matching, normal equations) and at its candidate
-    # (the energy, then the next pass's matching)
+    # (the energy, then the next pass's matching): two per frame kept while refining
     samples.keep_deformations(2 * seq.num_frames)
-    for it in range(params.refine_iterations):
-        t0 = time.perf_counter()
-        # template ARAP only: the pose ARAP of tracking is left out here (measured, with it in the refinement:
-        # noisy crane 0.298 -> 0.310 %, noisy gallop 1.180 -> 1.185, noisy cow 1.700 -> 1.711; elastic cow
-        # clean 0.409 -> 0.385)
-        per_frame = map_frames(lambda f, tgt, lm: frame_terms(f, samples, src, tgt, graph, params, lm,
-                                                              edge_weights=robust_edge_weights(f, graph, params)),
-                               seq.frames, targets, landmarks_per_frame)
-        timings["refine_match"] += time.perf_counter() - t0
-        start = seq
-        seq, before, energy = joint_lm_step([FramesTerm(per_frame), trajectory], seq, state, DOF * seq.num_nodes,
-                                            params.refine_solver, preconditioner)
-        history.append(energy)
-        if report is not None:
-            report(it, energy)
-        if _levelled_off(start, seq, before, energy, params):
-            break
+    try:
+        for it in range(params.refine_iterations):
+            t0 = time.perf_counter()
+            # template ARAP only: the pose ARAP of tracking is left out here (measured, with it in the refinement:
+            # noisy crane 0.298 -> 0.310 %, noisy gallop 1.180 -> 1.185, noisy cow 1.700 -> 1.711; elastic cow
+            # clean 0.409 -> 0.385)
+            per_frame = map_frames(lambda f, tgt, lm: frame_terms(f, samples, src, tgt, graph, params, lm,
+                                                                  edge_weights=robust_edge_weights(f, graph, params)),
+                                   seq.frames, targets, landmarks_per_frame)
+            timings["refine_match"] += time.perf_counter() - t0
+            start = seq
+            seq, before, energy = joint_lm_step([FramesTerm(per_frame), trajectory], seq, state,
+                                                DOF * seq.num_nodes, params.refine_solver, preconditioner)
+            history.append(energy)
+            if report is not None:
+                report(it, energy)
+            if _levelled_off(start, seq, before, energy, params):
+                break
+    finally:
+        samples.keep_deformations(DEFORMATIONS_KEPT)
     for key, value in state.timings.items():
         timings["refine_" + key] = value
     timings["refine_passes"] = len(history)

@@ -32,9 +32,12 @@ from .trajectory import TranslationPriorTerm
 
 
 DEFORMATIONS_KEPT = 4
-"""DataSample.deformation keeps the deformed sample at this many transforms by default (the most recent): a
-tracking step deforms it at its start (matching, then the data term's normal equations) and at its candidate
+"""DataSample.deformation keeps the deformed sample at this many transforms by default (the most recently used):
+a tracking step deforms it at its start (matching, then the data term's normal equations) and at its candidate
 (the energy, then the next step's matching). The refinement keeps two per frame (DataSample.keep_deformations)."""
+DEFORMATION_CACHE_BYTES = 256 * 1024 * 1024
+"""keep_deformations keeps no more entries than fit in this many bytes (each is the sample's arms and points:
+3000 points with 4 blend nodes take 360 KB, so 2 x 355 frames fit)."""
 
 
 class DataSample:
@@ -55,22 +58,25 @@ class DataSample:
         self._lock = threading.Lock()
 
     def keep_deformations(self, count: int) -> None:
-        """Keep the deformed sample at the `count` most recent transforms (at least DEFORMATIONS_KEPT)."""
+        """Keep the deformed sample at the `count` most recently used transforms: at least DEFORMATIONS_KEPT, and
+        no more than DEFORMATION_CACHE_BYTES hold."""
+        entry = self.nodes_of.shape[0] * (3 * self.nodes_of.shape[1] + 3) * 8          # arms and points, float64
         with self._lock:
-            self._kept = max(int(count), DEFORMATIONS_KEPT)
+            self._kept = max(min(int(count), DEFORMATION_CACHE_BYTES // max(entry, 1)), DEFORMATIONS_KEPT)
             while len(self._deformations) > self._kept:
                 del self._deformations[next(iter(self._deformations))]
 
     def deformation(self, transforms: NodeTransforms) -> tuple[np.ndarray, np.ndarray]:
         """NodeTransforms.deform of the sample at `transforms`: arms (S, K, 3) and deformed points (S, 3), kept for
-        the most recent transforms (DEFORMATIONS_KEPT, or keep_deformations; by identity: transforms are never changed in place), so the
+        the most recently used transforms (DEFORMATIONS_KEPT, or keep_deformations; by identity: transforms are never changed in place), so the
         matching, the data term's normal equations and its energy at one transforms share one computation
         (measured: a third of the data term's time in a tracking step). Thread-safe; the arrays are read-only."""
         key = id(transforms)
         with self._lock:
             hit = self._deformations.get(key)
-        if hit is not None and hit[0] is transforms:
-            return hit[1], hit[2]
+            if hit is not None and hit[0] is transforms:
+                self._deformations[key] = self._deformations.pop(key)       # the most recently used last
+                return hit[1], hit[2]
         arms, moved = transforms.deform(self.rest, self.nodes_of, self.weights_of)
         arms.flags.writeable = False
         moved.flags.writeable = False
@@ -96,7 +102,8 @@ def frame_terms(transforms: NodeTransforms, sample: DataSample, src: _Source, tg
     spacing = max(src.spacing, tgt.spacing)
     if helper is None or reg.symmetric_weight <= 0:
         matches, pair_weight = _match(transforms, sample.rest, sample.normals, sample.nodes_of, sample.weights_of,
-                                      sample.boundary, tgt, target_sample, reg, spacing)
+                                      sample.boundary, tgt, target_sample, reg, spacing,
+                                      moved=sample.deformation(transforms)[1])
     else:
         matches, pair_weight = _match_two_threads(transforms, sample, tgt, target_sample, reg, spacing, helper)
     weight = params.frame_stiffness() if stiffness is None else stiffness

@@ -35,16 +35,23 @@ def _spacing(points: np.ndarray) -> float:
     return float(np.median(d[:, 1]))
 
 
-def build_urshape(surfaces: list[Surface], registration_params, max_points: int | None = None):
-    """(points (P, 3), origin (P, 2) [frame, vertex]) of the urshape of `surfaces` (in frame 0's pose)."""
+def build_urshape(surfaces: list[Surface], registration_params, max_points: int | None = None, progress=None):
+    """(points (P, 3), origin (P, 2) [frame, vertex]) of the urshape of `surfaces` (in frame 0's pose).
+
+    progress : callable(merges done, merges in all, solver.Progress of the pair registration under way), after
+               each step of the len(surfaces) - 1 pair registrations; an exception it raises stops the build
+    """
     pieces = [_Piece(s, np.stack([np.full(len(s.vertices), i), np.arange(len(s.vertices))], axis=1))
               for i, s in enumerate(surfaces)]
     limit = max_points or 2 * max(len(s.vertices) for s in surfaces)
+    merges, done = len(surfaces) - 1, 0
     while len(pieces) > 1:
         merged = []
         for k in range(0, len(pieces) - 1, 2):
             a, b = pieces[k], pieces[k + 1]
-            moved = register(b.surface, a.surface, registration_params).vertices
+            step = None if progress is None else (lambda p, done=done: progress(done, merges, p))
+            moved = register(b.surface, a.surface, registration_params, progress=step).vertices
+            done += 1
             dist, _ = cKDTree(a.surface.vertices).query(moved, k=1)
             new = dist > MERGE_SPACINGS * _spacing(a.surface.vertices)
             room = max(limit - len(a.surface.vertices), 0)

@@ -93,12 +93,21 @@ def test_register_sequence_command(tmp_path):
         path = tmp_path / f"frame{i}.ply"
         frame.export(path)
         paths.append(str(path))
-    out = tmp_path / "seq.json"
-    done = subprocess.run([sys.executable, "-m", "service.cli", "register-sequence", *paths, "-o", str(out)],
-                          capture_output=True, text=True, timeout=240)
+    out, glb = tmp_path / "seq.json", tmp_path / "seq.glb"
+    done = subprocess.run([sys.executable, "-m", "service.cli", "register-sequence", *paths, "-o", str(out),
+                           "--glb", str(glb), "--frame-rate", "4"], capture_output=True, text=True, timeout=240)
     assert done.returncode == 0, done.stderr
     result = json.loads(out.read_text())
     assert len(result["frames"]) == 3
+    # the service's result.json: the template (the first frame here) and the graph's rest nodes too
+    assert set(result) == {"template", "frames", "node_trajectories", "node_rest", "metrics"}
+    np.testing.assert_allclose(result["template"]["vertices"], bend(np.asarray(bar.vertices), 50.0), atol=1e-6)
+    assert np.asarray(result["node_rest"]).shape == np.asarray(result["node_trajectories"]).shape[1:]
+    from service.gltf_animation import accessor_array, read_glb
+    gltf, blob = read_glb(glb.read_bytes())
+    assert len(gltf["meshes"][0]["primitives"][0]["targets"]) == 3
+    times = accessor_array(gltf, blob, gltf["animations"][0]["samplers"][0]["input"])
+    np.testing.assert_allclose(np.ravel(times), [0.0, 0.25, 0.5])
     for i, frame in enumerate(result["frames"]):
         truth = bend(np.asarray(bar.vertices), [50.0, 6.0, 3.5][i])
         vertices = np.asarray(frame["vertices"])
@@ -135,3 +144,23 @@ def test_submit_sequence_waits_and_downloads_the_animation(make_server, tmp_path
     assert gltf["animations"][0]["channels"][0]["target"]["path"] == "weights"
     doc = json.loads((tmp_path / "anim.json").read_text())
     assert len(doc["frames"]) == 3 and len(doc["frames"][2]["vertices"]) == len(template.vertices)
+
+
+def test_sequence_commands_refuse_bad_options_before_any_work(tmp_path):
+    """register-sequence and submit --sequence: --urshape with --template, a missing output folder, a missing
+    frame file and --landmarks (not a sequence option) are usage errors (exit 2) before any solve or upload."""
+    (tmp_path / "f0.ply").write_bytes(ply_bytes(sphere(1)))
+    cases = [
+        (["register-sequence", "f0.ply", "--template", "f0.ply", "--urshape"], "--urshape"),
+        (["register-sequence", "f0.ply", "-o", "no/such/folder/seq.json"], "does not exist"),
+        (["register-sequence", "f0.ply", "--glb", "no/such/folder/seq.glb"], "does not exist"),
+        (["submit", "--sequence", "f0.ply", "--template", "f0.ply", "--urshape", "--server", "http://127.0.0.1:9"],
+         "--urshape"),
+        (["submit", "--sequence", "f0.ply", "gone.ply", "--server", "http://127.0.0.1:9"], "gone.ply"),
+        (["submit", "--sequence", "f0.ply", "--landmarks", "f0.ply", "--server", "http://127.0.0.1:9"],
+         "--landmarks"),
+    ]
+    for args, says in cases:
+        r = _run(args, tmp_path, timeout=60)
+        assert r.returncode == 2 and says in r.stderr, (args, r.returncode, r.stderr)
+    assert not list(tmp_path.glob("*.json"))

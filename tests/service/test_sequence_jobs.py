@@ -171,6 +171,47 @@ def test_frame_and_size_limits_are_settings(make_server):
         big = _upload(c, sphere(3))  # 642 vertices x 1 frame
         r = c.post("/v1/sequence-jobs", json={"template": big, "frames": [fid]})
         assert r.status_code == 422 and "limit of 500" in r.json()["detail"], r.text
+        r = c.post("/v1/sequence-jobs", json={"template": fid, "frames": [fid], "params": {"urshape": True}})
+        assert r.status_code == 422 and "urshape" in r.json()["detail"], r.text
+    # what a job reads: the template and the distinct frames; an urshape is estimated at most 2 x its largest frame
+    server = make_server(DEFORMREG_WORKERS=1, DEFORMREG_MAX_SEQUENCE_INPUT_VERTICES=700,
+                         DEFORMREG_MAX_SEQUENCE_VALUES=1000)
+    with server.client() as c:
+        small = [_upload(c, _pose(sphere(1), k)) for k in range(4)]  # 42 vertices each
+        r = c.post("/v1/sequence-jobs", json={"frames": small * 2, "params": {"urshape": True}})
+        assert r.status_code == 202, r.text       # 8 frames x an urshape of at most 84 points (not 168): 672
+        big = [_upload(c, _pose(sphere(2), k)) for k in range(5)]  # 162 vertices each
+        r = c.post("/v1/sequence-jobs", json={"frames": big[:4] * 50})
+        assert r.status_code == 422 and "limit of 1000" in r.json()["detail"], r.text  # 162 x 200 values
+        r = c.post("/v1/sequence-jobs", json={"frames": big})
+        assert r.status_code == 422 and "limit of 700" in r.json()["detail"], r.text  # 810 distinct vertices
+        r = c.post("/v1/sequence-jobs", json={"template": big[0], "frames": big[:4] * 1})
+        assert r.status_code == 422 and "limit of 700" in r.json()["detail"], r.text  # 162 + 648
+
+
+def test_jobs_stored_with_parameters_the_solver_no_longer_takes_still_show(make_server):
+    """A sequence job stored by an older solver (a nested registration field since renamed, a value no longer
+    accepted) is shown with those fields at their defaults: its GET and the list page answer 200, not 500."""
+    import sqlite3
+
+    server = make_server(DEFORMREG_WORKERS=1)
+    with server.client() as c:
+        fid = _upload(c, sphere(1))
+        job = c.post("/v1/sequence-jobs", json={"frames": [fid, fid], "params": SEQ_FAST}).json()
+        _poll(c, job["id"])
+        stored = {"registration": {"renamed_field": 1, "node_count": 60, "stiffness_end": -5.0},
+                  "tracking_stages": 3, "gone": True}
+        db = sqlite3.connect(server.data_dir / "jobs.sqlite3")
+        db.execute("UPDATE jobs SET params = ? WHERE id = ?", (json.dumps(stored), job["id"]))
+        db.commit()
+        db.close()
+        r = c.get(f"/v1/sequence-jobs/{job['id']}")
+        assert r.status_code == 200, r.text
+        params = r.json()["params"]
+        assert params["tracking_stages"] == 3 and params["registration"]["node_count"] == 60
+        assert params["registration"]["stiffness_end"] == 0.1 and "gone" not in params
+        r = c.get("/v1/sequence-jobs")
+        assert r.status_code == 200 and [j["id"] for j in r.json()["items"]] == [job["id"]], r.text
 
 
 def test_landmarks_pin_template_vertices_per_frame(shared_server):

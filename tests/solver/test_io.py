@@ -81,6 +81,7 @@ def test_unknown_extension():
     (np.eye(4, 3), np.array([[0, 1, 7]]), "face indices"),
     (np.eye(4, 3), np.array([[0, 1, -1]]), "face indices"),
     (np.zeros((5, 2)), None, "shape"),
+    (np.eye(4, 3) * 1e160, None, "exceed"),                     # finite, but its squared distances are not
 ])
 def test_validation_messages(vertices, faces, message):
     with pytest.raises(InvalidGeometryError, match=message):

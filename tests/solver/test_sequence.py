@@ -434,7 +434,23 @@ def test_urshape_fills_a_part_the_first_frame_lacks(bar, truth):
     frames = [crop(trimesh.Trimesh(truth[0], bar.faces, process=False), 0.75)] + \
              [trimesh.Trimesh(v, bar.faces, process=False) for v in truth[1:3]]
     quick = {"stiffness_stages": 3, "max_iterations": 8}
-    result = solver.register_sequence(None, frames, {"urshape": True, "refine_iterations": 1, "registration": quick})
+    params = {"urshape": True, "refine_iterations": 1, "registration": quick}
+    stages = []
+    result = solver.register_sequence(None, frames, params, progress=lambda p: stages.append((p.stage, p.frame)))
+    # the urshape's two merges (frames 0+1, then that with 2) report their steps, before frame 0's registration
+    merging = [frame for stage, frame in stages if stage == "urshape"]
+    assert merging[0] == 0 and merging[-1] == 1 and merging == sorted(merging)
+    assert [stage for stage, _ in stages].index("first") == len(merging)
+
+    class Stop(Exception):
+        pass
+
+    def stop_while_merging(p):
+        if p.stage == "urshape" and p.frame == 1:
+            raise Stop
+
+    with pytest.raises(Stop):           # a cancel reaches the urshape's registrations
+        solver.register_sequence(None, frames, params, progress=stop_while_merging)
     first = len(frames[0].vertices)
     assert len(result.template_vertices) > first
     np.testing.assert_allclose(result.template_vertices[:first], frames[0].vertices)   # frame 0 kept as it is

@@ -209,7 +209,7 @@ def test_regularizers_summed_on_the_pattern_are_the_sum_of_their_normal_equation
                                   np.concatenate([t.residuals(transforms) for t in terms]))
 
 
-def test_point_ranges_and_a_shared_deformation_change_no_bit_of_the_data_term():
+def test_point_ranges_and_a_shared_deformation_change_no_bit_of_the_data_term(monkeypatch):
     """split_by_points' parts (PointPairTerm.point_range) are the terms built from their pairs, and a data term
     that takes its deformed points from a shared deformation of all the given points (DataSample.deformation) has
     the residuals and normal equations of one that deforms its own, bit for bit."""
@@ -264,3 +264,14 @@ def test_point_ranges_and_a_shared_deformation_change_no_bit_of_the_data_term():
     sample.keep_deformations(2 * DEFORMATIONS_KEPT)
     kept = [sample.deformation(t)[0] for t in others]
     assert all(sample.deformation(t)[0] is a for t, a in zip(others, kept))
+    # least recently used out first: a hit keeps an entry
+    sample.keep_deformations(DEFORMATIONS_KEPT)
+    again = sample.deformation(others[0])[0]
+    sample.deformation(transforms)
+    assert sample.deformation(others[0])[0] is again and sample.deformation(others[1])[0] is not kept[1]
+    # no more entries than DEFORMATION_CACHE_BYTES hold
+    from solver.sequence import tracking
+    entry = n * (3 * 3 + 3) * 8
+    monkeypatch.setattr(tracking, "DEFORMATION_CACHE_BYTES", (DEFORMATIONS_KEPT + 2) * entry)
+    sample.keep_deformations(1000)
+    assert sample._kept == DEFORMATIONS_KEPT + 2
