@@ -216,8 +216,9 @@ def run_urshape(root, name, frames, params):
         data.append(trimesh.Trimesh(cv, cf, process=False))
         index.append(idx)
     rows = []
-    for mode in ("first-frame", "urshape"):
-        p = params.model_copy(update={"urshape": mode == "urshape", "keep_tracking": False})
+    for mode in ("first-frame", "urshape", "urshape-grown"):
+        p = params.model_copy(update={"urshape": mode != "first-frame", "keep_tracking": False,
+                                      "urshape_method": "grown" if mode == "urshape-grown" else "hierarchical"})
         t0 = time.perf_counter()
         res = solver.register_sequence(None, data, p)
         seconds = time.perf_counter() - t0

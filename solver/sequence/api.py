@@ -40,7 +40,7 @@ from .tracking import (
     term_energies,
 )
 from .trajectory import SequenceTransforms, TrajectoryTerm
-from .urshape import build_urshape
+from .urshape import build_urshape, grow_urshape
 
 TRACKING_FACTOR_SLOTS = 2
 """Cholesky factors the tracking keeps per stage (solver.reused_factor.ReusedFactor's slots)."""
@@ -80,6 +80,8 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
     clock = _lap(timings, "validate", clock)
     if template is not None:
         tpl = as_surface(template, name="template")
+    elif params.urshape and len(surfaces) > 1 and params.urshape_method == "grown":
+        tpl, origin = grow_urshape(surfaces, reg, lambda grown: _track_template(grown, surfaces, params, progress))
     elif params.urshape and len(surfaces) > 1:
         def merging(done, merges, p):
             progress(SequenceProgress("urshape", done, len(surfaces), p.iteration, p.energy, 0.0))
@@ -226,6 +228,18 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
         frame_noise=noise * frame.scale,
         frame_stiffness=params.frame_stiffness(),
     )
+
+
+def _track_template(template: Surface, surfaces: list[Surface], params: SequenceParams, progress) -> list[np.ndarray]:
+    """The template's vertices deformed into every frame (caller units): register_sequence, tracking only (no
+    refinement), for growing an urshape (urshape.grow_urshape); its progress reported as stage "urshape" (frame: the
+    frame tracked)."""
+    def aligning(p: SequenceProgress) -> None:
+        progress(SequenceProgress("urshape", p.frame, p.num_frames, p.iteration, p.energy, 0.0))
+
+    tracking = params.model_copy(update={"urshape": False, "refine_iterations": 0, "keep_tracking": False})
+    result = register_sequence(template, surfaces, tracking, progress=aligning if progress is not None else None)
+    return [f.vertices for f in result.frames]
 
 
 def _with_noise_stiffness(params: SequenceParams, noise: float) -> SequenceParams:

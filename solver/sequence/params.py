@@ -129,8 +129,18 @@ class SequenceParams(BaseModel):
                     "takes 'direct' for small systems.")
     urshape: bool = Field(
         False,
-        description="With no template: build an urshape from all frames (hierarchical merging and alignment of "
-                    "frame pairs, see solver.sequence.urshape) instead of taking the first frame as the template.")
+        description="With no template: build an urshape from all frames (urshape_method, see "
+                    "solver.sequence.urshape) instead of taking the first frame as the template.")
+    urshape_method: Literal["grown", "hierarchical"] = Field(
+        "grown",
+        description="How an urshape is built: 'grown' (frame 0 grown by the parts it lacks, each from the first "
+                    "frame showing it, carried back through the tracking; solver.sequence.urshape.grow_urshape) or "
+                    "'hierarchical' (the seeds' merging and alignment of frame pairs, level by level, each pair by "
+                    "a pair registration). Measured (bench/SEQUENCES.md, every third frame cropped by 30 %, error "
+                    "over the template's points / coverage %): cow 1.86 / 0.53 hierarchical -> 1.34 / 0.50 grown, "
+                    "gallop 4.66 / 0.30 -> 0.72 / 0.26 (hierarchical lands the swinging legs beside themselves: "
+                    "12,558 points for 8431 vertices; grown 9014), crane 0.063 / 0.069 -> 0.069 / 0.075; the first "
+                    "frame alone 1.00 / 3.82, 1.44 / 1.20, 0.051 / 1.90.")
     keep_tracking: bool = Field(
         False, description="Also return each frame's vertices before the refinement (for comparisons).")
 

@@ -1,4 +1,5 @@
-"""An urshape: one template built from the frames themselves, by hierarchical merging and alignment.
+"""An urshape: one template built from the frames themselves: grown through the tracking (grow_urshape, the
+default, see there), or by the seeds' hierarchical merging and alignment (build_urshape, below).
 
 The seeds' factorization: the frames are merged pairwise, level by level. At each level, shape b (the
 right one of a pair) is registered into shape a's pose (solver.register, the pair registration), and the
@@ -63,3 +64,79 @@ def build_urshape(surfaces: list[Surface], registration_params, max_points: int 
             merged.append(pieces[-1])
         pieces = merged
     return pieces[0].surface, pieces[0].origin
+
+
+# --- grown by tracking ---------------------------------------------------------------------------------------
+GROW_ROUNDS = 4
+"""grow_urshape adds the parts one frame saw at most this many times (each costs one tracking run)."""
+GROW_MIN_SHARE = 0.01
+"""... and only from a frame with at least this share of the template's points (and GROW_MIN_POINTS) uncovered."""
+GROW_MIN_POINTS = 10
+ALIGN_NEIGHBORS = 12
+"""Tracked template points whose rigid motion carries a frame's point back into the template's pose."""
+
+
+def rigid_carry(queries: np.ndarray, start: np.ndarray, end: np.ndarray, k: int = ALIGN_NEIGHBORS) -> np.ndarray:
+    """(Q, 3) queries (Q, 3) carried from one pose to another, each by the rigid motion (Horn's closed form, one
+    per query) taking its k nearest `start` points (N, 3) to their positions `end` (N, 3) in the other pose."""
+    if len(queries) == 0:
+        return np.zeros((0, 3))
+    k = int(min(k, len(start)))
+    _, idx = cKDTree(start).query(queries, k=k)
+    idx = idx.reshape(len(queries), k)
+    y, x = start[idx], end[idx]                                               # (Q, k, 3): from y to x
+    cy, cx = y.mean(axis=1), x.mean(axis=1)
+    h = np.einsum("qki,qkj->qij", y - cy[:, None], x - cx[:, None])           # Σ (y - ȳ)(x - x̄)ᵀ = U S Vᵀ
+    u, _, vt = np.linalg.svd(h)
+    v, ut = np.transpose(vt, (0, 2, 1)), np.transpose(u, (0, 2, 1))
+    v[:, :, 2] *= np.where(np.linalg.det(v @ ut) < 0, -1.0, 1.0)[:, None]     # a rotation, not a reflection
+    return np.einsum("qij,qj->qi", v @ ut, queries - cy) + cx                # R = V Uᵀ: R (y - ȳ) ≈ x - x̄
+
+
+def grow_urshape(surfaces: list[Surface], registration_params, track, max_points: int | None = None):
+    """(Surface in frame 0's pose, origin (P, 2) [frame, vertex]): frame 0 grown by the parts it lacks, each taken
+    from the first frame that shows it, carried back through the tracking.
+
+    track : callable(template Surface) -> [(P, 3) the template deformed into frame t, for every frame t] (the
+            template tracked through the frames; solver.sequence.api runs register_sequence without refinement)
+
+    Each round tracks the template through the frames and finds the first frame with at least GROW_MIN_SHARE of
+    the template's points (and GROW_MIN_POINTS) farther than MERGE_SPACINGS spacings from the template deformed
+    into it: a part the template lacks. Frame t is carried into the template's pose, each point by the rigid motion
+    of its neighbourhood (rigid_carry: the ALIGN_NEIGHBORS nearest tracked template points, fit from frame t to the
+    template), registered onto the template from there (solver.register, no rigid pre-alignment), and the part's
+    points are added; the next round tracks the grown template, so the part is tracked too and later frames add only
+    what is still missing. Taking a part from the first frame that shows it keeps the carry short (measured with the
+    rigid carry alone: frame 1's points within 0.09-0.44 % of their true place on the three benchmark sequences,
+    frame 8's 10-24 %; with the registration, a bar's missing end bent by 0.16 rad 1.52 -> 1.31 %, and the
+    urshape's error over its points on the benchmark's cow 1.77 -> 1.34 %, bench/SEQUENCES.md).
+    """
+    rest = np.asarray(surfaces[0].vertices, dtype=np.float64)
+    spacing = _spacing(rest)
+    limit = max_points or 2 * max(len(s.vertices) for s in surfaces)
+    points, faces = rest, surfaces[0].faces
+    origin = np.stack([np.zeros(len(rest), dtype=np.int64), np.arange(len(rest))], axis=1)
+    merge_params = registration_params.model_copy(update={"rigid_prealign": False})    # carried: already close
+    for _ in range(GROW_ROUNDS):
+        deformed = track(Surface(points, faces))
+        need = max(GROW_MIN_POINTS, int(np.ceil(GROW_MIN_SHARE * len(points))))
+        for t in range(1, len(surfaces)):
+            frame_points = np.asarray(surfaces[t].vertices, dtype=np.float64)
+            dist, _ = cKDTree(deformed[t]).query(frame_points, k=1)
+            far = np.flatnonzero(dist > MERGE_SPACINGS * spacing)
+            if len(far) >= need:
+                break
+        else:
+            break                                                       # every frame is covered
+        room = max(limit - len(points), 0)
+        far = far[thin(len(far), room)] if room else far[:0]
+        if len(far) == 0:
+            break
+        # frame t into the template's pose: carried by the tracking, then registered onto the template (the part
+        # follows the deformation of the frame's whole shape, not only the rigid motion of its border)
+        carried = Surface(rigid_carry(frame_points, deformed[t], points), surfaces[t].faces)
+        moved = register(carried, Surface(points, faces), merge_params).vertices
+        points = np.vstack([points, moved[far]])
+        origin = np.vstack([origin, np.stack([np.full(len(far), t), far], axis=1)])
+        faces = None
+    return Surface(points, faces), origin

@@ -429,12 +429,12 @@ def test_progress_may_cancel(bar, truth):
         solver.register_sequence(bar, frames, progress=progress)
 
 
-def test_urshape_fills_a_part_the_first_frame_lacks(bar, truth):
+def test_hierarchical_urshape_fills_a_part_the_first_frame_lacks(bar, truth):
     # frame 0 lacks the bar's far end (x > cut); frames 1 and 2 are whole
     frames = [crop(trimesh.Trimesh(truth[0], bar.faces, process=False), 0.75)] + \
              [trimesh.Trimesh(v, bar.faces, process=False) for v in truth[1:3]]
     quick = {"stiffness_stages": 3, "max_iterations": 8}
-    params = {"urshape": True, "refine_iterations": 1, "registration": quick}
+    params = {"urshape": True, "urshape_method": "hierarchical", "refine_iterations": 1, "registration": quick}
     stages = []
     result = solver.register_sequence(None, frames, params, progress=lambda p: stages.append((p.stage, p.frame)))
     # the urshape's two merges (frames 0+1, then that with 2) report their steps, before frame 0's registration
@@ -462,3 +462,40 @@ def test_urshape_fills_a_part_the_first_frame_lacks(bar, truth):
     assert covered.max() / diag < 0.05
     alone, _ = cKDTree(frames[0].vertices).query(truth[0])     # the first frame alone leaves the end uncovered
     assert alone.max() / diag > 0.1
+
+
+def test_rigid_carry_moves_points_with_their_neighbourhood():
+    from solver.sequence.urshape import rigid_carry
+    rng = np.random.default_rng(3)
+    start = rng.normal(size=(200, 3))
+    rot, shift = rodrigues(np.array([[0.3, -1.2, 0.7]]))[0], np.array([0.5, -2.0, 1.0])
+    queries = rng.normal(size=(30, 3)) * 1.5                      # also outside the points' hull
+    np.testing.assert_allclose(rigid_carry(queries, start, start @ rot.T + shift), queries @ rot.T + shift,
+                               atol=1e-10)
+    assert rigid_carry(np.zeros((0, 3)), start, start).shape == (0, 3)
+
+
+def test_grown_urshape_takes_a_missing_part_from_the_first_frame_showing_it(bar, truth):
+    """urshape_method 'grown': frame 0 lacks the bar's far end, frames 1-3 are whole; the part comes from frame 1,
+    carried back through the tracking and registered onto frame 0 (measured: 1.3 % of the diagonal from its true
+    place in frame 0's pose, the bar's end bent further than the rest), and the grown template covers the whole bar
+    in every frame."""
+    from scipy.spatial import cKDTree
+    frames = [crop(trimesh.Trimesh(truth[0], bar.faces, process=False), 0.75)] + \
+             [trimesh.Trimesh(v, bar.faces, process=False) for v in truth[1:4]]
+    params = {"urshape": True, "urshape_method": "grown", "refine_iterations": 1,
+              "registration": {"stiffness_stages": 3, "max_iterations": 8}}
+    stages = []
+    result = solver.register_sequence(None, frames, params, progress=lambda p: stages.append(p.stage))
+    first = len(frames[0].vertices)
+    template, origin = result.template_vertices, result.template_origin
+    assert len(template) > first
+    np.testing.assert_allclose(template[:first], frames[0].vertices)
+    assert (origin[:first, 0] == 0).all() and (origin[first:, 0] == 1).all()
+    diag = np.linalg.norm(truth[0].max(0) - truth[0].min(0))
+    placed = np.linalg.norm(template[first:] - truth[0][origin[first:, 1]], axis=1) / diag * 100
+    assert placed.mean() < 2.0, placed.mean()
+    for f, g in zip(result.frames, truth):
+        covered, _ = cKDTree(f.vertices).query(g)
+        assert covered.max() / diag < 0.05
+    assert stages[0] == "urshape" and "first" in stages and stages.index("first") > stages.index("urshape")
