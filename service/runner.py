@@ -28,6 +28,7 @@ from .layout import DataLayout
 from .metrics import Histogram
 from .records import JobError, JobRecord, JobStatus, StopReason
 from .results import write_results
+from .schemas import as_submitted
 from .settings import Settings
 from .storage_errors import classify
 from .store import JobStore
@@ -187,7 +188,7 @@ class Runner:
                 job_id=job.id,
                 template_npz=self._layout.geometry_path(job.source_id).read_bytes() if job.source_id else None,
                 frame_npzs=tuple(stored[g] for g in job.frame_ids or ()),
-                params=job.params, frame_rate=job.frame_rate or 10.0, landmarks=job.landmarks,
+                params=as_submitted(job.params), frame_rate=job.frame_rate or 10.0, landmarks=job.landmarks,
                 progress_interval_s=self._settings.progress_interval_s,
             )
         return worker.JobSpec(

@@ -71,7 +71,7 @@ class SequenceJobCreate(_Request):
 
     template: str | None = Field(None, description=(
         "Geometry id of the template to deform into every frame; null takes the first frame, or, with "
-        "params.urshape, builds an urshape (a point cloud) from all frames."))
+        "params.urshape, builds an urshape from all frames (params.urshape_method)."))
     frames: list[str] = Field(min_length=1, description="Geometry ids of the frames, in time order (ids may repeat).")
     params: SequenceParams = Field(default_factory=SequenceParams)
     frame_rate: float = Field(10.0, gt=0, le=1000, description="Frames per second of the animation in result.glb.")
@@ -198,7 +198,7 @@ class SequenceJobOut(BaseModel):
         base = f"/v1/sequence-jobs/{rec.id}"
         return cls(
             template=rec.source_id or None, frames=list(rec.frame_ids or []),
-            params=stored_params(rec.params, SequenceParams), frame_rate=rec.frame_rate or 10.0,
+            params=stored_params(as_submitted(rec.params), SequenceParams), frame_rate=rec.frame_rate or 10.0,
             num_landmarks=len(rec.landmarks["template_indices"]) if rec.landmarks else 0,
             progress=SequenceProgressOut.model_validate(rec.progress) if rec.progress else None, **_record_fields(rec),
             links=SequenceJobLinks(self=base, result_glb=f"{base}/result.glb", result_json=f"{base}/result.json",
@@ -235,6 +235,14 @@ class Problem(BaseModel):
     status: int
     detail: str
     errors: list[dict[str, Any]] | None = None
+
+
+def as_submitted(sequence_params: dict[str, Any]) -> dict[str, Any]:
+    """A stored sequence job's params with the defaults it was submitted under: a job stored before
+    urshape_method existed built its urshape by "hierarchical" merging (the default is now "grown")."""
+    if sequence_params.get("urshape") and "urshape_method" not in sequence_params:
+        return {**sequence_params, "urshape_method": "hierarchical"}
+    return sequence_params
 
 
 def stored_params(params: dict[str, Any], model: type[BaseModel] = RegistrationParams):

@@ -20,6 +20,8 @@ from pathlib import Path
 
 EXIT_ERROR = 1
 EXIT_USAGE = 2
+MAX_FRAME_RATE = 1000.0
+"""The animation's largest frames per second (as the service's frame_rate; beyond, float32 key times collapse)."""
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
@@ -62,8 +64,8 @@ def run(args: argparse.Namespace) -> int:
         print("deformreg: --urshape builds the template from the frames: drop --template or --urshape",
               file=sys.stderr)
         return EXIT_USAGE
-    if not args.frame_rate > 0:
-        print("deformreg: --frame-rate must be positive", file=sys.stderr)
+    if not 0 < args.frame_rate <= MAX_FRAME_RATE:
+        print(f"deformreg: --frame-rate must be in (0, {MAX_FRAME_RATE:g}]", file=sys.stderr)
         return EXIT_USAGE
     problem = _unwritable([args.output, args.glb, args.npz])
     if problem:
@@ -74,6 +76,10 @@ def run(args: argparse.Namespace) -> int:
                   else solver.SequenceParams())
         if args.urshape:
             params = params.model_copy(update={"urshape": True})
+        if params.urshape and args.template:
+            print("deformreg: urshape builds the template from the frames: drop --template or urshape",
+                  file=sys.stderr)
+            return EXIT_USAGE
         frames = [solver.load_surface(f, name=f) for f in args.frames]
         template = solver.load_surface(args.template, name=args.template) if args.template else None
     except (OSError, ValueError, DeformregError) as exc:

@@ -38,11 +38,11 @@ class Settings(BaseSettings):
     max_frames: int = Field(500, ge=1, description="Most frames in one sequence job.")
     max_sequence_values: int = Field(20_000_000, ge=1, description=(
         "Most template vertices x frames in one sequence job (bounds the result's size: about 12 bytes in the "
-        "GLB and 160 in the JSON per value, measured; the solver process building the JSON needs about 1 KB per "
-        "value at its peak)."))
+        "GLB and 150 in the JSON per value, measured; the solver process building the JSON peaks at about 300-500 "
+        "bytes per value)."))
     max_sequence_input_vertices: int = Field(20_000_000, ge=4, description=(
-        "Most vertices of a sequence job's template plus its distinct frames (a frame listed twice counts once): "
-        "what its solver process reads and holds."))
+        "Most vertices of a sequence job's template plus its frames (a frame listed twice counts twice: the solver "
+        "prepares each listed frame): what its solver process holds."))
     max_queued_jobs: int = Field(1000, ge=1, description="Queued jobs beyond which new submissions get 503.")
     job_timeout_s: float = Field(3600.0, gt=0, description="A running job is stopped after this many seconds.")
     kill_grace_s: float = Field(10.0, ge=0,

@@ -14,10 +14,10 @@ import trimesh
 from .errors import InvalidGeometryError
 
 MIN_POINTS = 4
+"""Fewest points a surface may have: a rigid fit needs at least three non-collinear ones."""
 MAX_COORDINATE = 1e100
 """Largest accepted |coordinate|: the solver squares and sums distances, which overflow to inf near 1e154 (a
 frame at 1e160 crashed the nearest-neighbour queries before this test)."""
-"""Fewest points a surface may have: a rigid fit needs at least three non-collinear ones."""
 
 
 @dataclass(frozen=True)

@@ -38,8 +38,8 @@ def _retry_header(response: Response, job: SequenceJobOut, retry_after: int) -> 
                          "(the first frame is the template, or with params.urshape one built from all frames; "
                          "urshape with a template is a 422). Limits (422): at most MAX_FRAMES frames, "
                          "MAX_SEQUENCE_VALUES template vertices x frames (an urshape counted as at most twice the "
-                         "largest frame), MAX_SEQUENCE_INPUT_VERTICES vertices in the template and the distinct "
-                         "frames together.")
+                         "largest frame), MAX_SEQUENCE_INPUT_VERTICES vertices in the template and the frames "
+                         "together (a frame listed twice counts twice).")
 async def create_sequence_job(
     body: SequenceJobCreate, response: Response, services: ServicesDep, owner: OwnerDep,
     idempotency_key: Annotated[str | None, Header(max_length=200, description=(
@@ -56,10 +56,11 @@ async def create_sequence_job(
         raise ProblemError(422, "params.urshape builds the template from the frames: submit no template with it, "
                                 "or leave urshape false to track the given template", title="Template and urshape")
     distinct = [geometries[g].num_vertices for g in dict.fromkeys(body.frames)]
-    inputs = sum(distinct) + (geometries[body.template].num_vertices if body.template else 0)
+    inputs = sum(geometries[g].num_vertices for g in body.frames) + (
+        geometries[body.template].num_vertices if body.template else 0)
     if inputs > settings.max_sequence_input_vertices:
-        raise ProblemError(422, f"the template and the distinct frames hold {inputs} vertices, over the limit of "
-                                f"{settings.max_sequence_input_vertices} (what one solver process reads); use fewer "
+        raise ProblemError(422, f"the template and the frames hold {inputs} vertices, over the limit of "
+                                f"{settings.max_sequence_input_vertices} (what one solver process holds); use fewer "
                                 "or smaller frames", title="Sequence too large")
     template_vertices = geometries[body.template or body.frames[0]].num_vertices
     if body.template is None and body.params.urshape:   # solver.sequence.urshape keeps at most 2 x the largest

@@ -55,17 +55,18 @@ goes from 0.69 to 0.54 % clean and 0.80 to 0.58 % cropped against no budget refi
 
 
 def register_sequence(template, frames, params: SequenceParams | dict | None = None, landmarks=None,
-                      progress=None) -> SequenceResult:
+                      progress=None, *, _template_is_frame0: bool = False) -> SequenceResult:
     """Deform `template` into every frame of `frames`.
 
     template  : trimesh.Trimesh, trimesh.PointCloud, Surface or (N, 3) array; None takes the first frame, or
-                with params.urshape builds an urshape from all frames (a point cloud in frame 0's pose)
+                with params.urshape builds an urshape from all frames (in frame 0's pose; a point cloud once
+                another frame added points)
     frames    : list of the same kinds (noisy, partial, any sizes), in time order
     params    : SequenceParams (or a dict of its fields); defaults when None
     landmarks : (template_vertex_indices (L,), points (T, L, 3)) with one row of target points per frame
                 (a NaN row leaves that frame without landmarks), or None
-    progress  : callable(SequenceProgress) after the first frame's steps, each tracked frame and each
-                refinement pass; an exception it raises stops the solve
+    progress  : callable(SequenceProgress) after the urshape's steps, the first frame's steps, each tracked frame
+                and each refinement pass; an exception it raises stops the solve
     """
     params = coerce_params(params, SequenceParams)
     reg = params.registration
@@ -75,17 +76,31 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
     frames = list(frames) if frames is not None else []
     if not frames:
         raise InvalidGeometryError("frames: a sequence needs at least one frame")
-    surfaces = [as_surface(f, name=f"frames[{i}]") for i, f in enumerate(frames)]
+    seen: dict[int, Surface] = {}          # a frame listed many times (one object) is validated and held once
+    surfaces = [seen[id(f)] if id(f) in seen else seen.setdefault(id(f), as_surface(f, name=f"frames[{i}]"))
+                for i, f in enumerate(frames)]
     origin = None
+    if template is not None and params.urshape:
+        raise InvalidGeometryError("template: params.urshape builds the template from the frames; pass no template, "
+                                   "or urshape=False")
+    if landmarks is not None and params.urshape and len(surfaces) > 1:
+        raise InvalidLandmarksError("landmarks index the template's vertices: they need a template (or the first "
+                                    "frame as it), not an urshape")
+    if template is None and landmarks is not None:     # checked before any work (the template is frame 0)
+        _check_sequence_landmarks(landmarks, len(surfaces[0].vertices), len(surfaces))
     clock = _lap(timings, "validate", clock)
     if template is not None:
         tpl = as_surface(template, name="template")
-    elif params.urshape and len(surfaces) > 1 and params.urshape_method == "grown":
-        tpl, origin = grow_urshape(surfaces, reg, lambda grown: _track_template(grown, surfaces, params, progress))
     elif params.urshape and len(surfaces) > 1:
-        def merging(done, merges, p):
-            progress(SequenceProgress("urshape", done, len(surfaces), p.iteration, p.energy, 0.0))
-        tpl, origin = build_urshape(surfaces, reg, progress=merging if progress is not None else None)
+        def building(p):                    # the urshape's pair registrations: their steps, and a cancel
+            progress(SequenceProgress("urshape", 0, len(surfaces), p.iteration, p.energy, 0.0))
+        if params.urshape_method == "grown":
+            tpl, origin = grow_urshape(surfaces, reg, lambda grown: _track_template(grown, surfaces, params, progress),
+                                       progress=building if progress is not None else None)
+        else:
+            def merging(done, merges, p):
+                progress(SequenceProgress("urshape", done, len(surfaces), p.iteration, p.energy, 0.0))
+            tpl, origin = build_urshape(surfaces, reg, progress=merging if progress is not None else None)
     else:
         tpl = surfaces[0]
     clock = _lap(timings, "urshape", clock)
@@ -137,7 +152,7 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
     # the noise of the frames, on frame 0's converged fit; when frame 0 is the template itself (its offsets are 0),
     # on frame 1's, by the tracking (_track)
     adapt = params.tracking_stiffness is None and params.noise_stiffness and count > 1
-    frame0_is_template = template is None
+    frame0_is_template = template is None or _template_is_frame0
     noise = float("nan")
     if not frame0_is_template and noise_measurable(targets[0], graph):
         noise = residual_noise(first_terms[0], transforms)
@@ -238,7 +253,9 @@ def _track_template(template: Surface, surfaces: list[Surface], params: Sequence
         progress(SequenceProgress("urshape", p.frame, p.num_frames, p.iteration, p.energy, 0.0))
 
     tracking = params.model_copy(update={"urshape": False, "refine_iterations": 0, "keep_tracking": False})
-    result = register_sequence(template, surfaces, tracking, progress=aligning if progress is not None else None)
+    # the template holds frame 0's points: the noise is measured on frame 1's fit, as without a template
+    result = register_sequence(template, surfaces, tracking, progress=aligning if progress is not None else None,
+                               _template_is_frame0=True)
     return [f.vertices for f in result.frames]
 
 

@@ -137,10 +137,11 @@ class SequenceParams(BaseModel):
                     "frame showing it, carried back through the tracking; solver.sequence.urshape.grow_urshape) or "
                     "'hierarchical' (the seeds' merging and alignment of frame pairs, level by level, each pair by "
                     "a pair registration). Measured (bench/SEQUENCES.md, every third frame cropped by 30 %, error "
-                    "over the template's points / coverage %): cow 1.86 / 0.53 hierarchical -> 1.34 / 0.50 grown, "
-                    "gallop 4.66 / 0.30 -> 0.72 / 0.26 (hierarchical lands the swinging legs beside themselves: "
-                    "12,558 points for 8431 vertices; grown 9014), crane 0.063 / 0.069 -> 0.069 / 0.075; the first "
-                    "frame alone 1.00 / 3.82, 1.44 / 1.20, 0.051 / 1.90.")
+                    "over the template's points / coverage %): cow 1.86 / 0.53 hierarchical -> 1.50 / 0.45 grown, "
+                    "gallop 4.66 / 0.30 -> 0.80 / 0.26 (hierarchical lands the swinging legs beside themselves: "
+                    "12,558 points for 8431 vertices; grown 8809), crane 0.063 / 0.069 -> 0.067 / 0.073; the first "
+                    "frame alone 1.00 / 3.82, 1.44 / 1.20, 0.051 / 1.90. Grown takes 25-120 s on these, "
+                    "hierarchical 50-70 s.")
     keep_tracking: bool = Field(
         False, description="Also return each frame's vertices before the refinement (for comparisons).")
 

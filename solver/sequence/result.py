@@ -10,10 +10,10 @@ import numpy as np
 class SequenceProgress:
     """One step of a sequence solve.
 
-    stage      : "urshape" (building one: each step of its frame-pair registrations), "first" (the full
-                 registration of frame 0), "track", "refine" or "finalize"
-    frame      : 0-based frame just finished (for "refine": the pass index; for "urshape": the frame pairs
-                 merged so far)
+    stage      : "urshape" (building one: the steps of its tracking runs and pair registrations; fraction 0),
+                 "first" (the full registration of frame 0), "track", "refine" or "finalize"
+    frame      : 0-based frame just finished (for "refine": the pass index; for "urshape": the frame its tracking
+                 run finished, 0 in a registration, or for urshape_method "hierarchical" the frame pairs merged)
     num_frames : frames in the sequence
     iteration  : steps taken in this frame fit / refinement pass
     energy     : energy after the step

@@ -37,7 +37,8 @@ a tracking step deforms it at its start (matching, then the data term's normal e
 (the energy, then the next step's matching). The refinement keeps two per frame (DataSample.keep_deformations)."""
 DEFORMATION_CACHE_BYTES = 256 * 1024 * 1024
 """keep_deformations keeps no more entries than fit in this many bytes (each is the sample's arms and points:
-3000 points with 4 blend nodes take 360 KB, so 2 x 355 frames fit)."""
+3000 points with 4 blend nodes take 360 KB, so 2 x 372 frames fit; fewer than DEFORMATIONS_KEPT for samples over
+64 MB an entry, e.g. 550,000 points)."""
 
 
 class DataSample:
@@ -54,17 +55,21 @@ class DataSample:
         self.boundary = src.boundary[idx]
         self.arap = ArapPattern(graph.edges, graph.num_nodes)
         self._deformations: dict[int, tuple] = {}       # id(transforms) -> (transforms, arms, deformed points)
-        self._kept = DEFORMATIONS_KEPT
+        self._kept = self._fitting(DEFORMATIONS_KEPT)
         self._lock = threading.Lock()
 
     def keep_deformations(self, count: int) -> None:
-        """Keep the deformed sample at the `count` most recently used transforms: at least DEFORMATIONS_KEPT, and
-        no more than DEFORMATION_CACHE_BYTES hold."""
-        entry = self.nodes_of.shape[0] * (3 * self.nodes_of.shape[1] + 3) * 8          # arms and points, float64
+        """Keep the deformed sample at the `count` most recently used transforms (at least DEFORMATIONS_KEPT), as
+        many as DEFORMATION_CACHE_BYTES hold (at least 1)."""
         with self._lock:
-            self._kept = max(min(int(count), DEFORMATION_CACHE_BYTES // max(entry, 1)), DEFORMATIONS_KEPT)
+            self._kept = self._fitting(max(int(count), DEFORMATIONS_KEPT))
             while len(self._deformations) > self._kept:
                 del self._deformations[next(iter(self._deformations))]
+
+    def _fitting(self, count: int) -> int:
+        """count, or fewer (at least 1) so the entries stay within DEFORMATION_CACHE_BYTES."""
+        entry = self.nodes_of.shape[0] * (3 * self.nodes_of.shape[1] + 3) * 8          # arms and points, float64
+        return max(1, min(count, DEFORMATION_CACHE_BYTES // max(entry, 1)))
 
     def deformation(self, transforms: NodeTransforms) -> tuple[np.ndarray, np.ndarray]:
         """NodeTransforms.deform of the sample at `transforms`: arms (S, K, 3) and deformed points (S, 3), kept for

@@ -70,7 +70,7 @@ def build_urshape(surfaces: list[Surface], registration_params, max_points: int 
 GROW_ROUNDS = 4
 """grow_urshape adds the parts one frame saw at most this many times (each costs one tracking run)."""
 GROW_MIN_SHARE = 0.01
-"""... and only from a frame with at least this share of the template's points (and GROW_MIN_POINTS) uncovered."""
+"""... and only from a frame with at least this share of its points (and GROW_MIN_POINTS) uncovered."""
 GROW_MIN_POINTS = 10
 ALIGN_NEIGHBORS = 12
 """Tracked template points whose rigid motion carries a frame's point back into the template's pose."""
@@ -93,50 +93,67 @@ def rigid_carry(queries: np.ndarray, start: np.ndarray, end: np.ndarray, k: int 
     return np.einsum("qij,qj->qi", v @ ut, queries - cy) + cx                # R = V Uᵀ: R (y - ȳ) ≈ x - x̄
 
 
-def grow_urshape(surfaces: list[Surface], registration_params, track, max_points: int | None = None):
+def grow_urshape(surfaces: list[Surface], registration_params, track, max_points: int | None = None,
+                 progress=None):
     """(Surface in frame 0's pose, origin (P, 2) [frame, vertex]): frame 0 grown by the parts it lacks, each taken
     from the first frame that shows it, carried back through the tracking.
 
-    track : callable(template Surface) -> [(P, 3) the template deformed into frame t, for every frame t] (the
-            template tracked through the frames; solver.sequence.api runs register_sequence without refinement)
+    track    : callable(template Surface) -> [(P, 3) the template deformed into frame t, for every frame t] (the
+               template tracked through the frames; solver.sequence.api runs register_sequence without refinement)
+    progress : callable(solver.Progress) after each step of the pair registrations; an exception it raises stops
 
-    Each round tracks the template through the frames and finds the first frame with at least GROW_MIN_SHARE of
-    the template's points (and GROW_MIN_POINTS) farther than MERGE_SPACINGS spacings from the template deformed
-    into it: a part the template lacks. Frame t is carried into the template's pose, each point by the rigid motion
-    of its neighbourhood (rigid_carry: the ALIGN_NEIGHBORS nearest tracked template points, fit from frame t to the
-    template), registered onto the template from there (solver.register, no rigid pre-alignment), and the part's
-    points are added; the next round tracks the grown template, so the part is tracked too and later frames add only
-    what is still missing. Taking a part from the first frame that shows it keeps the carry short (measured with the
-    rigid carry alone: frame 1's points within 0.09-0.44 % of their true place on the three benchmark sequences,
-    frame 8's 10-24 %; with the registration, a bar's missing end bent by 0.16 rad 1.52 -> 1.31 %, and the
-    urshape's error over its points on the benchmark's cow 1.77 -> 1.34 %, bench/SEQUENCES.md).
+    Each round tracks the template through the frames and looks for the first frame (not yet exhausted) with at
+    least GROW_MIN_SHARE of its points (and GROW_MIN_POINTS) farther than MERGE_SPACINGS spacings (the larger of
+    frame 0's and its own) from the template deformed into it: a part the template lacks. That frame is carried
+    into the template's pose, each point by the rigid motion of its neighbourhood (rigid_carry: the ALIGN_NEIGHBORS
+    nearest tracked template points, fit from frame t to the template), registered onto the template from there
+    (solver.register, no rigid pre-alignment), and its far points that also lie farther than MERGE_SPACINGS from
+    the template in the template's pose are added (the others were tracking error, not a missing part). A frame
+    that adds too few is exhausted, and the search goes on in the same round; the next round tracks the grown
+    template, so the part is tracked too and later frames add only what is still missing. At most GROW_ROUNDS
+    rounds. Taking a part from the first frame that shows it keeps the carry short (measured with the rigid carry
+    alone: frame 1's points within 0.09-0.44 % of their true place on the three benchmark sequences, the cow's
+    frames 4-8's 15-30 %; with the registration, a bar's missing end bent by 0.16 rad 1.52 -> 1.31 %, and the
+    urshape's error over its points on the benchmark's cow 1.77 -> 1.34 %; with the test in the template's pose
+    and the frames' own spacing 1.50 %, coverage 0.51 -> 0.45 %, bench/SEQUENCES.md).
     """
     rest = np.asarray(surfaces[0].vertices, dtype=np.float64)
-    spacing = _spacing(rest)
+    spacing0 = _spacing(rest)
     limit = max_points or 2 * max(len(s.vertices) for s in surfaces)
     points, faces = rest, surfaces[0].faces
     origin = np.stack([np.zeros(len(rest), dtype=np.int64), np.arange(len(rest))], axis=1)
     merge_params = registration_params.model_copy(update={"rigid_prealign": False})    # carried: already close
+    exhausted: set[int] = set()
     for _ in range(GROW_ROUNDS):
-        deformed = track(Surface(points, faces))
-        need = max(GROW_MIN_POINTS, int(np.ceil(GROW_MIN_SHARE * len(points))))
-        for t in range(1, len(surfaces)):
-            frame_points = np.asarray(surfaces[t].vertices, dtype=np.float64)
-            dist, _ = cKDTree(deformed[t]).query(frame_points, k=1)
-            far = np.flatnonzero(dist > MERGE_SPACINGS * spacing)
-            if len(far) >= need:
-                break
-        else:
-            break                                                       # every frame is covered
-        room = max(limit - len(points), 0)
-        far = far[thin(len(far), room)] if room else far[:0]
-        if len(far) == 0:
+        if len(points) >= limit:
             break
-        # frame t into the template's pose: carried by the tracking, then registered onto the template (the part
-        # follows the deformation of the frame's whole shape, not only the rigid motion of its border)
-        carried = Surface(rigid_carry(frame_points, deformed[t], points), surfaces[t].faces)
-        moved = register(carried, Surface(points, faces), merge_params).vertices
-        points = np.vstack([points, moved[far]])
-        origin = np.vstack([origin, np.stack([np.full(len(far), t), far], axis=1)])
-        faces = None
+        deformed = track(Surface(points, faces))
+        grown = False
+        for t in range(1, len(surfaces)):
+            if t in exhausted:
+                continue
+            frame_points = np.asarray(surfaces[t].vertices, dtype=np.float64)
+            gap = MERGE_SPACINGS * max(spacing0, _spacing(frame_points))
+            need = max(GROW_MIN_POINTS, int(np.ceil(GROW_MIN_SHARE * len(frame_points))))
+            dist, _ = cKDTree(deformed[t]).query(frame_points, k=1)
+            far = np.flatnonzero(dist > gap)
+            if len(far) < need:
+                continue
+            # frame t into the template's pose: carried by the tracking, then registered onto the template (the
+            # part follows the deformation of the frame's whole shape, not only the rigid motion of its border)
+            carried = Surface(rigid_carry(frame_points, deformed[t], points), surfaces[t].faces)
+            moved = register(carried, Surface(points, faces), merge_params, progress=progress).vertices[far]
+            dist, _ = cKDTree(points).query(moved, k=1)
+            new = np.flatnonzero(dist > gap)
+            new = new[thin(len(new), max(limit - len(points), 0))]
+            exhausted.add(t)                    # its part is in now (or it had none): not looked at again
+            if len(new) < need:
+                continue
+            points = np.vstack([points, moved[new]])
+            origin = np.vstack([origin, np.stack([np.full(len(new), t), far[new]], axis=1)])
+            faces = None
+            grown = True
+            break
+        if not grown:
+            break                                                       # every frame is covered
     return Surface(points, faces), origin

@@ -154,6 +154,7 @@ def test_sequence_commands_refuse_bad_options_before_any_work(tmp_path):
         (["register-sequence", "f0.ply", "--template", "f0.ply", "--urshape"], "--urshape"),
         (["register-sequence", "f0.ply", "-o", "no/such/folder/seq.json"], "does not exist"),
         (["register-sequence", "f0.ply", "--glb", "no/such/folder/seq.glb"], "does not exist"),
+        (["register-sequence", "f0.ply", "--frame-rate", "inf"], "--frame-rate"),
         (["submit", "--sequence", "f0.ply", "--template", "f0.ply", "--urshape", "--server", "http://127.0.0.1:9"],
          "--urshape"),
         (["submit", "--sequence", "f0.ply", "gone.ply", "--server", "http://127.0.0.1:9"], "gone.ply"),

@@ -173,7 +173,7 @@ def test_frame_and_size_limits_are_settings(make_server):
         assert r.status_code == 422 and "limit of 500" in r.json()["detail"], r.text
         r = c.post("/v1/sequence-jobs", json={"template": fid, "frames": [fid], "params": {"urshape": True}})
         assert r.status_code == 422 and "urshape" in r.json()["detail"], r.text
-    # what a job reads: the template and the distinct frames; an urshape is estimated at most 2 x its largest frame
+    # what a job holds: the template and the frames; an urshape is estimated at most 2 x its largest frame
     server = make_server(DEFORMREG_WORKERS=1, DEFORMREG_MAX_SEQUENCE_INPUT_VERTICES=700,
                          DEFORMREG_MAX_SEQUENCE_VALUES=1000)
     with server.client() as c:
@@ -181,12 +181,14 @@ def test_frame_and_size_limits_are_settings(make_server):
         r = c.post("/v1/sequence-jobs", json={"frames": small * 2, "params": {"urshape": True}})
         assert r.status_code == 202, r.text       # 8 frames x an urshape of at most 84 points (not 168): 672
         big = [_upload(c, _pose(sphere(2), k)) for k in range(5)]  # 162 vertices each
-        r = c.post("/v1/sequence-jobs", json={"frames": big[:4] * 50})
-        assert r.status_code == 422 and "limit of 1000" in r.json()["detail"], r.text  # 162 x 200 values
+        r = c.post("/v1/sequence-jobs", json={"frames": big[:1] + small[:1] * 6})
+        assert r.status_code == 422 and "limit of 1000" in r.json()["detail"], r.text  # 162 x 7 values; 414 held
+        r = c.post("/v1/sequence-jobs", json={"frames": big[:1] + small[:1] * 5})
+        assert r.status_code == 202, r.text                                               # 972 values, 372 held
         r = c.post("/v1/sequence-jobs", json={"frames": big})
-        assert r.status_code == 422 and "limit of 700" in r.json()["detail"], r.text  # 810 distinct vertices
-        r = c.post("/v1/sequence-jobs", json={"template": big[0], "frames": big[:4] * 1})
-        assert r.status_code == 422 and "limit of 700" in r.json()["detail"], r.text  # 162 + 648
+        assert r.status_code == 422 and "limit of 700" in r.json()["detail"], r.text  # 810 vertices held
+        r = c.post("/v1/sequence-jobs", json={"frames": big[:1] * 4, "template": big[1]})
+        assert r.status_code == 422 and "limit of 700" in r.json()["detail"], r.text  # 162 + 4 x 162 (one frame)
 
 
 def test_jobs_stored_with_parameters_the_solver_no_longer_takes_still_show(make_server):
@@ -200,7 +202,7 @@ def test_jobs_stored_with_parameters_the_solver_no_longer_takes_still_show(make_
         job = c.post("/v1/sequence-jobs", json={"frames": [fid, fid], "params": SEQ_FAST}).json()
         _poll(c, job["id"])
         stored = {"registration": {"renamed_field": 1, "node_count": 60, "stiffness_end": -5.0},
-                  "tracking_stages": 3, "gone": True}
+                  "tracking_stages": 3, "gone": True, "urshape": True}      # before urshape_method existed
         db = sqlite3.connect(server.data_dir / "jobs.sqlite3")
         db.execute("UPDATE jobs SET params = ? WHERE id = ?", (json.dumps(stored), job["id"]))
         db.commit()
@@ -210,6 +212,7 @@ def test_jobs_stored_with_parameters_the_solver_no_longer_takes_still_show(make_
         params = r.json()["params"]
         assert params["tracking_stages"] == 3 and params["registration"]["node_count"] == 60
         assert params["registration"]["stiffness_end"] == 0.1 and "gone" not in params
+        assert params["urshape_method"] == "hierarchical"           # what that job ran (the default is now grown)
         r = c.get("/v1/sequence-jobs")
         assert r.status_code == 200 and [j["id"] for j in r.json()["items"]] == [job["id"]], r.text
 

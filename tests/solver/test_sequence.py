@@ -499,3 +499,25 @@ def test_grown_urshape_takes_a_missing_part_from_the_first_frame_showing_it(bar,
         covered, _ = cKDTree(f.vertices).query(g)
         assert covered.max() / diag < 0.05
     assert stages[0] == "urshape" and "first" in stages and stages.index("first") > stages.index("urshape")
+
+
+def test_a_grown_urshape_of_complete_frames_is_the_first_frame(bar, truth):
+    """Nothing is missing from frame 0: the tracking's small errors are not taken for missing parts (points are
+    added only where they are far from the template in its own pose too), so the template is frame 0's mesh."""
+    frames = [trimesh.Trimesh(v, bar.faces, process=False) for v in truth[:4]]
+    result = solver.register_sequence(None, frames, {"urshape": True, "refine_iterations": 0,
+                                                     "registration": {"stiffness_stages": 3, "max_iterations": 8}})
+    np.testing.assert_allclose(result.template_vertices, truth[0])
+    np.testing.assert_array_equal(result.template_faces, bar.faces)
+
+
+def test_urshape_conflicts_are_refused_before_any_work(bar, truth):
+    frames = [trimesh.Trimesh(v, bar.faces, process=False) for v in truth[:3]]
+    with pytest.raises(InvalidGeometryError, match="urshape"):
+        solver.register_sequence(bar, frames, {"urshape": True})
+    landmarks = (np.array([0, 1]), np.zeros((3, 2, 3)))
+    with pytest.raises(InvalidLandmarksError, match="urshape"):
+        solver.register_sequence(None, frames, {"urshape": True}, landmarks=landmarks)
+    with pytest.raises(InvalidLandmarksError):                       # checked before frame 0's registration
+        solver.register_sequence(None, frames, None, landmarks=(np.array([0]), np.zeros((2, 1, 3))),
+                                 progress=lambda p: pytest.fail("no work before the landmarks are checked"))

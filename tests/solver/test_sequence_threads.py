@@ -275,3 +275,6 @@ def test_point_ranges_and_a_shared_deformation_change_no_bit_of_the_data_term(mo
     monkeypatch.setattr(tracking, "DEFORMATION_CACHE_BYTES", (DEFORMATIONS_KEPT + 2) * entry)
     sample.keep_deformations(1000)
     assert sample._kept == DEFORMATIONS_KEPT + 2
+    monkeypatch.setattr(tracking, "DEFORMATION_CACHE_BYTES", entry // 2)   # the bytes win, down to one entry
+    sample.keep_deformations(DEFORMATIONS_KEPT)
+    assert sample._kept == 1
