@@ -123,6 +123,7 @@ def grow_urshape(surfaces: list[Surface], registration_params, track, max_points
     points, faces = rest, surfaces[0].faces
     origin = np.stack([np.zeros(len(rest), dtype=np.int64), np.arange(len(rest))], axis=1)
     merge_params = registration_params.model_copy(update={"rigid_prealign": False})    # carried: already close
+    gaps = [MERGE_SPACINGS * max(spacing0, _spacing(np.asarray(s.vertices))) for s in surfaces]
     exhausted: set[int] = set()
     for _ in range(GROW_ROUNDS):
         if len(points) >= limit:
@@ -133,7 +134,7 @@ def grow_urshape(surfaces: list[Surface], registration_params, track, max_points
             if t in exhausted:
                 continue
             frame_points = np.asarray(surfaces[t].vertices, dtype=np.float64)
-            gap = MERGE_SPACINGS * max(spacing0, _spacing(frame_points))
+            gap = gaps[t]
             need = max(GROW_MIN_POINTS, int(np.ceil(GROW_MIN_SHARE * len(frame_points))))
             dist, _ = cKDTree(deformed[t]).query(frame_points, k=1)
             far = np.flatnonzero(dist > gap)
