@@ -451,10 +451,12 @@ def _deform(src: _Source, tgt: PreparedTarget, graph: DeformationGraph, transfor
 
 
 def _match(transforms, rest, rest_normals, nodes_of, weights_of, boundary, tgt, target_sample, params, spacing,
-           moved=None):
+           moved=None, helper=None):
     """Forward (and, when on, backward) matches of the data points (U, 3) at the current deformation.
 
-    moved : the deformed data points (U, 3), if already computed (transforms.apply(rest, nodes_of, weights_of))
+    moved  : the deformed data points (U, 3), if already computed (transforms.apply(rest, nodes_of, weights_of))
+    helper : an executor with .submit (solver.sequence.parallel.Helper): the backward matches on its thread while
+             this one finds the forward ones (the same matches)
     Returns the matches, with source_index local to the data points, and per-pair weights
     (P,): the match weight over the number of queries, times symmetric_weight for backward pairs.
     """
@@ -464,12 +466,14 @@ def _match(transforms, rest, rest_normals, nodes_of, weights_of, boundary, tgt, 
     local = np.arange(len(rest))
     tree = cKDTree(moved)
     closest = closest_on_target(tgt, moved, params.surface_projection)
+    symmetric = params.symmetric_weight > 0
+    backward_args = (tgt, target_sample, local, moved, moved_normals, boundary, params, spacing, tree, closest[2])
+    pending = helper.submit(backward_matches, *backward_args) if symmetric and helper is not None else None
     forward = forward_matches(tgt, local, moved, moved_normals, params, spacing, tree, closest)
     weight = forward.weights / max(len(local), 1)
-    if params.symmetric_weight <= 0:
+    if not symmetric:
         return forward, weight
-    backward = backward_matches(tgt, target_sample, local, moved, moved_normals, boundary, params, spacing, tree,
-                                closest[2])
+    backward = pending.result() if pending is not None else backward_matches(*backward_args)
     weight_back = backward.weights * params.symmetric_weight / max(len(target_sample), 1)
     return Matches.concatenate([forward, backward]), np.concatenate([weight, weight_back])
 

@@ -17,9 +17,7 @@ import threading
 from itertools import pairwise
 
 import numpy as np
-from scipy.spatial import cKDTree
 
-from ..correspondence import Matches, backward_matches, closest_on_target, forward_matches
 from ..deformation import NodeTransforms
 from ..energies import ArapTerm, PointPairTerm, normal_equations_all, normal_operator_all
 from ..gauss_newton import LMState, lm_step
@@ -63,8 +61,7 @@ class DataSample:
         many as DEFORMATION_CACHE_BYTES hold (at least 1)."""
         with self._lock:
             self._kept = self._fitting(max(int(count), DEFORMATIONS_KEPT))
-            while len(self._deformations) > self._kept:
-                del self._deformations[next(iter(self._deformations))]
+            self._evict()
 
     def _fitting(self, count: int) -> int:
         """count, or fewer (at least 1) so the entries stay within DEFORMATION_CACHE_BYTES."""
@@ -73,8 +70,9 @@ class DataSample:
 
     def deformation(self, transforms: NodeTransforms) -> tuple[np.ndarray, np.ndarray]:
         """NodeTransforms.deform of the sample at `transforms`: arms (S, K, 3) and deformed points (S, 3), kept for
-        the most recently used transforms (DEFORMATIONS_KEPT, or keep_deformations; by identity: transforms are never changed in place), so the
-        matching, the data term's normal equations and its energy at one transforms share one computation
+        the most recently used transforms (DEFORMATIONS_KEPT, or keep_deformations; by identity: transforms are
+        never changed in place), so the matching, the data term's normal equations and its energy at one transforms
+        share one computation
         (measured: a third of the data term's time in a tracking step). Thread-safe; the arrays are read-only."""
         key = id(transforms)
         with self._lock:
@@ -88,9 +86,13 @@ class DataSample:
         with self._lock:
             self._deformations.pop(key, None)
             self._deformations[key] = (transforms, arms, moved)
-            while len(self._deformations) > self._kept:
-                del self._deformations[next(iter(self._deformations))]
+            self._evict()
         return arms, moved
+
+    def _evict(self) -> None:
+        """Drop the least recently used entries beyond the kept count (under self._lock)."""
+        while len(self._deformations) > self._kept:
+            del self._deformations[next(iter(self._deformations))]
 
 
 def frame_terms(transforms: NodeTransforms, sample: DataSample, src: _Source, tgt: PreparedTarget,
@@ -105,12 +107,9 @@ def frame_terms(transforms: NodeTransforms, sample: DataSample, src: _Source, tg
     reg = params.registration
     target_sample = tgt.usable_index[thin(len(tgt.usable_index), params.tracking_data_points)]
     spacing = max(src.spacing, tgt.spacing)
-    if helper is None or reg.symmetric_weight <= 0:
-        matches, pair_weight = _match(transforms, sample.rest, sample.normals, sample.nodes_of, sample.weights_of,
-                                      sample.boundary, tgt, target_sample, reg, spacing,
-                                      moved=sample.deformation(transforms)[1])
-    else:
-        matches, pair_weight = _match_two_threads(transforms, sample, tgt, target_sample, reg, spacing, helper)
+    matches, pair_weight = _match(transforms, sample.rest, sample.normals, sample.nodes_of, sample.weights_of,
+                                  sample.boundary, tgt, target_sample, reg, spacing,
+                                  moved=sample.deformation(transforms)[1], helper=helper)
     weight = params.frame_stiffness() if stiffness is None else stiffness
     share = params.pose_stiffness_share if reference is not None else 0.0
     data = _data_term(matches, pair_weight, sample.rest, sample.nodes_of, sample.weights_of, graph.num_nodes, reg)
@@ -125,23 +124,6 @@ def frame_terms(transforms: NodeTransforms, sample: DataSample, src: _Source, tg
         terms.append(PatternPoseArapTerm(graph.edges, share * weight, graph.spacing, graph.num_nodes, reference,
                                          sample.arap))
     return terms
-
-
-def _match_two_threads(transforms, sample: DataSample, tgt: PreparedTarget, target_sample, reg, spacing, helper):
-    """solver.registration._match (forward and backward matches, with their per-pair weights) with the
-    backward matches on the helper's thread."""
-    moved = sample.deformation(transforms)[1]
-    moved_normals = transforms.rotate_normals(sample.normals, sample.nodes_of, sample.weights_of)
-    local = np.arange(len(sample.rest))
-    tree = cKDTree(moved)
-    closest = closest_on_target(tgt, moved, reg.surface_projection)
-    pending = helper.submit(backward_matches, tgt, target_sample, local, moved, moved_normals, sample.boundary,
-                            reg, spacing, tree, closest[2])
-    forward = forward_matches(tgt, local, moved, moved_normals, reg, spacing, tree, closest)
-    backward = pending.result()
-    weight = forward.weights / max(len(local), 1)
-    weight_back = backward.weights * reg.symmetric_weight / max(len(target_sample), 1)
-    return Matches.concatenate([forward, backward]), np.concatenate([weight, weight_back])
 
 
 def split_by_points(term: PointPairTerm, parts: int) -> list[PointPairTerm]:
