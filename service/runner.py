@@ -190,6 +190,7 @@ class Runner:
                 frame_npzs=tuple(stored[g] for g in job.frame_ids or ()),
                 params=as_submitted(job.params), frame_rate=job.frame_rate or 10.0, landmarks=job.landmarks,
                 progress_interval_s=self._settings.progress_interval_s,
+                threads=self._settings.sequence_threads_per_job,
             )
         return worker.JobSpec(
             job_id=job.id,

@@ -2,7 +2,7 @@
 --sequence`, the same on a server (a sequence job).
 
     deformreg register-sequence FRAME [FRAME ...] [--template T] [--urshape] [--params P.json]
-                                [-o OUT.json] [--glb OUT.glb] [--frame-rate F] [--npz OUT.npz]
+                                [-o OUT.json] [--glb OUT.glb] [--frame-rate F] [--npz OUT.npz] [--threads N]
 
 Frames are registered in the order given (sort your file names). Without --template the first frame is
 the template (or, with --urshape, an urshape built from all frames). OUT.json is the service's result.json
@@ -34,6 +34,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--glb", help="also write the animated GLB (the template, a morph target per frame) here")
     p.add_argument("--frame-rate", type=float, default=10.0, help="the GLB animation's frames per second")
     p.add_argument("--npz", help="also write the arrays to this .npz")
+    p.add_argument("--threads", type=int, help="cores the solve may keep busy (default: up to 4, by the machine's "
+                                               "cores; the results are the same for any value)")
     p.set_defaults(run=run)
     return p
 
@@ -67,6 +69,9 @@ def run(args: argparse.Namespace) -> int:
     if not 0 < args.frame_rate <= MAX_FRAME_RATE:
         print(f"deformreg: --frame-rate must be in (0, {MAX_FRAME_RATE:g}]", file=sys.stderr)
         return EXIT_USAGE
+    if args.threads is not None and args.threads < 1:
+        print("deformreg: --threads must be at least 1", file=sys.stderr)
+        return EXIT_USAGE
     problem = _unwritable([args.output, args.glb, args.npz])
     if problem:
         print(f"deformreg: {problem}", file=sys.stderr)
@@ -92,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
               end="", file=sys.stderr, flush=True)
 
     try:
-        result = solver.register_sequence(template, frames, params, progress=progress)
+        result = solver.register_sequence(template, frames, params, progress=progress, threads=args.threads)
     except DeformregError as exc:
         print(f"\ndeformreg: {exc}", file=sys.stderr)
         return EXIT_ERROR

@@ -65,6 +65,12 @@ class Settings(BaseSettings):
         "BLAS/OpenMP threads in each solver and parser process (OPENBLAS_NUM_THREADS, OMP_NUM_THREADS, "
         "MKL_NUM_THREADS); every worker is its own process, so 1 avoids oversubscribing the cores (measured: 4 "
         "crane jobs on 2 workers, 2 cores: 4.3 s with the library default, 3.0 s with 1); 0 keeps the default."))
+    sequence_threads: int = Field(0, ge=0, le=64, description=(
+        "Cores one sequence job may keep busy inside its solver process (frames side by side, a tracking step "
+        "split in two, frames prepared ahead; the results are the same for any value). 0: the solver's default, "
+        "up to 4 by the machine's cores. Measured on 2 cores, noisy crane: two jobs at once 8.7-9.0 s with 1 "
+        "against 8.9-9.5 s with the default; one job alone 7.0-7.5 s against 6.7-7.0 s. Set it to cores / "
+        "WORKERS on a machine with many workers and few cores."))
     worker_memory_mb: int = Field(0, ge=0, description="Address-space cap (RLIMIT_AS) of every solver and parser "
                                                        "process, in MiB; a job over it fails (0 = no cap).")
     shutdown_grace_s: float = Field(0.0, ge=0, description="On SIGTERM, seconds to let running jobs finish before "
@@ -97,6 +103,11 @@ class Settings(BaseSettings):
                 or not 0 < int(port) < 65536:
             raise ValueError(f"expected `local` or `dask://HOST:PORT`, got {value!r}")
         return value
+
+    @property
+    def sequence_threads_per_job(self) -> int | None:
+        """The thread budget of a sequence job (None: the solver's default)."""
+        return self.sequence_threads or None
 
     @property
     def dask_scheduler_address(self) -> str | None:

@@ -48,6 +48,7 @@ class SequenceJobSpec:
     frame_rate: float
     landmarks: dict[str, Any] | None
     progress_interval_s: float
+    threads: int | None = None          # solver.register_sequence's thread budget (None: its default)
 
 
 @dataclass(frozen=True)
@@ -96,7 +97,8 @@ def _run_sequence(spec: SequenceJobSpec, channel: JobChannel) -> JobOutput:
                           dtype=np.float64)
         landmarks = (np.asarray(spec.landmarks["template_indices"], dtype=np.int64), points)
     reporter = SequenceProgressReporter(channel, spec.progress_interval_s)
-    result = solver.register_sequence(template, frames, params, landmarks=landmarks, progress=reporter)
+    result = solver.register_sequence(template, frames, params, landmarks=landmarks, progress=reporter,
+                                      threads=spec.threads)
     reporter.final()
     metrics = export.json_safe(result.metrics())
     return JobOutput(metrics=metrics, files=export.sequence_result_files(result, metrics, spec.frame_rate))

@@ -26,7 +26,7 @@ from ..registration import (
 )
 from ..reused_factor import StageFactors
 from .noise import noise_measurable, residual_noise, stiffness_for_noise
-from .parallel import Helper, Prefetch, map_frames
+from .parallel import Helper, Prefetch, frame_threads, map_frames, thread_budget
 from .params import SequenceParams
 from .refine import refine
 from .result import FrameResult, SequenceProgress, SequenceResult
@@ -55,7 +55,8 @@ goes from 0.69 to 0.54 % clean and 0.80 to 0.58 % cropped against no budget refi
 
 
 def register_sequence(template, frames, params: SequenceParams | dict | None = None, landmarks=None,
-                      progress=None, *, _template_is_frame0: bool = False) -> SequenceResult:
+                      progress=None, *, threads: int | None = None, _template_is_frame0: bool = False
+                      ) -> SequenceResult:
     """Deform `template` into every frame of `frames`.
 
     template  : trimesh.Trimesh, trimesh.PointCloud, Surface or (N, 3) array; None takes the first frame, or
@@ -67,7 +68,16 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
                 (a NaN row leaves that frame without landmarks), or None
     progress  : callable(SequenceProgress) after the urshape's steps, the first frame's steps, each tracked frame
                 and each refinement pass; an exception it raises stops the solve
+    threads   : cores the solve may keep busy (see parallel.thread_budget; the results are the same for any
+                value); None: up to 4, by the machine's cores. Pass cores / processes when running several.
     """
+    if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
+        raise ValueError(f"threads: expected a whole number >= 1 or None, got {threads!r}")
+    with thread_budget(threads):
+        return _register_sequence(template, frames, params, landmarks, progress, _template_is_frame0)
+
+
+def _register_sequence(template, frames, params, landmarks, progress, _template_is_frame0) -> SequenceResult:
     params = coerce_params(params, SequenceParams)
     reg = params.registration
     timings: dict[str, float] = {}
@@ -242,6 +252,7 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
         first_frame_global_matching=first_global,
         frame_noise=noise * frame.scale,
         frame_stiffness=params.frame_stiffness(),
+        threads=frame_threads(),
     )
 
 

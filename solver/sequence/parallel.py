@@ -8,12 +8,17 @@ independent, the order of results is kept, and sums are taken in a fixed order.
 - Helper: one extra thread for the half of a tracking step that does not wait on the other half
   (backward matching; half of the data term's normal equations plus the ARAP terms), see tracking.fit_frame.
 - Prefetch: frame t+1's target (normals, KD-tree, outlier filter) prepared while frame t is tracked.
+
+How many threads: the module defaults below (from the machine's cores), or a `thread_budget` around the call
+(solver.register_sequence(..., threads=n)).
 """
 from __future__ import annotations
 
+import contextvars
 import os
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from typing import Self
 
 FRAME_THREADS = max(1, min(4, os.cpu_count() or 1))
@@ -23,13 +28,47 @@ STEP_THREADS = 2 if (os.cpu_count() or 1) >= 2 else 1
 PREFETCH_AHEAD = 2
 """Frames whose targets are prepared ahead of the one being tracked (0: prepared when needed)."""
 
+_BUDGET: contextvars.ContextVar[int | None] = contextvars.ContextVar("deformreg_sequence_threads", default=None)
+
+
+@contextmanager
+def thread_budget(threads: int | None) -> Iterator[None]:
+    """Within the block (this thread, and the helper and prefetch threads started in it), size the work for
+    `threads` cores: per-frame work on min(threads, 4) threads; with threads >= 2 a tracking step on two threads
+    and the next frames prepared on a third, lighter one (60 ms per 10k-point frame against ~200 ms of tracking);
+    with 1 everything runs in the calling thread. None keeps the module defaults above (sized by the machine's
+    cores). A service running several solver processes passes its cores divided by them."""
+    if threads is not None and threads < 1:
+        raise ValueError(f"threads must be at least 1, got {threads}")
+    token = _BUDGET.set(threads)
+    try:
+        yield
+    finally:
+        _BUDGET.reset(token)
+
+
+def frame_threads() -> int:
+    budget = _BUDGET.get()
+    return FRAME_THREADS if budget is None else min(4, budget)
+
+
+def step_threads() -> int:
+    budget = _BUDGET.get()
+    return STEP_THREADS if budget is None else (2 if budget >= 2 else 1)
+
+
+def prefetch_ahead() -> int:
+    budget = _BUDGET.get()
+    return PREFETCH_AHEAD if budget is None or budget >= 2 else 0
+
 
 def map_frames(fn: Callable, *per_frame: Iterable) -> list:
-    """[fn(a_t, b_t, ...) for each frame t], on FRAME_THREADS threads."""
+    """[fn(a_t, b_t, ...) for each frame t], on frame_threads() threads."""
     items = list(zip(*per_frame))
-    if FRAME_THREADS <= 1 or len(items) < 2:
+    threads = frame_threads()
+    if threads <= 1 or len(items) < 2:
         return [fn(*item) for item in items]
-    with ThreadPoolExecutor(max_workers=min(FRAME_THREADS, len(items))) as pool:
+    with ThreadPoolExecutor(max_workers=min(threads, len(items))) as pool:
         return list(pool.map(lambda item: fn(*item), items))
 
 
@@ -66,13 +105,13 @@ class Helper(_OneThread):
     Use as a context manager; the thread ends on exit."""
 
     def __init__(self, threads: int | None = None):
-        threads = STEP_THREADS if threads is None else threads
+        threads = step_threads() if threads is None else threads
         self.pool = ThreadPoolExecutor(max_workers=1) if threads > 1 else None
 
     def submit(self, fn: Callable, *args):
         if self.pool is None:
             return _Done(fn(*args))
-        return self.pool.submit(fn, *args)
+        return self.pool.submit(contextvars.copy_context().run, fn, *args)   # the caller's thread budget
 
 
 class Prefetch(_OneThread):
@@ -84,7 +123,7 @@ class Prefetch(_OneThread):
     def __init__(self, fn: Callable[[int], object], count: int, ahead: int | None = None, start: int = 0):
         self.fn = fn
         self.count = count
-        self.ahead = PREFETCH_AHEAD if ahead is None else ahead
+        self.ahead = prefetch_ahead() if ahead is None else ahead
         self.pool = ThreadPoolExecutor(max_workers=1) if self.ahead > 0 else None
         self.futures: dict = {}
         self.next = start
@@ -93,6 +132,6 @@ class Prefetch(_OneThread):
         if self.pool is None:
             return self.fn(i)
         while self.next <= min(i + self.ahead, self.count - 1):
-            self.futures[self.next] = self.pool.submit(self.fn, self.next)
+            self.futures[self.next] = self.pool.submit(contextvars.copy_context().run, self.fn, self.next)
             self.next += 1
         return self.futures.pop(i).result()

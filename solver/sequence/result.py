@@ -90,6 +90,8 @@ class SequenceResult:
     frame_stiffness: float = float("nan")
     """The ARAP weight of the frame fits and the refinement (SequenceParams.tracking_stiffness, or the one chosen
     from frame_noise; measured on frame 1, it applies from frame 2 on and in the refinement)."""
+    threads: int = 1
+    """The threads per-frame work ran on (register_sequence's `threads`, or the default by the machine's cores)."""
 
     @property
     def num_frames(self) -> int:
@@ -105,4 +107,5 @@ class SequenceResult:
             "first_frame_global_matching": dict(self.first_frame_global_matching),
             "frame_noise": float(self.frame_noise),
             "frame_stiffness": float(self.frame_stiffness),
+            "threads": int(self.threads),
         }

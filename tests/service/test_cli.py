@@ -95,10 +95,11 @@ def test_register_sequence_command(tmp_path):
         paths.append(str(path))
     out, glb = tmp_path / "seq.json", tmp_path / "seq.glb"
     done = subprocess.run([sys.executable, "-m", "service.cli", "register-sequence", *paths, "-o", str(out),
-                           "--glb", str(glb), "--frame-rate", "4"], capture_output=True, text=True, timeout=240)
+                           "--glb", str(glb), "--frame-rate", "4", "--threads", "1"], capture_output=True, text=True,
+                          timeout=240)
     assert done.returncode == 0, done.stderr
     result = json.loads(out.read_text())
-    assert len(result["frames"]) == 3
+    assert len(result["frames"]) == 3 and result["metrics"]["threads"] == 1
     # the service's result.json: the template (the first frame here) and the graph's rest nodes too
     assert set(result) == {"template", "frames", "node_trajectories", "node_rest", "metrics"}
     np.testing.assert_allclose(result["template"]["vertices"], bend(np.asarray(bar.vertices), 50.0), atol=1e-6)
@@ -155,6 +156,7 @@ def test_sequence_commands_refuse_bad_options_before_any_work(tmp_path):
         (["register-sequence", "f0.ply", "-o", "no/such/folder/seq.json"], "does not exist"),
         (["register-sequence", "f0.ply", "--glb", "no/such/folder/seq.glb"], "does not exist"),
         (["register-sequence", "f0.ply", "--frame-rate", "inf"], "--frame-rate"),
+        (["register-sequence", "f0.ply", "--threads", "0"], "--threads"),
         (["submit", "--sequence", "f0.ply", "--template", "f0.ply", "--urshape", "--server", "http://127.0.0.1:9"],
          "--urshape"),
         (["submit", "--sequence", "f0.ply", "gone.ply", "--server", "http://127.0.0.1:9"], "gone.ply"),

@@ -10,6 +10,7 @@ import numpy as np
 import trimesh
 
 from service.gltf_animation import accessor_array, read_glb
+from solver.sequence import parallel
 
 from .helpers import ENDLESS, PROBLEM_JSON, ply_bytes, sphere, upload
 
@@ -67,6 +68,7 @@ def test_sequence_job_end_to_end(shared_server):
         assert all(p["num_frames"] == 5 and 0 <= p["frames_done"] <= 5 for p in seen)
         assert [p["frames_done"] for p in seen] == sorted(p["frames_done"] for p in seen)  # never goes back
         assert done["metrics"]["num_frames"] == 5 and len(done["metrics"]["frames"]) == 5
+        assert done["metrics"]["threads"] == parallel.FRAME_THREADS      # SEQUENCE_THREADS 0: the solver's default
 
         # the registration job routes do not answer for a sequence job, and vice versa
         assert c.get(f"/v1/jobs/{job['id']}").status_code == 404
@@ -158,14 +160,17 @@ def test_bad_sequence_requests_are_problems(shared_server):
 
 
 def test_frame_and_size_limits_are_settings(make_server):
-    server = make_server(DEFORMREG_WORKERS=1, DEFORMREG_MAX_FRAMES=3, DEFORMREG_MAX_SEQUENCE_VALUES=500)
+    server = make_server(DEFORMREG_WORKERS=1, DEFORMREG_MAX_FRAMES=3, DEFORMREG_MAX_SEQUENCE_VALUES=500,
+                         DEFORMREG_SEQUENCE_THREADS=1)
     template = sphere(2)  # 162 vertices
     with server.client() as c:
         fid = _upload(c, template)
         r = c.post("/v1/sequence-jobs", json={"frames": [fid] * 4})
         assert r.status_code == 422 and "limit of 3" in r.json()["detail"], r.text
-        r = c.post("/v1/sequence-jobs", json={"frames": [fid] * 3})  # 486 values: allowed
+        r = c.post("/v1/sequence-jobs", json={"frames": [fid] * 3, "params": SEQ_FAST})  # 486 values: allowed
         assert r.status_code == 202, r.text
+        done, _ = _poll(c, r.json()["id"])
+        assert done["status"] == "succeeded" and done["metrics"]["threads"] == 1, done   # the setting reached it
         r = c.post("/v1/sequence-jobs", json={"frames": [fid] * 2, "params": {"urshape": True}})
         assert r.status_code == 202, r.text  # an urshape of one distinct frame: 162 x 2
         big = _upload(c, sphere(3))  # 642 vertices x 1 frame

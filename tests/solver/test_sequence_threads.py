@@ -123,6 +123,51 @@ def test_threads_give_the_results_of_one_thread(bar_frames, monkeypatch):
         assert a.iterations == b.iterations
 
 
+def test_a_thread_budget_bounds_the_threads_and_keeps_the_results(bar_frames, monkeypatch):
+    """threads=1 starts no thread at all; threads=2 runs per-frame work on at most 2; the results are those of
+    the default, and the budget reaches the helper and prefetch threads."""
+    import threading
+    bar, frames = bar_frames
+    params = solver.SequenceParams(refine_iterations=1)
+    pools = []
+    seen_budgets = set()
+    real_pool = parallel.ThreadPoolExecutor
+
+    class CountingPool(real_pool):
+        def __init__(self, max_workers=None, **kw):
+            pools.append(max_workers)
+            super().__init__(max_workers=max_workers, **kw)
+
+    real_frame_threads = parallel.frame_threads
+
+    def recording_frame_threads():
+        if threading.current_thread() is not threading.main_thread():
+            seen_budgets.add(parallel._BUDGET.get())
+        return real_frame_threads()
+
+    monkeypatch.setattr(parallel, "ThreadPoolExecutor", CountingPool)
+    default = solver.register_sequence(bar, frames, params)
+    assert bool(pools) == (parallel.STEP_THREADS > 1)                # by default, threads where there are cores
+    pools.clear()
+    one = solver.register_sequence(bar, frames, params, threads=1)
+    assert pools == []
+    two = solver.register_sequence(bar, frames, params, threads=2)
+    assert pools and max(pools) <= 2
+    assert (one.threads, two.threads, default.threads) == (1, 2, parallel.FRAME_THREADS)
+    assert one.metrics()["threads"] == 1
+    for a, b, c in zip(default.frames, one.frames, two.frames):
+        np.testing.assert_array_equal(a.vertices, b.vertices)
+        np.testing.assert_array_equal(a.vertices, c.vertices)
+    # a helper's work sees its caller's budget (contextvars copied into the thread)
+    monkeypatch.setattr(parallel, "frame_threads", recording_frame_threads)
+    with parallel.thread_budget(3), Helper(threads=2) as helper:
+        assert helper.submit(parallel.frame_threads).result() == 3
+    assert seen_budgets == {3}
+    for bad in (0, -2, 1.5, True):
+        with pytest.raises(ValueError, match="threads"):
+            solver.register_sequence(bar, frames, params, threads=bad)
+
+
 def test_refinement_stops_when_a_pass_changes_little(bar_frames):
     bar, frames = bar_frames
     every = solver.register_sequence(bar, frames, {"refine_iterations": 3, "refine_tolerance": 0.0})
