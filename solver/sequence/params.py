@@ -56,7 +56,10 @@ class SequenceParams(BaseModel):
                     "0 regularizes against the template only; larger values let a stretch accumulate over the "
                     "frames. Measured (0 -> 0.5, bench/SEQUENCES.md): elastic cow 0.60 -> 0.41 % mean error, "
                     "noisy cow 2.02 -> 1.72, crane 0.041 -> 0.041, noisy crane 0.288 -> 0.298, gallop "
-                    "0.68 -> 0.69, noisy gallop 1.18 -> 1.18.")
+                    "0.68 -> 0.69, noisy gallop 1.18 -> 1.18. For a shape that stretches a lot (the cow's edges "
+                    "up to 40 %) take 0.8: cow 0.375 -> 0.344, noisy 1.822 -> 1.500, cropped 0.808 -> 0.514; "
+                    "not for one that moves fast and stretches little (edges 14 %): gallop 0.409 -> 0.838, "
+                    "cropped 0.462 -> 1.001; the crane is the same.")
     tracking_rms_motion: float | None = Field(
         5e-4, ge=1e-5, le=1e-2,
         description="A stage of a frame fit also ends after a step whose root-mean-square node motion is at most "
