@@ -26,13 +26,23 @@ DOF = 6
 
 @dataclass
 class NodeTransforms:
-    """rotations (M, 3, 3) and translations (M, 3) of the graph nodes (positions (M, 3))."""
+    """rotations (M, 3, 3) and translations (M, 3) of the graph nodes (positions (M, 3)).
+
+    Never changed in place: the rotation and translation arrays are made read-only (a step, `updated`, makes
+    new ones), so results cached per transforms (solver.sequence.tracking.DataSample)
+    cannot go stale."""
 
     nodes: np.ndarray
     rotations: np.ndarray
     translations: np.ndarray
 
     dof = DOF
+
+    def __post_init__(self) -> None:
+        self.rotations = np.asarray(self.rotations, dtype=np.float64)
+        self.translations = np.asarray(self.translations, dtype=np.float64)
+        self.rotations.flags.writeable = False
+        self.translations.flags.writeable = False
 
     @classmethod
     def identity(cls, nodes: np.ndarray) -> "NodeTransforms":
