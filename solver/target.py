@@ -12,6 +12,7 @@ from scipy.spatial import cKDTree
 
 from .geometry import Surface
 from .normals import mesh_boundary_vertices, mesh_vertex_normals, point_cloud_normals
+from .spatial import query_workers
 
 OUTLIER_KNN_RATIO = 3.0
 """A point-cloud target point is an outlier when its mean k-NN distance exceeds this x the median."""
@@ -73,13 +74,27 @@ def prepare_target(surface: Surface, normal_neighbors: int, max_points: int) -> 
     tree_all = cKDTree(pts)
     normals, boundary, knn_dist = point_cloud_normals(pts, normal_neighbors, tree=tree_all)
     median = float(np.median(knn_dist))
-    inlier = knn_dist <= OUTLIER_KNN_RATIO * median
-    usable = np.flatnonzero(inlier)
+    usable = np.flatnonzero(knn_inliers(knn_dist))
     if len(usable) < 4:
         usable = np.arange(len(pts))
     tree = tree_all if len(usable) == len(pts) else cKDTree(pts[usable])
     return PreparedTarget(points=pts, normals=normals, boundary=boundary, usable_index=usable,
                           tree=tree, spacing=median)
+
+
+def knn_inliers(knn_dist: np.ndarray) -> np.ndarray:
+    """(N,) bool: not an outlier, by the mean distance to its k nearest neighbours (N,) against the median."""
+    return knn_dist <= OUTLIER_KNN_RATIO * float(np.median(knn_dist))
+
+
+def point_cloud_inliers(surface: Surface, k: int) -> np.ndarray:
+    """(N,) bool: the points a point-cloud target keeps (prepare_target's outlier test, k neighbours); every
+    vertex of a mesh."""
+    pts = surface.vertices
+    if surface.is_mesh or len(pts) <= k:
+        return np.ones(len(pts), dtype=bool)
+    dist, _ = cKDTree(pts).query(pts, k=k + 1, workers=query_workers(len(pts)))
+    return knn_inliers(dist[:, 1:].mean(axis=1))
 
 
 def thin(n: int, limit: int) -> np.ndarray:

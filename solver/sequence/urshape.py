@@ -18,7 +18,7 @@ from scipy.spatial import cKDTree
 
 from ..geometry import Surface
 from ..registration import register
-from ..target import thin
+from ..target import point_cloud_inliers, thin
 
 MERGE_SPACINGS = 2.0
 """A deformed point joins the merged shape when no point of it lies within this many spacings."""
@@ -41,6 +41,7 @@ def build_urshape(surfaces: list[Surface], registration_params, max_points: int 
 
     progress : callable(merges done, merges in all, solver.Progress of the pair registration under way), after
                each step of the len(surfaces) - 1 pair registrations; an exception it raises stops the build
+    A point-cloud piece's outliers (solver.target.point_cloud_inliers) are not added.
     """
     pieces = [_Piece(s, np.stack([np.full(len(s.vertices), i), np.arange(len(s.vertices))], axis=1))
               for i, s in enumerate(surfaces)]
@@ -55,6 +56,7 @@ def build_urshape(surfaces: list[Surface], registration_params, max_points: int 
             done += 1
             dist, _ = cKDTree(a.surface.vertices).query(moved, k=1)
             new = dist > MERGE_SPACINGS * _spacing(a.surface.vertices)
+            new &= point_cloud_inliers(b.surface, registration_params.normal_neighbors)    # not b's outliers
             room = max(limit - len(a.surface.vertices), 0)
             add = np.flatnonzero(new)[thin(int(new.sum()), room)] if room else np.zeros(0, dtype=np.int64)
             faces = a.surface.faces if len(add) == 0 else None
@@ -111,7 +113,8 @@ def grow_urshape(surfaces: list[Surface], registration_params, track, max_points
     the template in the template's pose are added (the others were tracking error, not a missing part). A frame
     that adds too few is exhausted, and the search goes on in the same round; the next round tracks the grown
     template, so the part is tracked too and later frames add only what is still missing. At most GROW_ROUNDS
-    rounds. Taking a part from the first frame that shows it keeps the carry short (measured with the rigid carry
+    rounds. A point-cloud frame's outliers (solver.target.point_cloud_inliers, the targets' own test) are neither
+    counted nor added. Taking a part from the first frame that shows it keeps the carry short (measured with the rigid carry
     alone: frame 1's points within 0.09-0.44 % of their true place on the three benchmark sequences, the cow's
     frames 4-8's 15-30 %; with the registration, a bar's missing end bent by 0.16 rad 1.52 -> 1.31 %, and the
     urshape's error over its points on the benchmark's cow 1.77 -> 1.34 %; with the test in the template's pose
@@ -125,6 +128,7 @@ def grow_urshape(surfaces: list[Surface], registration_params, track, max_points
     merge_params = registration_params.model_copy(update={"rigid_prealign": False})    # carried: already close
     gaps = [MERGE_SPACINGS * max(spacing0, _spacing(np.asarray(s.vertices))) for s in surfaces]
     exhausted: set[int] = set()
+    inliers: dict[int, np.ndarray] = {}
     for _ in range(GROW_ROUNDS):
         if len(points) >= limit:
             break
@@ -138,6 +142,11 @@ def grow_urshape(surfaces: list[Surface], registration_params, track, max_points
             need = max(GROW_MIN_POINTS, int(np.ceil(GROW_MIN_SHARE * len(frame_points))))
             dist, _ = cKDTree(deformed[t]).query(frame_points, k=1)
             far = np.flatnonzero(dist > gap)
+            if len(far) < need:
+                continue
+            if t not in inliers:                # a point cloud's outliers are no missing part
+                inliers[t] = point_cloud_inliers(surfaces[t], registration_params.normal_neighbors)
+            far = far[inliers[t][far]]
             if len(far) < need:
                 continue
             # frame t into the template's pose: carried by the tracking, then registered onto the template (the

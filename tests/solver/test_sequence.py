@@ -501,6 +501,32 @@ def test_grown_urshape_takes_a_missing_part_from_the_first_frame_showing_it(bar,
     assert stages[0] == "urshape" and "first" in stages and stages.index("first") > stages.index("urshape")
 
 
+@pytest.mark.parametrize("method", ["grown", "hierarchical"])
+def test_an_urshape_leaves_out_the_outliers_of_a_point_cloud_frame(bar, truth, method):
+    """Frame 0 lacks the bar's end; frame 1 is a point cloud with 40 gross outliers around the bar. The end is
+    added, the outliers are not: every template point lies near the true bar (without the outlier test both methods
+    took outliers, the farthest 48 % of the diagonal off the bar)."""
+    from scipy.spatial import cKDTree
+    rng = np.random.default_rng(7)
+    diag = np.linalg.norm(truth[1].max(0) - truth[1].min(0))
+    center = truth[1].mean(0)
+    directions = rng.normal(size=(40, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    outliers = center + directions * diag * rng.uniform(0.4, 0.6, size=(40, 1))
+    frames = [crop(trimesh.Trimesh(truth[0], bar.faces, process=False), 0.75),
+              trimesh.PointCloud(np.vstack([truth[1], outliers]))] + \
+             [trimesh.Trimesh(v, bar.faces, process=False) for v in truth[2:4]]
+    params = {"urshape": True, "urshape_method": method, "refine_iterations": 0,
+              "registration": {"stiffness_stages": 3, "max_iterations": 8}}
+    result = solver.register_sequence(None, frames, params)
+    first = len(frames[0].vertices)
+    template = result.template_vertices
+    assert len(template) > first + 20                                          # the bar's end came in
+    off, _ = cKDTree(truth[0]).query(template)
+    assert off.max() / diag < 0.05, off.max() / diag                            # and nothing far from the bar
+    assert not np.isin(result.template_origin[first:, 1], np.arange(len(truth[1]), len(truth[1]) + 40)).any()
+
+
 def test_a_grown_urshape_of_complete_frames_is_the_first_frame(bar, truth):
     """Nothing is missing from frame 0: the tracking's small errors are not taken for missing parts (points are
     added only where they are far from the template in its own pose too), so the template is frame 0's mesh."""
