@@ -240,6 +240,31 @@ def run_urshape(root, name, frames, params):
     return rows
 
 
+ORACLE_REPEATS = 4
+
+
+def run_oracle(root, name, params, noise: float = NOISE) -> dict:
+    """Where a noisy frame's energy has its minimum, started from the truth: the clean frames pinned to their ground
+    truth by landmarks at every template vertex, then the noisy last frame ORACLE_REPEATS times without landmarks
+    (tracking only, no causal priors, no extrapolation: each fit starts where the one before ended). The tracked
+    error of the repeats settles at the noisy frame's minimum near the truth."""
+    truth, faces = load_sequence(root, name, None)
+    clean = make_frames(truth, faces, "clean")
+    noisy = make_frames(truth, faces, "noise", noise=noise)
+    template = trimesh.Trimesh(truth[0], faces, process=False)
+    count, last = len(truth), len(truth) - 1
+    points = np.full((count + ORACLE_REPEATS, len(truth[0]), 3), np.nan)
+    points[:count] = np.stack(truth)
+    oracle = params.model_copy(update={"keep_tracking": True, "refine_iterations": 0, "causal_prior": False,
+                                       "extrapolate": False})
+    res = solver.register_sequence(template, clean + [noisy[last]] * ORACLE_REPEATS, oracle,
+                                   landmarks=(np.arange(len(truth[0])), points))
+    diag = float(np.linalg.norm(np.ptp(truth[last], axis=0)))
+    errs = [errors(f.tracked_vertices, truth[min(t, last)], diag) for t, f in enumerate(res.frames)]
+    return {"sequence": name, "pinned_last": errs[last], "repeats": errs[count:],
+            "stiffness": oracle.frame_stiffness()}
+
+
 def markdown(rows) -> str:
     out = [("| sequence | variant | frames | verts | nodes | mean err % | tracked % | first / last / worst frame % | "
             "drift %/frame | cropped frames: refined / tracked % | frames/s after 1st | CPU frames/s after 1st | "
@@ -279,6 +304,8 @@ def main(argv=None):
     ap.add_argument("--scaling-frames", default="5,10,25,50,100")
     ap.add_argument("--urshape", action="store_true",
                     help="only the urshape study: first frame cropped; first-frame template against the urshape")
+    ap.add_argument("--oracle", action="store_true",
+                    help="only the noise floor: a noisy last frame fit again and again from its pinned ground truth")
     args = ap.parse_args(argv)
     if args.scaling:
         rows = scaling([int(c) for c in args.scaling_frames.split(",")], ["pcg", "direct"])
@@ -291,6 +318,14 @@ def main(argv=None):
         return
     params = solver.SequenceParams(**json.loads(args.params)) if args.params else solver.SequenceParams()
     params = params.model_copy(update={"keep_tracking": True})
+    if args.oracle:
+        print("| sequence | frame stiffness | pinned last frame % | noisy repeats % |")
+        print("|---|---|---|---|")
+        for name in args.sequences.split(","):
+            r = run_oracle(root, name, params, args.noise)
+            print(f"| {name} | {r['stiffness']:.2f} | {r['pinned_last']:.3f} | "
+                  + " ".join(f"{e:.3f}" for e in r["repeats"]) + " |", flush=True)
+        return
     if args.urshape:
         rows = [r for name in args.sequences.split(",") for r in run_urshape(root, name, args.frames, params)]
         print("| sequence | template | frames | template points | mean err % | drift %/frame | coverage % | s |")
