@@ -24,13 +24,14 @@ DOF = 6
 """Unknowns per node: rotation increment ω (3), translation increment δt (3)."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class NodeTransforms:
     """rotations (M, 3, 3) and translations (M, 3) of the graph nodes (positions (M, 3)).
 
-    Never changed in place: the rotation and translation arrays are made read-only (a step, `updated`, makes
-    new ones), so results cached per transforms (solver.sequence.tracking.DataSample)
-    cannot go stale."""
+    Never changed: the fields cannot be reassigned and the rotation and translation arrays are made read-only (a
+    step, `updated`, makes new ones), so results cached per transforms (solver.sequence.tracking.DataSample) cannot
+    go stale. The caller gives up the arrays it passes (they become read-only; pass copies to keep writing yours).
+    `nodes` is the graph's, shared by every transforms of it, and left as it is."""
 
     nodes: np.ndarray
     rotations: np.ndarray
@@ -39,10 +40,10 @@ class NodeTransforms:
     dof = DOF
 
     def __post_init__(self) -> None:
-        self.rotations = np.asarray(self.rotations, dtype=np.float64)
-        self.translations = np.asarray(self.translations, dtype=np.float64)
-        self.rotations.flags.writeable = False
-        self.translations.flags.writeable = False
+        for name in ("rotations", "translations"):
+            array = np.asarray(getattr(self, name), dtype=np.float64)
+            array.flags.writeable = False
+            object.__setattr__(self, name, array)
 
     @classmethod
     def identity(cls, nodes: np.ndarray) -> "NodeTransforms":

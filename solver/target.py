@@ -75,21 +75,25 @@ def prepare_target(surface: Surface, normal_neighbors: int, max_points: int) -> 
     normals, boundary, knn_dist = point_cloud_normals(pts, normal_neighbors, tree=tree_all)
     median = float(np.median(knn_dist))
     usable = np.flatnonzero(knn_inliers(knn_dist))
-    if len(usable) < 4:
-        usable = np.arange(len(pts))
     tree = tree_all if len(usable) == len(pts) else cKDTree(pts[usable])
     return PreparedTarget(points=pts, normals=normals, boundary=boundary, usable_index=usable,
                           tree=tree, spacing=median)
 
 
+MIN_INLIERS = 4
+"""When fewer points pass the outlier test, it keeps them all."""
+
+
 def knn_inliers(knn_dist: np.ndarray) -> np.ndarray:
-    """(N,) bool: not an outlier, by the mean distance to its k nearest neighbours (N,) against the median."""
-    return knn_dist <= OUTLIER_KNN_RATIO * float(np.median(knn_dist))
+    """(N,) bool: not an outlier, by the mean distance to its k nearest neighbours (N,) against the median (all,
+    when fewer than MIN_INLIERS pass)."""
+    keep = knn_dist <= OUTLIER_KNN_RATIO * float(np.median(knn_dist))
+    return keep if keep.sum() >= MIN_INLIERS else np.ones(len(knn_dist), dtype=bool)
 
 
 def point_cloud_inliers(surface: Surface, k: int) -> np.ndarray:
-    """(N,) bool: the points a point-cloud target keeps (prepare_target's outlier test, k neighbours); every
-    vertex of a mesh."""
+    """(N,) bool: the points of a point cloud that pass prepare_target's outlier test (k neighbours; on all of
+    them, where prepare_target first thins a cloud over max_target_points); every vertex of a mesh."""
     pts = surface.vertices
     if surface.is_mesh or len(pts) <= k:
         return np.ones(len(pts), dtype=bool)

@@ -1,6 +1,7 @@
 """solver.register_sequence: a template tracked through the frames of an animation, then refined jointly."""
 from __future__ import annotations
 
+import operator
 import time
 from functools import partial
 
@@ -69,11 +70,18 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
     progress  : callable(SequenceProgress) after the urshape's steps, the first frame's steps, each tracked frame
                 and each refinement pass; an exception it raises stops the solve
     threads   : cores the solve may keep busy (see parallel.thread_budget; the results are the same for any
-                value); None: up to 4, by the machine's cores. Pass cores / processes when running several.
+                value); None: the budget in force (solver.threads.thread_budget), else up to 4 by the machine's
+                cores. Pass max(1, cores // processes) when running several.
     """
-    if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
-        raise ValueError(f"threads: expected a whole number >= 1 or None, got {threads!r}")
-    with thread_budget(threads):
+    if threads is not None:
+        try:
+            count = None if isinstance(threads, bool) else operator.index(threads)     # numpy integers too
+        except TypeError:
+            count = None
+        if count is None or count < 1:
+            raise ValueError(f"threads: expected a whole number >= 1 or None, got {threads!r}")
+        threads = count
+    with thread_budget(threads):      # None: the budget already in force (a grown urshape's tracking runs)
         return _register_sequence(template, frames, params, landmarks, progress, _template_is_frame0)
 
 

@@ -16,49 +16,45 @@ from __future__ import annotations
 
 import contextvars
 import os
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
 from typing import Self
+
+from .. import threads as threads_module
+from ..threads import current_budget
 
 FRAME_THREADS = max(1, min(4, os.cpu_count() or 1))
 """Threads for per-frame work (1: in the calling thread)."""
 STEP_THREADS = 2 if (os.cpu_count() or 1) >= 2 else 1
 """Threads of one tracking step (the caller and one helper; 1: in the calling thread)."""
-PREFETCH_AHEAD = 2
-"""Frames whose targets are prepared ahead of the one being tracked (0: prepared when needed)."""
+PREFETCH_AHEAD = 2 if (os.cpu_count() or 1) >= 2 else 0
+"""Frames whose targets are prepared ahead of the one being tracked (0: prepared when needed; on one core, as
+there is no other core to prepare them on)."""
 
-_BUDGET: contextvars.ContextVar[int | None] = contextvars.ContextVar("deformreg_sequence_threads", default=None)
 
-
-@contextmanager
-def thread_budget(threads: int | None) -> Iterator[None]:
-    """Within the block (this thread, and the helper and prefetch threads started in it), size the work for
-    `threads` cores: per-frame work on min(threads, 4) threads; with threads >= 2 a tracking step on two threads
-    and the next frames prepared on a third, lighter one (60 ms per 10k-point frame against ~200 ms of tracking);
-    with 1 everything runs in the calling thread. None keeps the module defaults above (sized by the machine's
-    cores). A service running several solver processes passes its cores divided by them."""
-    if threads is not None and threads < 1:
-        raise ValueError(f"threads must be at least 1, got {threads}")
-    token = _BUDGET.set(threads)
-    try:
-        yield
-    finally:
-        _BUDGET.reset(token)
+def thread_budget(threads: int | None):
+    """solver.threads.thread_budget, as this module reads it: within the block (this thread, and the helper, prefetch
+    and per-frame threads started in it), size the work for `threads` cores: per-frame work on min(threads, 4)
+    threads; with threads >= 2 a tracking step on two threads and the next frames prepared on a third, lighter one
+    (60 ms per 10k-point frame against ~200 ms of tracking); with 1 everything runs in the calling thread, KD-tree
+    queries included (solver.spatial.query_workers). None keeps the budget in force, or the module defaults
+    above (sized by the machine's cores). A service running several solver processes passes max(1, cores //
+    processes)."""
+    return threads_module.thread_budget(threads)
 
 
 def frame_threads() -> int:
-    budget = _BUDGET.get()
+    budget = current_budget()
     return FRAME_THREADS if budget is None else min(4, budget)
 
 
 def step_threads() -> int:
-    budget = _BUDGET.get()
+    budget = current_budget()
     return STEP_THREADS if budget is None else (2 if budget >= 2 else 1)
 
 
 def prefetch_ahead() -> int:
-    budget = _BUDGET.get()
+    budget = current_budget()
     return PREFETCH_AHEAD if budget is None or budget >= 2 else 0
 
 
@@ -68,8 +64,9 @@ def map_frames(fn: Callable, *per_frame: Iterable) -> list:
     threads = frame_threads()
     if threads <= 1 or len(items) < 2:
         return [fn(*item) for item in items]
-    with ThreadPoolExecutor(max_workers=min(threads, len(items))) as pool:
-        return list(pool.map(lambda item: fn(*item), items))
+    contexts = [contextvars.copy_context() for _ in items]     # the caller's budget, one copy per item (a context
+    with ThreadPoolExecutor(max_workers=min(threads, len(items))) as pool:      # is entered by one thread at a time)
+        return list(pool.map(lambda ctx, item: ctx.run(fn, *item), contexts, items))
 
 
 class _Done:

@@ -47,6 +47,10 @@ def build_urshape(surfaces: list[Surface], registration_params, max_points: int 
               for i, s in enumerate(surfaces)]
     limit = max_points or 2 * max(len(s.vertices) for s in surfaces)
     merges, done = len(surfaces) - 1, 0
+    # each input point's outlier flag, looked up through a piece's origin (a merged piece has no faces even when
+    # every frame is a mesh, so the test is on the frames as given)
+    inlier = np.concatenate([point_cloud_inliers(s, registration_params.normal_neighbors) for s in surfaces])
+    offsets = np.concatenate([[0], np.cumsum([len(s.vertices) for s in surfaces])[:-1]])
     while len(pieces) > 1:
         merged = []
         for k in range(0, len(pieces) - 1, 2):
@@ -56,7 +60,7 @@ def build_urshape(surfaces: list[Surface], registration_params, max_points: int 
             done += 1
             dist, _ = cKDTree(a.surface.vertices).query(moved, k=1)
             new = dist > MERGE_SPACINGS * _spacing(a.surface.vertices)
-            new &= point_cloud_inliers(b.surface, registration_params.normal_neighbors)    # not b's outliers
+            new &= inlier[offsets[b.origin[:, 0]] + b.origin[:, 1]]                      # not b's outliers
             room = max(limit - len(a.surface.vertices), 0)
             add = np.flatnonzero(new)[thin(int(new.sum()), room)] if room else np.zeros(0, dtype=np.int64)
             faces = a.surface.faces if len(add) == 0 else None

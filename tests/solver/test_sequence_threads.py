@@ -142,7 +142,7 @@ def test_a_thread_budget_bounds_the_threads_and_keeps_the_results(bar_frames, mo
 
     def recording_frame_threads():
         if threading.current_thread() is not threading.main_thread():
-            seen_budgets.add(parallel._BUDGET.get())
+            seen_budgets.add(parallel.current_budget())
         return real_frame_threads()
 
     monkeypatch.setattr(parallel, "ThreadPoolExecutor", CountingPool)
@@ -163,9 +163,40 @@ def test_a_thread_budget_bounds_the_threads_and_keeps_the_results(bar_frames, mo
     with parallel.thread_budget(3), Helper(threads=2) as helper:
         assert helper.submit(parallel.frame_threads).result() == 3
     assert seen_budgets == {3}
-    for bad in (0, -2, 1.5, True):
+    for bad in (0, -2, 1.5, True, "2"):
         with pytest.raises(ValueError, match="threads"):
             solver.register_sequence(bar, frames, params, threads=bad)
+    assert solver.register_sequence(bar, frames[:2], params, threads=np.int64(1)).threads == 1
+
+
+def test_the_budget_reaches_a_grown_urshapes_tracking_and_the_kdtree_queries(bar_frames, monkeypatch):
+    """register_sequence inside a budget (the grown urshape's tracking runs, a caller's thread_budget) keeps it:
+    threads=1 starts no pool anywhere, and large KD-tree batches take the budget instead of every core."""
+    from solver import spatial
+    from solver.threads import thread_budget
+    bar, frames = bar_frames
+    cut = frames[0].vertices[:, 0] < np.quantile(frames[0].vertices[:, 0], 0.8)
+    first = trimesh.Trimesh(frames[0].vertices, frames[0].faces[cut[frames[0].faces].all(axis=1)], process=False)
+    first.remove_unreferenced_vertices()
+    pools = []
+    real_pool = parallel.ThreadPoolExecutor
+
+    class CountingPool(real_pool):
+        def __init__(self, max_workers=None, **kw):
+            pools.append(max_workers)
+            super().__init__(max_workers=max_workers, **kw)
+
+    monkeypatch.setattr(parallel, "ThreadPoolExecutor", CountingPool)
+    params = {"urshape": True, "refine_iterations": 1, "registration": {"stiffness_stages": 3, "max_iterations": 8}}
+    result = solver.register_sequence(None, [first] + frames[1:], params, threads=1)
+    assert pools == [] and result.threads == 1
+    with thread_budget(1):
+        assert solver.register_sequence(bar, frames[:2], {"refine_iterations": 1}).threads == 1
+        assert spatial.query_workers(10**6) == 1 and spatial.query_workers(10) == 1
+    assert pools == []
+    with thread_budget(3):
+        assert spatial.query_workers(10**6) == 3
+    assert spatial.query_workers(10**6) == -1 and spatial.query_workers(10) == 1
 
 
 def test_refinement_stops_when_a_pass_changes_little(bar_frames):
@@ -323,3 +354,21 @@ def test_point_ranges_and_a_shared_deformation_change_no_bit_of_the_data_term(mo
     monkeypatch.setattr(tracking, "DEFORMATION_CACHE_BYTES", entry // 2)   # the bytes win, down to one entry
     sample.keep_deformations(DEFORMATIONS_KEPT)
     assert sample._kept == 1
+
+
+def test_node_transforms_cannot_change_under_a_cache():
+    """The deformation cache keys on the transforms object: its arrays are read-only and its fields fixed."""
+    import dataclasses
+    _, transforms, _ = _pairs()
+    with pytest.raises(ValueError):
+        transforms.translations[0, 0] = 1.0
+    with pytest.raises(ValueError):
+        transforms.rotations[0] = np.eye(3)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        transforms.translations = np.zeros_like(transforms.translations)
+    stepped = transforms.updated(np.full(transforms.translations.size * 2, 0.01))
+    copied = transforms.copy()
+    for other in (stepped, copied):
+        assert not np.shares_memory(other.translations, transforms.translations)
+        assert not other.translations.flags.writeable and not other.rotations.flags.writeable
+    np.testing.assert_allclose(stepped.translations, transforms.translations + 0.01)
