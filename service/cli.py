@@ -225,6 +225,12 @@ def _cmd_submit(args: argparse.Namespace) -> int:
         landmarks = _landmarks_body(args.landmarks, args.target) if args.landmarks else None
     except (OSError, ValueError, solver.DeformregError) as exc:
         return _fail(str(exc), EXIT_USAGE)
+    glb, json_path = _outputs(args, args.source)
+    if args.wait:                                   # checked before the uploads and the solve
+        from .sequence_cli import unwritable
+        problem = unwritable([glb, json_path])
+        if problem:
+            return _fail(problem, EXIT_USAGE)
     line = ProgressLine()
     job_id = None
     with Client(args.server, api_key=args.api_key) as client:
@@ -244,7 +250,6 @@ def _cmd_submit(args: argparse.Namespace) -> int:
             line.close()
             if job.status.value != "succeeded":
                 return _fail(f"job {job_id} {job.status.value}: {job.error.detail if job.error else ''}".rstrip(": "))
-            glb, json_path = _outputs(args, args.source)
             client.download(job_id, "glb", glb)
             client.download(job_id, "json", json_path)
         except ServiceError as exc:

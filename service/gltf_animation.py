@@ -24,6 +24,8 @@ CHUNK_BIN = 0x004E4942
 FLOAT, UNSIGNED_INT = 5126, 5125
 ARRAY_BUFFER, ELEMENT_ARRAY_BUFFER = 34962, 34963
 MODE_POINTS, MODE_TRIANGLES = 0, 4
+MIN_FRAME_RATE, MAX_FRAME_RATE = 1e-3, 1000.0
+"""The animation's frames per second: below, float32 key times overflow (1e-40 gave inf); above, they collapse."""
 
 
 def animated_glb_bytes(base: np.ndarray, faces: np.ndarray | None, frames: np.ndarray,
@@ -33,8 +35,8 @@ def animated_glb_bytes(base: np.ndarray, faces: np.ndarray | None, frames: np.nd
     frames = np.asarray(frames, dtype=np.float32)
     if base.ndim != 2 or base.shape[1] != 3 or frames.ndim != 3 or frames.shape[1:] != base.shape:
         raise ValueError(f"base must be (N, 3) and frames (T, N, 3); got {base.shape} and {frames.shape}")
-    if not frame_rate > 0:
-        raise ValueError("frame_rate must be positive")
+    if not MIN_FRAME_RATE <= frame_rate <= MAX_FRAME_RATE:
+        raise ValueError(f"frame_rate must be in [{MIN_FRAME_RATE:g}, {MAX_FRAME_RATE:g}], got {frame_rate!r}")
     count, num_frames = len(base), len(frames)
     blob = _Blob()
     accessors: list[dict] = []

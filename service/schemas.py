@@ -9,6 +9,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from solver import RegistrationParams, SequenceParams
 
+from .gltf_animation import MAX_FRAME_RATE, MIN_FRAME_RATE
 from .records import GeometryRecord, JobRecord, JobStatus
 
 
@@ -74,7 +75,8 @@ class SequenceJobCreate(_Request):
         "params.urshape, builds an urshape from all frames (params.urshape_method)."))
     frames: list[str] = Field(min_length=1, description="Geometry ids of the frames, in time order (ids may repeat).")
     params: SequenceParams = Field(default_factory=SequenceParams)
-    frame_rate: float = Field(10.0, gt=0, le=1000, description="Frames per second of the animation in result.glb.")
+    frame_rate: float = Field(10.0, ge=MIN_FRAME_RATE, le=MAX_FRAME_RATE,
+                              description="Frames per second of the animation in result.glb.")
     landmarks: SequenceLandmarksIn | None = Field(None, description=(
         "Template vertices with known positions in some frames (needs a template, or the first frame as it; "
         "not with an urshape)."))

@@ -20,8 +20,6 @@ from pathlib import Path
 
 EXIT_ERROR = 1
 EXIT_USAGE = 2
-MAX_FRAME_RATE = 1000.0
-"""The animation's largest frames per second (as the service's frame_rate; beyond, float32 key times collapse)."""
 
 
 def add_parser(sub) -> argparse.ArgumentParser:
@@ -40,7 +38,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     return p
 
 
-def _unwritable(paths) -> str | None:
+def unwritable(paths) -> str | None:
     """Why one of the output paths cannot be written (checked before a long solve), or None."""
     for path in paths:
         if path is None:
@@ -66,13 +64,14 @@ def run(args: argparse.Namespace) -> int:
         print("deformreg: --urshape builds the template from the frames: drop --template or --urshape",
               file=sys.stderr)
         return EXIT_USAGE
-    if not 0 < args.frame_rate <= MAX_FRAME_RATE:
-        print(f"deformreg: --frame-rate must be in (0, {MAX_FRAME_RATE:g}]", file=sys.stderr)
+    from .gltf_animation import MAX_FRAME_RATE, MIN_FRAME_RATE
+    if not MIN_FRAME_RATE <= args.frame_rate <= MAX_FRAME_RATE:
+        print(f"deformreg: --frame-rate must be in [{MIN_FRAME_RATE:g}, {MAX_FRAME_RATE:g}]", file=sys.stderr)
         return EXIT_USAGE
     if args.threads is not None and args.threads < 1:
         print("deformreg: --threads must be at least 1", file=sys.stderr)
         return EXIT_USAGE
-    problem = _unwritable([args.output, args.glb, args.npz])
+    problem = unwritable([args.output, args.glb, args.npz])
     if problem:
         print(f"deformreg: {problem}", file=sys.stderr)
         return EXIT_USAGE
@@ -150,6 +149,17 @@ def submit(args: argparse.Namespace) -> int:
     if missing:
         print(f"deformreg: no such file: {', '.join(missing)}", file=sys.stderr)
         return EXIT_USAGE
+    from .gltf_animation import MAX_FRAME_RATE, MIN_FRAME_RATE
+    if not MIN_FRAME_RATE <= args.frame_rate <= MAX_FRAME_RATE:
+        print(f"deformreg: --frame-rate must be in [{MIN_FRAME_RATE:g}, {MAX_FRAME_RATE:g}]", file=sys.stderr)
+        return EXIT_USAGE
+    stem = Path(args.inputs[0]).stem
+    glb = Path(args.output or f"{stem}-sequence.glb")
+    doc = Path(args.json_out or glb.with_suffix(".json"))
+    problem = unwritable([glb, doc]) if args.wait else None      # checked before the uploads and the solve
+    if problem:
+        print(f"deformreg: {problem}", file=sys.stderr)
+        return EXIT_USAGE
     if args.urshape:
         params["urshape"] = True
     line = ProgressLine()
@@ -178,9 +188,6 @@ def submit(args: argparse.Namespace) -> int:
                 detail = f": {job.error.detail}" if job.error else ""
                 print(f"deformreg: sequence job {job_id} {job.status.value}{detail}", file=sys.stderr)
                 return EXIT_ERROR
-            stem = Path(args.inputs[0]).stem
-            glb = Path(args.output or f"{stem}-sequence.glb")
-            doc = Path(args.json_out or glb.with_suffix(".json"))
             client.download_sequence(job_id, "glb", glb)
             client.download_sequence(job_id, "json", doc)
         except ServiceError as exc:

@@ -143,7 +143,10 @@ def _register_sequence(template, frames, params, landmarks, progress, _template_
     # --- frame 0: the full pair registration ------------------------------------------------
     targets = [target(0)]
     rot, trans = np.eye(3), np.zeros(3)
-    if reg.rigid_prealign and reg.rigid_iterations > 0:
+    # an urshape (or a template grown from frame 0, _template_is_frame0) is in frame 0's pose already: a rigid fit
+    # would pull it off by the parts frame 0 lacks (measured: 4 % of the diagonal on a bar cropped in frame 0)
+    in_frame0_pose = origin is not None or _template_is_frame0
+    if reg.rigid_prealign and reg.rigid_iterations > 0 and not in_frame0_pose:
         rot, trans, _ = rigid_icp(src.points, targets[0], reg.rigid_iterations, lm_of(0), reg.landmark_weight)
     src = _Source(src.points @ rot.T + trans, src.faces, src.normals @ rot.T, src.boundary, src.spacing)
     _orient_target_like_source(targets[0], src)

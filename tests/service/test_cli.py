@@ -148,14 +148,22 @@ def test_submit_sequence_waits_and_downloads_the_animation(make_server, tmp_path
 
 
 def test_sequence_commands_refuse_bad_options_before_any_work(tmp_path):
-    """register-sequence and submit --sequence: --urshape with --template, a missing output folder, a missing
-    frame file and --landmarks (not a sequence option) are usage errors (exit 2) before any solve or upload."""
+    """register-sequence and submit (--sequence or a pair): --urshape with --template, a missing output folder, a
+    frame rate out of range, a missing frame file and --landmarks (not a sequence option) are usage errors (exit 2)
+    before any solve or upload (the server at port 9 is never reached)."""
     (tmp_path / "f0.ply").write_bytes(ply_bytes(sphere(1)))
     cases = [
         (["register-sequence", "f0.ply", "--template", "f0.ply", "--urshape"], "--urshape"),
         (["register-sequence", "f0.ply", "-o", "no/such/folder/seq.json"], "does not exist"),
         (["register-sequence", "f0.ply", "--glb", "no/such/folder/seq.glb"], "does not exist"),
         (["register-sequence", "f0.ply", "--frame-rate", "inf"], "--frame-rate"),
+        (["register-sequence", "f0.ply", "--glb", "seq.glb", "--frame-rate", "1e-300"], "--frame-rate"),
+        (["submit", "--sequence", "f0.ply", "--frame-rate", "1e-40", "--server", "http://127.0.0.1:9"],
+         "--frame-rate"),
+        (["submit", "--sequence", "f0.ply", "--wait", "-o", "no/such/folder/s.glb", "--server", "http://127.0.0.1:9"],
+         "does not exist"),
+        (["submit", "f0.ply", "f0.ply", "--wait", "--json", "no/such/folder/r.json", "--server",
+          "http://127.0.0.1:9"], "does not exist"),
         (["register-sequence", "f0.ply", "--threads", "0"], "--threads"),
         (["submit", "--sequence", "f0.ply", "--template", "f0.ply", "--urshape", "--server", "http://127.0.0.1:9"],
          "--urshape"),

@@ -147,6 +147,8 @@ def test_bad_sequence_requests_are_problems(shared_server):
             ({"frames": [fid], "params": {"no_such_field": 1}}, 422),
             ({"frames": [fid], "params": {"registration": {"node_count": -3}}}, 422),
             ({"frames": [fid], "frame_rate": 0}, 422),
+            ({"frames": [fid], "frame_rate": 1e-40}, 422),   # float32 key times would overflow after the solve
+            ({"frames": [fid], "frame_rate": 1001}, 422),
             ({"frames": [fid, "0" * 32]}, 404),
             ({"template": "f" * 32, "frames": [fid]}, 404),
             ({"frames": [fid] * 10_000}, 422),  # over the frame limit (and over the request-body limit: 413)

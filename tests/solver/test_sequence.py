@@ -462,6 +462,29 @@ def test_hierarchical_urshape_fills_a_part_the_first_frame_lacks(bar, truth):
     assert covered.max() / diag < 0.05
     alone, _ = cKDTree(frames[0].vertices).query(truth[0])     # the first frame alone leaves the end uncovered
     assert alone.max() / diag > 0.1
+    _frame0_points_stay(result, frames[0], diag)
+
+
+@pytest.mark.parametrize("method", ["grown", "hierarchical"])
+def test_an_urshape_is_not_pulled_off_frame_0_by_the_parts_frame_0_lacks(bar, truth, method):
+    """Point clouds, frame 0 missing 45 % of the bar: the urshape stays in frame 0's pose (before, the rigid
+    pre-alignment onto frame 0 moved it by 4 % of the diagonal, and frame 0's own points never came back)."""
+    keep = truth[0][:, 0] < np.quantile(truth[0][:, 0], 0.55)
+    frames = [truth[0][keep]] + [v for v in truth[1:5]]
+    params = {"urshape": True, "urshape_method": method, "refine_iterations": 1,
+              "registration": {"stiffness_stages": 3, "max_iterations": 8}}
+    result = solver.register_sequence(None, frames, params)
+    diag = np.linalg.norm(truth[0].max(0) - truth[0].min(0))
+    _frame0_points_stay(result, trimesh.PointCloud(frames[0]), diag)
+
+
+def _frame0_points_stay(result, frame0, diag):
+    """An urshape is in frame 0's pose: no rigid pre-alignment (the parts frame 0 lacks pulled it 4 % of the
+    diagonal off frame 0), and frame 0's own points land on themselves in frame 0."""
+    np.testing.assert_array_equal(result.rigid_transform, np.eye(4))
+    first = len(frame0.vertices)
+    off = np.linalg.norm(result.frames[0].vertices[:first] - frame0.vertices, axis=1).mean() / diag * 100
+    assert off < 0.3, off
 
 
 def test_rigid_carry_moves_points_with_their_neighbourhood():
@@ -499,6 +522,7 @@ def test_grown_urshape_takes_a_missing_part_from_the_first_frame_showing_it(bar,
         covered, _ = cKDTree(f.vertices).query(g)
         assert covered.max() / diag < 0.05
     assert stages[0] == "urshape" and "first" in stages and stages.index("first") > stages.index("urshape")
+    _frame0_points_stay(result, frames[0], diag)
 
 
 @pytest.mark.parametrize("method", ["grown", "hierarchical"])
