@@ -38,7 +38,7 @@ from .prealign import rigid_icp
 from .regularizers import initial_transforms, regularizer_terms
 from .robust import arap_edge_weights, kernel_scales, kernel_weights
 from .result import Progress, RegistrationResult
-from .target import PreparedTarget, prepare_target, thin
+from .target import PreparedTarget, point_cloud_inliers, prepare_target, thin
 
 
 COARSEST_NODES = 12
@@ -57,6 +57,26 @@ class _Frame:
 
     def back(self, x: np.ndarray) -> np.ndarray:
         return x * self.scale + self.center
+
+
+OUTLIER_FRAME_RATIO = 1.5
+"""solver_frame: a point cloud whose bounding-box diagonal is over this x that of its inliers is sized by them."""
+
+
+def solver_frame(surface: Surface, normal_neighbors: int) -> _Frame:
+    """The solver units of a source or template: its bounding box centred at 0 with diagonal 1. A point cloud with
+    gross outliers (solver.target.point_cloud_inliers; they make the diagonal over OUTLIER_FRAME_RATIO x its
+    inliers') is sized by its inliers, so the relative settings (node spacing, match distances) keep their meaning
+    (measured: 3 points 100 units off a 3-unit bar left a sequence 2 graph nodes and 1-4 % errors)."""
+    frame = _Frame(center=surface.bounds.mean(axis=0), scale=surface.diagonal)
+    if surface.is_mesh:
+        return frame
+    inliers = surface.vertices[point_cloud_inliers(surface, normal_neighbors)]
+    low, high = inliers.min(axis=0), inliers.max(axis=0)
+    diagonal = float(np.linalg.norm(high - low))
+    if diagonal > 0 and frame.scale > OUTLIER_FRAME_RATIO * diagonal:
+        return _Frame(center=(low + high) / 2, scale=diagonal)
+    return frame
 
 
 @dataclass(frozen=True)
@@ -86,7 +106,7 @@ def register(source, target, params: RegistrationParams | dict | None = None,
     tgt_surface = as_surface(target, name="target")
     lm_index, lm_points = _check_landmarks(landmarks, len(src_surface.vertices))
 
-    frame = _Frame(center=src_surface.bounds.mean(axis=0), scale=src_surface.diagonal)
+    frame = solver_frame(src_surface, params.normal_neighbors)
     tgt = prepare_target(Surface(frame.to(tgt_surface.vertices), tgt_surface.faces), params.normal_neighbors,
                          params.max_target_points)
     src = _prepare_source(Surface(frame.to(src_surface.vertices), src_surface.faces), params.normal_neighbors)

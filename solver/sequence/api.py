@@ -16,7 +16,6 @@ from ..params import coerce_params
 from ..prealign import rigid_icp
 from ..registration import (
     _check_landmarks,
-    _Frame,
     _global_pass,
     _graph_levels,
     _orient_target_like_source,
@@ -24,6 +23,7 @@ from ..registration import (
     _scaled,
     _solve,
     _Source,
+    solver_frame,
 )
 from ..reused_factor import StageFactors
 from .noise import noise_measurable, residual_noise, stiffness_for_noise
@@ -125,7 +125,7 @@ def _register_sequence(template, frames, params, landmarks, progress, _template_
     count = len(surfaces)
     lm_index, lm_points = _check_sequence_landmarks(landmarks, len(tpl.vertices), count)
 
-    frame = _Frame(center=tpl.bounds.mean(axis=0), scale=tpl.diagonal)
+    frame = solver_frame(tpl, reg.normal_neighbors)
     src = _prepare_source(Surface(frame.to(tpl.vertices), tpl.faces), reg.normal_neighbors)
 
     cache = TargetCache(params)

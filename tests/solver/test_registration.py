@@ -117,6 +117,26 @@ def test_point_cloud_source_and_array_inputs(source):
     assert error_percent(result.vertices, truth).mean() < 1.5
 
 
+def test_gross_outliers_in_a_point_cloud_source_do_not_resize_the_solve(source):
+    """Three points 30 diagonals away: the solver units come from the inliers (solver_frame), so the graph keeps
+    its nodes and the registration its accuracy (before: 4 nodes instead of 273, 3.2 % mean error against 0.09)."""
+    from solver.registration import solver_frame
+    truth = bend(source.vertices)
+    diag = np.linalg.norm(np.ptp(source.vertices, axis=0))
+    far = source.vertices.mean(0) + np.array([[30.0, 0, 0], [30.0, 1, 0], [30.0, 0, 1]]) * diag
+    with_outliers = np.vstack([source.vertices, far])
+    frame = solver_frame(solver.as_surface(with_outliers), 12)
+    assert np.isclose(frame.scale, diag)
+    target = trimesh.Trimesh(truth, source.faces, process=False)
+    clean = solver.register(np.asarray(source.vertices), target)
+    result = solver.register(with_outliers, target)
+    assert result.metrics()["num_nodes"] >= 0.9 * clean.metrics()["num_nodes"]
+    n = len(source.vertices)
+    assert error_percent(result.vertices[:n], truth).mean() < 1.5 * error_percent(clean.vertices, truth).mean() + 0.1
+    mesh = solver.as_surface(source)                                   # a mesh is sized by all its vertices
+    assert solver_frame(mesh, 12).scale == mesh.diagonal
+
+
 def test_landmarks_are_honoured(source):
     truth = bend(source.vertices, 1.0)
     idx = np.array([0, 100, 200, 300, 400, 500, 600])

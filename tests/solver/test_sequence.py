@@ -571,3 +571,19 @@ def test_urshape_conflicts_are_refused_before_any_work(bar, truth):
     with pytest.raises(InvalidLandmarksError):                       # checked before frame 0's registration
         solver.register_sequence(None, frames, None, landmarks=(np.array([0]), np.zeros((2, 1, 3))),
                                  progress=lambda p: pytest.fail("no work before the landmarks are checked"))
+
+
+def test_gross_outliers_in_frame_0_do_not_collapse_the_graph(bar, truth):
+    """No template, frame 0 a point cloud with 3 points far off: the graph is sized by the inliers (it had 2 nodes
+    and 0.5-1.5 % errors on frames 1-3), and the bar is tracked as without them."""
+    diag = np.linalg.norm(truth[0].max(0) - truth[0].min(0))
+    far = truth[0].mean(0) + np.array([[30.0, 0, 0], [30.0, 1, 0], [30.0, 0, 1]]) * diag
+    frames = [np.vstack([truth[0], far])] + list(truth[1:4])
+    quick = {"refine_iterations": 1, "registration": {"stiffness_stages": 3, "max_iterations": 8}}
+    clean = solver.register_sequence(None, list(truth[:4]), quick)
+    result = solver.register_sequence(None, frames, quick)
+    assert result.node_rest.shape[0] >= 0.9 * clean.node_rest.shape[0]
+    n = len(truth[0])
+    for f, c, g in zip(result.frames, clean.frames, truth):
+        assert np.linalg.norm(f.vertices[:n] - g, axis=1).mean() / diag < 2 * np.linalg.norm(
+            c.vertices - g, axis=1).mean() / diag + 0.002
