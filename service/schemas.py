@@ -8,6 +8,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from solver import RegistrationParams, SequenceParams
+from solver.geometry import MAX_COORDINATE
 
 from .gltf_animation import MAX_FRAME_RATE, MIN_FRAME_RATE
 from .records import GeometryRecord, JobRecord, JobStatus
@@ -15,6 +16,11 @@ from .records import GeometryRecord, JobRecord, JobStatus
 
 class _Request(BaseModel):
     model_config = ConfigDict(extra="forbid")
+
+
+def _usable_point(p) -> bool:
+    """A landmark point the solver takes: finite and within the geometry's coordinate bound."""
+    return all(math.isfinite(c) and abs(c) <= MAX_COORDINATE for c in p)
 
 
 class LandmarksIn(_Request):
@@ -27,8 +33,8 @@ class LandmarksIn(_Request):
     @classmethod
     def _finite(cls, points: list[tuple[float, float, float]]) -> list[tuple[float, float, float]]:
         for i, p in enumerate(points):
-            if not all(math.isfinite(c) for c in p):
-                raise ValueError(f"target_points[{i}] is not finite")
+            if not _usable_point(p):
+                raise ValueError(f"target_points[{i}] is not finite, or beyond ±{MAX_COORDINATE:.0e}")
         return points
 
     @model_validator(mode="after")
@@ -62,8 +68,8 @@ class SequenceLandmarksIn(_Request):
             if len(row) != count:
                 raise ValueError(f"points[{t}] has {len(row)} points for {count} template_indices")
             for i, p in enumerate(row):
-                if not all(math.isfinite(c) for c in p):
-                    raise ValueError(f"points[{t}][{i}] is not finite")
+                if not _usable_point(p):
+                    raise ValueError(f"points[{t}][{i}] is not finite, or beyond ±{MAX_COORDINATE:.0e}")
         return self
 
 

@@ -30,7 +30,7 @@ from .errors import InvalidGeometryError, InvalidLandmarksError
 from .geodesic_match import ANCHOR_CANDIDATES, GeodesicMatches, geodesic_matches, geodesic_sides, spread_sample
 from .gauss_newton import LMState, lm_step
 from .reused_factor import StageFactors
-from .geometry import Surface, as_surface
+from .geometry import MAX_COORDINATE, Surface, as_surface
 from .graph import DeformationGraph, build_graph, per_point_graph
 from .normals import mesh_boundary_vertices, mesh_vertex_normals, point_cloud_normals
 from .params import RegistrationParams, coerce_params
@@ -566,6 +566,8 @@ def _check_landmarks(landmarks, num_source: int):
         raise InvalidLandmarksError(f"landmark source indices must lie in [0, {num_source - 1}]")
     if not np.isfinite(pts).all():
         raise InvalidLandmarksError("landmark target points must be finite")
+    if np.abs(pts).max() > MAX_COORDINATE:
+        raise InvalidLandmarksError(f"landmark target points must lie within ±{MAX_COORDINATE:.0e} (as geometry)")
     return idx, pts
 
 

@@ -6,6 +6,7 @@ import time
 from functools import partial
 
 import numpy as np
+import trimesh
 from scipy.spatial import cKDTree
 
 from ..correspondence import forward_matches
@@ -91,6 +92,11 @@ def _register_sequence(template, frames, params, landmarks, progress, _template_
     timings: dict[str, float] = {}
     clock = time.perf_counter()
     cpu_start = time.process_time()
+    if isinstance(frames, (trimesh.Trimesh, trimesh.PointCloud, Surface, str)) or (
+            isinstance(frames, np.ndarray) and frames.ndim != 3):
+        raise InvalidGeometryError(f"frames: a list of geometries (or a (T, N, 3) array), got one "
+                                   f"{type(frames).__name__}" + (f" of shape {frames.shape}"
+                                                                 if isinstance(frames, np.ndarray) else ""))
     frames = list(frames) if frames is not None else []
     if not frames:
         raise InvalidGeometryError("frames: a sequence needs at least one frame")
@@ -143,10 +149,13 @@ def _register_sequence(template, frames, params, landmarks, progress, _template_
     # --- frame 0: the full pair registration ------------------------------------------------
     targets = [target(0)]
     rot, trans = np.eye(3), np.zeros(3)
-    # an urshape (or a template grown from frame 0, _template_is_frame0) is in frame 0's pose already: a rigid fit
-    # would pull it off by the parts frame 0 lacks (measured: 4 % of the diagonal on a bar cropped in frame 0)
-    in_frame0_pose = origin is not None or _template_is_frame0
-    if reg.rigid_prealign and reg.rigid_iterations > 0 and not in_frame0_pose:
+    # an urshape (or a template grown from frame 0, _template_is_frame0) is in frame 0's pose already. Onto a point
+    # cloud, a rigid fit is pulled off by the parts frame 0 lacks (its boundary test does not reject their matches;
+    # measured: 4 % of the diagonal on a bar missing 45 % in frame 0), so it is skipped; onto a mesh, whose boundary
+    # rejects them, it moves little and is kept (measured on the benchmark's cow: 0.8°, 0.45 % of the diagonal, and
+    # skipping it took the grown urshape's error 1.50 -> 2.56 %, the hierarchical 1.86 -> 2.06)
+    skip_rigid = (origin is not None or _template_is_frame0) and not surfaces[0].is_mesh
+    if reg.rigid_prealign and reg.rigid_iterations > 0 and not skip_rigid:
         rot, trans, _ = rigid_icp(src.points, targets[0], reg.rigid_iterations, lm_of(0), reg.landmark_weight)
     src = _Source(src.points @ rot.T + trans, src.faces, src.normals @ rot.T, src.boundary, src.spacing)
     _orient_target_like_source(targets[0], src)
@@ -391,7 +400,7 @@ def _check_sequence_landmarks(landmarks, num_template: int, num_frames: int):
         raise InvalidLandmarksError("landmarks must be (template_indices (L,), points (T, L, 3))") from exc
     if pts.ndim != 3 or pts.shape[0] != num_frames or pts.shape[2] != 3:
         raise InvalidLandmarksError(f"landmark points must have shape (T={num_frames}, L, 3); got {pts.shape}")
-    filled = np.where(np.isfinite(pts), pts, 0.0)
+    filled = np.where(np.isnan(pts), 0.0, pts)     # NaN: that landmark absent in that frame; ±inf is an error
     for t in range(num_frames):
         _check_landmarks((idx, filled[t]), num_template)
     idx, _ = _check_landmarks((idx, filled[0]), num_template)

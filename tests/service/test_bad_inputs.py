@@ -146,6 +146,8 @@ def test_bad_job_requests(shared_server, pair):
             "source_indices": [1, 2], "target_points": [[0, 0, 0]]}}).encode(), 422),
         "landmark NaN": (b'{"source": "%s", "target": "%s", "landmarks": {"source_indices": [1], '
                          b'"target_points": [[NaN, 0, 0]]}}' % (src.encode(), tgt.encode()), 422),
+        "landmark beyond the coordinate bound": (json.dumps({"source": src, "target": tgt, "landmarks": {
+            "source_indices": [1], "target_points": [[1e300, 0, 0]]}}).encode(), 422),
         "landmark point of 2 values": (json.dumps({"source": src, "target": tgt, "landmarks": {
             "source_indices": [1], "target_points": [[0, 0]]}}).encode(), 422),
     }

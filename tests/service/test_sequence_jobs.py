@@ -240,6 +240,7 @@ def test_landmarks_pin_template_vertices_per_frame(shared_server):
             ({"template_indices": pinned, "points": points[:2]}, "2 rows of points for 3 frames"),
             ({"template_indices": [0, 10_000], "points": [None, None, None]}, "out of range"),
             ({"template_indices": pinned, "points": [None, [[0, 0, 0]], None]}, "has 1 points"),
+            ({"template_indices": pinned[:1], "points": [None, [[1e300, 0, 0]], None]}, "beyond"),
         ]
         for landmarks, why in bad:
             r = c.post("/v1/sequence-jobs", json={"template": tid, "frames": fids, "landmarks": landmarks})

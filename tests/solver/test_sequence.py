@@ -407,8 +407,16 @@ def test_landmarks_and_input_checks(bar, truth):
         solver.register_sequence(bar, frames, landmarks=(idx, pts[:2]))
     with pytest.raises(InvalidLandmarksError):
         solver.register_sequence(bar, frames, landmarks=(np.array([0, 10, 100, 10**6]), pts))
+    for bad in (np.inf, 1e300):                                     # not a missing landmark: an error
+        wrong = pts.copy()
+        wrong[2, 1, 0] = bad
+        with pytest.raises(InvalidLandmarksError, match="landmark target points"):
+            solver.register_sequence(bar, frames, landmarks=(idx, wrong))
     with pytest.raises(InvalidGeometryError):
         solver.register_sequence(bar, [])
+    for single in (frames[0], truth[0]):                           # one geometry, not a list of frames
+        with pytest.raises(InvalidGeometryError, match="frames"):
+            solver.register_sequence(bar, single)
     with pytest.raises(InvalidGeometryError):
         solver.register_sequence(bar, [frames[0], np.zeros((2, 3))])
     with pytest.raises(pydantic.ValidationError):
@@ -479,9 +487,10 @@ def test_an_urshape_is_not_pulled_off_frame_0_by_the_parts_frame_0_lacks(bar, tr
 
 
 def _frame0_points_stay(result, frame0, diag):
-    """An urshape is in frame 0's pose: no rigid pre-alignment (the parts frame 0 lacks pulled it 4 % of the
-    diagonal off frame 0), and frame 0's own points land on themselves in frame 0."""
-    np.testing.assert_array_equal(result.rigid_transform, np.eye(4))
+    """An urshape is in frame 0's pose: frame 0's own points land on themselves in frame 0; onto a point-cloud frame
+    0 there is no rigid pre-alignment (the parts frame 0 lacks pulled it 4 % of the diagonal off)."""
+    if isinstance(frame0, trimesh.PointCloud):
+        np.testing.assert_array_equal(result.rigid_transform, np.eye(4))
     first = len(frame0.vertices)
     off = np.linalg.norm(result.frames[0].vertices[:first] - frame0.vertices, axis=1).mean() / diag * 100
     assert off < 0.3, off
