@@ -32,8 +32,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--glb", help="also write the animated GLB (the template, a morph target per frame) here")
     p.add_argument("--frame-rate", type=float, default=10.0, help="the GLB animation's frames per second")
     p.add_argument("--npz", help="also write the arrays to this .npz")
-    p.add_argument("--threads", type=int, help="cores the solve may keep busy (default: up to 4, by the machine's "
-                                               "cores; the results are the same for any value)")
+    p.add_argument("--threads", type=int, help="threads the solve starts, KD-tree queries included (default: up "
+                                               "to 4, by the machine's cores; the results are the same for any "
+                                               "value); numpy's BLAS threads are set apart, by OPENBLAS_NUM_THREADS")
     p.set_defaults(run=run)
     return p
 
@@ -90,20 +91,24 @@ def run(args: argparse.Namespace) -> int:
         print(f"deformreg: {exc}", file=sys.stderr)
         return EXIT_ERROR
 
+    from .terminal import ProgressLine
+    line = ProgressLine()      # redrawn on a terminal, a line per stage change in a log
+
     def progress(p) -> None:
         where = f"pass {p.iteration}" if p.stage == "refine" else f"frame {p.frame + 1}/{p.num_frames}"
-        print(f"\r{p.stage:8s} {where:12s} energy {p.energy:.3e}  {100 * p.fraction:5.1f}%",
-              end="", file=sys.stderr, flush=True)
+        line.update(f"{p.stage} {where}", 0, 1, p.iteration, p.energy, p.fraction)
 
     try:
         result = solver.register_sequence(template, frames, params, progress=progress, threads=args.threads)
     except DeformregError as exc:
-        print(f"\ndeformreg: {exc}", file=sys.stderr)
+        line.close()
+        print(f"deformreg: {exc}", file=sys.stderr)
         return EXIT_ERROR
     except KeyboardInterrupt:
-        print("\ndeformreg: interrupted", file=sys.stderr)
+        line.close()
+        print("deformreg: interrupted", file=sys.stderr)
         return 130
-    print(file=sys.stderr)
+    line.close()
     try:
         metrics = json_safe(result.metrics())                                          # NaN -> null
         Path(args.output).write_bytes(sequence_json_bytes(result, metrics))

@@ -70,9 +70,10 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
                 (a NaN row leaves that frame without landmarks), or None
     progress  : callable(SequenceProgress) after the urshape's steps, the first frame's steps, each tracked frame
                 and each refinement pass; an exception it raises stops the solve
-    threads   : cores the solve may keep busy (see parallel.thread_budget; the results are the same for any
-                value); None: the budget in force (solver.threads.thread_budget), else up to 4 by the machine's
-                cores. Pass max(1, cores // processes) when running several.
+    threads   : threads the solve runs its own work on, KD-tree queries included (see parallel.thread_budget; the
+                results are the same for any value); None: the budget in force (solver.threads.thread_budget), else
+                up to 4 by the machine's cores. Pass max(1, cores // processes) when running several. numpy's BLAS
+                threads are not counted: limit them with OPENBLAS_NUM_THREADS (the service does, SOLVER_BLAS_THREADS).
     """
     if threads is not None:
         try:
