@@ -58,6 +58,8 @@ def load_surface(source: str | os.PathLike | BinaryIO | bytes, file_type: str | 
     """
     if isinstance(source, (str, os.PathLike)):
         path = Path(source)
+        if path.is_dir():
+            raise InvalidGeometryError(f"{name}: {path} is a folder, not a geometry file")
         file_type = file_type or format_from_name(path.name)
         with open(path, "rb") as fh:
             return _load_stream(fh, file_type, name)

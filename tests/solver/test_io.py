@@ -43,6 +43,13 @@ def test_point_formats(tmp_path, mesh):
     np.testing.assert_allclose(s.vertices, mesh.vertices, atol=1e-6)
 
 
+def test_a_folder_is_not_a_geometry_file(tmp_path):
+    (tmp_path / "frames.ply").mkdir()
+    for folder in (tmp_path, tmp_path / "frames.ply"):
+        with pytest.raises(InvalidGeometryError, match="is a folder"):
+            solver.load_surface(folder)
+
+
 def test_load_from_bytes_needs_file_type(mesh):
     data = mesh.export(file_type="ply")
     assert solver.load_surface(data, file_type="ply").kind == "mesh"
