@@ -71,7 +71,7 @@ class Settings(BaseSettings):
         "up to 4 by the machine's cores. Measured on 2 cores, noisy crane: two jobs at once 8.7-9.0 s with 1 "
         "against 8.9-9.5 s with the default; one job alone 7.0-7.5 s against 6.7-7.0 s. Set it to max(1, "
         "cores // WORKERS) on a machine with many workers per core; with a Dask executor it applies on every Dask "
-        "worker, whatever its cores. BLAS threads are SOLVER_BLAS_THREADS'."))
+        "worker, whatever its cores. BLAS threads: SOLVER_BLAS_THREADS."))
     worker_memory_mb: int = Field(0, ge=0, description="Address-space cap (RLIMIT_AS) of every solver and parser "
                                                        "process, in MiB; a job over it fails (0 = no cap).")
     shutdown_grace_s: float = Field(0.0, ge=0, description="On SIGTERM, seconds to let running jobs finish before "
