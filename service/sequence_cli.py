@@ -39,6 +39,15 @@ def add_parser(sub) -> argparse.ArgumentParser:
     return p
 
 
+def _bad_frame_rate(rate: float) -> bool:
+    """Whether --frame-rate is outside the GLB animation's range (said on stderr)."""
+    from .gltf_animation import MAX_FRAME_RATE, MIN_FRAME_RATE
+    if MIN_FRAME_RATE <= rate <= MAX_FRAME_RATE:
+        return False
+    print(f"deformreg: --frame-rate must be in [{MIN_FRAME_RATE:g}, {MAX_FRAME_RATE:g}]", file=sys.stderr)
+    return True
+
+
 def unwritable(paths) -> str | None:
     """Why one of the output paths cannot be written (checked before a long solve), or None."""
     for path in paths:
@@ -65,9 +74,7 @@ def run(args: argparse.Namespace) -> int:
         print("deformreg: --urshape builds the template from the frames: drop --template or --urshape",
               file=sys.stderr)
         return EXIT_USAGE
-    from .gltf_animation import MAX_FRAME_RATE, MIN_FRAME_RATE
-    if not MIN_FRAME_RATE <= args.frame_rate <= MAX_FRAME_RATE:
-        print(f"deformreg: --frame-rate must be in [{MIN_FRAME_RATE:g}, {MAX_FRAME_RATE:g}]", file=sys.stderr)
+    if _bad_frame_rate(args.frame_rate):
         return EXIT_USAGE
     if args.threads is not None and args.threads < 1:
         print("deformreg: --threads must be at least 1", file=sys.stderr)
@@ -154,9 +161,7 @@ def submit(args: argparse.Namespace) -> int:
     if missing:
         print(f"deformreg: no such file: {', '.join(missing)}", file=sys.stderr)
         return EXIT_USAGE
-    from .gltf_animation import MAX_FRAME_RATE, MIN_FRAME_RATE
-    if not MIN_FRAME_RATE <= args.frame_rate <= MAX_FRAME_RATE:
-        print(f"deformreg: --frame-rate must be in [{MIN_FRAME_RATE:g}, {MAX_FRAME_RATE:g}]", file=sys.stderr)
+    if _bad_frame_rate(args.frame_rate):
         return EXIT_USAGE
     stem = Path(args.inputs[0]).stem
     glb = Path(args.output or f"{stem}-sequence.glb")

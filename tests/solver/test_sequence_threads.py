@@ -123,20 +123,28 @@ def test_threads_give_the_results_of_one_thread(bar_frames, monkeypatch):
         assert a.iterations == b.iterations
 
 
-def test_a_thread_budget_bounds_the_threads_and_keeps_the_results(bar_frames, monkeypatch):
+@pytest.fixture
+def pools(monkeypatch) -> list:
+    """max_workers of every thread pool solver.sequence.parallel starts while the test runs."""
+    started: list = []
+    real_pool = parallel.ThreadPoolExecutor
+
+    class CountingPool(real_pool):
+        def __init__(self, max_workers=None, **kw):
+            started.append(max_workers)
+            super().__init__(max_workers=max_workers, **kw)
+
+    monkeypatch.setattr(parallel, "ThreadPoolExecutor", CountingPool)
+    return started
+
+
+def test_a_thread_budget_bounds_the_threads_and_keeps_the_results(bar_frames, monkeypatch, pools):
     """threads=1 starts no thread at all; threads=2 runs per-frame work on at most 2; the results are those of
     the default, and the budget reaches the helper and prefetch threads."""
     import threading
     bar, frames = bar_frames
     params = solver.SequenceParams(refine_iterations=1)
-    pools = []
     seen_budgets = set()
-    real_pool = parallel.ThreadPoolExecutor
-
-    class CountingPool(real_pool):
-        def __init__(self, max_workers=None, **kw):
-            pools.append(max_workers)
-            super().__init__(max_workers=max_workers, **kw)
 
     real_frame_threads = parallel.frame_threads
 
@@ -145,7 +153,6 @@ def test_a_thread_budget_bounds_the_threads_and_keeps_the_results(bar_frames, mo
             seen_budgets.add(parallel.current_budget())
         return real_frame_threads()
 
-    monkeypatch.setattr(parallel, "ThreadPoolExecutor", CountingPool)
     default = solver.register_sequence(bar, frames, params)
     assert bool(pools) == (parallel.STEP_THREADS > 1)                # by default, threads where there are cores
     pools.clear()
@@ -169,7 +176,7 @@ def test_a_thread_budget_bounds_the_threads_and_keeps_the_results(bar_frames, mo
     assert solver.register_sequence(bar, frames[:2], params, threads=np.int64(1)).threads == 1
 
 
-def test_the_budget_reaches_a_grown_urshapes_tracking_and_the_kdtree_queries(bar_frames, monkeypatch):
+def test_the_budget_reaches_a_grown_urshapes_tracking_and_the_kdtree_queries(bar_frames, pools):
     """register_sequence inside a budget (the grown urshape's tracking runs, a caller's thread_budget) keeps it:
     threads=1 starts no pool anywhere, and large KD-tree batches take the budget instead of every core."""
     from solver import spatial
@@ -178,15 +185,6 @@ def test_the_budget_reaches_a_grown_urshapes_tracking_and_the_kdtree_queries(bar
     cut = frames[0].vertices[:, 0] < np.quantile(frames[0].vertices[:, 0], 0.8)
     first = trimesh.Trimesh(frames[0].vertices, frames[0].faces[cut[frames[0].faces].all(axis=1)], process=False)
     first.remove_unreferenced_vertices()
-    pools = []
-    real_pool = parallel.ThreadPoolExecutor
-
-    class CountingPool(real_pool):
-        def __init__(self, max_workers=None, **kw):
-            pools.append(max_workers)
-            super().__init__(max_workers=max_workers, **kw)
-
-    monkeypatch.setattr(parallel, "ThreadPoolExecutor", CountingPool)
     params = {"urshape": True, "refine_iterations": 1, "registration": {"stiffness_stages": 3, "max_iterations": 8}}
     result = solver.register_sequence(None, [first] + frames[1:], params, threads=1)
     assert pools == [] and result.threads == 1
