@@ -4,7 +4,7 @@ Lengths are fractions of the source's bounding-box diagonal, so defaults work at
 """
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, NamedTuple
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -20,16 +20,61 @@ def coerce_params(params, model: type[BaseModel]):
     raise TypeError(f"params must be a {model.__name__}, a dict or None")
 
 
+class Section(NamedTuple):
+    """A titled group of parameter fields, in the order they are declared."""
+
+    name: str
+    title: str
+    fields: tuple[str, ...]
+
+
+def sectioned_schema(sections: tuple[Section, ...]):
+    """A pydantic `json_schema_extra` hook: each property gets `x-section` (its group's name) and the model
+    `x-sections` (name, title and fields of each group), so the schema and the generated docs show the groups
+    while the JSON keys stay flat."""
+    def add_sections(schema: dict) -> None:
+        properties = schema.get("properties", {})
+        for section in sections:
+            for name in section.fields:
+                properties[name]["x-section"] = section.name
+        schema["x-sections"] = [{"name": s.name, "title": s.title, "fields": list(s.fields)} for s in sections]
+    return add_sections
+
+
+REGISTRATION_SECTIONS = (
+    Section("rigid", "Rigid pre-alignment", ("rigid_prealign", "rigid_iterations")),
+    Section("graph", "Deformation graph (the subspace)",
+            ("node_spacing", "node_count", "coarse_levels", "per_point", "per_point_max_points", "blend_neighbors")),
+    Section("matching", "Matching and rejection",
+            ("normal_neighbors", "point_to_plane_weight", "point_to_point_weight", "symmetric_weight",
+             "surface_projection", "max_distance", "max_distance_median_factor", "max_normal_angle",
+             "reject_boundary", "reject_many_to_one", "max_data_points", "max_target_points")),
+    Section("robust", "Robust data term", ("robust_kernel", "robust_scale_start", "robust_scale_end")),
+    Section("model", "Deformation model",
+            ("regularizer", "elastic_rigidity_start", "elastic_rigidity", "arap_robust_strain")),
+    Section("schedule", "Stiffness schedule and landmarks",
+            ("stiffness_start", "stiffness_end", "stiffness_stages", "landmark_weight", "landmark_decay")),
+    Section("global_matching", "Global matching", ("global_matching", "guided_polish_stages")),
+    Section("optimizer", "Optimizer", ("max_iterations", "tolerance", "motion_tolerance")),
+)
+"""RegistrationParams' fields by group; tests check that every field is in exactly one, in declaration order."""
+
+
 class RegistrationParams(BaseModel):
-    """How to deform the source onto the target. Every field has a default that works untuned."""
+    """How to deform the source onto the target. Every field has a default that works untuned.
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    The fields are flat (JSON keys like `node_spacing`) and grouped in REGISTRATION_SECTIONS: rigid pre-alignment,
+    deformation graph, matching and rejection, robust data term, deformation model, stiffness schedule and
+    landmarks, global matching, optimizer.
+    """
 
-    # --- rigid pre-alignment -------------------------------------------------
+    model_config = ConfigDict(extra="forbid", frozen=True, json_schema_extra=sectioned_schema(REGISTRATION_SECTIONS))
+
+    # --- rigid pre-alignment ---------------------------------------------------
     rigid_prealign: bool = Field(True, description="Run rigid ICP (Horn's closed form) before deforming.")
     rigid_iterations: int = Field(30, ge=0, le=500, description="Rigid ICP steps.")
 
-    # --- deformation graph (the subspace) ------------------------------------
+    # --- deformation graph (the subspace) --------------------------------------
     node_spacing: float = Field(
         0.03, gt=0.0, le=1.0,
         description="Distance between deformation-graph nodes, as a fraction of the source diagonal.")
@@ -52,7 +97,7 @@ class RegistrationParams(BaseModel):
     blend_neighbors: int = Field(
         4, ge=1, le=16, description="Nodes blended onto each point (k nearest on the graph).")
 
-    # --- matching --------------------------------------------------------------
+    # --- matching and rejection ------------------------------------------------
     normal_neighbors: int = Field(
         12, ge=3, le=64, description="k of the k-nearest-neighbour plane fits for point-cloud normals.")
     point_to_plane_weight: float = Field(
@@ -75,33 +120,17 @@ class RegistrationParams(BaseModel):
     max_normal_angle: float = Field(
         60.0, gt=0.0, le=180.0, description="Reject matches whose normals differ by more than this angle, in degrees.")
     reject_boundary: bool = Field(True, description="Reject matches that land on the target's boundary.")
-    global_matching: bool = Field(
-        True,
-        description="After the registration, compare it with pose-invariant matches (geodesic distances to "
-                    "reliably matched anchor points); when a part locked onto the wrong target part (a limb "
-                    "that swung past another), register again guided by those matches and keep whichever "
-                    "covers the target clearly better. The check costs ~0.2 s on 10k vertices; a second solve "
-                    "doubles the time. Sequences run it for the template-to-first-frame registration.")
-    guided_polish_stages: int = Field(
-        2, ge=0, le=20,
-        description="After a guided solve (global_matching), run this many of the softest stiffness stages again "
-                    "from its result without the guides (0: keep the guided result as it is). The geodesic guides "
-                    "fix which target part a limb belongs to but are each ~2 % of the diagonal off, and pull the "
-                    "end result. Measured on the benchmark's pairs that take a guided solve (bench/LIMITS.md): "
-                    "gallop 1-4 0.509 -> 0.454 % (84.6 -> 87.2 % of the vertices under 1 %), gallop 6-9 "
-                    "0.329 -> 0.320, cow 2-8 3.78 -> 3.61, at +1-1.5 s; the other cases do not run it. fast() "
-                    "takes 1 (gallop 1-4 1.04 -> 0.95, 6-9 0.91 -> 0.80 at +0.2 s; 2 stages: 1.01 / 0.79).")
     reject_many_to_one: bool = Field(
         True, description="Reject matches whose target point maps back to a distant part of the source.")
     max_data_points: int = Field(
         30000, ge=100, le=10_000_000,
         description="Source points used in the data term during the solve (a deterministic subsample); "
                     "the result covers every point.")
-
     max_target_points: int = Field(
         300_000, ge=1000, le=50_000_000,
         description="A larger target is thinned to this many points (a fixed random subset) before matching.")
 
+    # --- robust data term ------------------------------------------------------
     robust_kernel: Literal["none", "welsch", "geman_mcclure"] = Field(
         "none",
         description="Robust kernel on the data term, by iteratively reweighted least squares: 'none' (least "
@@ -114,7 +143,7 @@ class RegistrationParams(BaseModel):
         0.5, gt=0.0, le=1000.0,
         description="Robust kernel scale in the last stage, in node spacings (never below 2 sample spacings).")
 
-    # --- regularizer and schedule ------------------------------------------------
+    # --- deformation model -----------------------------------------------------
     regularizer: Literal["arap", "elastic", "tps"] = Field(
         "arap",
         description="Deformation model: 'arap' (rotation nodes, as rigid as possible; 6 unknowns per node), "
@@ -139,6 +168,8 @@ class RegistrationParams(BaseModel):
                     "more than this count less, so the deformation concentrates at joints instead of spreading "
                     "over (and sliding along) whole limbs. None: plain least squares (better on a strong uneven "
                     "stretch, like the elastic cow's frames 2 to 8; regularizer='elastic' is better still there).")
+
+    # --- stiffness schedule and landmarks --------------------------------------
     stiffness_start: float = Field(
         10.0, gt=0.0, le=1e8, description="Regularizer weight in the first (stiffest) stage.")
     stiffness_end: float = Field(
@@ -150,11 +181,26 @@ class RegistrationParams(BaseModel):
     landmark_decay: bool = Field(
         True, description="Halve the landmark weight after each stage (landmarks guide, the data decides).")
 
-    # --- optimizer --------------------------------------------------------------
+    # --- global matching -------------------------------------------------------
+    global_matching: bool = Field(
+        True,
+        description="After the registration, compare it with pose-invariant matches (geodesic distances to "
+                    "reliably matched anchor points); when a part locked onto the wrong target part (a limb "
+                    "that swung past another), register again guided by those matches and keep whichever "
+                    "covers the target clearly better. The check is cheap (a fraction of a second on 10k "
+                    "vertices); a guided solve doubles the time. Sequences run it for the template-to-first-frame "
+                    "registration.")
+    guided_polish_stages: int = Field(
+        2, ge=0, le=20,
+        description="After a guided solve (global_matching), run this many of the softest stiffness stages again "
+                    "from its result without the guides (0 to 20; 0 keeps the guided result as it is): the "
+                    "geodesic guides fix which target part a limb belongs to but are each about 2 % of the "
+                    "diagonal off, and pull the end result.")
+
+    # --- optimizer -------------------------------------------------------------
     max_iterations: int = Field(15, ge=1, le=1000, description="Gauss-Newton steps per stage, at most.")
     tolerance: float = Field(
         1e-3, gt=0.0, lt=1.0, description="A stage ends when the relative energy change falls below this.")
-
     motion_tolerance: float = Field(
         1e-3, gt=0.0, lt=1.0,
         description="A stage also ends when no graph node moves farther than this in a step (fraction of the diagonal).")
