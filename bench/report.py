@@ -9,28 +9,12 @@ import json
 import math
 from dataclasses import asdict
 
+from .formatting import number, seconds
 from .runner import RunRecord
+from .scaling import markdown as scaling_markdown
 
 METRIC_COLUMNS = [("mean", "mean %"), ("p95", "p95 %"), ("under_1", "<1% share"), ("under_5", "<5% share"),
                   ("chamfer", "chamfer %"), ("flipped", "flipped %")]
-
-
-def _f(x, digits=2) -> str:
-    if x is None or (isinstance(x, float) and math.isnan(x)):
-        return "-"
-    if isinstance(x, float) and math.isinf(x):
-        return "inf"
-    if isinstance(x, int):
-        return str(x)
-    if abs(x) >= 100:
-        return f"{x:.0f}"
-    return f"{x:.{digits}f}"
-
-
-def _time(x) -> str:
-    if x is None:
-        return "-"
-    return f"{x:.2f}" if x < 10 else f"{x:.1f}" if x < 100 else f"{x:.0f}"
 
 
 def results_table(cases: list[dict], records: list[RunRecord]) -> str:
@@ -44,17 +28,17 @@ def results_table(cases: list[dict], records: list[RunRecord]) -> str:
         if c["landmarks"]:
             size += f", {c['landmarks']} lm"
         start = c.get("initial", {})
-        lines.append("| " + " | ".join([c["name"], size, "(start)"] + [_f(start.get(k)) for k, _ in METRIC_COLUMNS]
+        lines.append("| " + " | ".join([c["name"], size, "(start)"] + [number(start.get(k)) for k, _ in METRIC_COLUMNS]
                                        + ["", "", "", "", ""]) + " |")
         for r in by_case.get(c["name"], []):
             if r.status != "ok":
                 cells = [f"**FAILED**: {r.reason}"] + [""] * (len(METRIC_COLUMNS) - 1)
-                lines.append("| " + " | ".join(["", "", r.method] + cells + [_time(r.wall_s), "", "", "", ""]) + " |")
+                lines.append("| " + " | ".join(["", "", r.method] + cells + [seconds(r.wall_s), "", "", "", ""]) + " |")
                 continue
-            cells = [_f(r.metrics.get(k)) for k, _ in METRIC_COLUMNS]
+            cells = [number(r.metrics.get(k)) for k, _ in METRIC_COLUMNS]
             lines.append("| " + " | ".join(["", "", r.method] + cells
-                                           + [_time(r.wall_s), _time(r.cpu_s), _f(r.load_1min, 1),
-                                              _f(r.peak_rss_mb, 0), _f(r.iterations)]) + " |")
+                                           + [seconds(r.wall_s), seconds(r.cpu_s), number(r.load_1min, 1),
+                                              number(r.peak_rss_mb, 0), number(r.iterations)]) + " |")
     return "\n".join(lines)
 
 
@@ -105,11 +89,11 @@ def ratio_table(cases: list[dict], rat: dict) -> str:
         cells = [c["name"]]
         for o in others:
             v = rat[o]["per_case"].get(c["name"])
-            cells += ["-", "-"] if v is None else [_f(v["time"]), _f(v["mean_error"])]
+            cells += ["-", "-"] if v is None else [number(v["time"]), number(v["mean_error"])]
         lines.append("| " + " | ".join(cells) + " |")
     cells = ["**geometric mean**"]
     for o in others:
-        cells += [_f(rat[o]["geomean_time"]), _f(rat[o]["geomean_error"])]
+        cells += [number(rat[o]["geomean_time"]), number(rat[o]["geomean_error"])]
     lines.append("| " + " | ".join(cells) + " |")
     cells = ["ours faster / more accurate in"]
     for o in others:
@@ -136,8 +120,8 @@ def summary_table(cases: list[dict], records: list[RunRecord]) -> str:
             med = lambda k: _median([r.metrics[k] for r in ok])  # noqa: E731
             worst = max((r.metrics["mean"] for r in ok), default=None)
             lines.append("| " + " | ".join([
-                g, m, str(len(ok)), str(len(rs) - len(ok)), _f(med("mean")), _f(worst), _f(med("p95")),
-                _f(med("under_1")), _time(sum(r.wall_s for r in ok)) if ok else "-"]) + " |")
+                g, m, str(len(ok)), str(len(rs) - len(ok)), number(med("mean")), number(worst), number(med("p95")),
+                number(med("under_1")), seconds(sum(r.wall_s for r in ok)) if ok else "-"]) + " |")
     return "\n".join(lines)
 
 
@@ -154,7 +138,7 @@ def model_table(cases: list[dict], records: list[RunRecord]) -> str:
             if m not in means:
                 cells.append("FAILED" if any(r.case == c["name"] and r.method == m for r in records) else "-")
                 continue
-            cell = f"{_f(means[m])} ({_f(ok[(c['name'], m)].metrics['p95'])})"
+            cell = f"{number(means[m])} ({number(ok[(c['name'], m)].metrics['p95'])})"
             cells.append(f"**{cell}**" if means[m] == best else cell)
         lines.append("| " + " | ".join([c["name"]] + cells) + " |")
     return "\n".join(lines)
@@ -204,8 +188,7 @@ def markdown(run: dict) -> str:
             parts += ["## Deformation models and kernels: mean % (p95 %) per case, best in bold", "",
                       model_table(run["cases"], run["_records"]), ""]
     if run.get("scaling"):
-        from .scaling import markdown as scaling_md
-        parts += [scaling_md(run["scaling"]), ""]
+        parts += [scaling_markdown(run["scaling"]), ""]
     return "\n".join(parts)
 
 

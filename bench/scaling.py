@@ -24,6 +24,7 @@ from scipy.sparse import linalg as splinalg
 from scipy.spatial import cKDTree
 
 from .case import Case, bbox_diagonal
+from .formatting import number, seconds
 from .methods import Options
 from .runner import run_isolated
 from .synthetic import rbf_warp
@@ -146,7 +147,6 @@ def run_scaling(timeout_s: float = 300.0, quick: bool = False, runs=None) -> dic
 
 
 def markdown(study: dict) -> str:
-    from .report import _f, _time
     head = ["source V", "target pts", "status", "total s", "peak MB", "iters", "nodes", "mean err %",
             "corr s/it", "assembly s/it", "solve s/it", "eval s/it", "kd build s", "kd query s",
             "factor splu s", "factor cholespy s", "matrix n"]
@@ -160,9 +160,9 @@ def markdown(study: dict) -> str:
         pi = r.get("per_iteration", {})
         status = "ok" if r["status"] == "ok" else f"**FAILED**: {r['reason']}"
         lines.append("| " + " | ".join([
-            str(r["source_vertices"]), str(r["target_points"]), status, _time(r["wall_s"]), _f(r["peak_rss_mb"], 0),
-            _f(r["iterations"]), _f(r.get("num_nodes")), _f(r.get("mean_error")),
-            _f(pi.get("correspondences"), 3), _f(pi.get("assembly"), 3), _f(pi.get("linear_solve"), 3),
-            _f(pi.get("evaluate"), 3), _f(r.get("kd_build_s"), 3), _f(r.get("kd_query_s"), 3),
-            _f(r.get("factor_splu_s"), 3), _f(r.get("factor_cholespy_s"), 3), _f(r.get("matrix_size"))]) + " |")
+            str(r["source_vertices"]), str(r["target_points"]), status, seconds(r["wall_s"]), number(r["peak_rss_mb"], 0),
+            number(r["iterations"]), number(r.get("num_nodes")), number(r.get("mean_error")),
+            number(pi.get("correspondences"), 3), number(pi.get("assembly"), 3), number(pi.get("linear_solve"), 3),
+            number(pi.get("evaluate"), 3), number(r.get("kd_build_s"), 3), number(r.get("kd_query_s"), 3),
+            number(r.get("factor_splu_s"), 3), number(r.get("factor_cholespy_s"), 3), number(r.get("matrix_size"))]) + " |")
     return "\n".join(lines)
