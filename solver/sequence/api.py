@@ -7,26 +7,18 @@ from functools import partial
 
 import numpy as np
 import trimesh
-from scipy.spatial import cKDTree
 
-from ..correspondence import forward_matches
 from ..energies import total_energy
 from ..errors import InvalidGeometryError, InvalidLandmarksError
 from ..geometry import Surface, as_surface
+from ..global_matching import global_pass
+from ..matching import final_matches
 from ..params import coerce_params
+from ..pipeline import graph_levels, solve_levels
 from ..prealign import rigid_icp
-from ..registration import (
-    _check_landmarks,
-    _global_pass,
-    _graph_levels,
-    _orient_target_like_source,
-    _prepare_source,
-    _scaled,
-    _solve,
-    _Source,
-    solver_frame,
-)
+from ..progress import pair_passes
 from ..reused_factor import StageFactors
+from ..source import check_landmarks, orient_target_like_source, prepare_source, solver_frame
 from .noise import noise_measurable, residual_noise, stiffness_for_noise
 from .parallel import Helper, Prefetch, frame_threads, map_frames, thread_budget
 from .params import SequenceParams
@@ -133,13 +125,12 @@ def _register_sequence(template, frames, params, landmarks, progress, _template_
     lm_index, lm_points = _check_sequence_landmarks(landmarks, len(tpl.vertices), count)
 
     frame = solver_frame(tpl, reg.normal_neighbors)
-    src = _prepare_source(Surface(frame.to(tpl.vertices), tpl.faces), reg.normal_neighbors)
+    src = prepare_source(frame.surface(tpl), reg.normal_neighbors)
 
     cache = TargetCache(params)
 
     def target(i):
-        s = surfaces[i]
-        return cache.prepare(Surface(frame.to(s.vertices), s.faces))
+        return cache.prepare(frame.surface(surfaces[i]))
 
     def lm_of(i):
         if lm_points is None:
@@ -158,19 +149,18 @@ def _register_sequence(template, frames, params, landmarks, progress, _template_
     skip_rigid = (origin is not None or _template_is_frame0) and not surfaces[0].is_mesh
     if reg.rigid_prealign and reg.rigid_iterations > 0 and not skip_rigid:
         rot, trans, _ = rigid_icp(src.points, targets[0], reg.rigid_iterations, lm_of(0), reg.landmark_weight)
-    src = _Source(src.points @ rot.T + trans, src.faces, src.normals @ rot.T, src.boundary, src.spacing)
-    _orient_target_like_source(targets[0], src)
-    graphs = _graph_levels(src, reg)
+    src = src.moved(rot, trans)
+    orient_target_like_source(targets[0], src.points, src.normals)
+    graphs = graph_levels(src, reg)
     first_progress = None
     if progress is not None:
         def first_progress(p):
             progress(SequenceProgress("first", 0, count, p.iteration, p.energy, 0.1 * p.fraction))
-    first = _solve(src, targets[0], graphs, lm_of(0), None, reg,
-                   _scaled(first_progress, 0.0, 0.7 if reg.global_matching else 1.0))
+    local_progress, global_progress = pair_passes(first_progress, reg.global_matching)
+    first = solve_levels(src, targets[0], graphs, lm_of(0), None, reg, local_progress)
     first_global: dict = {}
-    if reg.global_matching:  # the template may be in another pose than frame 0 (issue 2's leg swap)
-        first, first_global = _global_pass(src, targets[0], graphs, lm_of(0), reg, first,
-                                           _scaled(first_progress, 0.7, 0.99))
+    if reg.global_matching:  # the template may be in another pose than frame 0 (legs swapped past each other)
+        first, first_global = global_pass(src, targets[0], graphs, lm_of(0), reg, first, global_progress)
     transforms, first_steps = first.transforms, first.iterations
     graph = graphs[-1]
     clock = _lap(timings, "first_frame", clock)
@@ -237,11 +227,7 @@ def _register_sequence(template, frames, params, landmarks, progress, _template_
     traj_share = trajectory.per_frame_energy(seq)
 
     def frame_result(i, f, tgt) -> FrameResult:
-        deformed = f.apply(src.points, graph.point_nodes, graph.point_weights)
-        normals = f.rotate_normals(src.normals, graph.point_nodes, graph.point_weights)
-        spacing = max(src.spacing, tgt.spacing)
-        final = forward_matches(tgt, np.arange(len(deformed)), deformed, normals, reg, spacing,
-                                cKDTree(deformed) if reg.reject_many_to_one else None)
+        deformed, final = final_matches(src, tgt, graph, f, reg)
         energies = {**term_energies(final_terms[i], f), "trajectory": float(traj_share[i])}
         energies["total"] = float(sum(energies.values()))
         kept = None
@@ -257,9 +243,6 @@ def _register_sequence(template, frames, params, landmarks, progress, _template_
     if progress is not None:
         progress(SequenceProgress("finalize", count - 1, count, 0, history[-1] if history else float("nan"), 1.0))
 
-    rigid = np.eye(4)
-    rigid[:3, :3] = rot
-    rigid[:3, 3] = frame.scale * trans + frame.center - rot @ frame.center
     return SequenceResult(
         frames=results,
         node_trajectories=frame.back(seq.positions()),
@@ -268,7 +251,7 @@ def _register_sequence(template, frames, params, landmarks, progress, _template_
         template_faces=None if tpl.faces is None else tpl.faces.copy(),
         timings=timings,
         energy_history=history,
-        rigid_transform=rigid,
+        rigid_transform=frame.rigid_back(rot, trans),
         template_origin=origin,
         first_frame_global_matching=first_global,
         frame_noise=noise * frame.scale,
@@ -326,7 +309,7 @@ def _track(src, graph, sample, params, upcoming, helper, linear, lm_of, progress
         start = extrapolate(previous, before) if params.extrapolate else previous.copy()
         moved = start.apply(src.points, graph.point_nodes, graph.point_weights)
         moved_n = start.rotate_normals(src.normals, graph.point_nodes, graph.point_weights)
-        _orient_target_like_source(tgt, _Source(moved, src.faces, moved_n, src.boundary, src.spacing))
+        orient_target_like_source(tgt, moved, moved_n)
         priors = causal_priors(previous, before, params)
         fitted, history, steps, last_terms = fit_frame(start, sample, src, tgt, graph, priors, params, lm_of(i), linear,
                                                         previous, helper)
@@ -403,8 +386,8 @@ def _check_sequence_landmarks(landmarks, num_template: int, num_frames: int):
         raise InvalidLandmarksError(f"landmark points must have shape (T={num_frames}, L, 3); got {pts.shape}")
     filled = np.where(np.isnan(pts), 0.0, pts)     # NaN: that landmark absent in that frame; ±inf is an error
     for t in range(num_frames):
-        _check_landmarks((idx, filled[t]), num_template)
-    idx, _ = _check_landmarks((idx, filled[0]), num_template)
+        check_landmarks((idx, filled[t]), num_template)
+    idx, _ = check_landmarks((idx, filled[0]), num_template)
     if idx is None:
         return None, None
     return idx, pts

@@ -46,7 +46,7 @@ import numpy as np
 
 from ..deformation import NodeTransforms
 from ..energies.data import PointPairTerm
-from ..registration import ROBUST_ARAP_MAX_STIFFNESS
+from ..pipeline import ROBUST_ARAP_MAX_STIFFNESS
 
 NOISE_CLEAN = 0.0014
 """σ (fraction of the diagonal) up to which frames count as clean (λ = λ_0): sampling and curvature alone leave

@@ -23,9 +23,9 @@ import numpy as np
 
 from ..deformation import DOF
 from ..energies.arap import arap_edge_mismatch
-from ..registration import ROBUST_ARAP_MAX_STIFFNESS
-from ..robust import arap_edge_weights
 from ..gauss_newton import LMState
+from ..pipeline import ROBUST_ARAP_MAX_STIFFNESS
+from ..robust import arap_edge_weights
 from .joint import JointPreconditioner, joint_lm_step
 from .parallel import map_frames
 from .tracking import DEFORMATIONS_KEPT, frame_terms
@@ -76,7 +76,7 @@ def refine(seq: SequenceTransforms, samples, src, targets, graph, params, landma
 def robust_edge_weights(transforms, graph, params) -> np.ndarray | None:
     """A frame's template-ARAP edge weights for one refinement pass (None: least squares): with
     params.refine_robust_arap and registration.arap_robust_strain set, and a frame stiffness of at most
-    registration.ROBUST_ARAP_MAX_STIFFNESS (as the pair registration's soft stages), the pair registration's robust ARAP
+    pipeline.ROBUST_ARAP_MAX_STIFFNESS (as the pair registration's soft stages), the pair registration's robust ARAP
     (solver.robust.arap_edge_weights: Cauchy IRLS on the edge mismatches at the pass's start, σ = strain x node
     spacing, mean 1), so a bend concentrates at the few edges of a joint instead of spreading (and sliding the
     surface) over all edges near it."""

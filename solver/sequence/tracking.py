@@ -9,7 +9,7 @@ and takes a few deformable-ICP steps on a short stiff-to-soft schedule (tracking
 factor 10 apart, ending at the frame stiffness; measured: one soft stage slides off on a bar bent
 0.16 rad per frame), optionally with the causal half of the trajectory energy pulling towards the prediction,
 and with part of the ARAP weight against frame t-1's pose (pose_arap.py). The linear systems of all these
-steps are solved by CG on one reused Cholesky factor (factor.py).
+steps are solved by CG on one reused Cholesky factor (solver/reused_factor.py).
 """
 from __future__ import annotations
 
@@ -22,12 +22,12 @@ from ..deformation import NodeTransforms
 from ..energies import ArapTerm, PointPairTerm, normal_equations_all, normal_operator_all
 from ..gauss_newton import LMState, lm_step
 from ..graph import DeformationGraph
-from ..registration import _data_term, _landmark_term, _match, _Source
+from ..matching import data_term, landmark_term, match
+from ..source import PreparedSource
 from ..target import PreparedTarget, prepare_target, thin
 from .arap_pattern import ArapPattern, PatternArapTerm, PatternPoseArapTerm, PatternSum
 from .params import SequenceParams
 from .trajectory import TranslationPriorTerm
-
 
 DEFORMATIONS_KEPT = 4
 """DataSample.deformation keeps the deformed sample at this many transforms by default (the most recently used):
@@ -43,7 +43,7 @@ class DataSample:
     """The template points that take part in the data terms (a fixed subsample), with their blend nodes, and the
     graph's ARAP pattern (arap_pattern.ArapPattern) for the regularizers of every frame."""
 
-    def __init__(self, src: _Source, graph: DeformationGraph, count: int):
+    def __init__(self, src: PreparedSource, graph: DeformationGraph, count: int):
         idx = thin(len(src.points), count)
         self.index = idx
         self.rest = src.points[idx]
@@ -95,7 +95,7 @@ class DataSample:
             del self._deformations[next(iter(self._deformations))]
 
 
-def frame_terms(transforms: NodeTransforms, sample: DataSample, src: _Source, tgt: PreparedTarget,
+def frame_terms(transforms: NodeTransforms, sample: DataSample, src: PreparedSource, tgt: PreparedTarget,
                 graph: DeformationGraph, params: SequenceParams, landmarks=None, stiffness: float | None = None,
                 reference: NodeTransforms | None = None, helper=None, edge_weights: np.ndarray | None = None) -> list:
     """Data (fresh correspondences at `transforms`), ARAP (at `stiffness`, default the frame stiffness) and
@@ -107,19 +107,20 @@ def frame_terms(transforms: NodeTransforms, sample: DataSample, src: _Source, tg
     reg = params.registration
     target_sample = tgt.usable_index[thin(len(tgt.usable_index), params.tracking_data_points)]
     spacing = max(src.spacing, tgt.spacing)
-    matches, pair_weight = _match(transforms, sample.rest, sample.normals, sample.nodes_of, sample.weights_of,
-                                  sample.boundary, tgt, target_sample, reg, spacing,
-                                  moved=sample.deformation(transforms)[1], helper=helper)
+    matches, pair_weight = match(transforms, sample.rest, sample.normals, sample.nodes_of, sample.weights_of,
+                                 sample.boundary, tgt, target_sample, reg, spacing,
+                                 moved=sample.deformation(transforms)[1], helper=helper)
     weight = params.frame_stiffness() if stiffness is None else stiffness
     share = params.pose_stiffness_share if reference is not None else 0.0
-    data = _data_term(matches, pair_weight, sample.rest, sample.nodes_of, sample.weights_of, graph.num_nodes, reg)
+    data = data_term(matches, pair_weight, sample.rest, sample.nodes_of, sample.weights_of, graph.num_nodes,
+                     reg.point_to_plane_weight, reg.point_to_point_weight)
     data.shared_deformation = sample.deformation
     terms = [data]
     if share < 1.0:
         terms.append(PatternArapTerm(graph.edges, (1.0 - share) * weight, graph.spacing, graph.num_nodes, sample.arap,
                                      edge_weights))
     if landmarks is not None and reg.landmark_weight > 0:
-        terms.append(_landmark_term(landmarks, src, graph, reg.landmark_weight))
+        terms.append(landmark_term(landmarks, src, graph, reg.landmark_weight))
     if share > 0.0:
         terms.append(PatternPoseArapTerm(graph.edges, share * weight, graph.spacing, graph.num_nodes, reference,
                                          sample.arap))
@@ -196,7 +197,7 @@ def causal_priors(previous: NodeTransforms, before: NodeTransforms | None, param
     return terms
 
 
-def fit_frame(transforms: NodeTransforms, sample: DataSample, src: _Source, tgt: PreparedTarget,
+def fit_frame(transforms: NodeTransforms, sample: DataSample, src: PreparedSource, tgt: PreparedTarget,
               graph: DeformationGraph, priors: list, params: SequenceParams, landmarks=None, solve=None,
               reference: NodeTransforms | None = None, helper=None):
     """A few deformable-ICP steps on one frame from `transforms`, per stage of the short tracking schedule.

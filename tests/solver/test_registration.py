@@ -120,7 +120,7 @@ def test_point_cloud_source_and_array_inputs(source):
 def test_gross_outliers_in_a_point_cloud_source_do_not_resize_the_solve(source):
     """Three points 30 diagonals away: the solver units come from the inliers (solver_frame), so the graph keeps
     its nodes and the registration its accuracy (before: 4 nodes instead of 273, 3.2 % mean error against 0.09)."""
-    from solver.registration import solver_frame
+    from solver.source import solver_frame
     truth = bend(source.vertices)
     diag = np.linalg.norm(np.ptp(source.vertices, axis=0))
     far = source.vertices.mean(0) + np.array([[30.0, 0, 0], [30.0, 1, 0], [30.0, 0, 1]]) * diag
