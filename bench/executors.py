@@ -148,7 +148,7 @@ def solve_alone(mode: str = "none") -> tuple[float, float]:
     import numpy as np
 
     import solver
-    from service.worker import ProgressReporter
+    from service.jobs.worker import ProgressReporter
 
     mesh = sphere(3)
     source = solver.Surface(np.asarray(mesh.vertices), np.asarray(mesh.faces))
@@ -161,7 +161,7 @@ def solve_alone(mode: str = "none") -> tuple[float, float]:
         if mode == "channel":
             from distributed import get_worker
 
-            from service.executors.dask_cluster import DaskChannel
+            from service.jobs.executors.dask_cluster import DaskChannel
             progress = ProgressReporter(DaskChannel("0" * 32, get_worker().get_current_task()), 0.2)
         t0, c0 = time.perf_counter(), time.process_time()
         solver.register(source, target, params=params, progress=progress)

@@ -41,7 +41,7 @@ from typing import Any, BinaryIO, Literal
 
 import httpx
 
-from .records import JobStatus
+from .jobs.records import JobStatus
 
 TERMINAL = tuple(s.value for s in JobStatus if s.is_terminal)
 ResultKind = Literal["glb", "json"]

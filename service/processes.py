@@ -12,7 +12,7 @@ import threading
 import time
 from concurrent.futures import ProcessPoolExecutor
 
-PRELOAD = ["solver", "service.worker", "service.ingest", "service.executors.local"]
+PRELOAD = ["solver", "service.jobs.worker", "service.files.ingest", "service.jobs.executors.local"]
 
 
 def mp_context() -> multiprocessing.context.BaseContext:

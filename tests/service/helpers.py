@@ -112,7 +112,7 @@ class Server:
 def run_app(tmp_path: Path, scenario: Callable[[httpx.AsyncClient], Awaitable[None]], **settings) -> None:
     """Run `scenario(client)` against the app in this process (its lifespan running, httpx's ASGI
     transport), so a test can patch a seam inside the service. Settings: 1 worker, no keys, plus `settings`."""
-    from service.app import create_app
+    from service.api.app import create_app
     from service.settings import Settings
 
     async def main() -> None:

@@ -84,7 +84,7 @@ def test_register_sequence_command(tmp_path):
     import numpy as np
     import trimesh
 
-    from service.demo import bend, bumpy_bar
+    from service.cli.demo import bend, bumpy_bar
 
     bar = bumpy_bar(2)
     paths = []
@@ -104,7 +104,7 @@ def test_register_sequence_command(tmp_path):
     assert set(result) == {"template", "frames", "node_trajectories", "node_rest", "metrics"}
     np.testing.assert_allclose(result["template"]["vertices"], bend(np.asarray(bar.vertices), 50.0), atol=1e-6)
     assert np.asarray(result["node_rest"]).shape == np.asarray(result["node_trajectories"]).shape[1:]
-    from service.gltf_animation import accessor_array, read_glb
+    from service.exports.gltf_animation import accessor_array, read_glb
     gltf, blob = read_glb(glb.read_bytes())
     assert len(gltf["meshes"][0]["primitives"][0]["targets"]) == 3
     times = accessor_array(gltf, blob, gltf["animations"][0]["samplers"][0]["input"])
@@ -123,7 +123,7 @@ def test_submit_sequence_waits_and_downloads_the_animation(make_server, tmp_path
     (a morph target per frame) and the per-frame JSON downloaded."""
     import trimesh
 
-    from service.gltf_animation import read_glb
+    from service.exports.gltf_animation import read_glb
 
     server = make_server(DEFORMREG_WORKERS=1)
     template = sphere(2)

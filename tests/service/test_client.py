@@ -9,7 +9,7 @@ import pytest
 import trimesh
 
 from service import client as sc
-from service.records import JobStatus
+from service.jobs.records import JobStatus
 
 from .helpers import ENDLESS, FAST, load_glb, ply_bytes, sphere, squashed
 

@@ -256,7 +256,7 @@ def test_a_job_that_ignores_its_timeout_gets_its_dask_worker_restarted(cluster, 
 def test_sequence_job_on_dask(cluster, dask_server):
     """A sequence job (template + frames) runs on the cluster the same way: progress in frames, the frames'
     ground truth met, the animated GLB's morph targets equal to the per-frame result."""
-    from service.gltf_animation import accessor_array, read_glb
+    from service.exports.gltf_animation import accessor_array, read_glb
 
     from .test_sequence_jobs import SEQ_FAST, _poll, _pose, _upload
 

@@ -1,4 +1,4 @@
-"""The animated GLB of sequence jobs (service.gltf_animation): the frames come back exactly from the
+"""The animated GLB of sequence jobs (service.exports.gltf_animation): the frames come back exactly from the
 morph targets, the animation keys one frame per 1/frame_rate s, and the Khronos glTF-Validator
 (npm `gltf-validator`, pinned in tests/gltf_validator/) reports no errors and no warnings.
 
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from service.gltf_animation import accessor_array, animated_glb_bytes, read_glb
+from service.exports.gltf_animation import accessor_array, animated_glb_bytes, read_glb
 
 from .helpers import REPO, load_glb, node_project, sphere
 

@@ -1,6 +1,6 @@
 """Hostile files: every parser, fed any bytes, gives a valid geometry or a typed error; never a crash or a hang.
 
-The contract of service.ingest.ingest (what the upload path runs in its parser process): it
+The contract of service.files.ingest.ingest (what the upload path runs in its parser process): it
 returns a GeometryInfo whose .npz reloads with the same counts, or raises
 solver.InvalidGeometryError (an UnsupportedFormatError included). Anything else would be a 500.
 
@@ -28,7 +28,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import solver
-from service.ingest import ingest, load_stored
+from service.files.ingest import ingest, load_stored
 
 from .helpers import PROBLEM_JSON, child_env, upload
 
@@ -258,7 +258,7 @@ def test_allocation_bombs_are_refused_before_allocating(tmp_path):
         import resource, sys, time
         resource.setrlimit(resource.RLIMIT_AS, (1536 << 20, 1536 << 20))
         import solver
-        from service.ingest import ingest
+        from service.files.ingest import ingest
         before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         for path, file_type in {[(str(tmp_path / f"{len(n)}-{ft}"), ft) for n, (ft, _) in BOMBS.items()]!r}:
             try:

@@ -6,7 +6,7 @@ import time
 
 import httpx
 
-from service.store import JobStore
+from service.jobs.store import JobStore
 
 from .helpers import (ENDLESS, FAST, long_pair, ply_bytes, run_app, sphere, squashed, submit, upload, upload_pair,
                       wait_for)

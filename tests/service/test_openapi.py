@@ -5,7 +5,7 @@ from pathlib import Path
 
 import httpx
 
-from service.openapi_spec import DEFAULT_PATH, openapi_text
+from service.api.openapi_spec import DEFAULT_PATH, openapi_text
 
 REPO = Path(__file__).resolve().parents[2]
 

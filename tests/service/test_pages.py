@@ -10,7 +10,7 @@ from html.parser import HTMLParser
 import numpy as np
 import pytest
 
-from service import preview
+from service.exports import preview
 
 from .helpers import ENDLESS, FAST, PROBLEM_JSON, REPO, load_glb, sphere, submit, upload_pair, wait_for
 
@@ -164,7 +164,7 @@ def test_large_assets_are_sent_compressed(shared_server, url):
 
 
 def test_viewer_and_preview_share_one_colour_scale():
-    """viewer/src/colormap.js and service/preview.py keep the same stops, grey for rejected matches."""
+    """viewer/src/colormap.js and service/exports/preview.py keep the same stops, grey for rejected matches."""
     js = (REPO / "viewer" / "src" / "colormap.js").read_text()
     stops = re.search(r"export const STOPS = \[(.*?)\];", js, re.S).group(1)
     rows = [[float(x) for x in row.split(",")] for row in re.findall(r"\[([^\[\]]+)\]", stops)]

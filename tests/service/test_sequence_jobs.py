@@ -9,7 +9,7 @@ import time
 import numpy as np
 import trimesh
 
-from service.gltf_animation import accessor_array, read_glb
+from service.exports.gltf_animation import accessor_array, read_glb
 from solver.sequence import parallel
 
 from .helpers import ENDLESS, PROBLEM_JSON, ply_bytes, sphere, upload

@@ -13,9 +13,9 @@ import sqlite3
 import httpx
 import pytest
 
-from service import uploads
+from service.files import uploads
+from service.jobs.store import JobStore
 from service.settings import Settings
-from service.store import JobStore
 
 from .helpers import FAST, PROBLEM_JSON, ply_bytes, run_app, sphere
 
@@ -102,11 +102,11 @@ def test_results_that_cannot_be_written_fail_the_job_clearly(tmp_path, monkeypat
     not as a solver error, and the runner carries on."""
     from types import SimpleNamespace
 
-    from service import results
-    from service.layout import DataLayout
-    from service.records import GeometryRecord, JobStatus
-    from service.runner import Runner
-    from service.worker import JobOutput
+    from service.files.layout import DataLayout
+    from service.jobs import results
+    from service.jobs.records import GeometryRecord, JobStatus
+    from service.jobs.runner import Runner
+    from service.jobs.worker import JobOutput
 
     layout = DataLayout(tmp_path / "data")
     layout.create()
@@ -131,7 +131,7 @@ def test_results_that_cannot_be_written_fail_the_job_clearly(tmp_path, monkeypat
 
 
 def test_readyz_is_503_when_the_data_directory_cannot_be_written(tmp_path, monkeypatch):
-    from service.routes import health
+    from service.api.routes import health
 
     async def scenario(client: httpx.AsyncClient) -> None:
         assert (await client.get("/readyz")).status_code == 200
@@ -151,7 +151,7 @@ def test_readyz_is_503_when_the_data_directory_cannot_be_written(tmp_path, monke
 def test_a_job_whose_outcome_could_not_be_stored_is_queued_again(tmp_path, monkeypatch):
     """The store refuses the write of a job's outcome (disk full): the job is not left 'running' forever;
     the dispatcher's reconcile queues it again, and once the store takes writes it succeeds."""
-    from service import runner as runner_module
+    from service.jobs import runner as runner_module
 
     monkeypatch.setattr(runner_module, "RECONCILE_S", 0.2)
     real_finish = JobStore.finish

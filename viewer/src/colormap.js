@@ -1,5 +1,5 @@
 // The residual colour scale (viridis, 11 stops), shared with the server's preview.png
-// (service/preview.py keeps the same stops). t in [0, 1] -> [r, g, b] in [0, 1].
+// (service/exports/preview.py keeps the same stops). t in [0, 1] -> [r, g, b] in [0, 1].
 
 export const STOPS = [
   [0.267, 0.005, 0.329], [0.283, 0.141, 0.458], [0.254, 0.265, 0.530], [0.207, 0.372, 0.553],

@@ -1,6 +1,7 @@
-// A minimal reader for the GLB files this service writes (service/export.py, service/gltf_animation.py):
-// one mesh with one primitive, float32 POSITION, optional indices; mode 4 (triangles) or 0 (points);
-// for sequence results one morph target per frame. Node transforms are not applied: the service writes none.
+// A minimal reader for the GLB files this service writes (service/exports/export.py,
+// service/exports/gltf_animation.py): one mesh with one primitive, float32 POSITION, optional indices;
+// mode 4 (triangles) or 0 (points); for sequence results one morph target per frame. Node transforms
+// are not applied: the service writes none.
 
 const GLB_MAGIC = 0x46546c67; // "glTF"
 const CHUNK_JSON = 0x4e4f534a;

@@ -18,8 +18,8 @@ from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import Any
 
+from ...processes import child_init, kill, mp_context, shutdown_pool
 from .. import worker
-from ..processes import child_init, kill, mp_context, shutdown_pool
 from ..records import StopReason
 from ..store import JobStore
 from .base import Executor, JobChannel, JobHandle, WorkerLost

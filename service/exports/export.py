@@ -1,5 +1,5 @@
 """Result writers: the deformed source as binary glTF, and the result JSON; for a sequence job the
-animated GLB (service.gltf_animation) and the per-frame JSON.
+animated GLB (service.exports.gltf_animation) and the per-frame JSON.
 
 The GLB keeps the source's vertex count and order exactly: one primitive, no merging,
 no reordering (trimesh with process=False); triangles when the source had faces, a glTF
@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import trimesh
 
-from .atomic import atomic_write_bytes
+from ..files.atomic import atomic_write_bytes
 from .gltf_animation import animated_glb_bytes
 
 

@@ -8,14 +8,14 @@ from fastapi import APIRouter, Request, Response
 
 import solver
 
+from ...files.ingest import choose_format
+from ...files.layout import new_id
+from ...files.uploads import FILE_FIELD, UploadError, receive_file
+from ...jobs.records import GeometryRecord
+from ...jobs.store import GeometryInUse
 from ..deps import GeometryDep, OwnerDep, ServicesDep
-from ..ingest import choose_format
-from ..layout import new_id
 from ..problems import ProblemError
-from ..records import GeometryRecord
 from ..schemas import GeometryOut, Problem
-from ..store import GeometryInUse
-from ..uploads import FILE_FIELD, UploadError, receive_file
 
 router = APIRouter(prefix="/geometries", tags=["geometries"])
 

@@ -15,7 +15,8 @@ from typing import Annotated
 
 from fastapi import APIRouter, Query, Request, Response
 
-from .. import export, ingest, preview
+from ...exports import export, preview
+from ...files import ingest
 from ..deps import GeometryDep, JobDep, ServicesDep
 from ..problems import ProblemError
 from ..schemas import Problem

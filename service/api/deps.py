@@ -12,13 +12,13 @@ from typing import Annotated
 from fastapi import Depends, Path, Request, Security
 from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
 
-from .layout import DataLayout, is_id
-from .parser_pool import ParserPool
+from ..files.layout import DataLayout, is_id
+from ..files.parser_pool import ParserPool
+from ..jobs.records import GeometryRecord, JobRecord
+from ..jobs.runner import Runner
+from ..jobs.store import JobStore
+from ..settings import Settings, hash_api_key
 from .problems import ProblemError, not_found
-from .records import GeometryRecord, JobRecord
-from .runner import Runner
-from .settings import Settings, hash_api_key
-from .store import JobStore
 
 
 @dataclass(frozen=True)

@@ -9,12 +9,12 @@ from typing import Annotated
 from fastapi import APIRouter, Header, Query, Request, Response
 from fastapi.responses import StreamingResponse
 
+from ...files.layout import new_id
+from ...jobs.records import JobStatus, StopReason
+from ...jobs.store import GeometryGone, IdempotencyConflict, QueueFull, TooManyJobs
 from ..deps import JobDep, OwnerDep, ServicesDep
-from ..layout import new_id
 from ..problems import ProblemError
-from ..records import JobStatus, StopReason
 from ..schemas import JobCreate, JobList, JobOut, Problem
-from ..store import GeometryGone, IdempotencyConflict, QueueFull, TooManyJobs
 from ..validation import checked_landmarks, existing
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])

@@ -6,8 +6,8 @@
 """
 from __future__ import annotations
 
-from ..layout import DataLayout
-from ..settings import Settings
+from ...files.layout import DataLayout
+from ...settings import Settings
 from ..store import JobStore
 from .base import Executor, JobChannel, JobHandle, WorkerLost
 

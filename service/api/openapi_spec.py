@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import json
 
+from ..settings import Settings
 from .app import create_app
-from .settings import Settings
 
 DEFAULT_PATH = "openapi/openapi.json"
 

@@ -1,6 +1,6 @@
 """DEFORMREG_EXECUTOR=dask://HOST:PORT: jobs run on the workers of a Dask distributed cluster.
 
-The same job function as the local executor (service.worker.run_job) is submitted as a Dask task; its
+The same job function as the local executor (service.jobs.worker.run_job) is submitted as a Dask task; its
 inputs travel in the task by value and its outputs come back as its return value, which the runner writes
 into the data directory. The worker cannot reach the service's SQLite store, so the job's channel
 (DaskChannel) goes through Dask:
@@ -125,7 +125,7 @@ class WarmUp(WorkerPlugin):
     name = "deformreg-warm-up"
 
     def setup(self, worker) -> None:
-        import service.worker  # noqa: F401  (imports solver)
+        import service.jobs.worker  # noqa: F401  (imports solver)
 
 
 # ---------------------------------------------------------------------------- in the service

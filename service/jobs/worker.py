@@ -19,9 +19,9 @@ import numpy as np
 
 import solver
 
-from . import export
+from ..exports import export
+from ..files.ingest import load_stored
 from .executors.base import JobChannel
-from .ingest import load_stored
 from .records import StopReason
 
 

@@ -13,10 +13,10 @@ from typing import Annotated
 
 from fastapi import APIRouter, Header, Query, Request, Response
 
+from ...files.layout import new_id
+from ...jobs.records import JobStatus
 from ..deps import OwnerDep, SequenceJobDep, ServicesDep
-from ..layout import new_id
 from ..problems import ProblemError
-from ..records import JobStatus
 from ..schemas import Problem, SequenceJobCreate, SequenceJobList, SequenceJobOut
 from ..validation import checked_sequence_landmarks, existing
 from .jobs import list_page, queue_job, result_response, stop_job

@@ -147,7 +147,7 @@ def _register(source, target, params, landmarks):
 
 
 def _write_results(result, faces, glb: Path, json_path: Path) -> None:
-    from . import export
+    from ..exports import export
 
     export.write_glb(glb, result.vertices, faces)
     export.write_result_json(json_path, result.vertices, result.target_points, result.weights, result.metrics())
@@ -192,14 +192,14 @@ def _num(value: float | None) -> str:
 def _cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
-    from .app import create_app
-    from .settings import Settings
+    from ..api.app import create_app
+    from ..settings import Settings
 
     try:
         settings = Settings()
     except ValidationError as exc:
         return _fail(f"invalid DEFORMREG_* settings:\n{exc}", EXIT_USAGE)
-    from .logs import configure
+    from ..logs import configure
 
     configure(settings.log_format, args.log_level)
     json_logs = {"log_config": None} if settings.log_format == "json" else {}  # uvicorn's lines as JSON too
@@ -211,7 +211,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 def _cmd_submit(args: argparse.Namespace) -> int:
     import solver
 
-    from .client import Client, ServiceError
+    from ..client import Client, ServiceError
     from .terminal import ProgressLine
 
     if args.sequence:
@@ -287,7 +287,7 @@ def _landmarks_body(path: str, target_path: str) -> dict[str, Any]:
 
 # ----------------------------------------------------------------------- openapi
 def _cmd_openapi(args: argparse.Namespace) -> int:
-    from .openapi_spec import openapi_text
+    from ..api.openapi_spec import openapi_text
 
     out = Path(args.output)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -1,7 +1,7 @@
 """The app factory. `create_app(settings)` builds the FastAPI app; its lifespan opens the data
 directory, the store, the upload parser pool and the runner, and closes them in reverse order.
 
-    uvicorn --factory service.app:create_app      (settings from DEFORMREG_* variables)
+    uvicorn --factory service.api.app:create_app      (settings from DEFORMREG_* variables)
 """
 from __future__ import annotations
 
@@ -14,16 +14,16 @@ from importlib.metadata import PackageNotFoundError, version
 
 from fastapi import Depends, FastAPI
 
+from ..files.layout import DataLayout
+from ..files.parser_pool import ParserPool
+from ..jobs.runner import Runner
+from ..jobs.store import JobStore
+from ..processes import start_forkserver
+from ..settings import Settings
 from . import problems
 from .body_limit import BodyLimitMiddleware
 from .deps import Services, require_api_key
-from .layout import DataLayout
-from .parser_pool import ParserPool
-from .processes import start_forkserver
 from .routes import docs, files, geometries, health, jobs, sequences, viewer
-from .runner import Runner
-from .settings import Settings
-from .store import JobStore
 
 log = logging.getLogger("deformreg")
 

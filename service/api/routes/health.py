@@ -8,10 +8,10 @@ import tempfile
 from fastapi import APIRouter
 from fastapi.responses import PlainTextResponse
 
-from .. import metrics
+from ... import metrics
+from ...jobs.records import JobStatus
 from ..deps import ServicesDep
 from ..problems import ProblemError
-from ..records import JobStatus
 from ..schemas import Health, Problem, Ready
 
 router = APIRouter(tags=["health"])

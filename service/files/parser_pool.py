@@ -14,8 +14,8 @@ from pathlib import Path
 
 import solver
 
+from ..processes import child_init, mp_context, shutdown_pool
 from . import ingest
-from .processes import child_init, mp_context, shutdown_pool
 
 
 class ParserPool:

@@ -10,8 +10,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from solver import RegistrationParams, SequenceParams
 from solver.geometry import MAX_COORDINATE
 
-from .gltf_animation import MAX_FRAME_RATE, MIN_FRAME_RATE
-from .records import GeometryRecord, JobRecord, JobStatus
+from ..exports.gltf_animation import MAX_FRAME_RATE, MIN_FRAME_RATE
+from ..jobs.records import GeometryRecord, JobRecord, JobStatus
 
 
 class _Request(BaseModel):

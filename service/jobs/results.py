@@ -1,14 +1,14 @@
 """A finished job's result files, written into the data directory by the service (whatever ran the job).
 
-The job function returns the files as bytes (service.worker.JobOutput.files); here each one is written
-atomically (temp file, fsync, rename: see service.atomic) to DATA_DIR/jobs/<id>/result.<kind>.
+The job function returns the files as bytes (service.jobs.worker.JobOutput.files); here each one is written
+atomically (temp file, fsync, rename: see service.files.atomic) to DATA_DIR/jobs/<id>/result.<kind>.
 """
 from __future__ import annotations
 
 from pathlib import Path
 
-from .atomic import atomic_write_bytes
-from .layout import DataLayout
+from ..files.atomic import atomic_write_bytes
+from ..files.layout import DataLayout
 
 
 def write_results(layout: DataLayout, job_id: str, files: dict[str, bytes]) -> tuple[dict[str, str], int]:
@@ -19,7 +19,7 @@ def write_results(layout: DataLayout, job_id: str, files: dict[str, bytes]) -> t
 
 
 def remove_stale_temp_files(job_dir: Path) -> None:
-    """Temp files of an earlier write of this job's results that died midway (see service.atomic)."""
+    """Temp files of an earlier write of this job's results that died midway (see service.files.atomic)."""
     if job_dir.is_dir():
         for stale in job_dir.glob(".result.*.tmp"):
             stale.unlink(missing_ok=True)

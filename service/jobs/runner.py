@@ -1,6 +1,6 @@
 """The runner: a dispatcher that hands queued jobs to an executor and records what happened.
 
-Where jobs run is the executor's business (service/executors/: `local` solver processes, or a Dask
+Where jobs run is the executor's business (service/jobs/executors/: `local` solver processes, or a Dask
 cluster, chosen by DEFORMREG_EXECUTOR); the runner only submits `worker.run_job(spec, channel)`, awaits the
 handle, writes the returned result files atomically into the data directory, and maps outcomes and
 exceptions to job states:
@@ -22,15 +22,15 @@ from dataclasses import dataclass, field
 
 import solver
 
+from ..api.schemas import as_submitted
+from ..files.layout import DataLayout
+from ..files.storage_errors import classify
+from ..metrics import Histogram
+from ..settings import Settings
 from . import worker
 from .executors import Executor, JobHandle, WorkerLost, make_executor
-from .layout import DataLayout
-from .metrics import Histogram
 from .records import JobError, JobRecord, JobStatus, StopReason
 from .results import write_results
-from .schemas import as_submitted
-from .settings import Settings
-from .storage_errors import classify
 from .store import JobStore
 
 log = logging.getLogger("deformreg.runner")

@@ -6,7 +6,7 @@
 
 Frames are registered in the order given (sort your file names). Without --template the first frame is
 the template (or, with --urshape, an urshape built from all frames). OUT.json is the service's result.json
-(service.export.sequence_json_bytes): the template (and an urshape's origin of every point), per frame the
+(service.exports.export.sequence_json_bytes): the template (and an urshape's origin of every point), per frame the
 deformed template vertices (template order), the correspondences (target points, weights) and the metrics,
 plus the node trajectories; --glb writes the animated GLB (a morph target per frame), --npz the arrays
 compactly.
@@ -41,7 +41,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 def _bad_frame_rate(rate: float) -> bool:
     """Whether --frame-rate is outside the GLB animation's range (said on stderr)."""
-    from .gltf_animation import MAX_FRAME_RATE, MIN_FRAME_RATE
+    from ..exports.gltf_animation import MAX_FRAME_RATE, MIN_FRAME_RATE
     if MIN_FRAME_RATE <= rate <= MAX_FRAME_RATE:
         return False
     print(f"deformreg: --frame-rate must be in [{MIN_FRAME_RATE:g}, {MAX_FRAME_RATE:g}]", file=sys.stderr)
@@ -67,8 +67,8 @@ def run(args: argparse.Namespace) -> int:
     import solver
     from solver import DeformregError
 
-    from .export import json_safe, sequence_json_bytes
-    from .gltf_animation import animated_glb_bytes
+    from ..exports.export import json_safe, sequence_json_bytes
+    from ..exports.gltf_animation import animated_glb_bytes
 
     if args.urshape and args.template:
         print("deformreg: --urshape builds the template from the frames: drop --template or --urshape",
@@ -141,7 +141,7 @@ def run(args: argparse.Namespace) -> int:
 
 def submit(args: argparse.Namespace) -> int:
     """`deformreg submit --sequence FRAME ... [--template T] [--urshape] [--wait]`: a sequence job on a server."""
-    from .client import Client, ServiceError
+    from ..client import Client, ServiceError
     from .terminal import ProgressLine
 
     try:

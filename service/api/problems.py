@@ -16,7 +16,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from .storage_errors import classify
+from ..files.storage_errors import classify
 
 PROBLEM_JSON = "application/problem+json"
 log = logging.getLogger("deformreg.http")

@@ -10,11 +10,11 @@ from fastapi import APIRouter, FastAPI
 from fastapi.responses import HTMLResponse
 from fastapi.staticfiles import StaticFiles
 
-from ..layout import is_id
+from ...files.layout import is_id
 from ..problems import not_found
 from . import assets
 
-VIEWER_DIR = Path(__file__).resolve().parent.parent / "static" / "viewer"
+VIEWER_DIR = Path(__file__).resolve().parents[2] / "static" / "viewer"
 VIEWER_ASSETS = "/static/viewer"
 SECURITY_HEADERS = {
     # the page may talk to this origin only: no CDN, and a pasted key cannot be sent elsewhere

@@ -3,8 +3,8 @@ from __future__ import annotations
 
 from typing import Any
 
+from ..jobs.records import GeometryRecord
 from .problems import ProblemError
-from .records import GeometryRecord
 from .schemas import LandmarksIn, SequenceLandmarksIn
 
 

@@ -1,0 +1,11 @@
+"""The HTTP API: the FastAPI app and what its routes share.
+
+    app.py           create_app(settings): the ASGI app; its lifespan owns the store, the parser pool, the runner
+    deps.py          Annotated dependencies (services, API key -> owner, valid ids of the caller's own rows)
+    schemas.py       request and response bodies (pydantic)
+    validation.py    checks of a job request against the stored geometries
+    problems.py      every error as application/problem+json
+    body_limit.py    the cap on JSON request bodies
+    openapi_spec.py  the OpenAPI document as committed in openapi/openapi.json
+    routes/          one router per resource
+"""

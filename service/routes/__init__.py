@@ -1,1 +1,0 @@
-"""One router per resource: health, geometries, jobs (and their results)."""
