@@ -37,8 +37,8 @@ JOB = {**FAST, "max_iterations": 8}
 ROUND_TRIPS = 10
 SOLVES = 10
 LAPS = ("prepare", "rigid", "graph", "deform", "finalize")
-"""The consecutive laps of solver.register's metrics.timings (solver/registration.py, _lap): together, the
-whole solve; the other keys are parts of "deform"."""
+"""The consecutive stages of solver.register's metrics.timings (solver/registration.py, Timings.stage):
+together, the whole solve; the other keys are parts of "deform"."""
 
 
 def _upload_pair(c: httpx.Client) -> tuple[str, str]:
