@@ -11,7 +11,7 @@ from solver import RegistrationParams, SequenceParams
 from solver.geometry import MAX_COORDINATE
 
 from ..exports.gltf_animation import MAX_FRAME_RATE, MIN_FRAME_RATE
-from ..jobs.records import GeometryRecord, JobRecord, JobStatus
+from ..jobs.records import GeometryRecord, JobRecord, JobStatus, as_submitted
 
 
 class _Request(BaseModel):
@@ -244,14 +244,6 @@ class Problem(BaseModel):
     status: int
     detail: str
     errors: list[dict[str, Any]] | None = None
-
-
-def as_submitted(sequence_params: dict[str, Any]) -> dict[str, Any]:
-    """A stored sequence job's params with the defaults it was submitted under: a job stored before
-    urshape_method existed built its urshape by "hierarchical" merging (the default is now "grown")."""
-    if sequence_params.get("urshape") and "urshape_method" not in sequence_params:
-        return {**sequence_params, "urshape_method": "hierarchical"}
-    return sequence_params
 
 
 def stored_params(params: dict[str, Any], model: type[BaseModel] = RegistrationParams):

@@ -1,4 +1,5 @@
-"""The job vocabulary: statuses and the rows the store hands out (frozen dataclasses)."""
+"""The job vocabulary: statuses, the rows the store hands out (frozen dataclasses), and a stored
+sequence job's params as submitted."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -87,3 +88,11 @@ class JobError:
 
     def as_dict(self) -> dict[str, str]:
         return {"code": self.code, "detail": self.detail}
+
+
+def as_submitted(sequence_params: dict[str, Any]) -> dict[str, Any]:
+    """A stored sequence job's params with the defaults it was submitted under: a job stored before
+    urshape_method existed built its urshape by "hierarchical" merging (the default is now "grown")."""
+    if sequence_params.get("urshape") and "urshape_method" not in sequence_params:
+        return {**sequence_params, "urshape_method": "hierarchical"}
+    return sequence_params

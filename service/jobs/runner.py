@@ -22,14 +22,13 @@ from dataclasses import dataclass, field
 
 import solver
 
-from ..api.schemas import as_submitted
 from ..files.layout import DataLayout
 from ..files.storage_errors import classify
 from ..metrics import Histogram
 from ..settings import Settings
 from . import worker
 from .executors import Executor, JobHandle, WorkerLost, make_executor
-from .records import JobError, JobRecord, JobStatus, StopReason
+from .records import JobError, JobRecord, JobStatus, StopReason, as_submitted
 from .results import write_results
 from .store import JobStore
 
