@@ -84,7 +84,11 @@ _USES = ("(j.source_id = {g} OR j.target_id = {g}"
 """SQL: job row `j` uses geometry {g} as its source, target or one of its frames (a sequence job)."""
 
 
-class IdempotencyConflict(Exception):
+class StoreError(Exception):
+    """A write the store refused: the base of its exceptions."""
+
+
+class IdempotencyConflict(StoreError):
     """An Idempotency-Key was reused with a different request body."""
 
     def __init__(self, job_id: str):
@@ -92,11 +96,11 @@ class IdempotencyConflict(Exception):
         self.job_id = job_id
 
 
-class QueueFull(Exception):
+class QueueFull(StoreError):
     """Too many queued jobs; the caller should retry later."""
 
 
-class TooManyJobs(Exception):
+class TooManyJobs(StoreError):
     """The owner already has `limit` queued or running jobs."""
 
     def __init__(self, limit: int):
@@ -402,7 +406,7 @@ class JobStore:
         return StopReason(row["stop_requested"])
 
 
-class GeometryInUse(Exception):
+class GeometryInUse(StoreError):
     """A queued or running job still needs this geometry."""
 
     def __init__(self, job_id: str):
@@ -410,7 +414,7 @@ class GeometryInUse(Exception):
         self.job_id = job_id
 
 
-class GeometryGone(Exception):
+class GeometryGone(StoreError):
     """A job names a geometry that does not exist (or was deleted meanwhile)."""
 
     def __init__(self, geometry_id: str):
