@@ -1,5 +1,5 @@
-"""The job vocabulary: statuses, the rows the store hands out (frozen dataclasses), and a stored
-sequence job's params as submitted."""
+"""The job vocabulary: statuses, the rows the store hands out and the new job it takes in (frozen
+dataclasses), and a stored sequence job's params as submitted."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -77,6 +77,29 @@ class JobRecord:
     """A sequence job's frame geometries, in time order; its template is `source_id` ('' for none)."""
     frame_rate: float | None = None
     """A sequence job's animation speed in the result GLB, frames per second."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class NewJob:
+    """A job as submitted, before the store queues it (JobStore.create_job)."""
+
+    job_id: str
+    source_id: str
+    """A sequence job's template ('' for none)."""
+    target_id: str
+    """'' for a sequence job."""
+    params: dict[str, Any]
+    landmarks: dict[str, Any] | None
+    idempotency_key: str | None
+    """As the client sent it; the store keeps it per owner."""
+    request_hash: str
+    """SHA-256 of the request body: a reused Idempotency-Key with another body is a conflict."""
+    owner: str = ""
+    kind: str = "registration"
+    frame_ids: list[str] | None = None
+    """A sequence job's frames, in time order."""
+    frame_rate: float | None = None
+    """A sequence job's animation speed, frames per second."""
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from .records import GeometryRecord, JobError, JobRecord, JobStatus, StopReason
+from .records import GeometryRecord, JobError, JobRecord, JobStatus, NewJob, StopReason
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS geometries (
@@ -218,29 +218,27 @@ class JobStore:
             return c.execute("DELETE FROM geometries WHERE id = ?", (geometry_id,)).rowcount > 0
 
     # ----------------------------------------------------------------------- jobs
-    def create_job(self, *, job_id: str, source_id: str, target_id: str, params: dict,
-                   landmarks: dict | None, idempotency_key: str | None, request_hash: str,
-                   max_queued: int, owner: str = "", max_active: int | None = None,
-                   kind: str = "registration", frame_ids: list[str] | None = None,
-                   frame_rate: float | None = None) -> tuple[JobRecord, bool]:
-        """Insert a queued job for `owner`; returns (job, created). With a known Idempotency-Key, the earlier job.
+    def create_job(self, new: NewJob, *, max_queued: int, max_active: int | None = None) -> tuple[JobRecord, bool]:
+        """Insert a queued job for `new.owner`; returns (job, created). With a known Idempotency-Key, the earlier job.
 
         A sequence job (kind "sequence") has its template as `source_id` ('' for none), no target ('')
         and its frames, in order, in `frame_ids`; `frame_rate` is its animation's frames per second.
 
         Idempotency keys are per owner (stored prefixed with the owner), so one key's jobs are
         never found through another's. The geometries must exist and be the owner's (GeometryGone).
-        `max_active`: the most queued or running jobs the owner may have (TooManyJobs).
+        `max_queued`: the most queued jobs in all (QueueFull); `max_active`: the most queued or running
+        jobs the owner may have (TooManyJobs).
         """
-        scoped_key = None if idempotency_key is None else f"{owner}:{idempotency_key}"
+        owner = new.owner
+        scoped_key = None if new.idempotency_key is None else f"{owner}:{new.idempotency_key}"
         with self._write() as c:
             if scoped_key is not None:
                 row = c.execute("SELECT * FROM jobs WHERE idempotency_key = ?", (scoped_key,)).fetchone()
                 if row is not None:
-                    if row["request_hash"] != request_hash:
+                    if row["request_hash"] != new.request_hash:
                         raise IdempotencyConflict(row["id"])
                     return _job(row), False
-            for gid in dict.fromkeys(g for g in (source_id, target_id, *(frame_ids or ())) if g):
+            for gid in dict.fromkeys(g for g in (new.source_id, new.target_id, *(new.frame_ids or ())) if g):
                 if c.execute("SELECT 1 FROM geometries WHERE id = ? AND owner = ?", (gid, owner)).fetchone() is None:
                     raise GeometryGone(gid)
             queued = c.execute("SELECT COUNT(*) FROM jobs WHERE status = ?", (JobStatus.QUEUED.value,)).fetchone()[0]
@@ -254,10 +252,10 @@ class JobStore:
             c.execute(
                 "INSERT INTO jobs (id, status, source_id, target_id, params, landmarks, idempotency_key,"
                 " request_hash, created_at, owner, kind, frame_ids, frame_rate) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?)",
-                (job_id, JobStatus.QUEUED.value, source_id, target_id, json.dumps(params),
-                 _dumps(landmarks), scoped_key, request_hash, time.time(), owner, kind, _dumps(frame_ids),
-                 frame_rate))
-            return _job(c.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()), True
+                (new.job_id, JobStatus.QUEUED.value, new.source_id, new.target_id, json.dumps(new.params),
+                 _dumps(new.landmarks), scoped_key, new.request_hash, time.time(), owner, new.kind,
+                 _dumps(new.frame_ids), new.frame_rate))
+            return _job(c.execute("SELECT * FROM jobs WHERE id = ?", (new.job_id,)).fetchone()), True
 
     def get_job(self, job_id: str, *, owner: str | None = None, kind: str | None = None) -> JobRecord | None:
         """The job, or None when there is none (or, given an owner, when it is someone else's; given a

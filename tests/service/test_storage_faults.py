@@ -104,7 +104,7 @@ def test_results_that_cannot_be_written_fail_the_job_clearly(tmp_path, monkeypat
 
     from service.files.layout import DataLayout
     from service.jobs import results
-    from service.jobs.records import GeometryRecord, JobStatus
+    from service.jobs.records import GeometryRecord, JobStatus, NewJob
     from service.jobs.runner import Runner
     from service.jobs.worker import JobOutput
 
@@ -114,8 +114,8 @@ def test_results_that_cannot_be_written_fail_the_job_clearly(tmp_path, monkeypat
     store.insert_geometry(GeometryRecord(id="a" * 32, kind="points", num_vertices=4, num_faces=0,
                                          bounds=[[0, 0, 0], [1, 1, 1]], format="xyz", filename="p.xyz",
                                          size_bytes=10, created_at=0.0))
-    store.create_job(job_id="b" * 32, source_id="a" * 32, target_id="a" * 32, params={}, landmarks=None,
-                     idempotency_key=None, request_hash="h", max_queued=10)
+    store.create_job(NewJob(job_id="b" * 32, source_id="a" * 32, target_id="a" * 32, params={}, landmarks=None,
+                            idempotency_key=None, request_hash="h"), max_queued=10)
     job = store.claim_next()
     runner = Runner(store, layout, Settings(_env_file=None, data_dir=layout.root, workers=1))
     monkeypatch.setattr(results, "atomic_write_bytes", _oserror(code))

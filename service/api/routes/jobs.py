@@ -10,7 +10,7 @@ from fastapi import APIRouter, Header, Query, Request, Response
 from fastapi.responses import StreamingResponse
 
 from ...files.layout import new_id
-from ...jobs.records import JobStatus, StopReason
+from ...jobs.records import JobStatus, NewJob, StopReason
 from ...jobs.store import GeometryGone, IdempotencyConflict, QueueFull, TooManyJobs
 from ..deps import JobDep, OwnerDep, ServicesDep
 from ..problems import ProblemError
@@ -44,9 +44,9 @@ async def create_job(
     landmarks = checked_landmarks(body.landmarks, source, settings.max_landmarks)
     params = body.params.model_dump(mode="json")
     request_hash = hashlib.sha256(body.model_dump_json().encode()).hexdigest()
-    job, created = await queue_job(services, owner, idempotency_key, job_id=new_id(), source_id=source.id,
-                                   target_id=target.id, params=params, landmarks=landmarks,
-                                   request_hash=request_hash)
+    job, created = await queue_job(services, NewJob(
+        job_id=new_id(), source_id=source.id, target_id=target.id, params=params, landmarks=landmarks,
+        idempotency_key=idempotency_key, request_hash=request_hash, owner=owner))
     if not created:
         response.headers["Idempotent-Replayed"] = "true"
     out = JobOut.of(job)
@@ -55,14 +55,14 @@ async def create_job(
     return out
 
 
-async def queue_job(services, owner: str, idempotency_key: str | None, **job):
+async def queue_job(services, job: NewJob):
     """Insert a queued job (any kind) under the service's limits; the store's refusals as problems.
     Returns (job record, created); wakes the runner for a new job."""
     settings = services.settings
     try:
         record, created = await asyncio.to_thread(
-            services.store.create_job, **job, idempotency_key=idempotency_key, max_queued=settings.max_queued_jobs,
-            owner=owner, max_active=settings.max_active_jobs_per_key)
+            services.store.create_job, job, max_queued=settings.max_queued_jobs,
+            max_active=settings.max_active_jobs_per_key)
     except IdempotencyConflict as exc:
         raise ProblemError(409, f"Idempotency-Key was already used for job {exc.job_id} with a different "
                                 "request body", title="Idempotency key reused") from None

@@ -14,7 +14,7 @@ from typing import Annotated
 from fastapi import APIRouter, Header, Query, Request, Response
 
 from ...files.layout import new_id
-from ...jobs.records import JobStatus
+from ...jobs.records import JobStatus, NewJob
 from ..deps import OwnerDep, SequenceJobDep, ServicesDep
 from ..problems import ProblemError
 from ..schemas import Problem, SequenceJobCreate, SequenceJobList, SequenceJobOut
@@ -74,10 +74,10 @@ async def create_sequence_job(
                                            len(body.frames), settings.max_landmarks,
                                            body.template is None and body.params.urshape)
     request_hash = hashlib.sha256(body.model_dump_json().encode()).hexdigest()
-    job, created = await queue_job(
-        services, owner, idempotency_key, job_id=new_id(), source_id=body.template or "", target_id="",
-        params=body.params.model_dump(mode="json"), landmarks=landmarks, request_hash=request_hash,
-        kind="sequence", frame_ids=list(body.frames), frame_rate=body.frame_rate)
+    job, created = await queue_job(services, NewJob(
+        job_id=new_id(), source_id=body.template or "", target_id="", params=body.params.model_dump(mode="json"),
+        landmarks=landmarks, idempotency_key=idempotency_key, request_hash=request_hash, owner=owner,
+        kind="sequence", frame_ids=list(body.frames), frame_rate=body.frame_rate))
     if not created:
         response.headers["Idempotent-Replayed"] = "true"
     out = SequenceJobOut.of(job)
