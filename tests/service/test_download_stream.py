@@ -1,7 +1,7 @@
 """A result download that the retention sweep deletes mid-way still sends every byte."""
 import asyncio
 
-from service.api.routes.jobs import _open_or_none, _stream
+from service.api.downloads import _open_or_none, _stream
 
 
 def test_stream_survives_the_file_being_deleted(tmp_path):

@@ -7,5 +7,4 @@
     files.py       a geometry as GLB, a job's preview.png
     docs.py        /docs and /redoc, their assets served offline
     viewer.py      /viewer/jobs/{id} and /viewer/sequence-jobs/{id}: the result viewer
-    assets.py      large static scripts, gzip-compressed once
 """

@@ -17,7 +17,7 @@ from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
 from fastapi.responses import HTMLResponse
 from fastapi.staticfiles import StaticFiles
 
-from . import assets
+from .. import assets
 
 DOCS_ASSETS = "/static/docs"
 REDOC_JS = "redoc.standalone.js"

@@ -1,7 +1,7 @@
 """Files made from stored data: a geometry as GLB (for the viewer), and a job's preview.png.
 
     GET /v1/geometries/{id}/file.glb      the stored source or target, as binary glTF
-    GET /v1/jobs/{id}/preview.png         the deformed result coloured by residual (service/preview.py)
+    GET /v1/jobs/{id}/preview.png         the deformed result coloured by residual (service/exports/preview.py)
 
 Both are rendered in the parser's child processes, off the event loop, and carry an ETag
 (a geometry never changes; a preview changes only with its result and its size).
@@ -18,9 +18,9 @@ from fastapi import APIRouter, Query, Request, Response
 from ...exports import export, preview
 from ...files import ingest
 from ..deps import GeometryDep, JobDep, ServicesDep
+from ..downloads import require_results
 from ..problems import ProblemError
 from ..schemas import Problem
-from .jobs import require_results
 
 geometry_router = APIRouter(prefix="/geometries", tags=["geometries"])
 job_router = APIRouter(prefix="/jobs", tags=["jobs"])

@@ -16,10 +16,11 @@ from fastapi import APIRouter, Header, Query, Request, Response
 from ...files.layout import new_id
 from ...jobs.records import JobStatus, NewJob
 from ..deps import OwnerDep, SequenceJobDep, ServicesDep
+from ..downloads import result_response
+from ..job_requests import list_page, queue_job, stop_job
 from ..problems import ProblemError
 from ..schemas import Problem, SequenceJobCreate, SequenceJobList, SequenceJobOut
 from ..validation import checked_sequence_landmarks, existing
-from .jobs import list_page, queue_job, result_response, stop_job
 
 router = APIRouter(prefix="/sequence-jobs", tags=["sequence jobs"])
 

@@ -11,8 +11,8 @@ from fastapi.responses import HTMLResponse
 from fastapi.staticfiles import StaticFiles
 
 from ...files.layout import is_id
+from .. import assets
 from ..problems import not_found
-from . import assets
 
 VIEWER_DIR = Path(__file__).resolve().parents[2] / "static" / "viewer"
 VIEWER_ASSETS = "/static/viewer"
