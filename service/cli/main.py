@@ -6,6 +6,7 @@
     deformreg submit SOURCE TARGET --server URL [--params P.json] [--landmarks F] [--api-key K]
                      [--wait] [-o OUT.glb] [--json OUT.json]
     deformreg openapi [-o openapi/openapi.json]
+    deformreg docs [-o docs]           docs/parameters.md and docs/settings.md (reference_docs.py)
 """
 from __future__ import annotations
 
@@ -77,6 +78,8 @@ def _parser() -> argparse.ArgumentParser:
 
     from . import sequence_cli
     sequence_cli.add_parser(sub)
+    from . import reference_docs
+    reference_docs.add_parser(sub)
     return p
 
 
