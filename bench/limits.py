@@ -1,6 +1,6 @@
 """Where the remaining error of a registration lies, and what removes it.
 
-    python -m bench.limits                                  # the moderate-deformation cases of issue 2
+    python -m bench.limits                                  # the moderate-deformation cases
     python -m bench.limits --cases 'real/gallop/*' --landmarks 0,50,200
     python -m bench.limits --params '{"regularizer": "elastic"}'
     python -m bench.limits --sequence gallop --variant clean   # the same split per frame of a sequence

@@ -6,7 +6,7 @@ one fresh process (bench.runner), so its ru_maxrss is the run's own peak.
 
 For each run, one Gauss-Newton iteration is broken down from the result's timings (totals divided by
 the iteration count): correspondence search, assembly of the normal equations, linear solve (with any
-LM retries) and energy evaluation. Beside it, the floor we approach:
+LM retries) and energy evaluation. Beside it, the floor it approaches:
     kd build / kd query   cKDTree over the M target points, and one query pass of the source points
                           actually matched per iteration (min(N, max_data_points)), k=1, all cores
     factor splu / chol    one factorization of a sparse SPD matrix of the solver's size (6 unknowns

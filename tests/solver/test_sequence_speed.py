@@ -1,4 +1,4 @@
-"""The sequence's shortcuts for speed (issue 6): they must give the results of the long way, or measurably no
+"""The sequence's shortcuts for speed: they must give the results of the long way, or measurably no
 worse ones against the ground truth.
 
 - TargetCache: a mesh frame's boundary flags and vertex-face table come from a cache of recent connectivities.
