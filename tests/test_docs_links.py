@@ -61,3 +61,11 @@ def test_the_documents_link_to_each_other():
     readme = (REPO / "README.md").read_text(encoding="utf-8")
     for name in ("guide", "operations", "models", "limits", "benchmarks", "parameters", "settings"):
         assert f"(docs/{name}.md" in readme, name
+
+
+def test_the_readme_shows_the_commands_ci_runs():
+    readme = (REPO / "README.md").read_text(encoding="utf-8")
+    assert "python3 -m venv .venv && . .venv/bin/activate && pip install -e . && deformreg register\n" in readme
+    assert "pip install -e '.[test,dask]' && python -m pytest -q\n" in readme
+    ci = (REPO / ".ci" / "run").read_text(encoding="utf-8")
+    assert "pip install --quiet -e '.[test,dask]'" in ci and ci.rstrip().endswith("python -m pytest -q")
