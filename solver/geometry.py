@@ -1,7 +1,8 @@
 """In-memory surface representation and its validation.
 
 A `Surface` is the solver's one view of an input: `vertices` (V, 3) float64 and
-`faces` (F, 3) int64, or `faces is None` for a point cloud. Vertex order is kept
+`faces` (F, 3) int64, or `faces is None` for a point cloud, and optionally `colors`
+(V, 3) float64 in [0, 1] (sRGB-encoded, see solver.colors). Vertex order is kept
 exactly as given; nothing is merged or reordered.
 """
 from __future__ import annotations
@@ -11,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
+from .colors import trimesh_colors, validate_colors
 from .errors import InvalidGeometryError
 
 MIN_POINTS = 4
@@ -26,10 +28,12 @@ class Surface:
 
     vertices : (V, 3) float64
     faces    : (F, 3) int64 or None
+    colors   : (V, 3) float64 in [0, 1] (sRGB) or None; carried through, not used by the registration
     """
 
     vertices: np.ndarray
     faces: np.ndarray | None = None
+    colors: np.ndarray | None = None
 
     @property
     def is_mesh(self) -> bool:
@@ -53,14 +57,17 @@ class Surface:
 def as_surface(geometry, *, name: str = "geometry") -> Surface:
     """Convert a trimesh.Trimesh, trimesh.PointCloud, Surface or (N, 3) array to a validated Surface.
 
+    A trimesh object's colors are kept when it really has them (explicit vertex colors, a point
+    cloud's colors, or a texture sampled at the UVs; see solver.colors.trimesh_colors).
     Raises InvalidGeometryError with a message naming `name` when the input is unusable.
     """
+    colors = None
     if isinstance(geometry, Surface):
-        vertices, faces = geometry.vertices, geometry.faces
+        vertices, faces, colors = geometry.vertices, geometry.faces, geometry.colors
     elif isinstance(geometry, trimesh.Trimesh):
-        vertices, faces = geometry.vertices, geometry.faces
+        vertices, faces, colors = geometry.vertices, geometry.faces, trimesh_colors(geometry)
     elif isinstance(geometry, trimesh.PointCloud):
-        vertices, faces = geometry.vertices, None
+        vertices, faces, colors = geometry.vertices, None, trimesh_colors(geometry)
     elif isinstance(geometry, trimesh.Scene):
         raise InvalidGeometryError(f"{name}: a scene must be flattened first (use solver.load_surface)")
     else:
@@ -69,11 +76,14 @@ def as_surface(geometry, *, name: str = "geometry") -> Surface:
         except (TypeError, ValueError) as exc:
             raise InvalidGeometryError(f"{name}: expected a mesh, a point cloud or an (N, 3) array") from exc
         faces = None
-    return validate_surface(vertices, faces, name=name)
+    return validate_surface(vertices, faces, colors, name=name)
 
 
-def validate_surface(vertices, faces=None, *, name: str = "geometry") -> Surface:
-    """Check coordinates and faces; return a Surface with owned float64/int64 copies."""
+def validate_surface(vertices, faces=None, colors=None, *, name: str = "geometry") -> Surface:
+    """Check coordinates, faces and colors; return a Surface with owned float64/int64 copies.
+
+    `colors` (V, 3) (or (V, 4), alpha dropped): floats in [0, 1], or integers 0-255 (divided by 255).
+    """
     vertices = np.array(vertices, dtype=np.float64, copy=True)
     if vertices.ndim != 2 or vertices.shape[1] != 3:
         raise InvalidGeometryError(f"{name}: vertices must have shape (N, 3), got {vertices.shape}")
@@ -105,4 +115,5 @@ def validate_surface(vertices, faces=None, *, name: str = "geometry") -> Surface
                     f"{name}: face indices must lie in [0, {len(vertices) - 1}], "
                     f"found [{int(faces.min())}, {int(faces.max())}]"
                 )
-    return Surface(vertices=vertices, faces=faces)
+    colors = validate_colors(colors, len(vertices), name=name)
+    return Surface(vertices=vertices, faces=faces, colors=colors)
