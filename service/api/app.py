@@ -23,7 +23,7 @@ from ..settings import Settings
 from . import problems
 from .body_limit import BodyLimitMiddleware
 from .deps import Services, require_api_key
-from .routes import docs, files, geometries, health, jobs, sequences, viewer
+from .routes import docs, files, geometries, health, home, jobs, sequences, viewer
 
 log = logging.getLogger("deformreg")
 
@@ -87,4 +87,5 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(files.job_router, prefix="/v1", dependencies=secured)
     docs.install(app)
     viewer.install(app)
+    home.install(app)
     return app

@@ -35,7 +35,7 @@ def _same_origin(ref: str) -> bool:
     return ref.startswith("/") and not ref.startswith("//")
 
 
-@pytest.mark.parametrize("page", ["/docs", "/redoc", "/viewer/jobs/" + "0" * 32])
+@pytest.mark.parametrize("page", ["/", "/docs", "/redoc", "/viewer/jobs/" + "0" * 32])
 def test_pages_reference_only_this_origin(shared_server, page):
     with shared_server.client() as c:
         r = c.get(page)
@@ -60,6 +60,20 @@ def test_viewer_page_is_locked_to_this_origin(shared_server):
         bad = c.get("/viewer/jobs/not-an-id")
         assert bad.status_code == 404 and bad.headers["content-type"] == PROBLEM_JSON
         assert "/viewer/jobs/{job_id}" not in c.get("/openapi.json").json()["paths"]
+
+
+def test_home_page_is_public_static_html(shared_server):
+    """/ is the same page for everyone (the jobs come from the API, with the key typed into it), locked to this
+    origin like the viewer, and not an operation of the API."""
+    with shared_server.client() as c:
+        r = c.get("/")
+        assert r.status_code == 200 and r.headers["content-type"].startswith("text/html")
+        assert "default-src 'self'" in r.headers["content-security-policy"]
+        assert r.headers["referrer-policy"] == "no-referrer"
+        assert "/" not in c.get("/openapi.json").json()["paths"]
+        js = c.get("/static/home/home.js")
+        assert js.status_code == 200 and "javascript" in js.headers["content-type"]
+        assert "/v1/jobs" in js.text and "/v1/sequence-jobs" in js.text
 
 
 def test_geometry_file_is_the_stored_geometry(shared_server):
