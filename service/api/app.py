@@ -60,7 +60,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         layout.tmp_dir.mkdir()
         store = JobStore(layout.db_path)
         await asyncio.to_thread(start_forkserver, settings.solver_blas_threads)
-        parser = ParserPool(settings.parse_workers, memory_mb=settings.worker_memory_mb)
+        parser = ParserPool(settings.parse_workers, memory_mb=settings.worker_memory_mb,
+                            timeout_s=settings.parse_timeout_s, express_bytes=settings.parse_express_bytes)
         parser.start()
         runner = Runner(store, layout, settings)
         await runner.start()

@@ -10,13 +10,13 @@ from __future__ import annotations
 
 import asyncio
 import math
-from concurrent.futures.process import BrokenProcessPool
 from typing import Annotated
 
 from fastapi import APIRouter, Query, Request, Response
 
 from ...exports import export, preview
 from ...files import ingest
+from ...files.parser_pool import ParserCrashed, ParserLost, ParseTimeout
 from ..deps import GeometryDep, JobDep, ServicesDep
 from ..downloads import require_results
 from ..problems import ProblemError
@@ -84,10 +84,13 @@ async def job_preview(
 
 async def _in_child(services, what: str, fn, *args) -> bytes:
     try:
-        return await services.parser.run(fn, *args)
-    except (BrokenProcessPool, MemoryError):
+        return await services.parser.run(fn, *args, what=what)
+    except (ParserCrashed, MemoryError):
         raise ProblemError(503, f"{what} needed more memory than this server's child processes may use",
                            title="Too large to render here") from None
+    except (ParserLost, ParseTimeout) as exc:
+        raise ProblemError(503, f"{what}: {exc.detail}", title="Renderer unavailable",
+                           headers={"Retry-After": str(ParserLost.retry_after_s)}) from None
 
 
 async def _source_diagonal(job, services) -> float:

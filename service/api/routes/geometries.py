@@ -10,6 +10,7 @@ import solver
 
 from ...files.ingest import choose_format
 from ...files.layout import new_id
+from ...files.parser_pool import ParserLost
 from ...files.uploads import FILE_FIELD, UploadError, receive_file
 from ...jobs.records import GeometryRecord
 from ...jobs.store import GeometryInUse
@@ -60,6 +61,9 @@ async def upload_geometry(request: Request, response: Response, services: Servic
             info = await services.parser.parse(received.path, file_type, out_path, settings.max_vertices)
         except solver.InvalidGeometryError as exc:
             raise ProblemError(422, str(exc), title="Invalid geometry") from None
+        except ParserLost as exc:
+            raise ProblemError(503, f"upload: {exc.detail}", title="Parser unavailable",
+                               headers={"Retry-After": str(exc.retry_after_s)}) from None
         rec = GeometryRecord(id=geometry_id, kind=info.kind, num_vertices=info.num_vertices,
                              num_faces=info.num_faces, bounds=info.bounds, format=file_type,
                              filename=received.filename, size_bytes=received.size, created_at=time.time(),
