@@ -16,6 +16,9 @@ import { OrbitControls } from 'three/examples/jsm/controls/OrbitControls.js';
 
 import { colour, cssGradient, niceCeil, REJECTED } from './colormap.js';
 import { parseGlb } from './glb.js';
+import {
+  distance, jobRows, noResultText, pairMetricRows, paramRows, percent, sequenceMetricRows, table,
+} from './panels.js';
 import { energyPlot, fmt } from './plot.js';
 import { showSequence } from './sequence.js';
 
@@ -208,42 +211,21 @@ function frameCamera(objects) {
 }
 
 // ------------------------------------------------------------------------------ panels
-function table(node, rows) {
-  node.replaceChildren(...rows.map(([k, v]) => {
-    const tr = document.createElement('tr');
-    const th = document.createElement('th');
-    const td = document.createElement('td');
-    th.textContent = k;
-    td.textContent = typeof v === 'object' && v !== null ? JSON.stringify(v) : fmt(v);
-    tr.append(th, td);
-    return tr;
-  }));
-}
-
 function showJob(job, diagonal) {
-  $('job-title').textContent = `${isSequence ? 'sequence job' : 'job'} ${job.id}`;
-  $('job-status').textContent = job.status;
-  $('job-status').dataset.status = job.status;
-  table($('params'), Object.entries(job.params || {}));
-  const m = job.metrics || {};
-  if (isSequence) {  // the per-frame table and the slider come with the result (sequence.js)
-    table($('metrics'), [
-      ['frames', m.num_frames ?? job.frames.length], ['graph nodes', m.num_nodes], ['frame rate', job.frame_rate],
-      ...Object.entries(m.timings || {}).map(([k, v]) => [`${k} (s)`, v]),
-    ].filter(([, v]) => v !== undefined));
-    $('plot').replaceChildren(energyPlot(m.energy_history || []));
-    return;
-  }
-  const pct = (x) => (x === null || x === undefined || !diagonal ? null : `${fmt((100 * x) / diagonal)} %`);
-  table($('metrics'), [
-    ['iterations', m.iterations], ['converged', String(m.converged)],
-    ['matched', m.matched_fraction === undefined ? null : `${fmt(100 * m.matched_fraction)} %`],
-    ['residual mean', m.residual_mean], ['  of the diagonal', pct(m.residual_mean)],
-    ['residual p95', m.residual_p95], ['  of the diagonal', pct(m.residual_p95)],
-    ['final energy', m.final_energy], ['vertices', m.num_vertices], ['graph nodes', m.num_nodes],
-    ...Object.entries(m.timings || {}).map(([k, v]) => [`${k} (s)`, v]),
-  ].filter(([, v]) => v !== undefined));
-  $('plot').replaceChildren(energyPlot(m.energy_history || []));
+  const kind = isSequence ? 'sequence' : 'pair';
+  $('job-title').textContent = isSequence ? 'sequence job' : 'job';
+  $('job-id').textContent = job.id || jobId;
+  $('job-status').textContent = job.status || '';
+  $('job-status').dataset.status = job.status || '';
+  table($('job'), jobRows(job, kind));
+  table($('params'), paramRows(job.params), { params: true });
+  const m = job.metrics && typeof job.metrics === 'object' ? job.metrics : null;
+  const history = m && Array.isArray(m.energy_history) ? m.energy_history : [];
+  $('plot-title').textContent = isSequence ? 'Energy after each refinement step' : 'Energy after each Gauss-Newton step';
+  $('plot').replaceChildren(energyPlot(history, { unit: isSequence ? 'refinement steps' : 'steps' }));
+  $('metrics-section').hidden = !m;
+  if (!m) return;
+  table($('metrics'), isSequence ? sequenceMetricRows(job, m, diagonal) : pairMetricRows(m, diagonal));
 }
 
 function showLegend(scale) {
@@ -264,14 +246,15 @@ async function load() {
     setStatus('loading the job…');
     const job = await api(jobPath);
     showJob(job, null);
-    if (job.status !== 'succeeded') {
+    if (job.status !== 'succeeded' || job.results_expired) {
       if (TERMINAL.includes(job.status)) {
-        setStatus(`the job ${job.status}${job.error ? `: ${job.error.detail}` : ''}; there is no result to show`, 'error');
+        setStatus(noResultText(job), job.status === 'cancelled' ? 'warn' : 'error');
         document.body.dataset.state = 'no-result';
       } else {
         const p = job.progress;
         const frames = p && p.num_frames ? `, ${p.frames_done} of ${p.num_frames} frames` : '';
-        setStatus(`the job is ${job.status}${p ? ` (${Math.round(100 * p.fraction)} %${frames})` : ''}; waiting for its result…`);
+        const share = p && Number.isFinite(p.fraction) ? ` (${Math.round(100 * p.fraction)} %${frames})` : '';
+        setStatus(`the job is ${job.status || 'not finished'}${share}; waiting for its result…`);
         setTimeout(load, 2000);
       }
       return;
@@ -282,7 +265,7 @@ async function load() {
     if (isSequence) {
       await showSequence(job, {
         api, optional, surface, addLayer, residualColours, correspondenceLines, boundsOf, frameCamera, table,
-        showLegend, requestRender, setStatus, fmt,
+        showLegend, requestRender, setStatus, fmt, distance, percent, showJob,
       });
       loaded = true;
       document.body.dataset.state = 'ready';

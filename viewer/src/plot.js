@@ -1,4 +1,7 @@
-// The energy per iteration as a small SVG line plot (log scale when the energy spans > 2 decades).
+// The energy after each solver step as a small SVG line plot (log scale when the energy spans > 2 decades).
+// history[k] is the energy after step k + 1 (the solver records no energy before its first step), so the
+// x axis runs from step 1 to step history.length, and the count it names is the steps' count: the same
+// number as the metrics' Gauss-Newton steps (RegistrationResult.iterations).
 
 const NS = 'http://www.w3.org/2000/svg';
 
@@ -9,7 +12,7 @@ function el(name, attrs, text) {
   return node;
 }
 
-export function energyPlot(history, width = 260, height = 120) {
+export function energyPlot(history, { width = 260, height = 120, unit = 'steps' } = {}) {
   const svg = el('svg', { viewBox: `0 0 ${width} ${height}`, width, height, role: 'img', class: 'plot' });
   const values = history.filter((e) => Number.isFinite(e));
   if (values.length < 1) {
@@ -23,19 +26,20 @@ export function energyPlot(history, width = 260, height = 120) {
   const f = (e) => (log ? Math.log10(e) : e);
   const y0 = f(lo);
   const y1 = f(hi) > y0 ? f(hi) : y0 + 1;
-  const n = Math.max(history.length - 1, 1);
-  const x = (i) => pad.left + (i / n) * (width - pad.left - pad.right);
+  const n = Math.max(history.length - 1, 1);  // step 1 at the left edge, the last step at the right
+  const x = (i) => pad.left + (history.length > 1 ? i / n : 0.5) * (width - pad.left - pad.right);
   const y = (e) => height - pad.bottom - ((f(e) - y0) / (y1 - y0)) * (height - pad.top - pad.bottom);
   const points = history.map((e, i) => (Number.isFinite(e) ? `${x(i).toFixed(1)},${y(e).toFixed(1)}` : null))
     .filter(Boolean).join(' ');
   svg.appendChild(el('rect', { x: pad.left, y: pad.top, width: width - pad.left - pad.right,
     height: height - pad.top - pad.bottom, class: 'frame' }));
   svg.appendChild(el('polyline', { points, class: 'line' }));
+  if (values.length === 1) svg.appendChild(el('circle', { cx: x(history.findIndex(Number.isFinite)), cy: y(values[0]), r: 2.5, class: 'dot' }));
   svg.appendChild(el('text', { x: pad.left - 4, y: pad.top + 8, 'text-anchor': 'end' }, fmt(hi)));
   svg.appendChild(el('text', { x: pad.left - 4, y: height - pad.bottom, 'text-anchor': 'end' }, fmt(lo)));
-  svg.appendChild(el('text', { x: pad.left, y: height - 4 }, '0'));
-  svg.appendChild(el('text', { x: width - pad.right, y: height - 4, 'text-anchor': 'end' },
-    `${history.length - 1} iterations${log ? ', log scale' : ''}`));
+  svg.appendChild(el('text', { x: pad.left, y: height - 4 }, '1'));
+  svg.appendChild(el('text', { x: width - pad.right, y: height - 4, 'text-anchor': 'end', class: 'count' },
+    `${history.length} ${history.length === 1 ? unit.replace(/s$/, '') : unit}${log ? ', log scale' : ''}`));
   return svg;
 }
 
@@ -44,5 +48,6 @@ export function fmt(v) {
   if (typeof v !== 'number') return String(v);
   if (Number.isInteger(v)) return String(v);
   const a = Math.abs(v);
-  return a !== 0 && (a < 1e-3 || a >= 1e5) ? v.toExponential(2) : v.toPrecision(4);
+  if (!Number.isFinite(v)) return 'n/a';
+  return a !== 0 && (a < 1e-3 || a >= 1e5) ? v.toExponential(2) : String(Number(v.toPrecision(4)));
 }

@@ -22,6 +22,7 @@ export async function showSequence(job, ui) {
   }
   const [lo, hi] = ui.boundsOf(glb.positions);
   const diagonal = Math.hypot(hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]) || 1;
+  ui.showJob(job, diagonal);  // the frame noise as % of the template's diagonal too
   // one colour scale for the whole sequence, so colours compare across frames: the largest per-frame p95
   const scale = niceCeil(Math.max(...doc.frames.map((f) => ui.residualColours(f, diagonal).p95), 1e-6));
 
@@ -68,11 +69,13 @@ export async function showSequence(job, ui) {
     slider.value = String(index);
     $('frame-label').textContent = `${index + 1} of ${count}`;
     const m = frame.metrics || {};
-    const pct = (x) => (x === null || x === undefined ? null : `${ui.fmt((100 * x) / diagonal)} %`);
+    const of = 'the template diagonal';
     ui.table($('frame-metrics'), [
-      ['residual mean', pct(m.residual_mean)], ['residual p95', pct(m.residual_p95)],
-      ['matched', m.matched_fraction === undefined ? null : `${ui.fmt(100 * m.matched_fraction)} %`],
-      ['iterations', m.iterations], ['energy', (m.energies || {}).total],
+      ['residual mean', ui.distance(m.residual_mean, diagonal, of), 'distance of a deformed vertex to its match'],
+      ['residual p95', ui.distance(m.residual_p95, diagonal, of), '95th percentile of that distance'],
+      ['matched', m.matched_fraction === undefined ? null : `${ui.percent(m.matched_fraction)} of the vertices`],
+      ['Gauss-Newton steps', m.iterations, "steps of this frame's tracking fit"],
+      ['energy', (m.energies || {}).total, 'the frame\'s total energy (no unit)'],
     ]);
     document.body.dataset.frameIndex = String(index);
     ui.requestRender();
