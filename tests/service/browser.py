@@ -257,6 +257,11 @@ class Page:
                 raise BrowserError(f"still false after {timeout} s: {expression}; errors: {self.errors}")
             time.sleep(0.1)
 
+    def set_viewport(self, width: int, height: int) -> None:
+        """Lay the page out as in a window of width x height CSS pixels (device scale 1)."""
+        self.send("Emulation.setDeviceMetricsOverride", {"width": width, "height": height, "deviceScaleFactor": 1,
+                                                         "mobile": False})
+
     def click(self, selector: str) -> None:
         self.evaluate(f"document.querySelector({json.dumps(selector)}).click()")
 

@@ -17,7 +17,19 @@ import pytest
 import trimesh
 
 from .browser import Browser, find_chromium
-from .helpers import ENDLESS, FAST, REPO, long_pair, ply_bytes, sphere, submit, upload, upload_pair, wait_for
+from .helpers import (
+    ENDLESS,
+    FAST,
+    REPO,
+    long_pair,
+    ply_bytes,
+    sphere,
+    submit,
+    upload,
+    upload_pair,
+    wait_for,
+    wait_running_with_progress,
+)
 
 ARTIFACTS = REPO / "tests" / "artifacts"
 VIEWER_BACKGROUND = (244, 245, 247)
@@ -209,5 +221,183 @@ def test_viewer_plays_a_sequence_job(shared_server, browser):
     held = page.evaluate("document.body.dataset.frameIndex")
     time.sleep(0.5)
     assert page.evaluate("document.body.dataset.frameIndex") == held  # paused
+    assert page.errors == [], page.errors
+    assert page.blocked == []
+
+
+WIDTHS = (1024, 1280, 1920)
+MIN_VALUE_PX = 110
+"""The narrowest a value column of the viewer's panel may be (about 15 characters)."""
+PANEL_LAYOUT = """(() => {
+  const MIN_VALUE_PX = %d;
+  // Every label and value cell of the panel's tables: its width, and each word (a run without spaces; a
+  // parameter name's parts between underscores are words, the page offers a break after each underscore)
+  // that the browser split over two lines although it would fit the cell on one.
+  const report = { cells: 0, narrow: [], broken: [], overflow: null, text: document.getElementById('panel').innerText };
+  const panel = document.getElementById('panel');
+  if (panel.scrollWidth > panel.clientWidth + 1) report.overflow = [panel.scrollWidth, panel.clientWidth];
+  for (const table of panel.querySelectorAll('table.kv')) {
+    if (!table.offsetParent) continue;  // hidden
+    for (const cell of table.querySelectorAll('th:not(.group), td')) {
+      report.cells += 1;
+      const style = getComputedStyle(cell);
+      const inner = cell.clientWidth - parseFloat(style.paddingLeft) - parseFloat(style.paddingRight);
+      if (cell.tagName === 'TD' && cell.getBoundingClientRect().width < MIN_VALUE_PX) {
+        report.narrow.push([cell.parentElement.cells[0].textContent, cell.getBoundingClientRect().width]);
+      }
+      const walker = document.createTreeWalker(cell, NodeFilter.SHOW_TEXT);
+      for (let node = walker.nextNode(); node; node = walker.nextNode()) {
+        for (const m of node.data.matchAll(/\\S+/g)) {
+          const range = document.createRange();
+          range.setStart(node, m.index);
+          range.setEnd(node, m.index + m[0].length);
+          const rects = [...range.getClientRects()].filter((r) => r.width > 0);
+          const width = rects.reduce((sum, r) => sum + r.width, 0);
+          if (rects.length > 1 && width <= inner + 0.5) report.broken.push([m[0], cell.textContent, rects.length]);
+        }
+      }
+    }
+  }
+  return report;
+})()""".replace("%d", str(MIN_VALUE_PX), 1)
+
+
+def _check_panel(page, label: str) -> dict:
+    report = page.evaluate(PANEL_LAYOUT)
+    assert report["cells"] > 10, (label, report)
+    assert report["narrow"] == [], (label, report["narrow"])
+    assert report["broken"] == [], (label, report["broken"])
+    assert report["overflow"] is None, (label, report["overflow"])
+    for junk in ("undefined", "NaN", "[object Object]", "null"):
+        assert junk not in report["text"], (label, junk, report["text"])
+    return report
+
+
+def test_viewer_panel_reads_at_every_width_for_finished_cancelled_and_failed_jobs(make_server, browser):
+    """At 1024, 1280 and 1920 px: every value cell of the panel is at least MIN_VALUE_PX wide and no word
+    wraps inside itself, for a succeeded, a cancelled and a failed job; a job that has no result says why
+    and what it did; the chart counts the same steps as the metrics."""
+    server = make_server(DEFORMREG_WORKERS=2, DEFORMREG_JOB_TIMEOUT_S=3)
+    with server.client() as c:
+        src_id, tgt_id = upload_pair(c)
+        done = wait_for(c, submit(c, src_id, tgt_id, FAST)["id"])
+        assert done["status"] == "succeeded", done
+        long_src, long_tgt = long_pair(c, 4)  # runs past the 3 s limit
+        doomed = submit(c, long_src, long_tgt, ENDLESS)["id"]
+        stopped = submit(c, long_src, long_tgt, ENDLESS)["id"]
+        wait_running_with_progress(c, stopped)
+        assert c.delete(f"/v1/jobs/{stopped}").status_code in (200, 202)
+        cancelled = wait_for(c, stopped)
+        failed = wait_for(c, doomed, timeout=60)
+    assert cancelled["status"] == "cancelled", cancelled
+    assert failed["status"] == "failed" and failed["error"]["code"] == "timeout", failed
+
+    page = browser.page(allowed_origin=server.url)
+    for width in WIDTHS:
+        page.set_viewport(width, 900)
+        for job, name in ((done, "succeeded"), (cancelled, "cancelled"), (failed, "failed")):
+            page.goto(f"{server.url}/viewer/jobs/{job['id']}")
+            page.wait_for("['ready', 'no-result'].includes(document.body.dataset.state)", timeout=30)
+            report = _check_panel(page, f"{name} at {width} px")
+            page.screenshot(_artifact(f"viewer-{name}-{width}.png"))
+            if name == "succeeded":
+                m = job["metrics"]
+                assert len(m["energy_history"]) == m["iterations"]  # one energy per step, none before the first
+                count = page.evaluate("document.querySelector('#plot .count').textContent")
+                assert count.startswith(f"{m['iterations']} steps"), count
+                steps = page.evaluate("[...document.querySelectorAll('#metrics tr')].find(r => "
+                                      "r.cells[0].textContent === 'Gauss-Newton steps').cells[1].textContent")
+                assert steps == str(m["iterations"])
+                assert "% of the diagonal" in report["text"] and "in source units" in report["text"]
+                assert " s\n" in report["text"] + "\n"  # times carry their unit
+            else:
+                assert page.evaluate("document.body.dataset.state") == "no-result"
+                assert page.evaluate("document.getElementById('metrics-section').hidden")
+                status = page.evaluate("document.getElementById('status').textContent")
+                assert name in status and "no result" in status, status
+                job_text = page.evaluate("document.getElementById('job').innerText")
+                assert "reason" in job_text and ("stopped at" in job_text) == (job["progress"] is not None), job_text
+                if name == "failed":
+                    assert failed["error"]["detail"] in job_text and failed["error"]["detail"] in status
+    assert page.errors == [], page.errors
+    assert page.blocked == []
+
+
+def test_home_page_lists_the_callers_jobs_with_working_links(make_server, browser):
+    """/ asks for the key, then lists the key's registration and sequence jobs with status and progress;
+    it follows a running job until it ends (polling); the viewer links open the job without asking for the
+    key again (kept for the tab, as asked), the result links download with the key, the docs link works."""
+    server = make_server(DEFORMREG_WORKERS=2, DEFORMREG_API_KEYS=f'["{API_KEY}", "someone-else-key-77"]')
+    headers = {"X-API-Key": API_KEY}
+    with server.client(headers=headers) as c:
+        src_id, tgt_id = upload_pair(c)
+        done = wait_for(c, submit(c, src_id, tgt_id, FAST)["id"])
+        assert done["status"] == "succeeded"
+        frame_ids = [upload(c, ply_bytes(sphere(2)), f"frame{k}.ply").json()["id"] for k in range(3)]
+        r = c.post("/v1/sequence-jobs", json={"frames": frame_ids, "params": {"registration": FAST}})
+        assert r.status_code == 202, r.text
+        seq_id = r.json()["id"]
+        long_src, long_tgt = long_pair(c, 4)
+        running = submit(c, long_src, long_tgt, ENDLESS)["id"]
+        wait_running_with_progress(c, running)
+    with server.client(headers={"X-API-Key": "someone-else-key-77"}) as other:  # not listed: another key's
+        o_src, o_tgt = upload_pair(other)
+        theirs = submit(other, o_src, o_tgt, FAST)["id"]
+
+    page = browser.page(allowed_origin=server.url)
+    page.set_viewport(1024, 800)
+    page.goto(f"{server.url}/")
+    page.wait_for("document.body.dataset.state === 'needs-key'")
+    assert all("401" in e for e in page.errors), page.errors  # the keyless first try of each list
+    page.errors.clear()
+    page.evaluate(f"document.getElementById('key-input').value = {API_KEY!r}; "
+                  "document.getElementById('key-remember').checked = true; "
+                  "document.getElementById('key-form').requestSubmit()")
+    page.wait_for("document.body.dataset.state === 'ready'")
+    assert API_KEY not in page.evaluate("location.href")
+    rows = page.evaluate("[...document.querySelectorAll('#jobs tbody tr')]"
+                         ".map(r => [r.dataset.jobId, r.dataset.status])")
+    assert [job_id for job_id, _ in rows] == [running, done["id"]], rows  # newest first, not the other key's
+    assert theirs not in page.evaluate("document.body.innerText")
+    assert dict(rows)[running] == "running"
+    assert page.evaluate("document.body.dataset.polling") == "true"
+    progress = page.evaluate(f"document.querySelector('tr[data-job-id=\"{running}\"]').cells[2].innerText")
+    assert "%" in progress, progress
+    page.wait_for(f"document.querySelector('#sequence-jobs tr[data-job-id=\"{seq_id}\"]')"
+                  "?.dataset.status === 'succeeded'", timeout=60)  # the page polls
+    assert page.evaluate("document.documentElement.scrollWidth <= innerWidth")
+    page.screenshot(_artifact("home.png"))
+
+    with server.client(headers=headers) as c:
+        assert c.delete(f"/v1/jobs/{running}").status_code in (200, 202)
+    page.wait_for(f"document.querySelector('tr[data-job-id=\"{running}\"]').dataset.status === 'cancelled'",
+                  timeout=60)
+    page.wait_for("document.body.dataset.polling === 'false'")
+    assert "undefined" not in page.evaluate("document.body.innerText")
+
+    links = page.evaluate("[...document.querySelectorAll('a')].map(a => [a.textContent, a.getAttribute('href')])")
+    hrefs = {href for _, href in links}
+    assert {"/docs", f"/viewer/jobs/{done['id']}", f"/viewer/sequence-jobs/{seq_id}",
+            f"/v1/jobs/{done['id']}/result.glb", f"/v1/jobs/{done['id']}/result.json",
+            f"/v1/sequence-jobs/{seq_id}/result.glb", f"/v1/sequence-jobs/{seq_id}/result.json"} <= hrefs, links
+    assert f"/v1/jobs/{running}/result.glb" not in hrefs  # no result, no link
+    statuses = page.evaluate(f"""Promise.all([...document.querySelectorAll('a')].map(a => a.getAttribute('href'))
+        .filter(h => h.startsWith('/')).map(h => fetch(h, {{headers: {{'X-API-Key': {API_KEY!r}}}}})
+        .then(r => [h, r.status]))).then(Object.fromEntries)""")
+    assert all(status == 200 for status in statuses.values()), statuses
+
+    # a result link with the key: fetched with the key and handed over as a download (no 401)
+    page.errors.clear()
+    page.click(f"a[href='/v1/jobs/{done['id']}/result.json']")
+    time.sleep(0.5)
+    assert page.errors == [] and page.evaluate("document.getElementById('status').dataset.kind") != "error"
+
+    page.click(f"a[href='/viewer/jobs/{done['id']}']")  # the key was kept for this tab: no prompt
+    page.wait_for("location.pathname.startsWith('/viewer/') && document.body.dataset.state === 'ready'", timeout=30)
+    assert page.evaluate("document.getElementById('key-form').hidden")
+    page.goto(f"{server.url}/viewer/sequence-jobs/{seq_id}")
+    page.wait_for("document.body.dataset.state === 'ready'", timeout=30)
+    page.click("nav a[href='/']")  # back to the list
+    page.wait_for("location.pathname === '/' && document.body.dataset.state === 'ready'")
     assert page.errors == [], page.errors
     assert page.blocked == []
