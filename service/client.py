@@ -169,12 +169,13 @@ class Geometry:
     filename: str
     size_bytes: int
     created_at: datetime
+    has_colors: bool = False
 
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> "Geometry":
         return cls(id=d["id"], kind=d["kind"], num_vertices=d["num_vertices"], num_faces=d["num_faces"],
                    bounds=d["bounds"], format=d["format"], filename=d["filename"], size_bytes=d["size_bytes"],
-                   created_at=_datetime(d["created_at"]))
+                   created_at=_datetime(d["created_at"]), has_colors=bool(d.get("has_colors", False)))
 
 
 @dataclass(frozen=True)

@@ -98,12 +98,15 @@ class GeometryOut(BaseModel):
     filename: str = Field(description="The uploaded file's base name, cleaned; for display only.")
     size_bytes: int
     created_at: datetime
+    has_colors: bool = Field(False, description=(
+        "The file had per-vertex colors (vertex colors, or a texture sampled at the vertices' UVs); "
+        "a job's result.glb then carries them as COLOR_0."))
 
     @classmethod
     def of(cls, rec: GeometryRecord) -> "GeometryOut":
         return cls(id=rec.id, kind=rec.kind, num_vertices=rec.num_vertices, num_faces=rec.num_faces,
                    bounds=rec.bounds, format=rec.format, filename=rec.filename, size_bytes=rec.size_bytes,
-                   created_at=_time(rec.created_at))
+                   created_at=_time(rec.created_at), has_colors=rec.has_colors)
 
 
 class ProgressOut(BaseModel):

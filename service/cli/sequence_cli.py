@@ -67,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
     import solver
     from solver import DeformregError
 
-    from ..exports.export import json_safe, sequence_json_bytes
+    from ..exports.export import json_safe, sequence_json_bytes, template_colors
     from ..exports.gltf_animation import animated_glb_bytes
 
     if args.urshape and args.template:
@@ -123,7 +123,8 @@ def run(args: argparse.Namespace) -> int:
         if args.glb:
             Path(args.glb).write_bytes(animated_glb_bytes(result.template_vertices, result.template_faces,
                                                           np.stack([f.vertices for f in result.frames]),
-                                                          args.frame_rate))
+                                                          args.frame_rate,
+                                                          colors=template_colors(result, template, frames)))
             written.append(args.glb)
         if args.npz:
             np.savez_compressed(args.npz, vertices=np.stack([f.vertices for f in result.frames]),

@@ -3,7 +3,9 @@ animated GLB (service.exports.gltf_animation) and the per-frame JSON.
 
 The GLB keeps the source's vertex count and order exactly: one primitive, no merging,
 no reordering (trimesh with process=False); triangles when the source had faces, a glTF
-POINTS primitive (mode 0) for point clouds. Positions are float32, as glTF requires.
+POINTS primitive (mode 0) for point clouds. Positions are float32, as glTF requires. A source with
+colors gives the primitive COLOR_0 (float VEC3, linear as glTF requires; see solver.colors);
+result.json leaves colors out: they are the source's, unchanged, and in result.glb.
 """
 from __future__ import annotations
 
@@ -15,11 +17,12 @@ import numpy as np
 import trimesh
 
 from ..files.atomic import atomic_write_bytes
-from .gltf_animation import animated_glb_bytes
+from .gltf_animation import add_vertex_colors, animated_glb_bytes
 
 
-def glb_bytes(vertices: np.ndarray, faces: np.ndarray | None) -> bytes:
-    """vertices (N, 3), faces (F, 3) or None -> a GLB with exactly N vertices in the given order."""
+def glb_bytes(vertices: np.ndarray, faces: np.ndarray | None, colors: np.ndarray | None = None) -> bytes:
+    """vertices (N, 3), faces (F, 3) or None, colors (N, 3) sRGB in [0, 1] or None -> a GLB with exactly N
+    vertices in the given order (and COLOR_0 with colors)."""
     vertices = np.asarray(vertices, dtype=np.float64)
     if faces is not None and len(faces):
         geometry = trimesh.Trimesh(vertices=vertices, faces=np.asarray(faces, dtype=np.int64),
@@ -28,12 +31,13 @@ def glb_bytes(vertices: np.ndarray, faces: np.ndarray | None) -> bytes:
         geometry = trimesh.PointCloud(vertices)
     scene = trimesh.Scene()
     scene.add_geometry(geometry, geom_name="deformed_source", node_name="deformed_source")
-    return trimesh.exchange.gltf.export_glb(scene, include_normals=False)
+    glb = trimesh.exchange.gltf.export_glb(scene, include_normals=False)
+    return glb if colors is None else add_vertex_colors(glb, colors)
 
 
-def write_glb(path: Path, vertices: np.ndarray, faces: np.ndarray | None) -> str:
+def write_glb(path: Path, vertices: np.ndarray, faces: np.ndarray | None, colors: np.ndarray | None = None) -> str:
     """Atomically write the GLB; returns its SHA-256 hex digest."""
-    return atomic_write_bytes(Path(path), glb_bytes(vertices, faces))
+    return atomic_write_bytes(Path(path), glb_bytes(vertices, faces, colors))
 
 
 def result_document(vertices: np.ndarray, target_points: np.ndarray, weights: np.ndarray,
@@ -104,8 +108,28 @@ def sequence_json_bytes(result, metrics: dict[str, Any]) -> bytes:
     return b"".join(parts)
 
 
-def sequence_result_files(result, metrics: dict[str, Any], frame_rate: float) -> dict[str, bytes]:
-    """A sequence job's result files as bytes: the animated GLB (a morph target per frame) and result.json."""
+def template_colors(result, template, frames) -> np.ndarray | None:
+    """The colors of a sequence result's template: the given template's, the first frame's when it was the
+    template, or for an urshape each point's color in the frame it came from (when every frame has colors)."""
+    if template is not None:
+        colors = template.colors
+    elif result.template_origin is not None:
+        if any(f.colors is None for f in frames):
+            return None
+        origin = np.asarray(result.template_origin, dtype=np.int64).reshape(-1, 2)
+        colors = np.empty((len(origin), 3))
+        for t in np.unique(origin[:, 0]):
+            rows = origin[:, 0] == t
+            colors[rows] = frames[t].colors[origin[rows, 1]]
+    else:
+        colors = frames[0].colors
+    return colors if colors is not None and len(colors) == len(result.template_vertices) else None
+
+
+def sequence_result_files(result, metrics: dict[str, Any], frame_rate: float,
+                          colors: np.ndarray | None = None) -> dict[str, bytes]:
+    """A sequence job's result files as bytes: the animated GLB (a morph target per frame; COLOR_0 from `colors`,
+    the template's (N, 3) sRGB, when given) and result.json."""
     frames = np.stack([f.vertices for f in result.frames])
-    glb = animated_glb_bytes(result.template_vertices, result.template_faces, frames, frame_rate)
+    glb = animated_glb_bytes(result.template_vertices, result.template_faces, frames, frame_rate, colors=colors)
     return {"glb": glb, "json": sequence_json_bytes(result, metrics)}

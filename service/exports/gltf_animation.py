@@ -8,6 +8,8 @@
 
 The mesh's default weights are e_0 (a viewer without animation support shows the first frame), and
 `mesh.extras.targetNames` names the targets "frame_000", ... (read by three.js and Blender).
+With `colors` (the template's, (N, 3) sRGB in [0, 1]) the primitive has COLOR_0: float VEC3, linear
+as glTF requires (`add_vertex_colors` gives any one-buffer GLB the same attribute).
 Vertex count and order are the template's, exactly. trimesh cannot write morph targets, so the
 document is assembled here from the glTF 2.0 specification.
 """
@@ -17,6 +19,8 @@ import json
 import struct
 
 import numpy as np
+
+from solver.colors import srgb_to_linear
 
 GLB_MAGIC = 0x46546C67  # "glTF"
 CHUNK_JSON = 0x4E4F534A
@@ -29,8 +33,8 @@ MIN_FRAME_RATE, MAX_FRAME_RATE = 1e-3, 1000.0
 
 
 def animated_glb_bytes(base: np.ndarray, faces: np.ndarray | None, frames: np.ndarray,
-                       frame_rate: float = 10.0, name: str = "sequence") -> bytes:
-    """base (N, 3), faces (F, 3) or None (a point cloud), frames (T, N, 3) -> GLB bytes."""
+                       frame_rate: float = 10.0, name: str = "sequence", colors: np.ndarray | None = None) -> bytes:
+    """base (N, 3), faces (F, 3) or None (a point cloud), frames (T, N, 3), colors (N, 3) or None -> GLB bytes."""
     base = np.ascontiguousarray(base, dtype=np.float32)
     frames = np.asarray(frames, dtype=np.float32)
     if base.ndim != 2 or base.shape[1] != 3 or frames.ndim != 3 or frames.shape[1:] != base.shape:
@@ -50,6 +54,9 @@ def animated_glb_bytes(base: np.ndarray, faces: np.ndarray | None, frames: np.nd
 
     position = accessor(blob.add(base, ARRAY_BUFFER), FLOAT, "VEC3", count, lo=base.min(0), hi=base.max(0))
     primitive: dict = {"attributes": {"POSITION": position}, "mode": MODE_POINTS}
+    if colors is not None:
+        linear = _linear_colors(colors, count)
+        primitive["attributes"]["COLOR_0"] = accessor(blob.add(linear, ARRAY_BUFFER), FLOAT, "VEC3", count)
     if faces is not None and len(faces):
         indices = np.ascontiguousarray(faces, dtype=np.uint32).reshape(-1)
         primitive["indices"] = accessor(blob.add(indices, ELEMENT_ARRAY_BUFFER), UNSIGNED_INT, "SCALAR", len(indices))
@@ -108,6 +115,34 @@ class _Blob:
         return b"".join(self._parts)
 
 
+def _linear_colors(colors: np.ndarray, count: int) -> np.ndarray:
+    """sRGB colors (count, 3) in [0, 1] as glTF's linear float32 COLOR_0 data."""
+    colors = np.asarray(colors, dtype=np.float64)
+    if colors.shape != (count, 3):
+        raise ValueError(f"colors must be ({count}, 3), got {colors.shape}")
+    return np.ascontiguousarray(srgb_to_linear(np.clip(colors, 0.0, 1.0)), dtype=np.float32)
+
+
+def add_vertex_colors(glb: bytes, colors: np.ndarray) -> bytes:
+    """A GLB of one buffer with COLOR_0 (float VEC3, linear) added to every primitive of its first mesh;
+    `colors` (N, 3) sRGB in [0, 1], N the primitives' vertex count (the GLBs export.glb_bytes writes)."""
+    document, binary = read_glb(glb)
+    primitives = document["meshes"][0]["primitives"]
+    count = document["accessors"][primitives[0]["attributes"]["POSITION"]]["count"]
+    data = _linear_colors(colors, count).tobytes()
+    binary = binary + b"\0" * (-len(binary) % 4)
+    views = document.setdefault("bufferViews", [])
+    views.append({"buffer": 0, "byteOffset": len(binary), "byteLength": len(data), "target": ARRAY_BUFFER})
+    accessors = document.setdefault("accessors", [])
+    accessors.append({"bufferView": len(views) - 1, "byteOffset": 0, "componentType": FLOAT, "count": count,
+                      "type": "VEC3"})
+    for primitive in primitives:
+        primitive["attributes"]["COLOR_0"] = len(accessors) - 1
+    binary += data
+    document["buffers"][0]["byteLength"] = len(binary)
+    return _glb(document, binary)
+
+
 def _glb(document: dict, binary: bytes) -> bytes:
     text = json.dumps(document, separators=(",", ":"), allow_nan=False).encode("utf-8")
     text += b" " * (-len(text) % 4)
@@ -142,7 +177,7 @@ def accessor_array(document: dict, binary: bytes, index: int) -> np.ndarray:
     acc = document["accessors"][index]
     view = document["bufferViews"][acc["bufferView"]]
     dtype = {FLOAT: np.float32, UNSIGNED_INT: np.uint32}[acc["componentType"]]
-    width = {"SCALAR": 1, "VEC3": 3}[acc["type"]]
+    width = {"SCALAR": 1, "VEC3": 3, "VEC4": 4}[acc["type"]]
     start = view.get("byteOffset", 0) + acc.get("byteOffset", 0)
     values = np.frombuffer(binary, dtype=dtype, count=acc["count"] * width, offset=start)
     return values.reshape(acc["count"], width) if width > 1 else values

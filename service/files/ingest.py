@@ -2,7 +2,9 @@
 
 `choose_format` decides the format from the extension (or, without one, from the first
 bytes). `ingest` loads the file with solver.load_surface (from memory, so a glTF can never
-pull in files by relative URI), checks the vertex limit and writes `<id>.npz` atomically.
+pull in files by relative URI), checks the vertex limit and writes `<id>.npz` atomically:
+`vertices` (V, 3) float64, `faces` (F, 3) int64 (none for points), and `colors` (V, 3) float32
+in [0, 1] (sRGB) only when the file has colors.
 """
 from __future__ import annotations
 
@@ -33,6 +35,7 @@ class GeometryInfo:
     num_vertices: int
     num_faces: int
     bounds: list[list[float]]
+    has_colors: bool = False
 
 
 def choose_format(extension: str, head: bytes) -> str:
@@ -64,11 +67,15 @@ def ingest(upload_path: str, file_type: str, out_path: str, max_vertices: int) -
         raise solver.InvalidGeometryError(
             f"upload: {len(surface.vertices)} vertices exceed the limit of {max_vertices}")
     faces = surface.faces if surface.faces is not None else np.zeros((0, 3), dtype=np.int64)
+    arrays = {"vertices": surface.vertices, "faces": faces}
+    if surface.colors is not None:
+        arrays["colors"] = surface.colors.astype(np.float32)
     buffer = io.BytesIO()
-    np.savez(buffer, vertices=surface.vertices, faces=faces)
+    np.savez(buffer, **arrays)
     atomic_write_bytes(Path(out_path), buffer.getvalue())
     return GeometryInfo(kind=surface.kind, num_vertices=int(len(surface.vertices)),
-                        num_faces=int(len(faces)), bounds=surface.bounds.tolist())
+                        num_faces=int(len(faces)), bounds=surface.bounds.tolist(),
+                        has_colors=surface.colors is not None)
 
 
 def _refuse_external_references(data: bytes) -> None:
@@ -91,7 +98,8 @@ def _refuse_external_references(data: bytes) -> None:
 
 def load_stored(path: Path | BinaryIO) -> solver.Surface:
     """Read a geometry written by `ingest` (its path, or its bytes as a file) back as a Surface (no
-    re-validation needed)."""
+    re-validation needed); colors (float64) when it has them."""
     with np.load(path, allow_pickle=False) as npz:
         vertices, faces = npz["vertices"], npz["faces"]
-    return solver.Surface(vertices=vertices, faces=faces if len(faces) else None)
+        colors = npz["colors"].astype(np.float64) if "colors" in npz.files else None
+    return solver.Surface(vertices=vertices, faces=faces if len(faces) else None, colors=colors)

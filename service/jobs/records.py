@@ -46,6 +46,8 @@ class GeometryRecord:
     created_at: float
     owner: str = ""
     """The SHA-256 of the API key that uploaded it ('' when the service runs without keys)."""
+    has_colors: bool = False
+    """The stored arrays include per-vertex colors."""
 
 
 @dataclass(frozen=True)

@@ -72,7 +72,7 @@ CREATE INDEX IF NOT EXISTS geometries_owner ON geometries (owner);
 
 ADDED_COLUMNS = {
     # table: [(column, declaration)] added after the first release; old databases get them on open
-    "geometries": [("owner", "TEXT NOT NULL DEFAULT ''")],
+    "geometries": [("owner", "TEXT NOT NULL DEFAULT ''"), ("has_colors", "INTEGER NOT NULL DEFAULT 0")],
     "jobs": [("owner", "TEXT NOT NULL DEFAULT ''"), ("result_bytes", "INTEGER NOT NULL DEFAULT 0"),
              ("kind", "TEXT NOT NULL DEFAULT 'registration'"), ("frame_ids", "TEXT"), ("frame_rate", "REAL")],
 }
@@ -169,9 +169,9 @@ class JobStore:
         with self._write() as c:
             c.execute(
                 "INSERT INTO geometries (id, kind, num_vertices, num_faces, bounds, format, filename,"
-                " size_bytes, created_at, owner) VALUES (?,?,?,?,?,?,?,?,?,?)",
+                " size_bytes, created_at, owner, has_colors) VALUES (?,?,?,?,?,?,?,?,?,?,?)",
                 (rec.id, rec.kind, rec.num_vertices, rec.num_faces, json.dumps(rec.bounds), rec.format,
-                 rec.filename, rec.size_bytes, rec.created_at, rec.owner))
+                 rec.filename, rec.size_bytes, rec.created_at, rec.owner, int(rec.has_colors)))
 
     def get_geometry(self, geometry_id: str, *, owner: str | None = None) -> GeometryRecord | None:
         """The geometry, or None when there is none (or, given an owner, when it is someone else's)."""
@@ -424,7 +424,8 @@ def _geometry(row: sqlite3.Row) -> GeometryRecord:
     return GeometryRecord(id=row["id"], kind=row["kind"], num_vertices=row["num_vertices"],
                           num_faces=row["num_faces"], bounds=json.loads(row["bounds"]),
                           format=row["format"], filename=row["filename"],
-                          size_bytes=row["size_bytes"], created_at=row["created_at"], owner=row["owner"])
+                          size_bytes=row["size_bytes"], created_at=row["created_at"], owner=row["owner"],
+                          has_colors=bool(row["has_colors"]))
 
 
 def _job(row: sqlite3.Row) -> JobRecord:

@@ -101,7 +101,8 @@ def _run_sequence(spec: SequenceJobSpec, channel: JobChannel) -> JobOutput:
                                       threads=spec.threads)
     reporter.final()
     metrics = export.json_safe(result.metrics())
-    return JobOutput(metrics=metrics, files=export.sequence_result_files(result, metrics, spec.frame_rate))
+    colors = export.template_colors(result, template, frames)
+    return JobOutput(metrics=metrics, files=export.sequence_result_files(result, metrics, spec.frame_rate, colors))
 
 
 def _run_registration(spec: JobSpec, channel: JobChannel) -> JobOutput:
@@ -117,7 +118,7 @@ def _run_registration(spec: JobSpec, channel: JobChannel) -> JobOutput:
     reporter.final()
     metrics = export.json_safe(result.metrics())
     return JobOutput(metrics=metrics, files={
-        "glb": export.glb_bytes(result.vertices, source.faces),
+        "glb": export.glb_bytes(result.vertices, source.faces, source.colors),
         "json": export.result_json_bytes(result.vertices, result.target_points, result.weights, metrics),
     })
 

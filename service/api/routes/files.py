@@ -34,7 +34,7 @@ PREVIEW_VERSION = "1"
 def stored_glb(npz_path: str) -> bytes:
     """A stored geometry (`<id>.npz`) as GLB, vertices in their stored order (runs in a child process)."""
     surface = ingest.load_stored(npz_path)
-    return export.glb_bytes(surface.vertices, surface.faces)
+    return export.glb_bytes(surface.vertices, surface.faces, surface.colors)
 
 
 def _cached(request: Request, etag: str) -> tuple[dict[str, str], bool]:

@@ -67,7 +67,7 @@ async def upload_geometry(request: Request, response: Response, services: Servic
         rec = GeometryRecord(id=geometry_id, kind=info.kind, num_vertices=info.num_vertices,
                              num_faces=info.num_faces, bounds=info.bounds, format=file_type,
                              filename=received.filename, size_bytes=received.size, created_at=time.time(),
-                             owner=owner)
+                             owner=owner, has_colors=info.has_colors)
         try:
             await asyncio.to_thread(services.store.insert_geometry, rec)
         except BaseException:  # no row, so no file either (a full disk, a read-only store)
