@@ -1,7 +1,8 @@
 """A cap on request bodies other than uploads (which stream under their own limit).
 
-JSON bodies are read whole by FastAPI, so a declared Content-Length past the cap gets 413
-before anything is read; a chunked body is cut off once it passes the cap.
+A body other than an upload is read here, whole, before the app sees it (FastAPI reads JSON bodies whole
+anyway): a declared Content-Length past the cap gets 413 before anything is read, a chunked body 413 once
+it passes the cap; the app gets the body in one piece.
 """
 from __future__ import annotations
 
@@ -10,10 +11,6 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from .problems import problem_response
 
 UPLOAD_PATH = "/v1/geometries"
-
-
-class BodyTooLarge(Exception):
-    pass
 
 
 class BodyLimitMiddleware:
@@ -29,23 +26,32 @@ class BodyLimitMiddleware:
         if length is not None and length.isdigit() and int(length) > self.max_bytes:
             await self._too_large(scope, receive, send)
             return
+        chunks: list[bytes] = []
         seen = 0
-
-        async def limited() -> Message:
-            nonlocal seen
+        while True:
             message = await receive()
-            if message["type"] == "http.request":
-                seen += len(message.get("body", b""))
-                if seen > self.max_bytes:
-                    raise BodyTooLarge()
-            return message
+            if message["type"] != "http.request":  # the client left before its body was complete
+                return
+            body = message.get("body", b"")
+            seen += len(body)
+            if seen > self.max_bytes:
+                await self._too_large(scope, receive, send)
+                return
+            chunks.append(body)
+            if not message.get("more_body", False):
+                break
+        replayed = False
 
-        try:
-            await self.app(scope, limited, send)
-        except BodyTooLarge:
-            await self._too_large(scope, receive, send)
+        async def whole_body() -> Message:
+            nonlocal replayed
+            if not replayed:
+                replayed = True
+                return {"type": "http.request", "body": b"".join(chunks), "more_body": False}
+            return await receive()  # after the body: the disconnect, when it comes
+
+        await self.app(scope, whole_body, send)
 
     async def _too_large(self, scope: Scope, receive: Receive, send: Send) -> None:
         response = problem_response(413, f"the request body exceeds the limit of {self.max_bytes} bytes",
-                                    title="Request too large")
+                                    title="Request too large", headers={"Connection": "close"})
         await response(scope, receive, send)
