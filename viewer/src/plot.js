@@ -19,7 +19,7 @@ export function energyPlot(history, { width = 260, height = 120, unit = 'steps' 
     svg.appendChild(el('text', { x: 8, y: height / 2 }, 'no energy recorded'));
     return svg;
   }
-  const pad = { left: 44, right: 6, top: 6, bottom: 18 };
+  const pad = { left: 52, right: 6, top: 6, bottom: 18 };
   const lo = Math.min(...values);
   const hi = Math.max(...values);
   const log = lo > 0 && hi / lo > 100;
@@ -36,8 +36,8 @@ export function energyPlot(history, { width = 260, height = 120, unit = 'steps' 
   svg.appendChild(el('polyline', { points, class: 'line' }));
   if (values.length === 1) svg.appendChild(el('circle', { cx: x(history.findIndex(Number.isFinite)), cy: y(values[0]), r: 2.5, class: 'dot' }));
   svg.appendChild(el('text', { x: pad.left - 4, y: pad.top + 8, 'text-anchor': 'end' }, fmt(hi)));
-  svg.appendChild(el('text', { x: pad.left - 4, y: height - pad.bottom, 'text-anchor': 'end' }, fmt(lo)));
-  svg.appendChild(el('text', { x: pad.left, y: height - 4 }, '1'));
+  if (hi > lo) svg.appendChild(el('text', { x: pad.left - 4, y: height - pad.bottom, 'text-anchor': 'end' }, fmt(lo)));
+  if (history.length > 1) svg.appendChild(el('text', { x: pad.left, y: height - 4 }, '1'));
   svg.appendChild(el('text', { x: width - pad.right, y: height - 4, 'text-anchor': 'end', class: 'count' },
     `${history.length} ${history.length === 1 ? unit.replace(/s$/, '') : unit}${log ? ', log scale' : ''}`));
   return svg;
