@@ -289,18 +289,31 @@ def test_viewer_panel_reads_at_every_width_for_finished_cancelled_and_failed_job
         assert c.delete(f"/v1/jobs/{stopped}").status_code in (200, 202)
         cancelled = wait_for(c, stopped)
         failed = wait_for(c, doomed, timeout=60)
+        frame_ids = [upload(c, ply_bytes(sphere(2)), f"frame{k}.ply").json()["id"] for k in range(3)]
+        r = c.post("/v1/sequence-jobs", json={"frames": frame_ids, "params": {"registration": FAST}})
+        assert r.status_code == 202, r.text
+        deadline = time.monotonic() + 60
+        while (sequence := c.get(f"/v1/sequence-jobs/{r.json()['id']}").json())["status"] in ("queued", "running"):
+            assert time.monotonic() < deadline
+            time.sleep(0.2)
+    assert sequence["status"] == "succeeded", sequence
     assert cancelled["status"] == "cancelled", cancelled
     assert failed["status"] == "failed" and failed["error"]["code"] == "timeout", failed
 
     page = browser.page(allowed_origin=server.url)
     for width in WIDTHS:
         page.set_viewport(width, 900)
-        for job, name in ((done, "succeeded"), (cancelled, "cancelled"), (failed, "failed")):
-            page.goto(f"{server.url}/viewer/jobs/{job['id']}")
+        for job, name in ((done, "succeeded"), (cancelled, "cancelled"), (failed, "failed"), (sequence, "sequence")):
+            page.goto(f"{server.url}{job['links']['viewer']}")
             page.wait_for("['ready', 'no-result'].includes(document.body.dataset.state)", timeout=30)
             report = _check_panel(page, f"{name} at {width} px")
             page.screenshot(_artifact(f"viewer-{name}-{width}.png"))
-            if name == "succeeded":
+            if name == "sequence":
+                steps = len(job["metrics"]["energy_history"])
+                count = page.evaluate("document.querySelector('#plot .count').textContent")
+                assert count.startswith(f"{steps} refinement step"), count
+                assert page.evaluate("document.getElementById('frame-metrics').rows.length") >= 4
+            elif name == "succeeded":
                 m = job["metrics"]
                 assert len(m["energy_history"]) == m["iterations"]  # one energy per step, none before the first
                 count = page.evaluate("document.querySelector('#plot .count').textContent")
@@ -391,6 +404,13 @@ def test_home_page_lists_the_callers_jobs_with_working_links(make_server, browse
     page.click(f"a[href='/v1/jobs/{done['id']}/result.json']")
     time.sleep(0.5)
     assert page.errors == [] and page.evaluate("document.getElementById('status').dataset.kind") != "error"
+
+    page.goto(f"{server.url}/?limit=1")  # one job a request: the older ones on request
+    page.wait_for("document.body.dataset.state === 'ready'")
+    assert page.evaluate("document.querySelectorAll('#jobs tbody tr').length") == 1
+    page.click("#section-jobs .more")
+    page.wait_for("document.querySelectorAll('#jobs tbody tr').length === 2")
+    assert page.evaluate("document.querySelector('#section-jobs .more').hidden")  # no older ones
 
     page.click(f"a[href='/viewer/jobs/{done['id']}']")  # the key was kept for this tab: no prompt
     page.wait_for("location.pathname.startsWith('/viewer/') && document.body.dataset.state === 'ready'", timeout=30)

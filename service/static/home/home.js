@@ -9,7 +9,8 @@
   'use strict';
 
   const KEY_STORAGE = 'deformreg.apiKey';
-  const PAGE_SIZE = 50;
+  // jobs per request: ?limit= in the page's address (1-200, the API's range), 50 without
+  const PAGE_SIZE = Math.min(Math.max(Math.round(Number(new URLSearchParams(location.search).get('limit'))) || 50, 1), 200);
   const POLL_MS = 3000;
   const ACTIVE = new Set(['queued', 'running']);
   const KINDS = [
