@@ -85,7 +85,8 @@ class Runner:
 
     async def stop(self, grace_s: float = 0.0) -> None:
         """Graceful stop: take no new job, give running jobs up to `grace_s` to finish, queue the rest
-        again (committed before the processes are killed), then end the solver processes."""
+        again (committed before the processes are killed; a run stopped this way is not counted against
+        max_attempts), then end the solver processes."""
         self._stopping = True
         self._wake.set()
         if self._loop_task is not None:  # it sees _stopping at its next step; cancel only as a fallback
@@ -103,7 +104,8 @@ class Runner:
                              return_exceptions=True)
         for job_id in interrupted:
             await asyncio.to_thread(self._store.requeue, job_id, JobError(
-                "interrupted", "the service stopped while this job ran; it was queued again"))
+                "interrupted", "the service stopped while this job ran; it was queued again (not counted as an "
+                               "attempt)"), refund_attempt=True)
             log.info("job queued again at shutdown", extra={"job_id": job_id, "event": "requeued"})
         await self._executor.stop()
 

@@ -109,7 +109,7 @@ def test_graceful_stop_requeues_the_running_job(make_server, tmp_path):
     restarted = make_server(data_dir, DEFORMREG_WORKERS=1)
     with restarted.client() as c:
         done = wait_for(c, job["id"], timeout=90)
-        assert done["status"] == "succeeded" and done["attempts"] == 2
+        assert done["status"] == "succeeded" and done["attempts"] == 1  # a stop by the service costs no attempt
 
 
 def _children(pid: int) -> list[int]:
