@@ -1,4 +1,4 @@
-"""A typed HTTP client for the service (httpx): upload, submit, wait with progress, download, cancel.
+"""A typed HTTP client for the service (httpx): upload, submit, wait with progress, download, cancel, delete.
 
     from service.client import Client
 
@@ -6,6 +6,7 @@
         source, target = client.upload("source.ply"), client.upload("target.obj")
         job = client.wait(client.submit(source, target).id, on_progress=lambda j: print(j.status.value, j.progress))
         client.download(job.id, "glb", "result.glb"), client.download(job.id, "json", "result.json")
+        client.delete_job(job.id)                  # the finished job and its results go
 
         frames = [client.upload(f) for f in ("frame0.ply", "frame1.ply", "frame2.ply")]   # a sequence
         seq = client.wait_sequence(client.submit_sequence(frames).id)
@@ -20,8 +21,8 @@ ProblemError subclass of its status, carrying the problem's fields. The tree:
     └── ProblemError                the server answered 4xx/5xx (.status .title .detail .errors .retry_after)
         ├── BadRequest              400  a malformed upload
         ├── Unauthorized            401  no API key, or a wrong one
-        ├── NotFound                404  no such job or geometry (or not yours)
-        ├── Conflict                409  no result yet, job already finished, geometry in use, key reused
+        ├── NotFound                404  no such job or geometry (or not yours, or deleted)
+        ├── Conflict                409  no result yet, cancel() of a finished job, geometry in use, key reused
         ├── Gone                    410  the result expired
         ├── PayloadTooLarge         413
         ├── UnsupportedMediaType    415  a file format the service does not read
@@ -350,9 +351,16 @@ class Client:
         return Job.from_json(response.json(), _retry_after(response, 1.0))
 
     def cancel(self, job_id: str) -> Job:
-        """Cancel: a queued job at once, a running one at its next iteration (wait() for the end)."""
-        response = self._call("DELETE", f"/v1/jobs/{job_id}")
+        """Cancel: a queued job at once, a running one at its next iteration (wait() for the end).
+        Conflict when it has finished already (it is kept: delete_job() removes it)."""
+        response = self._call("DELETE", f"/v1/jobs/{job_id}", params={"cancel_only": "true"})
         return Job.from_json(response.json(), _retry_after(response, 1.0))
+
+    def delete_job(self, job_id: str) -> Job | None:
+        """Delete a finished job and its results (None; the job is then NotFound), or cancel an unfinished
+        one as cancel() does (its state: wait() for the end, then delete it)."""
+        response = self._call("DELETE", f"/v1/jobs/{job_id}")
+        return None if response.status_code == 204 else Job.from_json(response.json(), _retry_after(response, 1.0))
 
     def wait(self, job_id: str, on_progress: Callable[[Job], None] | None = None, *, poll_s: float = 0.5,
              timeout: float | None = None, raise_on_failure: bool = False) -> Job:
@@ -382,8 +390,15 @@ class Client:
         return SequenceJob.from_json(response.json(), _retry_after(response, 1.0))
 
     def cancel_sequence(self, job_id: str) -> SequenceJob:
-        response = self._call("DELETE", f"/v1/sequence-jobs/{job_id}")
+        """cancel() for a sequence job."""
+        response = self._call("DELETE", f"/v1/sequence-jobs/{job_id}", params={"cancel_only": "true"})
         return SequenceJob.from_json(response.json(), _retry_after(response, 1.0))
+
+    def delete_sequence_job(self, job_id: str) -> SequenceJob | None:
+        """delete_job() for a sequence job."""
+        response = self._call("DELETE", f"/v1/sequence-jobs/{job_id}")
+        return None if response.status_code == 204 else SequenceJob.from_json(response.json(),
+                                                                              _retry_after(response, 1.0))
 
     def wait_sequence(self, job_id: str, on_progress: Callable[[SequenceJob], None] | None = None, *,
                       poll_s: float = 0.5, timeout: float | None = None,

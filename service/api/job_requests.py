@@ -1,14 +1,20 @@
 """What the routes of every job kind (/v1/jobs, /v1/sequence-jobs) do the same way: submit a job under
-the service's limits, list one page of them, cancel one."""
+the service's limits, list one page of them, cancel or delete one."""
 from __future__ import annotations
 
 import asyncio
+import logging
+import shutil
+from pathlib import Path
+from typing import Annotated
 
-from fastapi import Response
+from fastapi import Query, Response
 
-from ..jobs.records import JobStatus, NewJob, StopReason
+from ..jobs.records import JobRecord, JobStatus, NewJob
 from ..jobs.store import GeometryGone, IdempotencyConflict, QueueFull, TooManyJobs
-from .problems import ProblemError
+from .problems import ProblemError, not_found
+
+log = logging.getLogger("deformreg.api")
 
 
 async def queue_job(services, job: NewJob):
@@ -43,19 +49,53 @@ async def list_page(services, owner: str, kind: str, limit: int, cursor: str | N
     return page, (str(page[-1].seq) if len(jobs) > limit else None)
 
 
-async def stop_job(job, response: Response, services):
-    """DELETE of any job kind: 200 when a queued job is cancelled at once, 202 when a running one is flagged
-    (it stops at its next iteration); 409 when it has already finished. Returns the updated record."""
-    if job.status.is_terminal:
-        raise ProblemError(409, f"the job has already {job.status.value}; nothing to cancel", title="Job finished")
-    updated = await asyncio.to_thread(services.store.request_stop, job.id, StopReason.CANCEL)
+_FINISHED = {JobStatus.SUCCEEDED: "has already succeeded", JobStatus.FAILED: "has already failed",
+             JobStatus.CANCELLED: "was already cancelled"}
+
+DELETE_DESCRIPTION = (
+    "A queued job is cancelled at once (200, the job); a running one is flagged and stops at its next "
+    "iteration (202, the job, with Retry-After: poll it until it is cancelled). A finished job (succeeded, "
+    "failed or cancelled) is deleted with its result files (204): then GET answers 404, and its "
+    "Idempotency-Key is free again (the same key submits a new job). With cancel_only=true a finished job "
+    "is kept and answered 409. The job's geometries stay: DELETE /v1/geometries/{id} removes one (409 while "
+    "a queued or running job uses it; finished jobs keep their results when their geometries go).")
+
+CancelOnly = Annotated[bool, Query(description=(
+    "Only cancel: a finished job is kept and answered 409 instead of being deleted."))]
+
+
+async def stop_or_delete(job: JobRecord, response: Response, services, cancel_only: bool) -> JobRecord | Response:
+    """DELETE of any job kind (`job`: the caller's, of the route's kind): 200 and the job when a queued job is
+    cancelled at once, 202 when a running one is flagged (it stops at its next iteration), 204 when a finished
+    one is deleted with its result files; 409 for a finished one with `cancel_only`. Decided on the job's status
+    in one store transaction, so a job finishing meanwhile is deleted, not cancelled."""
+    updated, outcome = await asyncio.to_thread(services.store.stop_or_delete, job.id, owner=job.owner,
+                                               delete_finished=not cancel_only)
+    if updated is None:  # deleted meanwhile (by another request)
+        raise not_found("job" if job.kind == "registration" else "sequence job", job.id)
+    if outcome == "deleted":
+        await asyncio.to_thread(_remove_files, services.layout.job_dir(job.id), job.id)
+        return Response(status_code=204)
+    if outcome == "finished":
+        raise ProblemError(409, f"the job {_FINISHED[updated.status]}; nothing to cancel (DELETE without "
+                                "cancel_only deletes it)", title="Job finished")
     services.runner.notify()
-    if updated.status is JobStatus.CANCELLED:
+    if outcome == "cancelled":
         response.status_code = 200
-    elif updated.status.is_terminal:
-        raise ProblemError(409, f"the job has already {updated.status.value}; nothing to cancel",
-                           title="Job finished")
     else:
         response.status_code = 202
         response.headers["Retry-After"] = str(services.settings.retry_after_s)
     return updated
+
+
+def _remove_files(job_dir: Path, job_id: str) -> None:
+    """A deleted job's result files (its row is gone already; a failure leaves only files, logged)."""
+    try:
+        shutil.rmtree(job_dir)
+    except FileNotFoundError:
+        pass
+    except OSError as exc:
+        log.warning("job %s was deleted but its files could not be: %s", job_id, exc,
+                    extra={"job_id": job_id, "event": "deleted"})
+    else:
+        log.info("job deleted", extra={"job_id": job_id, "event": "deleted"})

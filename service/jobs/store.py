@@ -349,6 +349,37 @@ class JobStore:
                           (reason.value, job_id))
             return _job(c.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone())
 
+    def stop_or_delete(self, job_id: str, *, owner: str, delete_finished: bool) -> tuple[JobRecord | None, str]:
+        """DELETE of a job, decided on its status in one transaction: a queued job is cancelled at once
+        ("cancelled"), a running one flagged to stop as request_stop(StopReason.CANCEL) does ("stopping"), and a
+        finished one (succeeded, failed or cancelled) loses its row with `delete_finished` ("deleted"; its
+        Idempotency-Key goes with it), or is left as it is ("finished").
+
+        Returns (the job as it is now, or as it was when its row went; what happened); (None, "") when `owner`
+        has no such job. The caller deletes a deleted job's files after this returns: a job's results are
+        written before it finishes, never after (finish() moves only a running job), and every other write
+        is an UPDATE of an existing row, so neither the row nor the files reappear.
+        """
+        with self._write() as c:
+            row = c.execute("SELECT * FROM jobs WHERE id = ? AND owner = ?", (job_id, owner)).fetchone()
+            if row is None:
+                return None, ""
+            job = _job(row)
+            if job.status is JobStatus.QUEUED:
+                c.execute("UPDATE jobs SET status = ?, finished_at = ?, error = NULL WHERE id = ?",
+                          (JobStatus.CANCELLED.value, time.time(), job_id))
+                outcome = "cancelled"
+            elif job.status is JobStatus.RUNNING:
+                c.execute("UPDATE jobs SET stop_requested = COALESCE(stop_requested, ?) WHERE id = ?",
+                          (StopReason.CANCEL.value, job_id))
+                outcome = "stopping"
+            elif delete_finished:
+                c.execute("DELETE FROM jobs WHERE id = ?", (job_id,))
+                return job, "deleted"
+            else:
+                return job, "finished"
+            return _job(c.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()), outcome
+
     def recover_interrupted(self) -> tuple[list[str], list[str]]:
         """After a restart: running jobs go back to the queue (or to cancelled when a cancel was pending).
 

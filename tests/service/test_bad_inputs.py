@@ -164,7 +164,9 @@ def test_finished_job_cannot_be_cancelled(shared_server, pair):
     with shared_server.client() as c:
         job = wait_for(c, submit(c, *pair, FAST)["id"])
         assert job["status"] == "succeeded"
-        _assert_problem(c.delete(f"/v1/jobs/{job['id']}"), 409)
+        _assert_problem(c.delete(f"/v1/jobs/{job['id']}", params={"cancel_only": "true"}), 409)
+        _assert_problem(c.delete(f"/v1/jobs/{job['id']}", params={"cancel_only": "maybe"}), 422)
+        assert c.delete(f"/v1/jobs/{job['id']}").status_code == 204  # without cancel_only: deleted
 
 
 

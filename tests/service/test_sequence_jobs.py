@@ -134,8 +134,9 @@ def test_cancel_a_running_sequence_job_and_geometry_in_use(shared_server):
         assert done["status"] == "cancelled", done
         assert time.monotonic() - t0 < 10
         assert c.get(done["links"]["result_glb"]).status_code == 409
-        assert c.delete(f"/v1/sequence-jobs/{job['id']}").status_code == 409
+        assert c.delete(f"/v1/sequence-jobs/{job['id']}", params={"cancel_only": "true"}).status_code == 409
         assert c.delete(f"/v1/geometries/{fids[2]}").status_code == 204
+        assert c.delete(f"/v1/sequence-jobs/{job['id']}").status_code == 204  # a finished job: deleted
 
 
 def test_bad_sequence_requests_are_problems(shared_server):

@@ -94,7 +94,11 @@ async def get_geometry(geometry: GeometryDep) -> GeometryOut:
     return GeometryOut.of(geometry)
 
 
-@router.delete("/{geometry_id}", status_code=204, responses=_PROBLEMS, summary="Delete a geometry")
+@router.delete("/{geometry_id}", status_code=204, responses=_PROBLEMS, summary="Delete a geometry",
+               description="Deletes the geometry and its file (204). While a queued or running job uses it (as a "
+                           "source, target, template or frame) it stays: 409, naming the job (cancel it, or wait). "
+                           "Finished jobs that used it keep their records and results; a job submitted with it "
+                           "afterwards is a 404.")
 async def delete_geometry(geometry: GeometryDep, services: ServicesDep) -> Response:
     try:
         await asyncio.to_thread(services.store.delete_geometry, geometry.id)

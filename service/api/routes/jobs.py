@@ -1,4 +1,4 @@
-"""/v1/jobs: submit, inspect, list and cancel registration jobs, and download their results."""
+"""/v1/jobs: submit, inspect, list, cancel and delete registration jobs, and download their results."""
 from __future__ import annotations
 
 import asyncio
@@ -11,7 +11,7 @@ from ...files.layout import new_id
 from ...jobs.records import JobStatus, NewJob
 from ..deps import JobDep, OwnerDep, ServicesDep
 from ..downloads import result_response
-from ..job_requests import list_page, queue_job, stop_job
+from ..job_requests import DELETE_DESCRIPTION, CancelOnly, list_page, queue_job, stop_or_delete
 from ..schemas import JobCreate, JobList, JobOut, Problem
 from ..validation import checked_landmarks, existing
 
@@ -69,10 +69,15 @@ async def get_job(job: JobDep, response: Response, services: ServicesDep) -> Job
     return out
 
 
-@router.delete("/{job_id}", response_model=JobOut, responses={**_PROBLEMS, 202: {"model": JobOut}},
-               summary="Cancel a job: a queued one at once (200), a running one at its next iteration (202)")
-async def cancel_job(job: JobDep, response: Response, services: ServicesDep) -> JobOut:
-    return JobOut.of(await stop_job(job, response, services))
+@router.delete("/{job_id}", response_model=JobOut, responses={
+    **_PROBLEMS, 202: {"model": JobOut, "description": "A running job, flagged: it stops at its next iteration."},
+    204: {"description": "A finished job, deleted with its result files."}},
+    summary="Cancel a job (queued: 200, running: 202), or delete a finished one (204)",
+    description=DELETE_DESCRIPTION)
+async def cancel_job(job: JobDep, response: Response, services: ServicesDep,
+                     cancel_only: CancelOnly = False) -> Response | JobOut:
+    outcome = await stop_or_delete(job, response, services, cancel_only)
+    return outcome if isinstance(outcome, Response) else JobOut.of(outcome)
 
 
 def _result(kind: str):

@@ -17,7 +17,7 @@ from ...files.layout import new_id
 from ...jobs.records import JobStatus, NewJob
 from ..deps import OwnerDep, SequenceJobDep, ServicesDep
 from ..downloads import result_response
-from ..job_requests import list_page, queue_job, stop_job
+from ..job_requests import DELETE_DESCRIPTION, CancelOnly, list_page, queue_job, stop_or_delete
 from ..problems import ProblemError
 from ..schemas import Problem, SequenceJobCreate, SequenceJobList, SequenceJobOut
 from ..validation import checked_sequence_landmarks, existing
@@ -106,10 +106,15 @@ async def get_sequence_job(job: SequenceJobDep, response: Response, services: Se
     return out
 
 
-@router.delete("/{job_id}", response_model=SequenceJobOut, responses={**_PROBLEMS, 202: {"model": SequenceJobOut}},
-               summary="Cancel a sequence job: a queued one at once (200), a running one at its next step (202)")
-async def cancel_sequence_job(job: SequenceJobDep, response: Response, services: ServicesDep) -> SequenceJobOut:
-    return SequenceJobOut.of(await stop_job(job, response, services))
+@router.delete("/{job_id}", response_model=SequenceJobOut, responses={
+    **_PROBLEMS, 202: {"model": SequenceJobOut, "description": "A running job, flagged: it stops at its next step."},
+    204: {"description": "A finished job, deleted with its result files."}},
+    summary="Cancel a sequence job (queued: 200, running: 202), or delete a finished one (204)",
+    description=DELETE_DESCRIPTION)
+async def cancel_sequence_job(job: SequenceJobDep, response: Response, services: ServicesDep,
+                              cancel_only: CancelOnly = False) -> Response | SequenceJobOut:
+    outcome = await stop_or_delete(job, response, services, cancel_only)
+    return outcome if isinstance(outcome, Response) else SequenceJobOut.of(outcome)
 
 
 @router.get("/{job_id}/result.glb", response_class=Response, responses={
