@@ -3,12 +3,10 @@ from __future__ import annotations
 
 import operator
 import time
-from functools import partial
 
 import numpy as np
 import trimesh
 
-from ..energies import total_energy
 from ..errors import InvalidGeometryError, InvalidLandmarksError
 from ..geometry import Surface, as_surface
 from ..global_matching import global_pass
@@ -16,36 +14,17 @@ from ..matching import final_matches
 from ..params import coerce_params
 from ..pipeline import graph_levels, solve_levels
 from ..prealign import rigid_icp
-from ..progress import pair_passes
-from ..reused_factor import StageFactors
+from ..progress import pair_passes, report
 from ..source import check_landmarks, orient_target_like_source, prepare_source, solver_frame
-from .noise import noise_measurable, residual_noise, stiffness_for_noise
-from .parallel import Helper, Prefetch, frame_threads, map_frames, thread_budget
+from .parallel import frame_threads, map_frames, thread_budget
 from .params import SequenceParams
+from .progress import as_urshape, finalized, first_frame_steps, refine_passes, urshape_merges, urshape_steps
 from .refine import refine
-from .result import FrameResult, SequenceProgress, SequenceResult
-from .tracking import (
-    DataSample,
-    TargetCache,
-    causal_priors,
-    extrapolate,
-    fit_frame,
-    frame_terms,
-    term_energies,
-)
+from .result import FrameResult, SequenceResult
+from .tracker import Tracker, track_frames
+from .tracking import DataSample, TargetCache, term_energies
 from .trajectory import SequenceTransforms, TrajectoryTerm
 from .urshape import build_urshape, grow_urshape
-
-TRACKING_FACTOR_SLOTS = 2
-"""Cholesky factors the tracking keeps per stage (solver.reused_factor.ReusedFactor's slots)."""
-REFIT_ENERGY_RATIO = 3.0
-"""A tracked frame whose final energy exceeds this x the previous frame's is refit without extrapolation."""
-REFIT_MIN_PROGRESS = 0.01
-"""A tracked frame that used every step of its budget is also refit when its last step still lowered the energy
-by at least this fraction (it was still converging from a poor extrapolated start). Noisy frames use every step
-too, but their energy has levelled off, so they are not refit (measured: refitting every frame that used its
-budget doubled the noisy crane's steps and took the noisy gallop from 1.18 to 1.55 %; with this test the gallop
-goes from 0.69 to 0.54 % clean and 0.80 to 0.58 % cropped against no budget refit, noisy frames unchanged)."""
 
 
 def register_sequence(template, frames, params: SequenceParams | dict | None = None, landmarks=None,
@@ -109,15 +88,11 @@ def _register_sequence(template, frames, params, landmarks, progress, _template_
     if template is not None:
         tpl = as_surface(template, name="template")
     elif params.urshape and len(surfaces) > 1:
-        def building(p):                    # the urshape's pair registrations: their steps, and a cancel
-            progress(SequenceProgress("urshape", 0, len(surfaces), p.iteration, p.energy, 0.0))
-        if params.urshape_method == "grown":
+        if params.urshape_method == "grown":     # the urshape's pair registrations report their steps (and cancel)
             tpl, origin = grow_urshape(surfaces, reg, lambda grown: _track_template(grown, surfaces, params, progress),
-                                       progress=building if progress is not None else None)
+                                       progress=urshape_steps(progress, len(surfaces)))
         else:
-            def merging(done, merges, p):
-                progress(SequenceProgress("urshape", done, len(surfaces), p.iteration, p.energy, 0.0))
-            tpl, origin = build_urshape(surfaces, reg, progress=merging if progress is not None else None)
+            tpl, origin = build_urshape(surfaces, reg, progress=urshape_merges(progress, len(surfaces)))
     else:
         tpl = surfaces[0]
     clock = _lap(timings, "urshape", clock)
@@ -152,11 +127,7 @@ def _register_sequence(template, frames, params, landmarks, progress, _template_
     src = src.moved(rot, trans)
     orient_target_like_source(targets[0], src.points, src.normals)
     graphs = graph_levels(src, reg)
-    first_progress = None
-    if progress is not None:
-        def first_progress(p):
-            progress(SequenceProgress("first", 0, count, p.iteration, p.energy, 0.1 * p.fraction))
-    local_progress, global_progress = pair_passes(first_progress, reg.global_matching)
+    local_progress, global_progress = pair_passes(first_frame_steps(progress, count), reg.global_matching)
     first = solve_levels(src, targets[0], graphs, lm_of(0), None, reg, local_progress)
     first_global: dict = {}
     if reg.global_matching:  # the template may be in another pose than frame 0 (legs swapped past each other)
@@ -167,56 +138,26 @@ def _register_sequence(template, frames, params, landmarks, progress, _template_
     timings["cpu_first_frame"] = time.process_time() - cpu_start
 
     # --- tracking ------------------------------------------------------------------------
-    sample = DataSample(src, graph, params.tracking_data_points)
-    tracked = [transforms]
-    first_terms = frame_terms(transforms, sample, src, targets[0], graph, params, lm_of(0))
-    # the noise of the frames, on frame 0's converged fit; when frame 0 is the template itself (its offsets are 0),
-    # on frame 1's, by the tracking (_track)
-    adapt = params.tracking_stiffness is None and params.noise_stiffness and count > 1
-    frame0_is_template = template is None or _template_is_frame0
-    noise = float("nan")
-    if not frame0_is_template and noise_measurable(targets[0], graph):
-        noise = residual_noise(first_terms[0], transforms)
-        raised = _with_noise_stiffness(params, noise) if adapt else params
-        if raised is not params:        # frame 0's terms (its reported energies) at the raised stiffness
-            params = raised
-            first_terms = frame_terms(transforms, sample, src, targets[0], graph, params, lm_of(0))
-    final_terms = [first_terms]
-    steps_per_frame = [first_steps]
-    linear = StageFactors(slots=TRACKING_FACTOR_SLOTS)
-    with Helper() as helper, Prefetch(target, count, start=1) as upcoming:
-        tracked, targets, final_terms, steps_per_frame, refits, measured = _track(
-            src, graph, sample, params, upcoming, helper, linear, lm_of, progress, tracked, targets, final_terms,
-            steps_per_frame, count, frame0_is_template, adapt)
-    if measured is not None:
-        noise, raised = measured
-        if raised is not params:
-            params = raised
-            # frames 0 and 1 were fit at stiffness_end: their last terms (the reported energies when there is no
-            # refinement) at the raised stiffness, as every later frame's
-            final_terms[0] = frame_terms(tracked[0], sample, src, targets[0], graph, params, lm_of(0))
-            final_terms[1] = frame_terms(tracked[1], sample, src, targets[1], graph, params, lm_of(1),
-                                         reference=tracked[0])
+    tracker = Tracker(src, graph, params, lm_of, targets[0], transforms, first_steps, count,
+                      measure_on_frame1=template is None or _template_is_frame0)
+    track_frames(tracker, target, count, progress)
+    params, targets, tracked = tracker.params, tracker.targets, tracker.transforms
+    final_terms, steps_per_frame, noise, sample = tracker.terms, tracker.steps, tracker.noise, tracker.sample
     clock = _lap(timings, "tracking", clock)
     timings["cpu_tracking"] = time.process_time() - cpu_start - timings["cpu_first_frame"]
-    timings["tracking_refits"] = refits
-    for key, value in linear.counts.items():
-        timings["tracking_" + key] = value
+    timings.update(tracker.counts())
 
     # --- global refinement -----------------------------------------------------------------
     seq = SequenceTransforms(tracked)
     lms = [lm_of(i) for i in range(count)]
     history: list[float] = []
     if params.refine_iterations > 0 and count > 1:
-        def report(it, energy):
-            if progress is not None:
-                progress(SequenceProgress("refine", it, count, it + 1, energy,
-                                          0.6 + 0.35 * (it + 1) / params.refine_iterations))
         refine_sample = sample
         if params.refine_data_points is not None and params.refine_data_points != params.tracking_data_points:
             refine_sample = DataSample(src, graph, params.refine_data_points)
-        seq, history, refine_times, _, final_terms = refine(seq, refine_sample, src, targets, graph, params, lms, report,
-                                                            linear.last_factor(params.frame_stiffness()))
+        seq, history, refine_times, _, final_terms = refine(seq, refine_sample, src, targets, graph, params, lms,
+                                                            refine_passes(progress, count, params.refine_iterations),
+                                                            tracker.last_factor())
         timings.update(refine_times)
     clock = _lap(timings, "refine", clock)
     timings["cpu_refine"] = time.process_time() - cpu_start - timings["cpu_first_frame"] - timings["cpu_tracking"]
@@ -240,8 +181,7 @@ def _register_sequence(template, frames, params, landmarks, progress, _template_
     results = map_frames(frame_result, range(count), seq.frames, targets)
     _lap(timings, "finalize", clock)
     timings["cpu_total"] = time.process_time() - cpu_start
-    if progress is not None:
-        progress(SequenceProgress("finalize", count - 1, count, 0, history[-1] if history else float("nan"), 1.0))
+    report(progress, finalized(count, history[-1] if history else float("nan")))
 
     return SequenceResult(
         frames=results,
@@ -264,114 +204,11 @@ def _track_template(template: Surface, surfaces: list[Surface], params: Sequence
     """The template's vertices deformed into every frame (caller units): register_sequence, tracking only (no
     refinement), for growing an urshape (urshape.grow_urshape); its progress reported as stage "urshape" (frame: the
     frame tracked)."""
-    def aligning(p: SequenceProgress) -> None:
-        progress(SequenceProgress("urshape", p.frame, p.num_frames, p.iteration, p.energy, 0.0))
-
     tracking = params.model_copy(update={"urshape": False, "refine_iterations": 0, "keep_tracking": False})
     # the template holds frame 0's points: the noise is measured on frame 1's fit, as without a template
-    result = register_sequence(template, surfaces, tracking, progress=aligning if progress is not None else None,
+    result = register_sequence(template, surfaces, tracking, progress=as_urshape(progress),
                                _template_is_frame0=True)
     return [f.vertices for f in result.frames]
-
-
-def _with_noise_stiffness(params: SequenceParams, noise: float) -> SequenceParams:
-    """params with the frame stiffness for frames of point-to-plane noise σ = `noise` (solver.sequence.noise); a
-    copy by model_copy, which does not validate (the value is positive)."""
-    stiffness = stiffness_for_noise(params.frame_stiffness(), noise)
-    if stiffness == params.frame_stiffness():
-        return params
-    return params.model_copy(update={"tracking_stiffness": stiffness})
-
-
-TEMPLATE_NOISE_SHARE = np.sqrt(0.5)
-"""When frame 0 is the template, frame 1's offsets hold the noise of two noisy surfaces (the template's and frame
-1's): σ is this x theirs. Empirical (were the two noises independent and simply added, it would be the exact
-share; measured, the offsets' σ is only 0.9-1.2x one surface's, as nearest-neighbour matches pick the closer
-noisy points), calibrated in solver.sequence.noise: λ 0.19-0.25 at 0.5 % noise, where a fixed 0.2 is the best of
-0.1 / 0.2 / 0.3 / 0.6 on average over the crane, gallop and cow."""
-
-
-def _track(src, graph, sample, params, upcoming, helper, linear, lm_of, progress, tracked, targets, final_terms,
-           steps_per_frame, count, measure_on_frame1=False, adapt=False):
-    """Frames 1 .. count-1, each from the ones before (targets from `upcoming`, a parallel.Prefetch).
-
-    measure_on_frame1: when frame 0 is the template, the frames' noise is measured on frame 1's fit (with fresh
-    matches at its result, as frame 0's), and with `adapt` the frame stiffness raised from frame 2 on (and for the
-    refinement); the last returned value is then (σ, the params for the rest: the same object when not raised),
-    else None."""
-    last_energy = float("inf")
-    refits = 0
-    measured = None
-    for i in range(1, count):
-        tgt = upcoming.get(i)
-        previous = tracked[-1]
-        before = tracked[-2] if len(tracked) >= 2 else None
-        start = extrapolate(previous, before) if params.extrapolate else previous.copy()
-        moved = start.apply(src.points, graph.point_nodes, graph.point_weights)
-        moved_n = start.rotate_normals(src.normals, graph.point_nodes, graph.point_weights)
-        orient_target_like_source(tgt, moved, moved_n)
-        priors = causal_priors(previous, before, params)
-        fitted, history, steps, last_terms = fit_frame(start, sample, src, tgt, graph, priors, params, lm_of(i), linear,
-                                                        previous, helper)
-        # safeguard: the velocity extrapolation can feed a bad fit forward (measured: a bar bent over 50 frames
-        # diverged at frame 40); when the fit ends well above the last frame's energy and frame t-1's pose is a
-        # better start than the extrapolated one, or the fit uses every step and is still converging, refit from
-        # frame t-1 itself and keep the lower energy. (A frame that only differs, e.g. cropped, also ends well
-        # above the last frame's energy: the start test spares it the refit; measured on the cropped crane, the
-        # refit from frame t-1 ended within 1 % of the first fit's energy in all 5 cropped frames.)
-        budget = params.tracking_iterations * params.tracking_stages
-
-        previous_is_better_start = partial(_lower_start, previous, start, sample, src, tgt, graph, priors, params,
-                                           lm_of(i))
-        if (params.extrapolate and before is not None
-                and refit_needed(history, steps, budget, last_energy, previous_is_better_start)):
-            alt = fit_frame(previous.copy(), sample, src, tgt, graph, priors, params, lm_of(i),
-                            linear, previous, helper)
-            if alt[1] and alt[1][-1] < history[-1]:
-                fitted, history, steps, last_terms = alt
-            refits += 1
-        last_energy = history[-1] if history else last_energy
-        targets.append(tgt)
-        tracked.append(fitted)
-        final_terms.append(last_terms[:len(last_terms) - len(priors)])
-        steps_per_frame.append(steps)
-        if measure_on_frame1 and i == 1 and noise_measurable(tgt, graph):
-            data = frame_terms(fitted, sample, src, tgt, graph, params, lm_of(i))[0]
-            noise = TEMPLATE_NOISE_SHARE * residual_noise(data, fitted)
-            raised = _with_noise_stiffness(params, noise) if adapt else params
-            if raised is not params:
-                params = raised
-                last_energy = float("inf")     # frame 1's energy is at the old stiffness: no refit test against it
-            measured = (noise, params)
-        if progress is not None:
-            progress(SequenceProgress("track", i, count, steps, history[-1] if history else float("nan"),
-                                      0.1 + 0.5 * i / max(count - 1, 1)))
-    return tracked, targets, final_terms, steps_per_frame, refits, measured
-
-
-def refit_needed(history: list[float], steps: int, budget: int, last_energy: float, previous_is_better_start) -> bool:
-    """Whether a tracked frame is refit from frame t-1's pose: its fit used every step of the budget and was still
-    converging (REFIT_MIN_PROGRESS), or it ended above REFIT_ENERGY_RATIO x the last frame's energy and
-    previous_is_better_start() (called only then) says frame t-1's pose starts lower than the extrapolation."""
-    if not history:
-        return False
-    if steps >= budget and len(history) >= 2 and history[-1] < (1.0 - REFIT_MIN_PROGRESS) * history[-2]:
-        return True
-    return history[-1] > REFIT_ENERGY_RATIO * last_energy and bool(previous_is_better_start())
-
-
-def _lower_start(first, second, sample, src, tgt, graph, priors, params, landmarks) -> bool:
-    """Whether a fit from `first` (frame t-1's pose, also the pose ARAP's reference) starts at a lower energy than
-    one from `second`."""
-    return (_start_energy(first, sample, src, tgt, graph, priors, params, landmarks, first)
-            < _start_energy(second, sample, src, tgt, graph, priors, params, landmarks, first))
-
-
-def _start_energy(transforms, sample, src, tgt, graph, priors, params, landmarks, reference) -> float:
-    """The tracking energy of a frame at `transforms` with fresh matches (as a fit from there would start)."""
-    terms = frame_terms(transforms, sample, src, tgt, graph, params, landmarks, params.tracking_schedule()[0],
-                        reference) + priors
-    return total_energy(terms, transforms)
 
 
 def _check_sequence_landmarks(landmarks, num_template: int, num_frames: int):

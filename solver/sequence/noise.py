@@ -12,7 +12,7 @@ of the point-to-plane offsets of its data pairs,
 of 0.25 / 0.5 / 1 % of the diagonal per coordinate, on the crane, gallop and cow alike: nearest-neighbour matches
 pick the closer of the noisy points, so σ grows slower than the noise; about 0 when frame 0 is the template
 itself, so with no template given, or an urshape, which keeps frame 0's points, σ is measured on frame 1's fit
-instead, as solver.sequence.api.TEMPLATE_NOISE_SHARE x its offsets' σ, and the raised stiffness applies from frame
+instead, as solver.sequence.tracker.TEMPLATE_NOISE_SHARE x its offsets' σ, and the raised stiffness applies from frame
 2 on; an urshape also holds frame 1's points where frame 0 has none, whose offsets are about 0, so σ reads low
 there), and the frame stiffness rises linearly in σ from NOISE_CLEAN to NOISE_NOISY,
 

@@ -14,6 +14,7 @@ steps are solved by CG on one reused Cholesky factor (solver/reused_factor.py).
 from __future__ import annotations
 
 import threading
+from dataclasses import dataclass
 from itertools import pairwise
 
 import numpy as np
@@ -197,9 +198,20 @@ def causal_priors(previous: NodeTransforms, before: NodeTransforms | None, param
     return terms
 
 
+@dataclass(frozen=True)
+class FrameFit:
+    """One frame's fit (fit_frame): its node transforms, the energy after each step, the steps taken, and the
+    last step's terms (the data term first, the priors last)."""
+
+    transforms: NodeTransforms
+    history: list[float]
+    steps: int
+    terms: list
+
+
 def fit_frame(transforms: NodeTransforms, sample: DataSample, src: PreparedSource, tgt: PreparedTarget,
               graph: DeformationGraph, priors: list, params: SequenceParams, landmarks=None, solve=None,
-              reference: NodeTransforms | None = None, helper=None):
+              reference: NodeTransforms | None = None, helper=None) -> FrameFit:
     """A few deformable-ICP steps on one frame from `transforms`, per stage of the short tracking schedule.
 
     solve : the linear solver of the steps (default: a fresh sparse Cholesky each step), or an object whose
@@ -207,7 +219,6 @@ def fit_frame(transforms: NodeTransforms, sample: DataSample, src: PreparedSourc
             for the whole sequence.
     reference : frame t-1's pose, for the pose ARAP (see frame_terms)
     helper : a parallel.Helper: each step's matching and normal equations on two threads (same steps)
-    Returns transforms, energy history, steps, and the last step's terms (priors last).
     """
     reg = params.registration
     state = LMState()
@@ -240,12 +251,13 @@ def fit_frame(transforms: NodeTransforms, sample: DataSample, src: PreparedSourc
             if previous is not None and abs(previous - energy) <= reg.tolerance * max(previous, 1e-300):
                 break
             previous = energy
-    return transforms, history, steps, terms
+    return FrameFit(transforms, history, steps, terms)
 
 
 SETTLED_ENERGY_DROP = 0.01
-"""settled(): a step that lowered the energy (at its own matches) by at least this fraction is still converging, whatever
-its node motion (as solver.sequence.api.REFIT_MIN_PROGRESS: a frame stopped by settled() would not have been refit)."""
+"""settled(): a step that lowered the energy (at its own matches) by at least this fraction is still converging,
+whatever its node motion (as solver.sequence.tracker.REFIT_MIN_PROGRESS: a frame stopped by settled() would not have
+been refit)."""
 
 
 def settled(moved: np.ndarray, start_energy: float, energy: float, rms_motion: float | None) -> bool:

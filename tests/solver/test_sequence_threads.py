@@ -208,7 +208,7 @@ def test_refinement_stops_when_a_pass_changes_little(bar_frames):
 
 
 def test_a_frame_ending_high_is_refit_only_when_frame_t_minus_1_starts_lower():
-    from solver.sequence.api import REFIT_ENERGY_RATIO, refit_needed
+    from solver.sequence.tracker import REFIT_ENERGY_RATIO, refit_needed
     asked = []
 
     def better(answer):
