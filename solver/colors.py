@@ -7,13 +7,18 @@ glTF colors are converted on the way in (`linear_to_srgb`) and out (`srgb_to_lin
 From a trimesh object only colors the data really has are taken: explicit vertex colors
 (`visual.kind == 'vertex'`, not trimesh's default gray), a point cloud's colors, or a base
 color texture sampled at the vertices' UV coordinates (bilinear, wrapping like glTF's default
-sampler). Face colors and untextured materials give no per-vertex colors.
+sampler; textures over MAX_TEXTURE_PIXELS are not decoded). Face colors and untextured materials give no
+per-vertex colors.
 """
 from __future__ import annotations
 
 import numpy as np
 
 from .errors import InvalidGeometryError
+
+MAX_TEXTURE_PIXELS = 8192 * 8192
+"""Largest texture decoded for colors; a larger one leaves the geometry without colors (a 420 KB PNG of 12000 x
+12000 pixels took 15 s and 1.3 GB to decode and sample)."""
 
 
 def validate_colors(colors, count: int, *, name: str = "geometry") -> np.ndarray | None:
@@ -118,7 +123,10 @@ def _texture_colors(visual, count: int) -> np.ndarray | None:
         return None
     pbr = hasattr(material, "baseColorTexture")  # glTF's PBRMaterial; an OBJ's is a SimpleMaterial
     image = material.baseColorTexture if pbr else getattr(material, "image", None)
-    if image is None:
+    if image is None or not hasattr(image, "size"):
+        return None
+    width, height = image.size  # known before decoding: trimesh opens images lazily
+    if width * height > MAX_TEXTURE_PIXELS:
         return None
     try:
         pixels = np.asarray(image.convert("RGB") if image.mode != "RGB" else image, dtype=np.uint8)

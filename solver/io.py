@@ -144,6 +144,11 @@ def _glb_color_0(data: bytes, count: int) -> np.ndarray | None:
 def _flatten_scene(scene: trimesh.Scene, file_type: str, name: str):
     """(vertices, faces or None, colors or None) of one mesh or one point cloud from a scene (transforms applied;
     several parts are stacked in order, faces offset; colors only when every part has them)."""
+    textured = {}  # the colors of textured geometries, taken before dump() copies them (a copy decodes the image)
+    for key, geometry in scene.geometry.items():
+        if getattr(getattr(geometry, "visual", None), "kind", None) == "texture":
+            textured[key] = _arrays(geometry, file_type, name)[2]
+            geometry.visual = trimesh.visual.ColorVisuals()
     parts = list(scene.dump()) if scene.geometry else []
     if not parts:
         raise InvalidGeometryError(f"{name}: the {file_type.upper()} file holds no geometry")
@@ -151,7 +156,11 @@ def _flatten_scene(scene: trimesh.Scene, file_type: str, name: str):
     clouds = [p for p in parts if isinstance(p, trimesh.PointCloud)]
     if bool(meshes) == bool(clouds):
         raise InvalidGeometryError(f"{name}: the file mixes meshes and point clouds; upload one kind")
-    pieces = [_arrays(p, file_type, name) for p in (meshes or clouds)]
+    pieces = []
+    for part in meshes or clouds:
+        vertices, faces, colors = _arrays(part, file_type, name)
+        key = part.metadata.get("name")
+        pieces.append((vertices, faces, textured[key] if key in textured else colors))
     if len(pieces) == 1:
         return pieces[0]
     vertices = np.vstack([v for v, _, _ in pieces])

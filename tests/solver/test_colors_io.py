@@ -330,3 +330,20 @@ def test_an_undecodable_texture_leaves_the_geometry_without_colors():
     broken = data[:start + 16] + b"\0" * (len(png.getvalue()) - 16) + data[start + len(png.getvalue()):]
     s = solver.load_surface(broken, file_type="glb")
     assert len(s.vertices) == 4 and s.colors is None
+
+
+def test_textured_parts_of_a_scene_are_sampled_in_scene_order():
+    a, b = _textured_quad(CENTRES), _textured_quad(CENTRES[::-1])
+    b.apply_translation([3, 0, 0])
+    s = solver.load_surface(trimesh.Scene([a, b]).export(file_type="glb"), file_type="glb")
+    assert len(s.vertices) == 8
+    first_a = np.allclose(s.vertices[:4], a.vertices, atol=1e-6)
+    texels = CHECKER.reshape(4, 3) / 255.0
+    expected = np.vstack([texels, texels[::-1]] if first_a else [texels[::-1], texels])
+    np.testing.assert_allclose(s.colors, expected, atol=1e-6)
+
+
+def test_a_texture_over_the_pixel_limit_is_not_decoded(monkeypatch):
+    monkeypatch.setattr(solver.colors, "MAX_TEXTURE_PIXELS", 3)
+    s = solver.load_surface(_textured_quad(CENTRES).export(file_type="glb"), file_type="glb")
+    assert len(s.vertices) == 4 and s.colors is None
