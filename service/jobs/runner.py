@@ -63,6 +63,8 @@ class Runner:
         self._executor = executor if executor is not None else make_executor(settings, store, layout)
         self._running: dict[str, _Running] = {}
         self._lost_before_start: dict[str, int] = {}
+        self._unstored: dict[str, tuple[JobStatus, dict]] = {}
+        """Outcomes the store refused (a full disk): written again at every dispatcher step until it takes them."""
         self._tasks: set[asyncio.Task] = set()
         self._wake = asyncio.Event()
         self._loop_task: asyncio.Task | None = None
@@ -131,6 +133,7 @@ class Runner:
     async def _dispatch_loop(self) -> None:
         while not self._stopping:
             try:
+                await self._store_unstored()
                 await self._fill()
                 await self._enforce_deadlines()
                 if time.monotonic() - self._last_reconcile > RECONCILE_S:
@@ -177,7 +180,7 @@ class Runner:
                  extra={"job_id": job.id, "event": "started", "attempt": job.attempts})
         task = asyncio.create_task(self._await_job(job, handle))
         self._tasks.add(task)
-        task.add_done_callback(self._tasks.discard)
+        task.add_done_callback(self._task_done)
         return True
 
     def _spec(self, job: JobRecord) -> worker.JobSpec | worker.SequenceJobSpec:
@@ -201,7 +204,24 @@ class Runner:
             progress_interval_s=self._settings.progress_interval_s,
         )
 
+    def _task_done(self, task: asyncio.Task) -> None:
+        self._tasks.discard(task)
+        if not task.cancelled() and task.exception() is not None:  # retrieved here, so never "never retrieved"
+            log.error("a job's outcome could not be handled", exc_info=task.exception())
+
     async def _await_job(self, job: JobRecord, handle: JobHandle) -> None:
+        try:
+            await self._outcome(job, handle)
+        except asyncio.CancelledError:
+            raise
+        except Exception as exc:  # a store write after the outcome failed: reconcile() queues the job again
+            log.error("job %s: its outcome could not be recorded (%s: %s); it is queued again once the store "
+                      "takes writes", job.id, type(exc).__name__, exc, extra={"job_id": job.id})
+        finally:
+            self._running.pop(job.id, None)
+            self._wake.set()
+
+    async def _outcome(self, job: JobRecord, handle: JobHandle) -> None:
         try:
             output: worker.JobOutput = await handle.result()
         except worker.JobStopped as exc:
@@ -221,14 +241,18 @@ class Runner:
         except asyncio.CancelledError:
             raise
         except Exception as exc:  # the solver's own error: recorded with its type, message and traceback
+            failure = classify(exc)
+            if failure is not None:  # the job's own writes (progress, its process id) hit a full disk
+                log.error("job %s: the data directory refused a write (%s)", job.id, exc)
+                await self._finish(job.id, JobStatus.FAILED, error=JobError(
+                    failure.code, f"the job could not write to the data directory ({exc}); the data directory "
+                                  "needs attention; submit it again once it has room"))
+                return
             log.error("job %s failed", job.id, exc_info=exc)
             await self._finish(job.id, JobStatus.FAILED,
                                error=JobError("solver_error", f"{type(exc).__name__}: {exc}"))
         else:
             await self._store_results(job, output)
-        finally:
-            self._running.pop(job.id, None)
-            self._wake.set()
 
     async def _store_results(self, job: JobRecord, output: worker.JobOutput) -> None:
         try:
@@ -287,7 +311,14 @@ class Runner:
 
     async def _finish(self, job_id: str, status: JobStatus, **fields) -> None:
         self._lost_before_start.pop(job_id, None)
-        done = await asyncio.to_thread(self._store.finish, job_id, status, **fields)
+        try:
+            done = await asyncio.to_thread(self._store.finish, job_id, status, **fields)
+        except Exception as exc:  # a full disk, a read-only store: keep the outcome, write it once it can be
+            self._unstored[job_id] = (status, fields)
+            log.error("job %s: its outcome (%s) could not be stored (%s: %s); written as soon as the store takes "
+                      "writes", job_id, status.value, type(exc).__name__, exc,
+                      extra={"job_id": job_id, "event": "outcome_unstored"})
+            return
         running = self._running.get(job_id)
         seconds = time.monotonic() - running.started if running is not None else None
         if done is not None and seconds is not None:
@@ -326,10 +357,22 @@ class Runner:
                     log.warning("job %s did not stop within %g s (%s); killing %s",
                                 job_id, self._settings.kill_grace_s, reason.value, what)
 
+    async def _store_unstored(self) -> None:
+        """Write the outcomes the store refused earlier; those it still refuses wait for the next step."""
+        for job_id, (status, fields) in list(self._unstored.items()):
+            try:
+                await asyncio.to_thread(self._store.finish, job_id, status, **fields)
+            except Exception:
+                return  # still refused: the store is not taking writes yet
+            del self._unstored[job_id]
+            log.info("job %s: its outcome (%s) is stored now", job_id, status.value,
+                     extra={"job_id": job_id, "event": "finished", "status": status.value})
+
     async def reconcile(self) -> list[str]:
-        """Queue again the jobs the store shows as running that this process does not run."""
+        """Queue again the jobs the store shows as running that this process does not run (nor holds an
+        outcome for that waits to be stored)."""
         self._last_reconcile = time.monotonic()
-        orphans = sorted(await asyncio.to_thread(self._store.running_ids) - set(self._running))
+        orphans = sorted(await asyncio.to_thread(self._store.running_ids) - set(self._running) - set(self._unstored))
         for job_id in orphans:
             log.warning("job %s is running in the store but not here; queued again", job_id,
                         extra={"job_id": job_id, "event": "orphan_requeued"})

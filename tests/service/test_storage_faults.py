@@ -148,9 +148,9 @@ def test_readyz_is_503_when_the_data_directory_cannot_be_written(tmp_path, monke
     run_app(tmp_path, scenario)
 
 
-def test_a_job_whose_outcome_could_not_be_stored_is_queued_again(tmp_path, monkeypatch):
+def test_a_job_whose_outcome_could_not_be_stored_is_stored_later(tmp_path, monkeypatch):
     """The store refuses the write of a job's outcome (disk full): the job is not left 'running' forever;
-    the dispatcher's reconcile queues it again, and once the store takes writes it succeeds."""
+    the runner keeps the outcome and writes it once the store takes writes (the job is not run again)."""
     from service.jobs import runner as runner_module
 
     monkeypatch.setattr(runner_module, "RECONCILE_S", 0.2)
@@ -174,6 +174,6 @@ def test_a_job_whose_outcome_could_not_be_stored_is_queued_again(tmp_path, monke
                 break
             await asyncio.sleep(0.05)
         assert failures == [job["id"]]
-        assert status["status"] == "succeeded" and status["attempts"] == 2, status
+        assert status["status"] == "succeeded" and status["attempts"] == 1, status
 
     run_app(tmp_path, scenario)
