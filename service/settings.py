@@ -84,6 +84,11 @@ class Settings(BaseSettings):
         "worker, whatever its cores. BLAS threads: SOLVER_BLAS_THREADS."))
     worker_memory_mb: int = Field(0, ge=0, description="Address-space cap (RLIMIT_AS) of every solver and parser "
                                                        "process, in MiB; a job over it fails (0 = no cap).")
+    stale_file_s: float = Field(3600.0, gt=0, description=(
+        "Files a crash left in the data directory (a geometry or result file no row refers to, a temp file of a "
+        "write or an upload) are deleted at startup, and every 5 minutes once they are this many seconds old: "
+        "longer than any upload takes to arrive and parse. Until then an upload's temp file counts against its "
+        "key's storage quota."))
     shutdown_grace_s: float = Field(0.0, ge=0, description="On SIGTERM, seconds to let running jobs finish before "
                                                            "they are stopped and queued again.")
     executor: str = Field("local", description="Where jobs run: `local` (WORKERS solver processes on this machine) "

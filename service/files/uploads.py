@@ -65,9 +65,29 @@ def extension_of(raw: str) -> str:
     return PurePosixPath(base).suffix.lower().lstrip(".")[:16]
 
 
+def temp_tag(owner: str) -> str:
+    """The part of an upload's temp file name that says whose it is (an owner is a hex digest, or '')."""
+    return owner[:16] if owner else "open"
+
+
+def pending_bytes(tmp_dir: Path, tag: str, exclude: Path | None = None) -> int:
+    """Bytes of the temp files of uploads tagged `tag` (arriving, being parsed, or left by a crash), but
+    `exclude`'s."""
+    total = 0
+    for path in tmp_dir.glob(f"upload-{tag}-*.part"):
+        if path == exclude:
+            continue
+        try:
+            total += path.stat().st_size
+        except FileNotFoundError:
+            pass
+    return total
+
+
 async def receive_file(content_type: str | None, content_length: str | None, body: AsyncIterator[bytes],
-                       *, tmp_dir: Path, max_bytes: int) -> ReceivedFile:
-    """Stream the multipart body to a temp file; raises UploadError (4xx) for unusable requests."""
+                       *, tmp_dir: Path, max_bytes: int, tag: str = "") -> ReceivedFile:
+    """Stream the multipart body to a temp file (named after `tag`, see pending_bytes); raises UploadError
+    (4xx) for unusable requests."""
     if not content_type:
         raise UploadError(415, "Unsupported media type", "send the file as multipart/form-data, field 'file'")
     ctype, options = parse_options_header(content_type)
@@ -88,7 +108,7 @@ async def receive_file(content_type: str | None, content_length: str | None, bod
 
     receiver = _PartReceiver(max_bytes)
     parser = MultipartParser(boundary, receiver.callbacks())
-    fd, tmp_name = tempfile.mkstemp(prefix="upload-", suffix=".part", dir=tmp_dir)
+    fd, tmp_name = tempfile.mkstemp(prefix=f"upload-{tag}-" if tag else "upload-", suffix=".part", dir=tmp_dir)
     os.close(fd)
     tmp = Path(tmp_name)
     try:

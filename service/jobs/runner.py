@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 
 import solver
 
+from ..files import orphans
 from ..files.layout import DataLayout
 from ..files.storage_errors import classify
 from ..metrics import Histogram
@@ -39,6 +40,8 @@ TICK_S = 0.5
 RECONCILE_S = 10.0
 """How often the dispatcher looks for jobs the store says are running but no slot runs (a store write
 that failed, e.g. on a full disk, after the job's outcome); they are queued again."""
+ORPHAN_SWEEP_S = 300.0
+"""How often files a crash left behind (no row refers to them; temp files older than STALE_FILE_S) are looked for."""
 MAX_LOST_BEFORE_START = 3
 """Times a job is handed to a process that turns out dead (killed while idle) before that counts as an attempt."""
 
@@ -69,6 +72,7 @@ class Runner:
         self._wake = asyncio.Event()
         self._loop_task: asyncio.Task | None = None
         self._sweep_task: asyncio.Task | None = None
+        self._orphan_task: asyncio.Task | None = None
         self._stopping = False
         self._last_reconcile = time.monotonic()
         self.durations = Histogram()
@@ -79,11 +83,13 @@ class Runner:
         requeued, cancelled = await asyncio.to_thread(self._store.recover_interrupted)
         if requeued or cancelled:
             log.warning("after restart: %d jobs queued again, %d cancelled", len(requeued), len(cancelled))
+        await self.remove_orphans(min_age_s=0.0)  # nothing is being written yet: every leftover goes
         await self._executor.start()
         log.info("jobs run on %s", self._executor.describe())
         self._loop_task = asyncio.create_task(self._dispatch_loop(), name="deformreg-dispatcher")
         if self._settings.result_ttl_s > 0:
             self._sweep_task = asyncio.create_task(self._sweep_loop(), name="deformreg-ttl-sweeper")
+        self._orphan_task = asyncio.create_task(self._orphan_loop(), name="deformreg-orphan-sweeper")
 
     async def stop(self, grace_s: float = 0.0) -> None:
         """Graceful stop: take no new job, give running jobs up to `grace_s` to finish, queue the rest
@@ -99,11 +105,11 @@ class Runner:
             log.info("waiting up to %g s for %d running jobs", grace_s, len(self._tasks))
             await asyncio.wait(list(self._tasks), timeout=grace_s)
         interrupted = [job_id for job_id in self._running]
-        for task in (self._sweep_task, *self._tasks):
+        for task in (self._sweep_task, self._orphan_task, *self._tasks):
             if task is not None:
                 task.cancel()
-        await asyncio.gather(*(t for t in (self._loop_task, self._sweep_task, *self._tasks) if t),
-                             return_exceptions=True)
+        await asyncio.gather(*(t for t in (self._loop_task, self._sweep_task, self._orphan_task, *self._tasks)
+                               if t), return_exceptions=True)
         for job_id in interrupted:
             await asyncio.to_thread(self._store.requeue, job_id, JobError(
                 "interrupted", "the service stopped while this job ran; it was queued again (not counted as an "
@@ -390,6 +396,27 @@ class Runner:
                 raise
             except Exception:  # a busy or failing store: try again at the next tick
                 log.exception("retention sweep failed")
+
+    async def _orphan_loop(self) -> None:
+        while not self._stopping:
+            await asyncio.sleep(ORPHAN_SWEEP_S)
+            try:
+                await self.remove_orphans(self._settings.stale_file_s)
+            except asyncio.CancelledError:
+                raise
+            except Exception:  # a busy or failing store or disk: try again at the next tick
+                log.exception("sweep of leftover files failed")
+
+    async def remove_orphans(self, min_age_s: float) -> int:
+        """Delete geometry and result files no row refers to, and temp files, last changed `min_age_s` ago
+        or earlier; returns how many went."""
+        found = await asyncio.to_thread(orphans.find_orphans, self._layout, min_age_s)
+        if found:
+            freed = await asyncio.to_thread(orphans.remove, found)
+            log.warning("deleted %d files no row refers to, or temp files (%d bytes), left by an interrupted "
+                        "write: %s", len(found), freed, ", ".join(str(p.relative_to(self._layout.root))
+                                                                 for p in found[:10]))
+        return len(found)
 
     async def sweep(self, before: float) -> tuple[list[str], list[str]]:
         """Retention: delete results of jobs finished before `before`, and geometries created before it

@@ -11,7 +11,7 @@ import solver
 from ...files.ingest import choose_format
 from ...files.layout import new_id
 from ...files.parser_pool import ParserLost
-from ...files.uploads import FILE_FIELD, UploadError, receive_file
+from ...files.uploads import FILE_FIELD, UploadError, pending_bytes, receive_file, temp_tag
 from ...jobs.records import GeometryRecord
 from ...jobs.store import GeometryInUse
 from ..deps import GeometryDep, OwnerDep, ServicesDep
@@ -46,11 +46,11 @@ async def upload_geometry(request: Request, response: Response, services: Servic
     try:
         received = await receive_file(request.headers.get("content-type"), request.headers.get("content-length"),
                                       request.stream(), tmp_dir=layout.tmp_dir,
-                                      max_bytes=settings.max_upload_bytes)
+                                      max_bytes=settings.max_upload_bytes, tag=temp_tag(owner))
     except UploadError as exc:
         raise ProblemError(exc.status, exc.detail, title=exc.title) from None
     try:
-        await _check_quota(services, owner, received.size)
+        await _check_quota(services, owner, received.size, exclude=received.path)
         try:
             file_type = choose_format(received.extension, received.head)
         except solver.UnsupportedFormatError as exc:
@@ -79,10 +79,12 @@ async def upload_geometry(request: Request, response: Response, services: Servic
     return GeometryOut.of(rec)
 
 
-async def _check_quota(services, owner: str, incoming: int) -> None:
-    """507 when the owner's stored bytes plus the new upload would pass max_stored_bytes_per_key."""
+async def _check_quota(services, owner: str, incoming: int, exclude=None) -> None:
+    """507 when the owner's stored bytes plus the new upload would pass max_stored_bytes_per_key (stored:
+    its rows, and the temp files of its uploads, this one's included, until they go)."""
     limit = services.settings.max_stored_bytes_per_key
     used = await asyncio.to_thread(services.store.stored_bytes, owner)
+    used += await asyncio.to_thread(pending_bytes, services.layout.tmp_dir, temp_tag(owner), exclude)
     if used + incoming > limit:
         raise ProblemError(507, f"this API key stores {used} bytes; with this upload of {incoming} bytes it would "
                                 f"pass its quota of {limit} bytes; delete geometries or wait for results to expire",
