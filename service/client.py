@@ -181,17 +181,27 @@ class Geometry:
 
 @dataclass(frozen=True)
 class Progress:
+    """A registration job's latest step (the API's ProgressOut): stage_index and level count from 0, iteration
+    from 1; stage_name says where the solve is in words ("level 1/2, stiffness stage 3/5"; None from an older
+    server)."""
+
     stage: str
     stage_index: int
     num_stages: int
     iteration: int
     energy: float | None
     fraction: float
+    stage_name: str | None = None
+    level: int | None = None
+    num_levels: int | None = None
+    phase: str | None = None
 
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> "Progress":
         return cls(stage=d["stage"], stage_index=d["stage_index"], num_stages=d["num_stages"],
-                   iteration=d["iteration"], energy=d.get("energy"), fraction=d["fraction"])
+                   iteration=d["iteration"], energy=d.get("energy"), fraction=d["fraction"],
+                   stage_name=d.get("stage_name"), level=d.get("level"), num_levels=d.get("num_levels"),
+                   phase=d.get("phase"))
 
 
 @dataclass(frozen=True)

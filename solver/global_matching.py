@@ -14,6 +14,7 @@ from .graph import DeformationGraph
 from .params import RegistrationParams
 from .pipeline import Guides, Solve, deform_level, level_schedule, solve_levels
 from .progress import GUIDED_END, scaled
+from .result import Progress
 from .source import PreparedSource
 from .spatial import query_workers
 from .target import PreparedTarget, thin
@@ -53,6 +54,8 @@ def global_pass(src: PreparedSource, tgt: PreparedTarget, graphs: list[Deformati
     ran, its steps and the two coverage scores (_coverage_score).
     """
     graph = graphs[-1]
+    if progress is not None:
+        progress(Progress("global", 0, 1, 1, float("nan"), 0.0, level=len(graphs) - 1, num_levels=len(graphs)))
     deformed = first.transforms.apply(src.points, graph.point_nodes, graph.point_weights)
     guides, samples = _geodesic_guides(src, tgt, deformed, params)
     report: dict = {"anchors": guides.anchors, "guides": len(guides.source_index), "disagreement": 0.0,
@@ -65,10 +68,11 @@ def global_pass(src: PreparedSource, tgt: PreparedTarget, graphs: list[Deformati
         return first, report
     polish = params.guided_polish_stages > 0
     second = solve_levels(src, tgt, graphs, landmarks, Guides(guides.source_index, guides.points, GUIDE_WEIGHT),
-                          params, scaled(progress, 0.0, GUIDED_END) if polish else progress)
+                          params, scaled(progress, 0.0, GUIDED_END if polish else 1.0, phase="guided"))
     if polish:
         guided_steps = second.iterations
-        second = _polish(src, tgt, graphs, landmarks, params, second, scaled(progress, GUIDED_END, 1.0))
+        second = _polish(src, tgt, graphs, landmarks, params, second,
+                         scaled(progress, GUIDED_END, 1.0, phase="polish"))
         report["polish_iterations"] = second.iterations - guided_steps
     surface = _SurfaceSample.of(src.faces)
     score_first = _coverage_score(surface.points(deformed), tgt)

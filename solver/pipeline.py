@@ -186,7 +186,8 @@ def deform_level(src: PreparedSource, tgt: PreparedTarget, graph: DeformationGra
             iterations += 1
             done = level + (stage + (it + 1) / params.max_iterations) / len(schedule)
             fraction = RIGID_DONE + DEFORM_SPAN * done / num_levels
-            report(progress, Progress("deform", stage, len(schedule), it, energy, min(fraction, DEFORM_END)))
+            report(progress, Progress("deform", stage, len(schedule), it + 1, energy, min(fraction, DEFORM_END),
+                                      level=level, num_levels=num_levels))
             settled = previous is not None and abs(previous - energy) <= params.tolerance * max(previous, 1e-300)
             if settled or (it > 0 and motion <= params.motion_tolerance):
                 converged = True

@@ -1,6 +1,8 @@
 """Progress reporting: each phase's share of a solve's overall fraction, and callbacks mapped onto a share."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 from .result import Progress
 
 RIGID_DONE = 0.05
@@ -22,14 +24,15 @@ def report(progress, record: Progress) -> None:
         progress(record)
 
 
-def scaled(progress, low: float, high: float):
-    """A progress callback mapping a pass's fraction in [0, 1] onto [low, high] of the whole solve."""
+def scaled(progress, low: float, high: float, phase: str | None = None):
+    """A progress callback mapping a pass's fraction in [0, 1] onto [low, high] of the whole solve; with `phase`,
+    its "deform" steps are marked as that solve's ("guided", "polish": Progress.phase)."""
     if progress is None:
         return None
 
     def mapped(record: Progress) -> None:
-        progress(Progress(record.stage, record.stage_index, record.num_stages, record.iteration, record.energy,
-                          low + (high - low) * record.fraction))
+        tag = {"phase": phase} if phase is not None and record.stage == "deform" else {}
+        progress(replace(record, fraction=low + (high - low) * record.fraction, **tag))
     return mapped
 
 

@@ -42,8 +42,10 @@ def register(source, target, params: RegistrationParams | dict | None = None,
     with timings.stage("rigid"):
         rot, trans = np.eye(3), np.zeros(3)
         if params.rigid_prealign and params.rigid_iterations > 0:
-            rot, trans, _ = rigid_icp(src.points, tgt, params.rigid_iterations, landmarks_n, params.landmark_weight)
-            report(local_progress, Progress("rigid", 0, params.stiffness_stages, 0, float("nan"), RIGID_DONE))
+            rot, trans, steps = rigid_icp(src.points, tgt, params.rigid_iterations, landmarks_n,
+                                          params.landmark_weight)
+            report(local_progress, Progress("rigid", 0, params.stiffness_stages, max(int(steps), 1), float("nan"),
+                                            RIGID_DONE))
         src = src.moved(rot, trans)
         orient_target_like_source(tgt, src.points, src.normals)
     with timings.stage("graph"):

@@ -10,12 +10,22 @@ import numpy as np
 class Progress:
     """One step of the solve, as reported to the progress callback.
 
-    stage       : "rigid", "deform" or "finalize"
-    stage_index : 0-based index of the stiffness stage (0 for rigid)
-    num_stages  : number of deform stages
-    iteration   : step within the stage (0-based)
-    energy      : total energy after the step
+    stage       : "rigid" (the pre-alignment, once done), "deform" (a deformable ICP step), "global" (the
+                  global matching's geodesic check, as it starts) or "finalize"
+    stage_index : 0-based index of the stiffness stage in the level's schedule (0 outside "deform")
+    num_stages  : stiffness stages in the level's schedule (a coarse level runs the stiff half of
+                  stiffness_stages, a polish guided_polish_stages)
+    iteration   : 1-based: steps taken in the stage, the reported one included ("rigid": the rigid steps,
+                  "finalize": every deformation step of the solve kept)
+    energy      : total energy after the step (NaN outside "deform" and "finalize")
     fraction    : rough overall completion in [0, 1]
+    level       : 0-based graph level of a "deform" step (coarse to fine)
+    num_levels  : graph levels of the solve
+    phase       : the solve a "deform" step belongs to: "" the first one, "guided" (global matching's guided
+                  solve), "polish" (its polish)
+    stage_name  : all of it in words, counted from 1: "rigid", "level 1/2, stiffness stage 3/5",
+                  "global check", "guided solve, level 2/2, stiffness stage 1/5", "polish, stiffness stage 1/2",
+                  "finalize" (a single level is not named)
     """
 
     stage: str
@@ -24,6 +34,21 @@ class Progress:
     iteration: int
     energy: float
     fraction: float
+    level: int = 0
+    num_levels: int = 1
+    phase: str = ""
+
+    @property
+    def stage_name(self) -> str:
+        if self.stage == "global":
+            return "global check"
+        if self.stage != "deform":
+            return self.stage
+        parts = [{"guided": "guided solve", "polish": "polish"}.get(self.phase, self.phase)]
+        if self.num_levels > 1 and self.phase != "polish":
+            parts.append(f"level {self.level + 1}/{self.num_levels}")
+        parts.append(f"stiffness stage {self.stage_index + 1}/{self.num_stages}")
+        return ", ".join(p for p in parts if p)
 
 
 @dataclass(frozen=True)

@@ -110,12 +110,25 @@ class GeometryOut(BaseModel):
 
 
 class ProgressOut(BaseModel):
-    stage: str = Field(description='"rigid", "deform" or "finalize"')
-    stage_index: int
-    num_stages: int
-    iteration: int
-    energy: float | None
-    fraction: float = Field(ge=0, le=1)
+    """The solve's latest step (written at most every PROGRESS_INTERVAL_S). Indexes (stage_index, level) count from
+    0, counts (iteration) from 1; stage_name says it all in words, counted from 1."""
+
+    stage: str = Field(description='"rigid" (the rigid pre-alignment, done), "deform" (a deformable ICP step), '
+                                   '"global" (the global matching\'s geodesic check) or "finalize"')
+    stage_index: int = Field(description="0-based stiffness stage within the level's schedule (0 outside deform).")
+    num_stages: int = Field(description="Stiffness stages in the level's schedule (a coarse graph level runs the stiff "
+                                        "half of stiffness_stages, the polish guided_polish_stages).")
+    iteration: int = Field(description="1-based: steps taken in this stage, the latest included (rigid: the rigid "
+                                       "steps; finalize: all deformation steps of the solve kept).")
+    energy: float | None = Field(description="Total energy after the step (null outside deform and finalize).")
+    fraction: float = Field(ge=0, le=1, description="Rough overall completion.")
+    stage_name: str | None = Field(None, description='In words: "rigid", "level 1/2, stiffness stage 3/5", "global '
+                                                     'check", "guided solve, level 2/2, stiffness stage 1/5", "polish, '
+                                                     'stiffness stage 1/2", "finalize" (a single level is not named).')
+    level: int | None = Field(None, description="0-based graph level of a deform step (coarse to fine).")
+    num_levels: int | None = Field(None, description="Graph levels of the solve.")
+    phase: str | None = Field(None, description='The solve a deform step belongs to: "" the first, "guided" (global '
+                                                'matching\'s guided solve) or "polish".')
 
 
 class JobErrorOut(BaseModel):
@@ -168,10 +181,11 @@ class SequenceProgressOut(BaseModel):
     frames_done: int = Field(description="Frames tracked so far (0 while the first frame registers; all of them "
                                          "once the refinement runs).")
     num_frames: int
-    refine_pass: int | None = Field(description='The refinement pass, during stage "refine".')
-    iteration: int
-    energy: float | None
-    fraction: float = Field(ge=0, le=1)
+    refine_pass: int | None = Field(description='The 0-based refinement pass, during stage "refine".')
+    iteration: int = Field(description="1-based: steps taken in the current frame fit (urshape, first, track) or "
+                                       "refinement passes so far (refine); 0 for finalize.")
+    energy: float | None = Field(description="Energy after the step (null when not measured).")
+    fraction: float = Field(ge=0, le=1, description="Rough overall completion.")
 
 
 class SequenceJobLinks(BaseModel):

@@ -138,6 +138,7 @@ class ProgressReporter:
             "stage": p.stage, "stage_index": int(p.stage_index), "num_stages": int(p.num_stages),
             "iteration": int(p.iteration), "energy": export.json_safe(float(p.energy)),
             "fraction": float(min(max(p.fraction, 0.0), 1.0)),
+            "stage_name": p.stage_name, "level": int(p.level), "num_levels": int(p.num_levels), "phase": p.phase,
         }
         self._report_throttled()
 
