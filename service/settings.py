@@ -56,6 +56,14 @@ class Settings(BaseSettings):
                                 description='JSON list of accepted API keys, e.g. ["k1","k2"]; empty = open.')
     retry_after_s: int = Field(1, ge=1, description="Retry-After sent while a job is queued or running.")
     progress_interval_s: float = Field(0.2, ge=0, description="Shortest interval between progress writes of a job.")
+    body_timeout_s: float = Field(30.0, ge=0, description=(
+        "Seconds a request body (an upload's included) may go without a byte arriving; then the request is "
+        "answered 408 and its connection closed (an upload's temp file goes with it). 0 = no limit."))
+    max_concurrent_uploads: int = Field(32, ge=1, description=(
+        "Uploads being received or parsed at the same time, in all; beyond: 503 with Retry-After."))
+    max_concurrent_uploads_per_key: int = Field(8, ge=1, description=(
+        "Uploads being received or parsed at the same time under one API key; beyond: 429 with Retry-After "
+        "(no such cap when the service runs without API keys: MAX_CONCURRENT_UPLOADS alone applies)."))
     parse_workers: int = Field(1, ge=1, le=64, description=(
         "Processes that parse and validate uploads and render previews, one file each at a time. A process that "
         "dies takes down only the file it was on; that file is run again alone on a fresh process and refused "

@@ -78,7 +78,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app = FastAPI(title="deformreg", version=_version(), description=DESCRIPTION, lifespan=lifespan,
                   docs_url=None, redoc_url=None)  # docs.install serves both without a CDN
     problems.install(app)
-    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_request_bytes)
+    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_request_bytes,
+                       body_timeout_s=settings.body_timeout_s, max_uploads=settings.max_concurrent_uploads,
+                       max_uploads_per_key=settings.max_concurrent_uploads_per_key if settings.api_keys else 0)
     app.include_router(health.router)
     secured = [Depends(require_api_key)]
     app.include_router(geometries.router, prefix="/v1", dependencies=secured)
