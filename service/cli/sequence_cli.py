@@ -14,8 +14,8 @@ compactly.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
+import time
 from pathlib import Path
 
 EXIT_ERROR = 1
@@ -44,21 +44,8 @@ def _bad_frame_rate(rate: float) -> bool:
     from ..exports.gltf_animation import MAX_FRAME_RATE, MIN_FRAME_RATE
     if MIN_FRAME_RATE <= rate <= MAX_FRAME_RATE:
         return False
-    print(f"deformreg: --frame-rate must be in [{MIN_FRAME_RATE:g}, {MAX_FRAME_RATE:g}]", file=sys.stderr)
+    print(f"deformreg: error: --frame-rate must be in [{MIN_FRAME_RATE:g}, {MAX_FRAME_RATE:g}]", file=sys.stderr)
     return True
-
-
-def unwritable(paths) -> str | None:
-    """Why one of the output paths cannot be written (checked before a long solve), or None."""
-    for path in paths:
-        if path is None:
-            continue
-        parent = Path(path).resolve().parent
-        if not parent.is_dir():
-            return f"{path}: the folder {parent} does not exist"
-        if Path(path).is_dir():
-            return f"{path} is a folder"
-    return None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -71,49 +58,50 @@ def run(args: argparse.Namespace) -> int:
     from ..exports.gltf_animation import animated_glb_bytes
 
     if args.urshape and args.template:
-        print("deformreg: --urshape builds the template from the frames: drop --template or --urshape",
+        print("deformreg: error: --urshape builds the template from the frames: drop --template or --urshape",
               file=sys.stderr)
         return EXIT_USAGE
     if _bad_frame_rate(args.frame_rate):
         return EXIT_USAGE
     if args.threads is not None and args.threads < 1:
-        print("deformreg: --threads must be at least 1", file=sys.stderr)
+        print("deformreg: error: --threads must be at least 1", file=sys.stderr)
         return EXIT_USAGE
-    problem = unwritable([args.output, args.glb, args.npz])
-    if problem:
-        print(f"deformreg: {problem}", file=sys.stderr)
-        return EXIT_USAGE
+    from .inputs import CliError, check_writable, load_geometry, output_type, read_params
     try:
-        params = (solver.SequenceParams.model_validate_json(Path(args.params).read_bytes()) if args.params
-                  else solver.SequenceParams())
+        output_type(args.output, "-o", (".json",))
+        if args.glb:
+            output_type(args.glb, "--glb", (".glb",))
+        if args.npz:
+            output_type(args.npz, "--npz", (".npz",))
+        check_writable([args.output, args.glb, args.npz])
+        params = read_params(args.params, solver.SequenceParams)
         if args.urshape:
             params = params.model_copy(update={"urshape": True})
         if params.urshape and args.template:
-            print("deformreg: urshape builds the template from the frames: drop --template or urshape",
-                  file=sys.stderr)
-            return EXIT_USAGE
-        frames = [solver.load_surface(f, name=f) for f in args.frames]
-        template = solver.load_surface(args.template, name=args.template) if args.template else None
-    except (OSError, ValueError, DeformregError) as exc:
-        print(f"deformreg: {exc}", file=sys.stderr)
-        return EXIT_ERROR
+            raise CliError("urshape builds the template from the frames: drop --template or urshape")
+        template = load_geometry(args.template, "template") if args.template else None
+        frames = [load_geometry(f, "frame") for f in args.frames]
+    except CliError as exc:
+        for text in exc.lines:
+            print(f"deformreg: error: {text}", file=sys.stderr)
+        return EXIT_USAGE
 
     from .terminal import ProgressLine
-    line = ProgressLine()      # redrawn on a terminal, a line per stage change in a log
+    line = ProgressLine()      # redrawn on a terminal, a line per stage as it ends in a log
 
     def progress(p) -> None:
-        where = f"pass {p.iteration}" if p.stage == "refine" else f"frame {p.frame + 1}/{p.num_frames}"
-        line.update(f"{p.stage} {where}", 0, 1, p.iteration, p.energy, p.fraction)
+        line.update(sequence_stage_name(p.stage, p.frame, p.num_frames), p.iteration, p.energy, p.fraction)
 
+    t0 = time.perf_counter()
     try:
         result = solver.register_sequence(template, frames, params, progress=progress, threads=args.threads)
     except DeformregError as exc:
         line.close()
-        print(f"deformreg: {exc}", file=sys.stderr)
+        print(f"deformreg: error: {exc}", file=sys.stderr)
         return EXIT_ERROR
     except KeyboardInterrupt:
         line.close()
-        print("deformreg: interrupted", file=sys.stderr)
+        print("deformreg: error: interrupted", file=sys.stderr)
         return 130
     line.close()
     try:
@@ -134,42 +122,86 @@ def run(args: argparse.Namespace) -> int:
                                 template_vertices=result.template_vertices)
             written.append(args.npz)
     except OSError as exc:
-        print(f"deformreg: could not write the result: {exc}", file=sys.stderr)
+        print(f"deformreg: error: could not write the result: {exc}", file=sys.stderr)
         return EXIT_ERROR
     print("wrote " + ", ".join(written))
+    print(sequence_summary(metrics.get("frames") or [], time.perf_counter() - t0,
+                           _diagonal(frames[0].vertices)))
     return 0
+
+
+def sequence_stage_name(stage: str, frame: int, num_frames: int) -> str:
+    """A sequence solve's stage in words, counted from 1 (solver.SequenceProgress's stage and frame)."""
+    if stage == "refine":
+        return f"refine, pass {frame + 1}"
+    if stage == "first":
+        return f"first frame (full registration), frame 1/{num_frames}"
+    if stage == "track":
+        return f"track, frame {frame + 1}/{num_frames}"
+    if stage == "urshape":
+        return "urshape (built from the frames)"
+    return stage
+
+
+def sequence_summary(frames_metrics: list[dict], seconds: float | None, diagonal: float) -> str:
+    """Frames, time and the mean residual over the frames, in source units and in % of frame 1's diagonal."""
+    means = [f["residual_mean"] for f in frames_metrics if f.get("residual_mean") is not None]
+    when = f" in {seconds:.2f} s" if seconds is not None else ""
+    if not means:
+        return f"{len(frames_metrics)} frames{when}; distance to the frames: n/a (no template point matched)"
+    mean = sum(means) / len(means)
+    share = f" ({mean / diagonal * 100:.2f} % of frame 1's bounding-box diagonal)" if diagonal > 0 else ""
+    return (f"{len(frames_metrics)} frames{when}; distance to the frames (matched points, mean over the frames): "
+            f"{mean:.4g}{share}, in source units")
+
+
+def _diagonal(points) -> float:
+    import numpy as np
+
+    points = np.asarray(points, dtype=np.float64)
+    return float(np.linalg.norm(points.max(axis=0) - points.min(axis=0))) if len(points) else 0.0
 
 
 def submit(args: argparse.Namespace) -> int:
     """`deformreg submit --sequence FRAME ... [--template T] [--urshape] [--wait]`: a sequence job on a server."""
-    from ..client import Client, ServiceError
+    import solver
+
+    from ..client import Client, InvalidRequest, ServiceError, UnsupportedMediaType
+    from .inputs import CliError, check_readable, check_writable, output_type, read_params_dict, validated_params
     from .terminal import ProgressLine
 
-    try:
-        params = json.loads(Path(args.params).read_text()) if args.params else {}
-    except (OSError, ValueError) as exc:
-        print(f"deformreg: {exc}", file=sys.stderr)
-        return EXIT_USAGE
     if args.urshape and args.template:
-        print("deformreg: --urshape builds the template from the frames: drop --template or --urshape",
+        print("deformreg: error: --urshape builds the template from the frames: drop --template or --urshape",
               file=sys.stderr)
         return EXIT_USAGE
     if args.landmarks:
-        print("deformreg: --landmarks is for registration jobs; sequence jobs take landmarks in the API "
+        print("deformreg: error: --landmarks is for registration jobs; sequence jobs take landmarks in the API "
               "(POST /v1/sequence-jobs)", file=sys.stderr)
         return EXIT_USAGE
-    missing = [f for f in [*([args.template] if args.template else []), *args.inputs] if not Path(f).is_file()]
-    if missing:
-        print(f"deformreg: no such file: {', '.join(missing)}", file=sys.stderr)
+    if args.delete and not args.wait:
+        print("deformreg: error: --delete deletes the job once its results are downloaded: it needs --wait",
+              file=sys.stderr)
         return EXIT_USAGE
     if _bad_frame_rate(args.frame_rate):
         return EXIT_USAGE
     stem = Path(args.inputs[0]).stem
     glb = Path(args.output or f"{stem}-sequence.glb")
     doc = Path(args.json_out or glb.with_suffix(".json"))
-    problem = unwritable([glb, doc]) if args.wait else None      # checked before the uploads and the solve
-    if problem:
-        print(f"deformreg: {problem}", file=sys.stderr)
+    try:
+        if args.template:
+            check_readable(args.template, "template")
+        for f in args.inputs:
+            check_readable(f, "frame")
+        params = read_params_dict(args.params) if args.params else {}
+        validated_params({**params, **({"urshape": True} if args.urshape else {})}, solver.SequenceParams,
+                         f"--params {args.params}")
+        if args.wait:                                           # checked before the uploads and the solve
+            output_type(glb, "-o", (".glb",))
+            output_type(doc, "--json", (".json",))
+            check_writable([glb, doc])
+    except CliError as exc:
+        for text in exc.lines:
+            print(f"deformreg: error: {text}", file=sys.stderr)
         return EXIT_USAGE
     if args.urshape:
         params["urshape"] = True
@@ -177,8 +209,17 @@ def submit(args: argparse.Namespace) -> int:
     job_id = None
     with Client(args.server, api_key=args.api_key) as client:
         try:
-            template = client.upload(Path(args.template)) if args.template else None
-            frames = [client.upload(Path(f)) for f in args.inputs]
+            uploads = {}
+            for what, path in ([("template", args.template)] if args.template else []) + [
+                    ("frame", f) for f in dict.fromkeys(args.inputs)]:
+                try:
+                    uploads[path] = client.upload(Path(path))
+                except (InvalidRequest, UnsupportedMediaType) as exc:
+                    print(f"deformreg: error: {what} file {path} is not a readable geometry: {exc.detail}",
+                          file=sys.stderr)
+                    return EXIT_USAGE
+            template = uploads[args.template] if args.template else None
+            frames = [uploads[f] for f in args.inputs]
             print(f"uploaded {len(frames)} frames" + (f" and the template {args.template}" if template else ""),
                   file=sys.stderr)
             job = client.submit_sequence(frames, template, params, frame_rate=args.frame_rate)
@@ -191,19 +232,23 @@ def submit(args: argparse.Namespace) -> int:
             def show(j) -> None:
                 p = j.progress
                 if p:
-                    line.update(f"{p.stage} {p.frames_done}/{p.num_frames}", 0, 1, p.iteration, p.energy, p.fraction)
+                    frame = p.refine_pass if p.stage == "refine" and p.refine_pass is not None else (
+                        p.frames_done - 1 if p.stage == "track" else 0)
+                    line.update(sequence_stage_name(p.stage, frame, p.num_frames), p.iteration, p.energy, p.fraction)
 
             job = client.wait_sequence(job_id, on_progress=show)
             line.close()
             if job.status.value != "succeeded":
                 detail = f": {job.error.detail}" if job.error else ""
-                print(f"deformreg: sequence job {job_id} {job.status.value}{detail}", file=sys.stderr)
+                print(f"deformreg: error: sequence job {job_id} {job.status.value}{detail}", file=sys.stderr)
                 return EXIT_ERROR
             client.download_sequence(job_id, "glb", glb)
             client.download_sequence(job_id, "json", doc)
+            if args.delete:
+                client.delete_sequence_job(job_id)
         except ServiceError as exc:
             line.close()
-            print(f"deformreg: {exc}", file=sys.stderr)
+            print(f"deformreg: error: {exc}", file=sys.stderr)
             return EXIT_ERROR
         except KeyboardInterrupt:
             line.close()
@@ -214,11 +259,15 @@ def submit(args: argparse.Namespace) -> int:
                 except ServiceError as exc:
                     print(f"could not cancel sequence job {job_id}: {exc}", file=sys.stderr)
             return 130
-    frames_metrics = (job.metrics or {}).get("frames") or []
-    means = [f.get("residual_mean") for f in frames_metrics if f.get("residual_mean") is not None]
-    print(f"sequence job {job_id} succeeded: {len(frames_metrics)} frames, mean residual "
-          f"{sum(means) / len(means) if means else float('nan'):.4g}; wrote {glb} (animated) and {doc}")
-    print(f"view it at {args.server.rstrip('/')}{job.links.get('viewer', '')}", file=sys.stderr)
+    seconds = (job.finished_at - job.started_at).total_seconds() if job.finished_at and job.started_at else None
+    bounds = frames[0].bounds
+    diagonal = sum((hi - lo) ** 2 for lo, hi in zip(*bounds)) ** 0.5 if len(bounds) == 2 else 0.0
+    print(f"sequence job {job_id} succeeded; wrote {glb} (animated) and {doc}")
+    print(sequence_summary((job.metrics or {}).get("frames") or [], seconds, diagonal))
+    if args.delete:
+        print(f"deleted sequence job {job_id} and its results on the server", file=sys.stderr)
+    else:
+        print(f"view it at {args.server.rstrip('/')}{job.links.get('viewer', '')}", file=sys.stderr)
     return 0
 
 

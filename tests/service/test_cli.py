@@ -38,7 +38,7 @@ def test_register_locally(tmp_path):
     r = _run(["register", "source.ply", "target.ply", "-o", "out.glb", "--json", "out.json",
               "--params", "params.json", "--landmarks", "landmarks.txt"], tmp_path)
     assert r.returncode == 0, r.stderr
-    assert "deform" in r.stderr  # the progress line
+    assert "stiffness stage 1/2" in r.stderr  # the progress line names the stage
     _check_outputs(tmp_path / "out.glb", tmp_path / "out.json", source)
 
 
