@@ -189,9 +189,11 @@ def check_writable(paths) -> None:
             raise CliError(f"{path} is a folder")
 
 
-def write_geometry(path: Path, vertices, faces) -> str:
-    """Write the deformed source in the format of `path`'s extension (output_type). Returns a note for the
-    summary ('' or why the file holds less than the result, e.g. an OBJ point cloud: vertices only)."""
+def write_geometry(path: Path, vertices, faces, colors=None) -> str:
+    """Write the deformed source in the format of `path`'s extension (output_type), with `colors` (N, 3) sRGB in
+    [0, 1] when given (GLB: float COLOR_0; glTF: 8-bit COLOR_0, both linear as glTF requires; PLY and OBJ: 8-bit
+    vertex colors). Returns a note for the summary ('' or why the file holds less than the result, e.g. an OBJ
+    point cloud: vertices only)."""
     import numpy as np
     import trimesh
 
@@ -200,12 +202,17 @@ def write_geometry(path: Path, vertices, faces) -> str:
 
     kind = output_type(path)
     if kind == ".glb":
-        export.write_glb(path, vertices, faces)
+        export.write_glb(path, vertices, faces, colors)
         return ""
     vertices = np.asarray(vertices, dtype=np.float64)
     mesh = faces is not None and len(faces) > 0
     geometry = (trimesh.Trimesh(vertices, np.asarray(faces, dtype=np.int64), process=False, validate=False)
                 if mesh else trimesh.PointCloud(vertices))
+    if colors is not None:
+        from solver.colors import srgb_to_linear
+
+        values = srgb_to_linear(colors) if kind == ".gltf" else np.asarray(colors, dtype=np.float64)
+        geometry.visual.vertex_colors = np.round(np.clip(values, 0.0, 1.0) * 255).astype(np.uint8)
     if kind == ".gltf":
         scene = trimesh.Scene()
         scene.add_geometry(geometry, geom_name="deformed_source", node_name="deformed_source")
@@ -214,7 +221,9 @@ def write_geometry(path: Path, vertices, faces) -> str:
     elif kind == ".ply":
         data = trimesh.exchange.ply.export_ply(geometry, encoding="binary", include_attributes=False)
     else:
+        rgb = [""] * len(vertices) if colors is None else [
+            f" {r:.6g} {g:.6g} {b:.6g}" for r, g, b in geometry.visual.vertex_colors[:, :3] / 255.0]
         data = geometry.export(file_type="obj", include_normals=False) if mesh else (
-            "".join(f"v {x:.17g} {y:.17g} {z:.17g}\n" for x, y, z in vertices))
+            "".join(f"v {x:.17g} {y:.17g} {z:.17g}{c}\n" for (x, y, z), c in zip(vertices, rgb)))
     atomic_write_bytes(Path(path), data if isinstance(data, bytes) else data.encode())
     return "" if mesh or kind != ".obj" else " (a point cloud: vertices only)"

@@ -135,7 +135,7 @@ def _cmd_register(args: argparse.Namespace) -> int:
         result, seconds = _register(source, target, params, landmarks)
     except solver.DeformregError as exc:
         return _fail(str(exc))
-    note = _write_results(result, source.faces, glb, json_path)
+    note = _write_results(result, source.faces, glb, json_path, source.colors)
     print(f"wrote {glb}{note} and {json_path}")
     for line in summary_lines(result.metrics(), seconds, _diagonal(target.vertices)):
         print(line)
@@ -158,11 +158,11 @@ def _register(source, target, params, landmarks):
     return result, time.perf_counter() - t0
 
 
-def _write_results(result, faces, glb: Path, json_path: Path) -> str:
+def _write_results(result, faces, glb: Path, json_path: Path, colors=None) -> str:
     from ..exports import export
     from .inputs import write_geometry
 
-    note = write_geometry(glb, result.vertices, faces)
+    note = write_geometry(glb, result.vertices, faces, colors)  # the source's colors, unchanged
     export.write_result_json(json_path, result.vertices, result.target_points, result.weights, result.metrics())
     return note
 
@@ -230,7 +230,7 @@ def _run_demo(args: argparse.Namespace) -> int:
         result, seconds = _register(source, solver.as_surface(problem.target, name="demo target"), params, None)
     except solver.DeformregError as exc:
         return _fail(str(exc))
-    note = _write_results(result, source.faces, glb, json_path)
+    note = _write_results(result, source.faces, glb, json_path, source.colors)
     err = demo.error_report(problem, result.vertices)
     print(f"wrote {glb}{note} and {json_path}")
     for line in summary_lines(result.metrics(), seconds, err["diagonal"]):
@@ -249,9 +249,8 @@ def _num(value: float | None) -> str:
 
 # ------------------------------------------------------------------------- serve
 def _cmd_serve(args: argparse.Namespace) -> int:
-    import uvicorn
-
     from ..api.app import create_app
+    from ..api.serving import run_server
     from ..settings import Settings
 
     try:
@@ -262,7 +261,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
     configure(settings.log_format, args.log_level)
     json_logs = {"log_config": None} if settings.log_format == "json" else {}  # uvicorn's lines as JSON too
-    uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level, **json_logs)
+    run_server(create_app(settings), settings, host=args.host, port=args.port, log_level=args.log_level,
+               **json_logs)
     return 0
 
 
@@ -353,16 +353,15 @@ def _download_geometry(client, job_id: str, out: Path) -> str:
     if out.suffix.lower() == ".glb":
         client.download(job_id, "glb", out)
         return ""
-    import trimesh
+    import solver
 
     from .inputs import write_geometry
 
     part = out.with_name(f".{out.name}.download.glb")
     try:
         client.download(job_id, "glb", part)
-        scene = trimesh.load(part, file_type="glb", process=False, maintain_order=True)
-        geometry = next(iter(scene.geometry.values())) if isinstance(scene, trimesh.Scene) else scene
-        return write_geometry(out, geometry.vertices, getattr(geometry, "faces", None))
+        result = solver.load_surface(part, file_type="glb", name="result")  # with its COLOR_0, when it has one
+        return write_geometry(out, result.vertices, result.faces, result.colors)
     finally:
         part.unlink(missing_ok=True)
 

@@ -159,3 +159,42 @@ def test_trimesh_reads_the_color_attribute():
     part = next(iter(loaded.geometry.values()))
     assert len(part.vertices) == len(mesh.vertices)
     np.testing.assert_allclose(part.visual.vertex_colors[:, :3] / 255.0, srgb_to_linear(colors), atol=0.5 / 255 + 1e-9)
+
+
+def _cli(args, cwd):
+    import sys
+
+    from .helpers import child_env
+    return subprocess.run([sys.executable, "-m", "service.cli", *args], cwd=cwd, capture_output=True, text=True,
+                          timeout=180, env=child_env())
+
+
+def test_cli_register_passes_colors_through(tmp_path):
+    source, colors = _colored(sphere())
+    (tmp_path / "source.ply").write_bytes(ply_bytes(source))
+    (tmp_path / "target.ply").write_bytes(ply_bytes(squashed(sphere())))
+    (tmp_path / "params.json").write_text(json.dumps(FAST))
+    for out in ("out.glb", "out.ply", "out.obj", "out.gltf"):
+        r = _cli(["register", "source.ply", "target.ply", "-o", out, "--params", "params.json"], tmp_path)
+        assert r.returncode == 0, r.stderr
+        loaded = solver.load_surface(tmp_path / out)
+        assert len(loaded.vertices) == len(source.vertices)
+        atol = 1e-6 if out == "out.glb" else 0.05 if out == "out.gltf" else 0.5 / 255  # glTF: 8-bit linear
+        np.testing.assert_allclose(loaded.colors, colors, atol=atol)
+    glb = (tmp_path / "out.glb").read_bytes()
+    np.testing.assert_allclose(_color_0(glb), srgb_to_linear(colors), atol=1e-6)
+    (tmp_path / "plain.ply").write_bytes(ply_bytes(sphere()))
+    r = _cli(["register", "plain.ply", "target.ply", "-o", "plain.glb", "--params", "params.json"], tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert _color_0((tmp_path / "plain.glb").read_bytes()) is None
+
+
+def test_cli_submit_converts_a_colored_result(shared_server, tmp_path):
+    source, colors = _colored(sphere())
+    (tmp_path / "source.ply").write_bytes(ply_bytes(source))
+    (tmp_path / "target.ply").write_bytes(ply_bytes(squashed(sphere())))
+    (tmp_path / "params.json").write_text(json.dumps(FAST))
+    r = _cli(["submit", "source.ply", "target.ply", "--server", shared_server.url, "--params", "params.json",
+              "--wait", "-o", "r.ply", "--json", "r.json"], tmp_path)
+    assert r.returncode == 0, r.stderr
+    np.testing.assert_allclose(solver.load_surface(tmp_path / "r.ply").colors, colors, atol=0.5 / 255)
