@@ -24,6 +24,9 @@ services:
       DEFORMREG_API_KEYS: "${DEFORMREG_API_KEYS:-[]}"
       DEFORMREG_MAX_UPLOAD_BYTES: "${DEFORMREG_MAX_UPLOAD_BYTES:-268435456}"
       DEFORMREG_JOB_TIMEOUT_S: "${DEFORMREG_JOB_TIMEOUT_S:-3600}"
+      # on `docker compose stop`: running jobs and open requests get 20 s, then jobs are queued again;
+      # stop_grace_period (30 s) leaves the rest of the shutdown time before Docker's SIGKILL
+      DEFORMREG_SHUTDOWN_GRACE_S: "${DEFORMREG_SHUTDOWN_GRACE_S:-20}"
     volumes:
       - deformreg-data:/data
     healthcheck:
@@ -66,6 +69,7 @@ services:
       DEFORMREG_API_KEYS: "${DEFORMREG_API_KEYS:-[]}"
       DEFORMREG_MAX_UPLOAD_BYTES: "${DEFORMREG_MAX_UPLOAD_BYTES:-268435456}"
       DEFORMREG_JOB_TIMEOUT_S: "${DEFORMREG_JOB_TIMEOUT_S:-3600}"
+      DEFORMREG_SHUTDOWN_GRACE_S: "${DEFORMREG_SHUTDOWN_GRACE_S:-20}"
     volumes:
       - deformreg-dask-data:/data
     depends_on:

@@ -70,7 +70,8 @@ class Settings(BaseSettings):
         "(422) only when it takes that one down too (503 with Retry-After when both ends were a SIGKILL)."))
     parse_express_bytes: int = Field(1024 * 1024, ge=0, description=(
         "Uploads of at most this many bytes may also parse in one more process of their own, so a small upload "
-        "never waits behind a large one (measured: a 24 KB PLY behind a 69 MB OBJ, 3.5 s without, 0.05 s with); "
+        "never waits behind a large one (measured: a 24 KB PLY sent while a 57 MB OBJ parsed answered in 9.6 s "
+        "without, 0.10 s with); "
         "0 = no such process."))
     parse_timeout_s: float = Field(300.0, ge=0, description=(
         "Seconds one upload may take to parse (or one preview to render) before its process is killed and the "
@@ -97,8 +98,12 @@ class Settings(BaseSettings):
         "write or an upload) are deleted at startup, and every 5 minutes once they are this many seconds old: "
         "longer than any upload takes to arrive and parse. Until then an upload's temp file counts against its "
         "key's storage quota."))
-    shutdown_grace_s: float = Field(0.0, ge=0, description="On SIGTERM, seconds to let running jobs finish before "
-                                                           "they are stopped and queued again.")
+    shutdown_grace_s: float = Field(0.0, ge=0, description=(
+        "On SIGTERM no job is claimed any more; running jobs and open connections (a stalled upload's included) "
+        "get this many seconds, counted from the signal (connections at least 1 s); then the connections are "
+        "closed and the jobs still running are queued again (not counted as an attempt). A supervisor's stop "
+        "timeout (Docker's stop_grace_period) should be this plus about 5 s (measured: exit 6.2 s after SIGTERM "
+        "with 6 s, a stalled upload open)."))
     executor: str = Field("local", description="Where jobs run: `local` (WORKERS solver processes on this machine) "
                                                "or `dask://HOST:PORT` (a Dask distributed scheduler; needs the "
                                                "`dask` extra; the cluster's worker threads are the slots).")

@@ -8,7 +8,8 @@
     downloads.py     a finished job's result files: 409/410 before there are any, streamed with an ETag
     assets.py        large static scripts (viewer, Swagger UI, ReDoc), gzip-compressed once
     problems.py      every error as application/problem+json
-    body_limit.py    the cap on JSON request bodies
+    body_limit.py    request bodies: the cap on JSON bodies, the idle timeout (408), the cap on uploads in flight
+    serving.py       `deformreg serve` under uvicorn: SIGTERM stops dispatching at once, SHUTDOWN_GRACE_S for the rest
     openapi_spec.py  the OpenAPI document as committed in openapi/openapi.json
     routes/          one router per resource; no route module imports another
 """

@@ -65,6 +65,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         parser.start()
         runner = Runner(store, layout, settings)
         await runner.start()
+        app.state.stop_taking_jobs = runner.stop_taking_jobs  # at SIGTERM (serving.run_server)
         app.state.services = Services(settings=settings, layout=layout, store=store, runner=runner,
                                       parser=parser, api_key_hashes=settings.api_key_hashes)
         log.info("data in %s, %d workers", layout.root, settings.workers)

@@ -8,7 +8,8 @@ it passes the cap; the app gets the body in one piece. Uploads stream under thei
 Any body (an upload's included) that goes BODY_TIMEOUT_S without a byte arriving is answered 408 and its
 connection closed; the upload's temp file goes with it. At most MAX_CONCURRENT_UPLOADS uploads are
 received and parsed at once (beyond: 503), and MAX_CONCURRENT_UPLOADS_PER_KEY per API key (beyond: 429),
-both with Retry-After.
+both with Retry-After. A request the server cancels as it stops (its grace for open connections over)
+is answered 503 when no answer had begun.
 """
 from __future__ import annotations
 
@@ -40,6 +41,10 @@ def _caller_key(scope: Scope) -> str:
     return hash_api_key(key.decode("latin-1")) if key else ""
 
 
+async def _disconnected() -> Message:
+    return {"type": "http.disconnect"}
+
+
 class BodyLimitMiddleware:
     def __init__(self, app: ASGIApp, max_bytes: int, *, body_timeout_s: float = 0.0, max_uploads: int = 0,
                  max_uploads_per_key: int = 0):
@@ -55,6 +60,24 @@ class BodyLimitMiddleware:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
+        started = False
+
+        async def tracking_send(message: Message) -> None:
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+            await send(message)
+
+        try:
+            await self._http(scope, receive, tracking_send)
+        except asyncio.CancelledError:  # the server is stopping and its grace for open requests is over
+            if started:
+                raise
+            response = problem_response(503, "the service is stopping; retry shortly", title="Stopping",
+                                        headers={"Retry-After": str(UPLOAD_RETRY_AFTER_S), "Connection": "close"})
+            await response(scope, _disconnected, send)
+
+    async def _http(self, scope: Scope, receive: Receive, send: Send) -> None:
         receive = self._timed(receive)
         if scope["path"].rstrip("/") == UPLOAD_PATH:
             if scope["method"] == "POST":
@@ -158,11 +181,7 @@ class BodyLimitMiddleware:
     async def _timed_out(self, scope: Scope, send: Send) -> None:
         response = problem_response(408, f"no byte of the request body arrived for {self.body_timeout_s:g} s",
                                     title="Request timeout", headers={"Connection": "close"})
-
-        async def nothing() -> Message:
-            return {"type": "http.disconnect"}
-
-        await response(scope, nothing, send)
+        await response(scope, _disconnected, send)
 
     async def _too_large(self, scope: Scope, receive: Receive, send: Send) -> None:
         response = problem_response(413, f"the request body exceeds the limit of {self.max_bytes} bytes",

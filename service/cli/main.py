@@ -249,9 +249,8 @@ def _num(value: float | None) -> str:
 
 # ------------------------------------------------------------------------- serve
 def _cmd_serve(args: argparse.Namespace) -> int:
-    import uvicorn
-
     from ..api.app import create_app
+    from ..api.serving import run_server
     from ..settings import Settings
 
     try:
@@ -262,7 +261,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
     configure(settings.log_format, args.log_level)
     json_logs = {"log_config": None} if settings.log_format == "json" else {}  # uvicorn's lines as JSON too
-    uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level, **json_logs)
+    run_server(create_app(settings), settings, host=args.host, port=args.port, log_level=args.log_level,
+               **json_logs)
     return 0
 
 

@@ -74,6 +74,10 @@ class Runner:
         self._sweep_task: asyncio.Task | None = None
         self._orphan_task: asyncio.Task | None = None
         self._stopping = False
+        """No job is claimed any more (set by stop_taking_jobs, at SIGTERM, or by stop)."""
+        self._closing = False
+        self._stop_began: float | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
         self._last_reconcile = time.monotonic()
         self.durations = Histogram()
         """Seconds from start to outcome of the jobs this process ran, by outcome (for /metrics)."""
@@ -83,6 +87,7 @@ class Runner:
         requeued, cancelled = await asyncio.to_thread(self._store.recover_interrupted)
         if requeued or cancelled:
             log.warning("after restart: %d jobs queued again, %d cancelled", len(requeued), len(cancelled))
+        self._loop = asyncio.get_running_loop()
         await self.remove_orphans(min_age_s=0.0)  # nothing is being written yet: every leftover goes
         await self._executor.start()
         log.info("jobs run on %s", self._executor.describe())
@@ -91,13 +96,25 @@ class Runner:
             self._sweep_task = asyncio.create_task(self._sweep_loop(), name="deformreg-ttl-sweeper")
         self._orphan_task = asyncio.create_task(self._orphan_loop(), name="deformreg-orphan-sweeper")
 
-    async def stop(self, grace_s: float = 0.0) -> None:
-        """Graceful stop: take no new job, give running jobs up to `grace_s` to finish, queue the rest
-        again (committed before the processes are killed; a run stopped this way is not counted against
-        max_attempts), then end the solver processes."""
+    def stop_taking_jobs(self) -> None:
+        """The service is about to stop (SIGTERM): claim no job from now on. Running jobs go on (their
+        cancels and timeouts still enforced) until stop(). Safe to call from a signal handler."""
+        if self._stop_began is None:
+            self._stop_began = time.monotonic()
         self._stopping = True
+        if self._loop is not None and not self._loop.is_closed():
+            self._loop.call_soon_threadsafe(self._wake.set)
+
+    async def stop(self, grace_s: float = 0.0) -> None:
+        """Graceful stop: take no new job, give running jobs up to `grace_s` (counted from
+        stop_taking_jobs when it came first) to finish, queue the rest again (committed before the
+        processes are killed; a run stopped this way is not counted against max_attempts), then end the
+        solver processes."""
+        self.stop_taking_jobs()
+        grace_s = max(0.0, grace_s - (time.monotonic() - self._stop_began))
+        self._closing = True
         self._wake.set()
-        if self._loop_task is not None:  # it sees _stopping at its next step; cancel only as a fallback
+        if self._loop_task is not None:  # it sees _closing at its next step; cancel only as a fallback
             done, _ = await asyncio.wait([self._loop_task], timeout=TICK_S * 4)
             if not done:
                 self._loop_task.cancel()
@@ -137,7 +154,7 @@ class Runner:
 
     # --------------------------------------------------------------- dispatching
     async def _dispatch_loop(self) -> None:
-        while not self._stopping:
+        while not self._closing:
             try:
                 await self._store_unstored()
                 await self._fill()
