@@ -1,30 +1,35 @@
-"""solver.register_sequence: a template tracked through the frames of an animation, then refined jointly."""
+"""solver.register_sequence: a template tracked through the frames of an animation, then refined jointly.
+
+The stages, in turn: the inputs checked (inputs.py), the template chosen (template.py: given, frame 0, or an
+urshape), frame 0 registered (first_frame.py), frames 1 .. T-1 tracked (tracker.py), all frames refined jointly
+(refine.py), and the result assembled (assemble.py). The timings report each stage's wall time under its name
+(validate, urshape, first_frame, tracking, refine, finalize) and process time as cpu_first_frame (everything up to
+frame 0's registration), cpu_tracking, cpu_refine and cpu_total.
+"""
 from __future__ import annotations
 
 import operator
-import time
+from functools import partial
 
 import numpy as np
-import trimesh
 
-from ..errors import InvalidGeometryError, InvalidLandmarksError
-from ..geometry import Surface, as_surface
-from ..global_matching import global_pass
-from ..matching import final_matches
+from ..geometry import Surface
 from ..params import coerce_params
-from ..pipeline import graph_levels, solve_levels
-from ..prealign import rigid_icp
-from ..progress import pair_passes, report
-from ..source import check_landmarks, orient_target_like_source, prepare_source, solver_frame
-from .parallel import frame_threads, map_frames, thread_budget
+from ..progress import report
+from ..timings import Timings
+from .assemble import frame_results, sequence_result
+from .first_frame import FirstFrame, register_first_frame
+from .inputs import check_request, frame_surfaces
+from .parallel import thread_budget
 from .params import SequenceParams
-from .progress import as_urshape, finalized, first_frame_steps, refine_passes, urshape_merges, urshape_steps
-from .refine import refine
-from .result import FrameResult, SequenceResult
+from .prepared import PreparedSequence
+from .progress import as_urshape, finalized, refine_passes
+from .refine import Refinement, refine
+from .result import SequenceResult
+from .template import choose_template
 from .tracker import Tracker, track_frames
-from .tracking import DataSample, TargetCache, term_energies
-from .trajectory import SequenceTransforms, TrajectoryTerm
-from .urshape import build_urshape, grow_urshape
+from .tracking import DataSample
+from .trajectory import SequenceTransforms
 
 
 def register_sequence(template, frames, params: SequenceParams | dict | None = None, landmarks=None,
@@ -46,158 +51,51 @@ def register_sequence(template, frames, params: SequenceParams | dict | None = N
                 up to 4 by the machine's cores. Pass max(1, cores // processes) when running several. numpy's BLAS
                 threads are not counted: limit them with OPENBLAS_NUM_THREADS (the service does, SOLVER_BLAS_THREADS).
     """
-    if threads is not None:
-        try:
-            count = None if isinstance(threads, bool) else operator.index(threads)     # numpy integers too
-        except TypeError:
-            count = None
-        if count is None or count < 1:
-            raise ValueError(f"threads: expected a whole number >= 1 or None, got {threads!r}")
-        threads = count
-    with thread_budget(threads):      # None: the budget already in force (a grown urshape's tracking runs)
+    with thread_budget(_thread_count(threads)):   # None: the budget already in force (a grown urshape's tracking)
         return _register_sequence(template, frames, params, landmarks, progress, _template_is_frame0)
 
 
-def _register_sequence(template, frames, params, landmarks, progress, _template_is_frame0) -> SequenceResult:
+def _register_sequence(template, frames, params, landmarks, progress, template_is_frame0: bool) -> SequenceResult:
     params = coerce_params(params, SequenceParams)
-    reg = params.registration
-    timings: dict[str, float] = {}
-    clock = time.perf_counter()
-    cpu_start = time.process_time()
-    if isinstance(frames, (trimesh.Trimesh, trimesh.PointCloud, Surface, str)) or (
-            isinstance(frames, np.ndarray) and frames.ndim != 3):
-        raise InvalidGeometryError(f"frames: a list of geometries (or a (T, N, 3) array), got one "
-                                   f"{type(frames).__name__}" + (f" of shape {frames.shape}"
-                                                                 if isinstance(frames, np.ndarray) else ""))
-    frames = list(frames) if frames is not None else []
-    if not frames:
-        raise InvalidGeometryError("frames: a sequence needs at least one frame")
-    seen: dict[int, Surface] = {}          # a frame listed many times (one object) is validated and held once
-    surfaces = [seen[id(f)] if id(f) in seen else seen.setdefault(id(f), as_surface(f, name=f"frames[{i}]"))
-                for i, f in enumerate(frames)]
-    origin = None
-    if template is not None and params.urshape:
-        raise InvalidGeometryError("template: params.urshape builds the template from the frames; pass no template, "
-                                   "or urshape=False")
-    if landmarks is not None and params.urshape and len(surfaces) > 1:
-        raise InvalidLandmarksError("landmarks index the template's vertices: they need a template (or the first "
-                                    "frame as it), not an urshape")
-    if template is None and landmarks is not None:     # checked before any work (the template is frame 0)
-        _check_sequence_landmarks(landmarks, len(surfaces[0].vertices), len(surfaces))
-    clock = _lap(timings, "validate", clock)
-    if template is not None:
-        tpl = as_surface(template, name="template")
-    elif params.urshape and len(surfaces) > 1:
-        if params.urshape_method == "grown":     # the urshape's pair registrations report their steps (and cancel)
-            tpl, origin = grow_urshape(surfaces, reg, lambda grown: _track_template(grown, surfaces, params, progress),
-                                       progress=urshape_steps(progress, len(surfaces)))
-        else:
-            tpl, origin = build_urshape(surfaces, reg, progress=urshape_merges(progress, len(surfaces)))
-    else:
-        tpl = surfaces[0]
-    clock = _lap(timings, "urshape", clock)
-    count = len(surfaces)
-    lm_index, lm_points = _check_sequence_landmarks(landmarks, len(tpl.vertices), count)
+    timings = Timings()
+    with timings.cpu("cpu_total"):
+        with timings.cpu("cpu_first_frame"):
+            with timings.stage("validate"):
+                surfaces = frame_surfaces(frames)
+                check_request(template, surfaces, params, landmarks)
+            with timings.stage("urshape"):
+                track = partial(_track_template, surfaces=surfaces, params=params, progress=progress)
+                chosen = choose_template(template, surfaces, params, track, progress, template_is_frame0)
+            with timings.stage("first_frame"):
+                prepared = PreparedSequence(chosen.surface, surfaces, landmarks, params)
+                first = register_first_frame(prepared, params.registration, chosen.in_frame0_pose, progress)
+        with timings.cpu("cpu_tracking"), timings.stage("tracking"):
+            tracker = Tracker(first.source, first.graph, params, prepared.landmarks, first.target, first.transforms,
+                              first.iterations, prepared.num_frames, measure_on_frame1=chosen.holds_frame0)
+            track_frames(tracker, prepared.target, prepared.num_frames, progress)
+        timings.update(tracker.counts())
+        with timings.cpu("cpu_refine"), timings.stage("refine"):
+            refinement = _refine_jointly(prepared, first, tracker, progress)
+            timings.update(refinement.timings)
+        with timings.stage("finalize"):
+            results = frame_results(prepared, first, tracker, refinement)
+    report(progress, finalized(prepared.num_frames, refinement.history[-1] if refinement.history else float("nan")))
+    return sequence_result(chosen, prepared, first, tracker, refinement, results, dict(timings))
 
-    frame = solver_frame(tpl, reg.normal_neighbors)
-    src = prepare_source(frame.surface(tpl), reg.normal_neighbors)
 
-    cache = TargetCache(params)
-
-    def target(i):
-        return cache.prepare(frame.surface(surfaces[i]))
-
-    def lm_of(i):
-        if lm_points is None:
-            return None
-        ok = np.isfinite(lm_points[i]).all(axis=1)
-        return (lm_index[ok], frame.to(lm_points[i][ok])) if ok.any() else None
-
-    # --- frame 0: the full pair registration ------------------------------------------------
-    targets = [target(0)]
-    rot, trans = np.eye(3), np.zeros(3)
-    # an urshape (or a template grown from frame 0, _template_is_frame0) is in frame 0's pose already. Onto a point
-    # cloud, a rigid fit is pulled off by the parts frame 0 lacks (its boundary test does not reject their matches;
-    # measured: 4 % of the diagonal on a bar missing 45 % in frame 0), so it is skipped; onto a mesh, whose boundary
-    # rejects them, it moves little and is kept (measured on the benchmark's cow: 0.8°, 0.45 % of the diagonal, and
-    # skipping it took the grown urshape's error 1.50 -> 2.56 %, the hierarchical 1.86 -> 2.06)
-    skip_rigid = (origin is not None or _template_is_frame0) and not surfaces[0].is_mesh
-    if reg.rigid_prealign and reg.rigid_iterations > 0 and not skip_rigid:
-        rot, trans, _ = rigid_icp(src.points, targets[0], reg.rigid_iterations, lm_of(0), reg.landmark_weight)
-    src = src.moved(rot, trans)
-    orient_target_like_source(targets[0], src.points, src.normals)
-    graphs = graph_levels(src, reg)
-    local_progress, global_progress = pair_passes(first_frame_steps(progress, count), reg.global_matching)
-    first = solve_levels(src, targets[0], graphs, lm_of(0), None, reg, local_progress)
-    first_global: dict = {}
-    if reg.global_matching:  # the template may be in another pose than frame 0 (legs swapped past each other)
-        first, first_global = global_pass(src, targets[0], graphs, lm_of(0), reg, first, global_progress)
-    transforms, first_steps = first.transforms, first.iterations
-    graph = graphs[-1]
-    clock = _lap(timings, "first_frame", clock)
-    timings["cpu_first_frame"] = time.process_time() - cpu_start
-
-    # --- tracking ------------------------------------------------------------------------
-    tracker = Tracker(src, graph, params, lm_of, targets[0], transforms, first_steps, count,
-                      measure_on_frame1=template is None or _template_is_frame0)
-    track_frames(tracker, target, count, progress)
-    params, targets, tracked = tracker.params, tracker.targets, tracker.transforms
-    final_terms, steps_per_frame, noise, sample = tracker.terms, tracker.steps, tracker.noise, tracker.sample
-    clock = _lap(timings, "tracking", clock)
-    timings["cpu_tracking"] = time.process_time() - cpu_start - timings["cpu_first_frame"]
-    timings.update(tracker.counts())
-
-    # --- global refinement -----------------------------------------------------------------
-    seq = SequenceTransforms(tracked)
-    lms = [lm_of(i) for i in range(count)]
-    history: list[float] = []
-    if params.refine_iterations > 0 and count > 1:
-        refine_sample = sample
-        if params.refine_data_points is not None and params.refine_data_points != params.tracking_data_points:
-            refine_sample = DataSample(src, graph, params.refine_data_points)
-        seq, history, refine_times, _, final_terms = refine(seq, refine_sample, src, targets, graph, params, lms,
-                                                            refine_passes(progress, count, params.refine_iterations),
-                                                            tracker.last_factor())
-        timings.update(refine_times)
-    clock = _lap(timings, "refine", clock)
-    timings["cpu_refine"] = time.process_time() - cpu_start - timings["cpu_first_frame"] - timings["cpu_tracking"]
-
-    # --- results -------------------------------------------------------------------------
-    trajectory = TrajectoryTerm(count, graph.num_nodes, params.acceleration_weight, params.velocity_weight)
-    # energies at the final transforms, with each frame's last correspondences (of the refinement, or of tracking)
-    traj_share = trajectory.per_frame_energy(seq)
-
-    def frame_result(i, f, tgt) -> FrameResult:
-        deformed, final = final_matches(src, tgt, graph, f, reg)
-        energies = {**term_energies(final_terms[i], f), "trajectory": float(traj_share[i])}
-        energies["total"] = float(sum(energies.values()))
-        kept = None
-        if params.keep_tracking:
-            kept = frame.back(tracked[i].apply(src.points, graph.point_nodes, graph.point_weights))
-        return FrameResult(vertices=frame.back(deformed), target_points=frame.back(final.points),
-                           weights=final.weights, energies=energies, iterations=steps_per_frame[i],
-                           tracked_vertices=kept)
-
-    results = map_frames(frame_result, range(count), seq.frames, targets)
-    _lap(timings, "finalize", clock)
-    timings["cpu_total"] = time.process_time() - cpu_start
-    report(progress, finalized(count, history[-1] if history else float("nan")))
-
-    return SequenceResult(
-        frames=results,
-        node_trajectories=frame.back(seq.positions()),
-        node_rest=frame.back(graph.nodes),
-        template_vertices=tpl.vertices.copy(),
-        template_faces=None if tpl.faces is None else tpl.faces.copy(),
-        timings=timings,
-        energy_history=history,
-        rigid_transform=frame.rigid_back(rot, trans),
-        template_origin=origin,
-        first_frame_global_matching=first_global,
-        frame_noise=noise * frame.scale,
-        frame_stiffness=params.frame_stiffness(),
-        threads=frame_threads(),
-    )
+def _refine_jointly(prepared: PreparedSequence, first: FirstFrame, tracker: Tracker, progress) -> Refinement:
+    """The joint refinement of the tracked frames (refine.py), on refine_data_points when set apart from the
+    tracking's; without refinement passes (or with one frame), the tracking as it is."""
+    params, count = tracker.params, prepared.num_frames
+    tracked = SequenceTransforms(tracker.transforms)
+    if params.refine_iterations <= 0 or count <= 1:
+        return Refinement(tracked, [], {}, tracker.terms)
+    sample = tracker.sample
+    if params.refine_data_points is not None and params.refine_data_points != params.tracking_data_points:
+        sample = DataSample(first.source, first.graph, params.refine_data_points)
+    landmarks = [prepared.landmarks(i) for i in range(count)]
+    return refine(tracked, sample, first.source, tracker.targets, first.graph, params, landmarks,
+                  refine_passes(progress, count, params.refine_iterations), tracker.last_factor())
 
 
 def _track_template(template: Surface, surfaces: list[Surface], params: SequenceParams, progress) -> list[np.ndarray]:
@@ -211,26 +109,15 @@ def _track_template(template: Surface, surfaces: list[Surface], params: Sequence
     return [f.vertices for f in result.frames]
 
 
-def _check_sequence_landmarks(landmarks, num_template: int, num_frames: int):
-    if landmarks is None:
-        return None, None
+def _thread_count(threads) -> int | None:
+    """register_sequence's `threads`: None, or a whole number >= 1 (numpy integers too; not a bool). Raises
+    ValueError."""
+    if threads is None:
+        return None
     try:
-        idx, pts = landmarks
-        pts = np.asarray(pts, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise InvalidLandmarksError("landmarks must be (template_indices (L,), points (T, L, 3))") from exc
-    if pts.ndim != 3 or pts.shape[0] != num_frames or pts.shape[2] != 3:
-        raise InvalidLandmarksError(f"landmark points must have shape (T={num_frames}, L, 3); got {pts.shape}")
-    filled = np.where(np.isnan(pts), 0.0, pts)     # NaN: that landmark absent in that frame; ±inf is an error
-    for t in range(num_frames):
-        check_landmarks((idx, filled[t]), num_template)
-    idx, _ = check_landmarks((idx, filled[0]), num_template)
-    if idx is None:
-        return None, None
-    return idx, pts
-
-
-def _lap(timings: dict, name: str, since: float) -> float:
-    now = time.perf_counter()
-    timings[name] = timings.get(name, 0.0) + now - since
-    return now
+        count = None if isinstance(threads, bool) else operator.index(threads)
+    except TypeError:
+        count = None
+    if count is None or count < 1:
+        raise ValueError(f"threads: expected a whole number >= 1 or None, got {threads!r}")
+    return count

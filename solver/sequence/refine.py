@@ -18,6 +18,7 @@ threads (parallel.py).
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -32,11 +33,22 @@ from .tracking import DEFORMATIONS_KEPT, frame_terms
 from .trajectory import FramesTerm, SequenceTransforms, TrajectoryTerm
 
 
+@dataclass(frozen=True)
+class Refinement:
+    """The joint refinement's outcome: every frame's transforms, the energy after each pass, its timings and
+    counts (refine_*: seconds per phase, CG iterations, passes, block factorizations), and each frame's terms of the
+    last pass (the data term first)."""
+
+    transforms: SequenceTransforms
+    history: list[float]
+    timings: dict[str, float]
+    terms: list[list]
+
+
 def refine(seq: SequenceTransforms, samples, src, targets, graph, params, landmarks_per_frame, report=None,
-           shared=None):
-    """`params.refine_iterations` joint passes (shared: a factor to precondition every frame block with first,
-    see joint.JointPreconditioner). Returns the transforms, energy history, timings, the trajectory
-    term and the last pass's per-frame terms."""
+           shared=None) -> Refinement:
+    """`params.refine_iterations` joint passes from `seq` (report: callable(pass index, energy) after each; shared:
+    a factor to precondition every frame block with first, see joint.JointPreconditioner)."""
     trajectory = TrajectoryTerm(seq.num_frames, seq.num_nodes, params.acceleration_weight, params.velocity_weight)
     state = LMState()
     preconditioner = JointPreconditioner(DOF * seq.num_nodes, shared)
@@ -70,7 +82,7 @@ def refine(seq: SequenceTransforms, samples, src, targets, graph, params, landma
         timings["refine_" + key] = value
     timings["refine_passes"] = len(history)
     timings["refine_block_factorizations"] = preconditioner.counts["refactors"]
-    return seq, history, timings, trajectory, per_frame
+    return Refinement(seq, history, timings, per_frame)
 
 
 def robust_edge_weights(transforms, graph, params) -> np.ndarray | None:

@@ -19,10 +19,7 @@ from .noise import noise_measurable, residual_noise, stiffness_for_noise
 from .parallel import Helper, Prefetch
 from .params import SequenceParams
 from .progress import tracked
-from .tracking import DataSample, FrameFit, causal_priors, extrapolate, fit_frame, frame_terms
-
-Landmarks = tuple[np.ndarray, np.ndarray]
-"""A frame's landmarks in solver units: template vertex indices (L,) and their target points (L, 3)."""
+from .tracking import DataSample, FrameFit, Landmarks, causal_priors, extrapolate, fit_frame, frame_terms
 
 TRACKING_FACTOR_SLOTS = 2
 """Cholesky factors the tracking keeps per stage (solver.reused_factor.ReusedFactor's slots)."""

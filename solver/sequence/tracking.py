@@ -1,6 +1,6 @@
-"""Tracking: the template registered into frame 0, then carried from frame to frame.
+"""Tracking's steps: the template registered into frame 0, then carried from frame to frame.
 
-Frame 0 gets the full pair registration (rigid pre-alignment, stiff-to-soft deformable ICP).
+Frame 0 gets the full pair registration (rigid pre-alignment, stiff-to-soft deformable ICP: first_frame.py).
 Every later frame t starts from frame t-1's node transforms extrapolated with its velocity,
 
     R_j(t) = (R_j(t-1) R_j(t-2)ᵀ) R_j(t-1),     t_j(t) = 2 t_j(t-1) - t_j(t-2),
@@ -9,7 +9,8 @@ and takes a few deformable-ICP steps on a short stiff-to-soft schedule (tracking
 factor 10 apart, ending at the frame stiffness; measured: one soft stage slides off on a bar bent
 0.16 rad per frame), optionally with the causal half of the trajectory energy pulling towards the prediction,
 and with part of the ARAP weight against frame t-1's pose (pose_arap.py). The linear systems of all these
-steps are solved by CG on one reused Cholesky factor (solver/reused_factor.py).
+steps are solved by CG on one reused Cholesky factor (solver/reused_factor.py). The loop over the frames, with its
+refits and the frame stiffness chosen from the frames' noise, is tracker.py's Tracker.
 """
 from __future__ import annotations
 
@@ -29,6 +30,9 @@ from ..target import PreparedTarget, prepare_target, thin
 from .arap_pattern import ArapPattern, PatternArapTerm, PatternPoseArapTerm, PatternSum
 from .params import SequenceParams
 from .trajectory import TranslationPriorTerm
+
+Landmarks = tuple[np.ndarray, np.ndarray]
+"""A frame's landmarks in solver units: template vertex indices (L,) and their target points (L, 3)."""
 
 DEFORMATIONS_KEPT = 4
 """DataSample.deformation keeps the deformed sample at this many transforms by default (the most recently used):

@@ -1,0 +1,59 @@
+"""The sequence's result from its stages: every frame's final matches and energies, in the caller's units."""
+from __future__ import annotations
+
+from ..matching import final_matches
+from .first_frame import FirstFrame
+from .parallel import frame_threads, map_frames
+from .prepared import PreparedSequence
+from .refine import Refinement
+from .result import FrameResult, SequenceResult
+from .template import Template
+from .tracker import Tracker
+from .tracking import term_energies
+from .trajectory import TrajectoryTerm
+
+
+def frame_results(prepared: PreparedSequence, first: FirstFrame, tracker: Tracker,
+                  refinement: Refinement) -> list[FrameResult]:
+    """One FrameResult per frame at the refined transforms (the tracked ones without a refinement), on
+    parallel.map_frames: the template deformed and matched once more (solver.matching.final_matches), and its energies
+    with each frame's last terms (of the refinement, or of the tracking) plus its share of the trajectory terms."""
+    params = tracker.params
+    src, graph, frame = first.source, first.graph, prepared.frame
+    seq = refinement.transforms
+    trajectory = TrajectoryTerm(seq.num_frames, graph.num_nodes, params.acceleration_weight, params.velocity_weight)
+    trajectory_share = trajectory.per_frame_energy(seq)
+
+    def frame_result(i, transforms, target) -> FrameResult:
+        deformed, final = final_matches(src, target, graph, transforms, params.registration)
+        energies = {**term_energies(refinement.terms[i], transforms), "trajectory": float(trajectory_share[i])}
+        energies["total"] = float(sum(energies.values()))
+        kept = None
+        if params.keep_tracking:
+            kept = frame.back(tracker.transforms[i].apply(src.points, graph.point_nodes, graph.point_weights))
+        return FrameResult(vertices=frame.back(deformed), target_points=frame.back(final.points),
+                           weights=final.weights, energies=energies, iterations=tracker.steps[i],
+                           tracked_vertices=kept)
+
+    return map_frames(frame_result, range(seq.num_frames), seq.frames, tracker.targets)
+
+
+def sequence_result(template: Template, prepared: PreparedSequence, first: FirstFrame, tracker: Tracker,
+                    refinement: Refinement, frames: list[FrameResult], timings: dict[str, float]) -> SequenceResult:
+    """The SequenceResult of the stages' outputs (caller units; `frames` from frame_results)."""
+    frame = prepared.frame
+    return SequenceResult(
+        frames=frames,
+        node_trajectories=frame.back(refinement.transforms.positions()),
+        node_rest=frame.back(first.graph.nodes),
+        template_vertices=template.surface.vertices.copy(),
+        template_faces=None if template.surface.faces is None else template.surface.faces.copy(),
+        timings=timings,
+        energy_history=refinement.history,
+        rigid_transform=frame.rigid_back(first.rotation, first.translation),
+        template_origin=template.origin,
+        first_frame_global_matching=first.global_matching,
+        frame_noise=tracker.noise * frame.scale,
+        frame_stiffness=tracker.params.frame_stiffness(),
+        threads=frame_threads(),
+    )
