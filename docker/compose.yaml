@@ -22,6 +22,7 @@ services:
       DEFORMREG_DATA_DIR: /data
       DEFORMREG_WORKERS: "${DEFORMREG_WORKERS:-2}"
       DEFORMREG_API_KEYS: "${DEFORMREG_API_KEYS:-[]}"
+      DEFORMREG_OPERATOR_KEY: "${DEFORMREG_OPERATOR_KEY:-}"   # with API keys: the key of /metrics and /healthz's counts
       DEFORMREG_MAX_UPLOAD_BYTES: "${DEFORMREG_MAX_UPLOAD_BYTES:-268435456}"
       DEFORMREG_JOB_TIMEOUT_S: "${DEFORMREG_JOB_TIMEOUT_S:-3600}"
       # on `docker compose stop`: running jobs and open requests get 20 s, then jobs are queued again;
@@ -67,6 +68,7 @@ services:
       DEFORMREG_DATA_DIR: /data
       DEFORMREG_EXECUTOR: dask://scheduler:8786
       DEFORMREG_API_KEYS: "${DEFORMREG_API_KEYS:-[]}"
+      DEFORMREG_OPERATOR_KEY: "${DEFORMREG_OPERATOR_KEY:-}"   # with API keys: the key of /metrics and /healthz's counts
       DEFORMREG_MAX_UPLOAD_BYTES: "${DEFORMREG_MAX_UPLOAD_BYTES:-268435456}"
       DEFORMREG_JOB_TIMEOUT_S: "${DEFORMREG_JOB_TIMEOUT_S:-3600}"
       DEFORMREG_SHUTDOWN_GRACE_S: "${DEFORMREG_SHUTDOWN_GRACE_S:-20}"

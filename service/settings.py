@@ -54,6 +54,10 @@ class Settings(BaseSettings):
                                 description="Results of finished jobs are deleted after this many seconds (0 = keep).")
     api_keys: list[str] = Field(default_factory=list,
                                 description='JSON list of accepted API keys, e.g. ["k1","k2"]; empty = open.')
+    operator_key: str = Field("", description=(
+        "With API_KEYS set: the key (as X-API-Key or Bearer) that shows the service-wide counts, aggregates over "
+        "all API keys: /metrics (401 without it) and the slots and job counts of /healthz (status only without "
+        "it). Without API_KEYS both are open (every caller sees every job then). Empty: nobody sees them."))
     retry_after_s: int = Field(1, ge=1, description="Retry-After sent while a job is queued or running.")
     progress_interval_s: float = Field(0.2, ge=0, description="Shortest interval between progress writes of a job.")
     body_timeout_s: float = Field(30.0, ge=0, description=(

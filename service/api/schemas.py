@@ -244,9 +244,10 @@ class JobList(BaseModel):
 
 class Health(BaseModel):
     status: Literal["ok"]
-    workers: int
-    busy_workers: int
-    jobs: dict[str, int]
+    workers: int | None = Field(None, description="Solver slots (for the operator only, see /healthz).")
+    busy_workers: int | None = Field(None, description="Solver slots running a job (for the operator only).")
+    jobs: dict[str, int] | None = Field(None, description="Jobs by state, all API keys together (for the operator "
+                                                           "only).")
 
 
 class Ready(BaseModel):

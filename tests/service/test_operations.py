@@ -22,7 +22,7 @@ def _metric(text: str, name: str, **labels) -> float:
 
 def test_readyz_metrics_and_json_logs(make_server):
     server = make_server(log_level="info", DEFORMREG_WORKERS=1, DEFORMREG_LOG_FORMAT="json",
-                         DEFORMREG_API_KEYS='["k"]')
+                         DEFORMREG_API_KEYS='["k"]', DEFORMREG_OPERATOR_KEY="op")
     assert httpx.get(f"{server.url}/readyz").json() == {"status": "ready"}  # open, like /healthz
     with server.client(headers={"X-API-Key": "k"}) as c:
         src, tgt = upload_pair(c)
@@ -33,7 +33,8 @@ def test_readyz_metrics_and_json_logs(make_server):
         wait_running_with_progress(c, running["id"])
         # solver processes run niced, so the event loop gets the CPU first (status calls stay fast under load)
         assert os.getpriority(os.PRIO_PROCESS, server.worker_pid(running["id"])) >= 10
-        r = httpx.get(f"{server.url}/metrics")
+        assert httpx.get(f"{server.url}/metrics").status_code == 401  # with API keys: the operator's key only
+        r = httpx.get(f"{server.url}/metrics", headers={"X-API-Key": "op"})
         assert r.status_code == 200 and r.headers["content-type"].startswith("text/plain; version=0.0.4")
         text = r.text
         assert "# TYPE deformreg_jobs gauge" in text and "# TYPE deformreg_job_duration_seconds histogram" in text

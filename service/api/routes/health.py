@@ -1,11 +1,19 @@
-"""Operations, never behind an API key: /healthz (live), /readyz (ready for work), /metrics (Prometheus text)."""
+"""Operations: /healthz (live), /readyz (ready for work), /metrics (Prometheus text).
+
+What they show without credentials: /healthz and /readyz their status, nothing more. The counts (solver
+slots, busy slots, jobs by state) are aggregates over every API key, never one key's, and are shown by
+/healthz and /metrics to the operator: any caller when the service runs without API keys (every caller
+sees every job then anyway), else a request carrying DEFORMREG_OPERATOR_KEY (X-API-Key, or Authorization:
+Bearer); /metrics answers 401 to anyone else, so a tenant's key does not show the other tenants' counts.
+"""
 from __future__ import annotations
 
 import asyncio
+import hmac
 import os
 import tempfile
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Request
 from fastapi.responses import PlainTextResponse
 
 from ... import metrics
@@ -17,8 +25,28 @@ from ..schemas import Health, Problem, Ready
 router = APIRouter(tags=["health"])
 
 
-@router.get("/healthz", response_model=Health, summary="Liveness: the process answers")
-async def healthz(services: ServicesDep) -> Health:
+def _is_operator(request: Request, services) -> bool:
+    """The caller may see the service-wide counts (see the module's docstring)."""
+    if not services.api_key_hashes:
+        return True
+    expected = services.settings.operator_key
+    if not expected:
+        return False
+    given = request.headers.get("x-api-key")
+    auth = request.headers.get("authorization", "")
+    if given is None and auth[:7].lower() == "bearer ":
+        given = auth[7:].strip()
+    return given is not None and hmac.compare_digest(given.encode(), expected.encode())
+
+
+@router.get("/healthz", response_model=Health, response_model_exclude_none=True,
+            summary="Liveness: the process answers",
+            description="`status` for anyone; the solver slots and the job counts (all API keys together) for the "
+                        "operator only: any caller without API keys configured, else a request with the operator "
+                        "key (DEFORMREG_OPERATOR_KEY, as X-API-Key or Bearer).")
+async def healthz(request: Request, services: ServicesDep) -> Health:
+    if not _is_operator(request, services):
+        return Health(status="ok")
     counts = await asyncio.to_thread(services.store.counts)
     return Health(status="ok", workers=services.runner.num_workers, busy_workers=services.runner.busy_workers,
                   jobs=counts)
@@ -49,8 +77,18 @@ async def readyz(services: ServicesDep) -> Ready:
 
 
 @router.get("/metrics", response_class=PlainTextResponse, summary="Prometheus metrics (text format 0.0.4)",
-            responses={200: {"content": {"text/plain": {}}}})
-async def prometheus_metrics(services: ServicesDep) -> PlainTextResponse:
+            description="Aggregates over all API keys (jobs by state, slots, job durations), never per key. Open "
+                        "when the service runs without API keys; else only with the operator key "
+                        "(DEFORMREG_OPERATOR_KEY, as X-API-Key or Bearer), 401 otherwise.",
+            responses={200: {"content": {"text/plain": {}}},
+                       401: {"description": "Without the operator key (while API keys are configured)",
+                             "content": {"application/problem+json": {
+                                 "schema": {"$ref": "#/components/schemas/Problem"}}}}})
+async def prometheus_metrics(request: Request, services: ServicesDep) -> PlainTextResponse:
+    if not _is_operator(request, services):
+        raise ProblemError(401, "the metrics need the operator key (DEFORMREG_OPERATOR_KEY) as X-API-Key or "
+                                "Authorization: Bearer", title="Operator key required",
+                           headers={"WWW-Authenticate": "Bearer"})
     counts = await asyncio.to_thread(services.store.counts)
     by_state = {s.value: counts.get(s.value, 0) for s in JobStatus}
     runner = services.runner
