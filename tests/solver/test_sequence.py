@@ -237,6 +237,57 @@ def test_tracks_a_bending_bar(bar, truth, clean_result):
     assert fractions == sorted(fractions)
 
 
+def test_progress_shares_and_timings_name_the_stages(clean_result):
+    """Each stage reports within its share of the fraction (solver.sequence.progress), and the timings hold every
+    stage's wall time, the process time of the first frame (with what came before it), the tracking, the refinement
+    and the whole, and the tracking's and refinement's counts."""
+    from solver.sequence.progress import FIRST_END, TRACK_END, TRACK_SPAN
+    result, records = clean_result
+    first = [r.fraction for r in records if r.stage == "first"]
+    assert first and 0.0 <= min(first) and max(first) <= FIRST_END
+    track = [r.fraction for r in records if r.stage == "track"]
+    assert track == pytest.approx([FIRST_END + TRACK_SPAN * t / (FRAMES - 1) for t in range(1, FRAMES)])
+    refine = [r.fraction for r in records if r.stage == "refine"]
+    assert refine and TRACK_END < min(refine) and max(refine) < 1.0
+    assert [r.stage for r in records].index("track") > [r.stage for r in records].index("first")
+    timings = result.timings
+    stages = ["validate", "urshape", "first_frame", "tracking", "refine", "finalize"]
+    cpu = ["cpu_first_frame", "cpu_tracking", "cpu_refine", "cpu_total"]
+    counts = ["tracking_refits", "tracking_solves", "tracking_factorizations", "tracking_cg_iterations",
+              "refine_passes", "refine_block_factorizations", "refine_cg_iterations"]
+    assert set(stages + cpu + counts) <= set(timings)
+    assert all(timings[k] >= 0 for k in stages + cpu)
+    parts = timings["cpu_first_frame"] + timings["cpu_tracking"] + timings["cpu_refine"]
+    assert parts <= timings["cpu_total"] * (1 + 1e-9) + 1e-9
+    assert timings["refine_passes"] == len(result.energy_history)
+
+
+def test_the_stages_run_alone_give_register_sequences_tracking(bar, truth, clean_result):
+    """PreparedSequence, register_first_frame and a Tracker fed frame by frame: the tracked vertices of
+    register_sequence (keep_tracking), bit for bit, one TrackedFrame per frame."""
+    from solver.geometry import as_surface
+    from solver.sequence.first_frame import register_first_frame
+    from solver.sequence.parallel import Helper
+    from solver.sequence.prepared import PreparedSequence
+    from solver.sequence.tracker import Tracker
+    result, _ = clean_result
+    params = solver.SequenceParams(keep_tracking=True)
+    surfaces = [as_surface(trimesh.Trimesh(v, bar.faces, process=False)) for v in truth]
+    prepared = PreparedSequence(as_surface(bar), surfaces, None, params)
+    first = register_first_frame(prepared, params.registration, in_frame0_pose=False)
+    tracker = Tracker(first.source, first.graph, params, prepared.landmarks, first.target, first.transforms,
+                      first.iterations, prepared.num_frames)
+    with Helper() as helper:            # as register_sequence's tracking: each step's terms on two threads
+        reports = [tracker.track(prepared.target(t), helper) for t in range(1, FRAMES)]
+    assert [r.index for r in reports] == list(range(1, FRAMES))
+    assert [r.steps for r in reports] == [f.iterations for f in result.frames[1:]]
+    assert tracker.counts()["tracking_refits"] == sum(r.refit for r in reports) == result.timings["tracking_refits"]
+    graph, frame = first.graph, prepared.frame
+    for transforms, kept in zip(tracker.transforms, result.frames):
+        moved = frame.back(transforms.apply(first.source.points, graph.point_nodes, graph.point_weights))
+        np.testing.assert_array_equal(moved, kept.tracked_vertices)
+
+
 def test_node_trajectories_follow_the_deformation(bar, truth, clean_result):
     result, _ = clean_result
     # a node sits on a template vertex: its trajectory stays close to that vertex's true path
