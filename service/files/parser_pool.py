@@ -9,8 +9,8 @@ the one task it was running, and that task's file is known:
 - a task whose process dies under it is logged (geometry id, type, size, how the process ended) and run
   once more, alone, on a fresh process;
 - only when it takes that fresh process down too is the file blamed: ParserCrashed (an upload's 422).
-  A process ended by SIGKILL both times (the kernel's OOM killer, an operator) blames no file:
-  ParserLost (503, retry later). With WORKER_MEMORY_MB set, a file too large to parse raises
+  A process ended by SIGKILL both times (the kernel's OOM killer, an operator), or in a way the
+  forkserver could not learn, blames no file: ParserLost (503, retry later). With WORKER_MEMORY_MB set, a file too large to parse raises
   MemoryError in the parser instead (422 either way).
 
 A task running longer than PARSE_TIMEOUT_S has its process killed: ParseTimeout. With
@@ -116,13 +116,6 @@ class ParserPool:
         for executor in executors:
             shutdown_pool(executor, wait=True)
 
-    def pids(self) -> list[int]:
-        """The parser processes alive now (for operators and tests)."""
-        with self._lock:
-            executors = [s.executor for s in self._slots if s.executor is not None]
-        return [pid for e in executors for pid, p in list((getattr(e, "_processes", None) or {}).items())
-                if p.is_alive()]
-
     # ------------------------------------------------------------------ tasks
     async def parse(self, upload: Path, file_type: str, out_path: Path, max_vertices: int) -> ingest.GeometryInfo:
         """Parse in a child process; raises solver.InvalidGeometryError for unusable files (a file that
@@ -164,7 +157,7 @@ class ParserPool:
                 if first.killed and second.killed:
                     log.error("the parser process on %s was killed again (%s); answered 'retry later'",
                               what, second.how, extra={**context, "event": "parser_killed"})
-                    raise ParserLost(f"the parser process was killed while on this file, twice (SIGKILL: the "
+                    raise ParserLost("the parser process was killed while on this file, twice (SIGKILL: the "
                                      "machine ran out of memory, or an operator); retry later") from None
                 log.error("%s crashed a fresh parser process on its own (%s); refused", what, second.how,
                           extra={**context, "event": "parser_crashed"})
@@ -260,8 +253,13 @@ class ParserPool:
             self._waiting.popleft()
 
 
+UNKNOWN_EXIT = 255
+"""What multiprocessing's forkserver reports when it could not learn how a process ended."""
+
+
 def _how_it_ended(processes: list) -> tuple[str, bool]:
-    """How the dead process ended ('killed by SIGKILL', 'exit code 1'), and whether by SIGKILL."""
+    """How the dead process ended ('killed by SIGSEGV', 'exit code 1'), and whether that was from outside
+    (SIGKILL: the OOM killer, an operator) or is unknown: no evidence against the file."""
     for p in processes:
         p.join(2.0)
         code = p.exitcode
@@ -273,5 +271,7 @@ def _how_it_ended(processes: list) -> tuple[str, bool]:
             except ValueError:
                 name = f"signal {-code}"
             return f"killed by {name}", -code == signal.SIGKILL
+        if code == UNKNOWN_EXIT:
+            return "ended, how is unknown", True
         return f"exit code {code}", False
-    return "ended without an exit status", False
+    return "ended, how is unknown", True
