@@ -10,8 +10,8 @@ the one task it was running, and that task's file is known:
   once more, alone, on a fresh process;
 - only when it takes that fresh process down too is the file blamed: ParserCrashed (an upload's 422).
   A process ended by SIGKILL both times (the kernel's OOM killer, an operator), or in a way the
-  forkserver could not learn, blames no file: ParserLost (503, retry later). With WORKER_MEMORY_MB set, a file too large to parse raises
-  MemoryError in the parser instead (422 either way).
+  forkserver could not learn, blames no file: ParserLost (503, retry later). With WORKER_MEMORY_MB
+  set, a file too large to parse raises MemoryError in the parser instead (422 either way).
 
 A task running longer than PARSE_TIMEOUT_S has its process killed: ParseTimeout. With
 PARSE_EXPRESS_BYTES > 0 an extra slot takes only uploads up to that size, so a small upload never

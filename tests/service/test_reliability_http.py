@@ -21,7 +21,7 @@ def _raw(server, request: bytes, timeout: float = 10.0) -> bytes:
         while True:
             try:
                 data = s.recv(65536)
-            except socket.timeout:
+            except TimeoutError:
                 break
             if not data:
                 break

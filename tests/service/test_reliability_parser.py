@@ -23,8 +23,8 @@ import httpx
 import pytest
 import trimesh
 
-from service.files import ingest as real_ingest
 from service.api.routes import files as files_routes
+from service.files import ingest as real_ingest
 from service.files import parser_pool
 
 from .helpers import PROBLEM_JSON, ply_bytes, run_app, sphere, upload
