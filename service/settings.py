@@ -38,8 +38,8 @@ class Settings(BaseSettings):
     max_frames: int = Field(500, ge=1, description="Most frames in one sequence job.")
     max_sequence_values: int = Field(20_000_000, ge=1, description=(
         "Most template vertices x frames in one sequence job (bounds the result's size: about 12 bytes in the "
-        "GLB and 150 in the JSON per value, measured; the solver process building the JSON peaks at about 300-500 "
-        "bytes per value)."))
+        "GLB and 150 in the JSON per value; the solver process building the JSON holds about 300-500 bytes per "
+        "value)."))
     max_sequence_input_vertices: int = Field(20_000_000, ge=4, description=(
         "Most vertices of a sequence job's template plus its frames (a frame listed twice counts twice: the solver "
         "prepares each listed frame): what its solver process holds."))
@@ -74,9 +74,7 @@ class Settings(BaseSettings):
         "(422) only when it takes that one down too (503 with Retry-After when both ends were a SIGKILL)."))
     parse_express_bytes: int = Field(1024 * 1024, ge=0, description=(
         "Uploads of at most this many bytes may also parse in one more process of their own, so a small upload "
-        "never waits behind a large one (measured: a 24 KB PLY sent while a 57 MB OBJ parsed answered in 9.6 s "
-        "without, 0.10 s with); "
-        "0 = no such process."))
+        "never waits behind a large one; 0 = no such process."))
     parse_timeout_s: float = Field(300.0, ge=0, description=(
         "Seconds one upload may take to parse (or one preview to render) before its process is killed and the "
         "file refused (422; a preview gets 503); 0 = no limit."))
@@ -86,15 +84,14 @@ class Settings(BaseSettings):
                                                                           "key may keep stored (beyond: 507).")
     solver_blas_threads: int = Field(1, ge=0, le=256, description=(
         "BLAS/OpenMP threads in each solver and parser process (OPENBLAS_NUM_THREADS, OMP_NUM_THREADS, "
-        "MKL_NUM_THREADS); every worker is its own process, so 1 avoids oversubscribing the cores (measured: 4 "
-        "crane jobs on 2 workers, 2 cores: 4.3 s with the library default, 3.0 s with 1); 0 keeps the default."))
+        "MKL_NUM_THREADS); every worker is its own process, so 1 avoids oversubscribing the cores; 0 keeps the "
+        "library's default."))
     sequence_threads: int = Field(0, ge=0, le=64, description=(
         "Cores one sequence job may keep busy inside its solver process (frames side by side, a tracking step "
         "split in two, frames prepared ahead; the results are the same for any value). 0: the solver's default, "
-        "up to 4 by the machine's cores. Measured on 2 cores, noisy crane: two jobs at once 8.7-9.0 s with 1 "
-        "against 8.9-9.5 s with the default; one job alone 7.0-7.5 s against 6.7-7.0 s. Set it to max(1, "
-        "cores // WORKERS) on a machine with many workers per core; with a Dask executor it applies on every Dask "
-        "worker, whatever its cores. BLAS threads: SOLVER_BLAS_THREADS."))
+        "up to 4 by the machine's cores. Set it to max(1, cores // WORKERS) on a machine with many workers per "
+        "core; with a Dask executor it applies on every Dask worker, whatever its cores. BLAS threads: "
+        "SOLVER_BLAS_THREADS."))
     worker_memory_mb: int = Field(0, ge=0, description="Address-space cap (RLIMIT_AS) of every solver and parser "
                                                        "process, in MiB; a job over it fails (0 = no cap).")
     stale_file_s: float = Field(3600.0, gt=0, description=(
@@ -106,8 +103,7 @@ class Settings(BaseSettings):
         "On SIGTERM no job is claimed any more; running jobs and open connections (a stalled upload's included) "
         "get this many seconds, counted from the signal (connections at least 1 s); then the connections are "
         "closed and the jobs still running are queued again (not counted as an attempt). A supervisor's stop "
-        "timeout (Docker's stop_grace_period) should be this plus about 5 s (measured: exit 6.2 s after SIGTERM "
-        "with 6 s, a stalled upload open)."))
+        "timeout (Docker's stop_grace_period) should be this plus about 5 s."))
     executor: str = Field("local", description="Where jobs run: `local` (WORKERS solver processes on this machine) "
                                                "or `dask://HOST:PORT` (a Dask distributed scheduler; needs the "
                                                "`dask` extra; the cluster's worker threads are the slots).")
