@@ -16,8 +16,8 @@ the case has them, the same landmarks. Nothing is tuned per case.
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -144,7 +144,7 @@ def rigid_icp(source: np.ndarray, target: np.ndarray, landmarks=None, iterations
         cur = source @ r.T + t
     prev = np.inf
     steps = 0
-    for steps in range(1, iterations + 1):
+    for steps in range(1, iterations + 1):  # noqa: B007 (the steps taken are read after the loop)
         d, j = tree.query(cur, workers=-1)
         keep = d <= 3.0 * np.median(d) + 1e-12
         r, t = kabsch(cur[keep], target[j[keep]])

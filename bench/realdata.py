@@ -13,8 +13,8 @@ the raw Stanford range scans (no ground truth), horse-collapse (its own vertex o
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import trimesh

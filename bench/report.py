@@ -18,7 +18,8 @@ METRIC_COLUMNS = [("mean", "mean %"), ("p95", "p95 %"), ("under_1", "<1% share")
 
 
 def results_table(cases: list[dict], records: list[RunRecord]) -> str:
-    head = ["case", "V / target", "method"] + [h for _, h in METRIC_COLUMNS] + ["time s", "cpu s", "load", "peak MB", "iters"]
+    head = (["case", "V / target", "method"] + [h for _, h in METRIC_COLUMNS]
+            + ["time s", "cpu s", "load", "peak MB", "iters"])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     by_case: dict[str, list[RunRecord]] = {}
     for r in records:
@@ -117,7 +118,7 @@ def summary_table(cases: list[dict], records: list[RunRecord]) -> str:
             if not rs:
                 continue
             ok = [r for r in rs if r.status == "ok"]
-            med = lambda k: _median([r.metrics[k] for r in ok])  # noqa: E731
+            med = lambda k, ok=ok: _median([r.metrics[k] for r in ok])  # noqa: E731
             worst = max((r.metrics["mean"] for r in ok), default=None)
             lines.append("| " + " | ".join([
                 g, m, str(len(ok)), str(len(rs) - len(ok)), number(med("mean")), number(worst), number(med("p95")),

@@ -160,9 +160,11 @@ def markdown(study: dict) -> str:
         pi = r.get("per_iteration", {})
         status = "ok" if r["status"] == "ok" else f"**FAILED**: {r['reason']}"
         lines.append("| " + " | ".join([
-            str(r["source_vertices"]), str(r["target_points"]), status, seconds(r["wall_s"]), number(r["peak_rss_mb"], 0),
+            str(r["source_vertices"]), str(r["target_points"]), status, seconds(r["wall_s"]),
+            number(r["peak_rss_mb"], 0),
             number(r["iterations"]), number(r.get("num_nodes")), number(r.get("mean_error")),
             number(pi.get("correspondences"), 3), number(pi.get("assembly"), 3), number(pi.get("linear_solve"), 3),
             number(pi.get("evaluate"), 3), number(r.get("kd_build_s"), 3), number(r.get("kd_query_s"), 3),
-            number(r.get("factor_splu_s"), 3), number(r.get("factor_cholespy_s"), 3), number(r.get("matrix_size"))]) + " |")
+            number(r.get("factor_splu_s"), 3), number(r.get("factor_cholespy_s"), 3),
+            number(r.get("matrix_size"))]) + " |")
     return "\n".join(lines)

@@ -331,7 +331,8 @@ def main(argv=None):
         print("| sequence | template | frames | template points | mean err % | drift %/frame | coverage % | s |")
         print("|---|---|---|---|---|---|---|---|")
         for r in rows:
-            print(f"| {r['sequence']} | {r['template']} | {r['frames']} | {r['template_points']} | {r['error_mean']:.3f}"
+            print(f"| {r['sequence']} | {r['template']} | {r['frames']} | {r['template_points']} "
+                  f"| {r['error_mean']:.3f}"
                   f" | {r['drift']:+.4f} | {r['coverage_mean']:.3f} | {r['seconds']:.1f} |")
         if args.json:
             Path(args.json).write_text(json.dumps(rows, indent=1))

@@ -13,8 +13,8 @@ Variants of each, all with ground truth = the deformed source vertices:
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import trimesh

@@ -64,7 +64,7 @@ class TransportError(ServiceError):
 class JobFailed(ServiceError):
     """A waited-for job ended without a result (failed or cancelled); `.job` is its last state."""
 
-    def __init__(self, job: "Job"):
+    def __init__(self, job: Job):
         detail = f": {job.error.detail}" if job.error else ""
         super().__init__(f"job {job.id} {job.status.value}{detail}")
         self.job = job
@@ -173,7 +173,7 @@ class Geometry:
     has_colors: bool = False
 
     @classmethod
-    def from_json(cls, d: dict[str, Any]) -> "Geometry":
+    def from_json(cls, d: dict[str, Any]) -> Geometry:
         return cls(id=d["id"], kind=d["kind"], num_vertices=d["num_vertices"], num_faces=d["num_faces"],
                    bounds=d["bounds"], format=d["format"], filename=d["filename"], size_bytes=d["size_bytes"],
                    created_at=_datetime(d["created_at"]), has_colors=bool(d.get("has_colors", False)))
@@ -197,7 +197,7 @@ class Progress:
     phase: str | None = None
 
     @classmethod
-    def from_json(cls, d: dict[str, Any]) -> "Progress":
+    def from_json(cls, d: dict[str, Any]) -> Progress:
         return cls(stage=d["stage"], stage_index=d["stage_index"], num_stages=d["num_stages"],
                    iteration=d["iteration"], energy=d.get("energy"), fraction=d["fraction"],
                    stage_name=d.get("stage_name"), level=d.get("level"), num_levels=d.get("num_levels"),
@@ -244,7 +244,7 @@ class Job(_JobState):
     progress: Progress | None
 
     @classmethod
-    def from_json(cls, d: dict[str, Any], retry_after: float = 1.0) -> "Job":
+    def from_json(cls, d: dict[str, Any], retry_after: float = 1.0) -> Job:
         return cls(source=d["source"], target=d["target"], num_landmarks=d.get("num_landmarks", 0),
                    progress=Progress.from_json(d["progress"]) if d.get("progress") else None,
                    **_job_fields(d, retry_after))
@@ -261,7 +261,7 @@ class SequenceProgress:
     fraction: float
 
     @classmethod
-    def from_json(cls, d: dict[str, Any]) -> "SequenceProgress":
+    def from_json(cls, d: dict[str, Any]) -> SequenceProgress:
         return cls(stage=d["stage"], frames_done=d["frames_done"], num_frames=d["num_frames"],
                    refine_pass=d.get("refine_pass"), iteration=d["iteration"], energy=d.get("energy"),
                    fraction=d["fraction"])
@@ -278,7 +278,7 @@ class SequenceJob(_JobState):
     progress: SequenceProgress | None
 
     @classmethod
-    def from_json(cls, d: dict[str, Any], retry_after: float = 1.0) -> "SequenceJob":
+    def from_json(cls, d: dict[str, Any], retry_after: float = 1.0) -> SequenceJob:
         return cls(template=d.get("template"), frames=list(d["frames"]), frame_rate=d.get("frame_rate", 10.0),
                    num_landmarks=d.get("num_landmarks", 0),
                    progress=SequenceProgress.from_json(d["progress"]) if d.get("progress") else None,
@@ -314,7 +314,7 @@ class Client:
     def close(self) -> None:
         self._http.close()
 
-    def __enter__(self) -> "Client":
+    def __enter__(self) -> Client:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -38,26 +38,26 @@ class AffineNodeTransforms:
     dof = AFFINE_DOF
 
     @classmethod
-    def identity(cls, nodes: np.ndarray) -> "AffineNodeTransforms":
+    def identity(cls, nodes: np.ndarray) -> AffineNodeTransforms:
         m = len(nodes)
         return cls(nodes, np.tile(np.eye(3), (m, 1, 1)), np.zeros((m, 3)))
 
     @classmethod
-    def from_rigid(cls, transforms) -> "AffineNodeTransforms":
+    def from_rigid(cls, transforms) -> AffineNodeTransforms:
         """The same deformation as a NodeTransforms (rotations become the matrices)."""
         return cls(transforms.nodes, transforms.rotations.copy(), transforms.translations.copy())
 
-    def copy(self) -> "AffineNodeTransforms":
+    def copy(self) -> AffineNodeTransforms:
         return AffineNodeTransforms(self.nodes, self.matrices.copy(), self.translations.copy())
 
-    def updated(self, step: np.ndarray) -> "AffineNodeTransforms":
+    def updated(self, step: np.ndarray) -> AffineNodeTransforms:
         """Apply a step (M * 12,) = per node (vec δA, δt): A ← A + δA, t ← t + δt."""
         x = step.reshape(-1, AFFINE_DOF)
         return AffineNodeTransforms(self.nodes, self.matrices + x[:, :9].reshape(-1, 3, 3),
                                     self.translations + x[:, 9:])
 
     def resampled(self, nodes: np.ndarray, point_nodes: np.ndarray,
-                  point_weights: np.ndarray) -> "AffineNodeTransforms":
+                  point_weights: np.ndarray) -> AffineNodeTransforms:
         """Transforms for other nodes (M', 3): t = f(g) - g and the blended matrix Σ w_j A_j."""
         moved = self.apply(nodes, point_nodes, point_weights)
         blended = np.einsum("mk,mkij->mij", point_weights, self.matrices[point_nodes])

@@ -19,9 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .spatial import query_workers
-
 from .params import RegistrationParams
+from .spatial import query_workers
 from .target import PreparedTarget, closest_points_on_triangles
 
 DISTANCE_FLOOR_SPACINGS = 3.0
@@ -53,7 +52,7 @@ class Matches:
     weights: np.ndarray
 
     @staticmethod
-    def concatenate(parts: list["Matches"]) -> "Matches":
+    def concatenate(parts: list[Matches]) -> Matches:
         return Matches(*(np.concatenate([getattr(p, f) for p in parts]) for f in
                          ("source_index", "points", "normals", "weights")))
 
@@ -177,5 +176,6 @@ def backward_matches(target: PreparedTarget, target_sample: np.ndarray, source_i
             if nearest_target.shape != (len(points),):
                 raise ValueError(f"nearest_target must have one vertex per source point: {nearest_target.shape}")
             reverse = nearest_target[j]
-        keep &= np.linalg.norm(target.points[reverse] - q, axis=1) <= RECIPROCAL_SPACINGS * spacing + RECIPROCAL_SLACK * dist
+        reach = RECIPROCAL_SPACINGS * spacing + RECIPROCAL_SLACK * dist
+        keep &= np.linalg.norm(target.points[reverse] - q, axis=1) <= reach
     return Matches(source_index[j], q, qn, keep.astype(np.float64))

@@ -46,19 +46,19 @@ class NodeTransforms:
             object.__setattr__(self, name, array)
 
     @classmethod
-    def identity(cls, nodes: np.ndarray) -> "NodeTransforms":
+    def identity(cls, nodes: np.ndarray) -> NodeTransforms:
         m = len(nodes)
         return cls(nodes, np.tile(np.eye(3), (m, 1, 1)), np.zeros((m, 3)))
 
-    def copy(self) -> "NodeTransforms":
+    def copy(self) -> NodeTransforms:
         return NodeTransforms(self.nodes, self.rotations.copy(), self.translations.copy())
 
-    def updated(self, step: np.ndarray) -> "NodeTransforms":
+    def updated(self, step: np.ndarray) -> NodeTransforms:
         """Apply a step (M * 6,) = per node (ω, δt): R ← exp([ω]×) R exactly, t ← t + δt."""
         x = step.reshape(-1, DOF)
         return NodeTransforms(self.nodes, rodrigues(x[:, :3]) @ self.rotations, self.translations + x[:, 3:])
 
-    def resampled(self, nodes: np.ndarray, point_nodes: np.ndarray, point_weights: np.ndarray) -> "NodeTransforms":
+    def resampled(self, nodes: np.ndarray, point_nodes: np.ndarray, point_weights: np.ndarray) -> NodeTransforms:
         """Transforms for other nodes (M', 3) that reproduce this deformation there.
 
         point_nodes / point_weights (M', K) blend the new nodes from this graph's nodes;

@@ -15,8 +15,8 @@ on the symmetry plane. So:
    d_T(y) = (g_T(y, b_1), ...), and x is matched to the y with the nearest descriptor.
 
 Geodesics are shortest paths in a surface graph: a mesh's own edges, or k-NN edges on at most
-GEODESIC_MAX_POINTS points (point clouds, larger meshes). Pieces are bridged where they come closest; points the bridged graph does not
-reach (islands of outliers) are left out.
+GEODESIC_MAX_POINTS points (point clouds, larger meshes). Pieces are bridged where they come closest;
+points the bridged graph does not reach (islands of outliers) are left out.
 """
 from __future__ import annotations
 
@@ -79,7 +79,7 @@ class GeodesicSide:
     graph: sparse.csr_matrix
 
     @classmethod
-    def build(cls, points: np.ndarray, faces: np.ndarray | None) -> "GeodesicSide":
+    def build(cls, points: np.ndarray, faces: np.ndarray | None) -> GeodesicSide:
         """points (N, 3), faces (F, 3) or None (a point cloud, or a mesh to be treated as one)."""
         if faces is not None and len(faces) and len(points) <= GEODESIC_MAX_MESH_VERTICES:
             keep = np.arange(len(points))

@@ -71,7 +71,8 @@ def point_cloud_normals(points: np.ndarray, k: int, tree: cKDTree | None = None)
     n = len(points)
     k = int(min(k, n - 1))
     tree = tree or cKDTree(points)
-    dist, idx = tree.query(points, k=k + 1, workers=query_workers(len(points)))     # (N, k+1), first column is the point
+    # (N, k+1), the first column is the point itself
+    dist, idx = tree.query(points, k=k + 1, workers=query_workers(len(points)))
     nbr = points[idx]                                       # (N, k+1, 3)
     centroid = nbr.mean(axis=1)                             # (N, 3)
     centered = nbr - centroid[:, None, :]

@@ -203,10 +203,11 @@ class RegistrationParams(BaseModel):
         1e-3, gt=0.0, lt=1.0, description="A stage ends when the relative energy change falls below this.")
     motion_tolerance: float = Field(
         1e-3, gt=0.0, lt=1.0,
-        description="A stage also ends when no graph node moves farther than this in a step (fraction of the diagonal).")
+        description="A stage also ends when no graph node moves farther than this in a step (fraction of the "
+                    "diagonal).")
 
     @model_validator(mode="after")
-    def _check_schedule(self) -> "RegistrationParams":
+    def _check_schedule(self) -> RegistrationParams:
         if self.stiffness_end > self.stiffness_start:
             raise ValueError("stiffness_end must not exceed stiffness_start (the schedule goes from stiff to soft)")
         if self.elastic_rigidity > self.elastic_rigidity_start:
@@ -218,7 +219,7 @@ class RegistrationParams(BaseModel):
         return self
 
     @classmethod
-    def fast(cls, **overrides) -> "RegistrationParams":
+    def fast(cls, **overrides) -> RegistrationParams:
         """A quicker setting: three stages of at most five steps on 2000 data points, a coarser
         graph, no symmetric term. On the benchmark's pairs it runs 5-8x faster than the defaults
         at roughly twice their error (see bench/RESULTS.md, method `ours-fast`)."""

@@ -49,7 +49,7 @@ def rigid_icp(points: np.ndarray, target: PreparedTarget, iterations: int,
 
 def _icp_from(sample, target_points, target_tree, rot, trans, iterations, lm_src, lm_tgt, landmark_weight):
     steps = 0
-    for steps in range(1, iterations + 1):
+    for steps in range(1, iterations + 1):  # noqa: B007 (the steps taken are read after the loop)
         moved = sample @ rot.T + trans
         dist, j = target_tree.query(moved, k=1, workers=query_workers(len(moved)))
         matched = target_points[j]

@@ -86,7 +86,8 @@ class ReusedFactor:
 
     slots : factors kept (of the most recent matrices that needed one). With more than one, each solve takes the
             factor whose matrix diagonal is nearest the current one (2-norm of the difference), and a refactor
-            replaces the factor that just failed, else the least recently used. Sequence tracking keeps 2: a cropped frame between full ones needs its own factor,
+            replaces the factor that just failed, else the least recently used. Sequence tracking keeps 2: a cropped
+            frame between full ones needs its own factor,
             and the full frames after it go back to theirs instead of refactoring again (measured on the cropped
             crane: 12 -> 3 factorizations while tracking, the same results to 4 digits).
     counts: "factorizations", "cg_iterations", "solves".

@@ -38,7 +38,7 @@ class LandmarksIn(_Request):
         return points
 
     @model_validator(mode="after")
-    def _same_length(self) -> "LandmarksIn":
+    def _same_length(self) -> LandmarksIn:
         if len(self.source_indices) != len(self.target_points):
             raise ValueError(f"{len(self.source_indices)} source_indices but {len(self.target_points)} target_points")
         return self
@@ -60,7 +60,7 @@ class SequenceLandmarksIn(_Request):
         min_length=1, description="One row per frame (T rows): L points (L, 3), or null.")
 
     @model_validator(mode="after")
-    def _rows(self) -> "SequenceLandmarksIn":
+    def _rows(self) -> SequenceLandmarksIn:
         count = len(self.template_indices)
         for t, row in enumerate(self.points):
             if row is None:
@@ -103,7 +103,7 @@ class GeometryOut(BaseModel):
         "a job's result.glb then carries them as COLOR_0."))
 
     @classmethod
-    def of(cls, rec: GeometryRecord) -> "GeometryOut":
+    def of(cls, rec: GeometryRecord) -> GeometryOut:
         return cls(id=rec.id, kind=rec.kind, num_vertices=rec.num_vertices, num_faces=rec.num_faces,
                    bounds=rec.bounds, format=rec.format, filename=rec.filename, size_bytes=rec.size_bytes,
                    created_at=_time(rec.created_at), has_colors=rec.has_colors)
@@ -164,7 +164,7 @@ class JobOut(BaseModel):
     links: JobLinks
 
     @classmethod
-    def of(cls, rec: JobRecord) -> "JobOut":
+    def of(cls, rec: JobRecord) -> JobOut:
         base = f"/v1/jobs/{rec.id}"
         return cls(
             source=rec.source_id, target=rec.target_id, params=stored_params(rec.params),
@@ -210,17 +210,16 @@ class SequenceJobOut(BaseModel):
     cancel_requested: bool
     progress: SequenceProgressOut | None
     error: JobErrorOut | None = Field(description="Why the job failed, or why an earlier run was repeated.")
-    metrics: dict[str, Any] | None = Field(description="num_frames, num_nodes, timings, energy_history, "
-                                                       "first_frame_global_matching, frame_noise (the frames' noise, "
-                                                       "null when not measurable: a single frame without a template, or "
-                                                       "under 3 points per graph node), frame_stiffness, threads (the "
-                                                       "threads per-frame work ran on, SEQUENCE_THREADS), and per "
-                                                       "frame: residuals, matched fraction, energies.")
+    metrics: dict[str, Any] | None = Field(description=(
+        "num_frames, num_nodes, timings, energy_history, first_frame_global_matching, frame_noise (the frames' "
+        "noise, null when not measurable: a single frame without a template, or under 3 points per graph node), "
+        "frame_stiffness, threads (the threads per-frame work ran on, SEQUENCE_THREADS), and per frame: residuals, "
+        "matched fraction, energies."))
     results_expired: bool
     links: SequenceJobLinks
 
     @classmethod
-    def of(cls, rec: JobRecord) -> "SequenceJobOut":
+    def of(cls, rec: JobRecord) -> SequenceJobOut:
         base = f"/v1/sequence-jobs/{rec.id}"
         return cls(
             template=rec.source_id or None, frames=list(rec.frame_ids or []),

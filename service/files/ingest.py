@@ -22,7 +22,6 @@ import solver
 from .atomic import atomic_write_bytes
 from .precheck import check_declared_sizes
 
-
 PARSER_FAILURES = (ValueError, TypeError, IndexError, KeyError, AttributeError, AssertionError, OverflowError,
                    ZeroDivisionError, struct.error, UnicodeError)
 """What trimesh's loaders raise on malformed input (found by tests/service/test_hostile_files.py). Anything

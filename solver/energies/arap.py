@@ -23,7 +23,6 @@ from scipy import sparse
 
 from ..deformation import DOF, NodeTransforms, skew
 
-
 REFERENCE_SPACING = 0.04
 """h_ref: the strain is scaled by h_ref / h, so at the default node spacing the residual is in diagonal units."""
 

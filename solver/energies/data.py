@@ -66,7 +66,7 @@ class PointPairTerm:
         self.point_weight = point_weight[keep]
         self.num_nodes = num_nodes
 
-    def point_range(self, lo: int, hi: int) -> "PointPairTerm":
+    def point_range(self, lo: int, hi: int) -> PointPairTerm:
         """The pairs of points lo..hi-1 (of self.points) as a term of their own (the normal equations of the terms
         of consecutive ranges sum to this term's); the same as constructing it from those pairs, without the
         np.unique."""
@@ -172,7 +172,8 @@ class PointPairTerm:
         cols_pt = cols_pl
         vals_pt = np.repeat(sb, 3)
         mix = sparse.csr_matrix(
-            (np.concatenate([vals_pl, vals_pt]), (np.concatenate([rows_pl, rows_pt]), np.concatenate([cols_pl, cols_pt]))),
+            (np.concatenate([vals_pl, vals_pt]),
+             (np.concatenate([rows_pl, rows_pt]), np.concatenate([cols_pl, cols_pt]))),
             shape=(4 * pairs, 3 * len(self.points)))
         return r, (mix @ b).tocsr()
 

@@ -87,7 +87,7 @@ class NormalOperator:
             out += part.diagonal
         return out
 
-    def __add__(self, other) -> "NormalOperator":
+    def __add__(self, other) -> NormalOperator:
         if isinstance(other, NormalOperator):
             return NormalOperator(self.size, self.parts + other.parts, _sum(self.matrix, other.matrix),
                                   self.added + other.added)
@@ -99,7 +99,7 @@ class NormalOperator:
             return NormalOperator(self.size, self.parts, _sum(self.matrix, other), self.added)
         return NotImplemented
 
-    def __radd__(self, other) -> "NormalOperator":
+    def __radd__(self, other) -> NormalOperator:
         if isinstance(other, (int, float)) and other == 0:      # sum([...]) starts from 0
             return self
         return self.__add__(other)

@@ -23,7 +23,8 @@ with λ_0 the registration's stiffness_end. Measured (`python -m bench.sequences
 
 - 0.25 % noise: crane 0.169 / 0.160 / 0.157 / 0.160, gallop 0.801 / 0.746 / 0.819 / 0.861, cow 1.765 / 1.753 /
   1.769 / 1.892 (the ramp takes ~0.18);
-- 0.5 %: crane 0.288 / 0.255 / 0.239 / 0.223, gallop 1.163 / 1.021 / 1.066 / 1.219, cow 1.806 / 1.867 / 1.822 / (not run)
+- 0.5 %: crane 0.288 / 0.255 / 0.239 / 0.223, gallop 1.163 / 1.021 / 1.066 / 1.219,
+  cow 1.806 / 1.867 / 1.822 / (not run)
   (the ramp takes 0.3);
 - 1 %: crane 0.628 / 0.513 / 0.473 / 0.436, gallop 2.322 / 2.283 / 1.913 / 2.338, cow 2.365 / 2.351 / 2.405 /
   2.365 (capped at 0.3: the gallop's fast legs want no more);

@@ -131,7 +131,7 @@ class SequenceParams(BaseModel):
         False, description="Also return each frame's vertices before the refinement (for comparisons).")
 
     @model_validator(mode="after")
-    def _check_pair_model(self) -> "SequenceParams":
+    def _check_pair_model(self) -> SequenceParams:
         reg = self.registration
         if reg.regularizer != "arap" or reg.per_point != "off" or reg.robust_kernel != "none":
             raise ValueError("sequences track with the ARAP model on one graph and no robust kernel: "

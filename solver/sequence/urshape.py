@@ -118,7 +118,8 @@ def grow_urshape(surfaces: list[Surface], registration_params, track, max_points
     that adds too few is exhausted, and the search goes on in the same round; the next round tracks the grown
     template, so the part is tracked too and later frames add only what is still missing. At most GROW_ROUNDS
     rounds. A point-cloud frame's outliers (solver.target.point_cloud_inliers, the targets' own test) are neither
-    counted nor added. Taking a part from the first frame that shows it keeps the carry short (measured with the rigid carry
+    counted nor added. Taking a part from the first frame that shows it keeps the carry short (measured with the
+    rigid carry
     alone: frame 1's points within 0.09-0.44 % of their true place on the three benchmark sequences, the cow's
     frames 4-8's 15-30 %; with the registration, a bar's missing end bent by 0.16 rad 1.52 -> 1.31 %, and the
     urshape's error over its points on the benchmark's cow 1.77 -> 1.34 %; with the test in the template's pose

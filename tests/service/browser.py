@@ -85,7 +85,7 @@ class Browser:
         self._reader.start()
 
     @classmethod
-    def launch(cls, user_data_dir: Path, width: int = 1200, height: int = 800) -> "Browser":
+    def launch(cls, user_data_dir: Path, width: int = 1200, height: int = 800) -> Browser:
         exe = find_chromium()
         if exe is None:
             raise BrowserError("no chromium on PATH")
@@ -111,7 +111,7 @@ class Browser:
         proc = _Process(pid)
         return cls(proc, cmd_w, ev_r)
 
-    def __enter__(self) -> "Browser":
+    def __enter__(self) -> Browser:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -182,7 +182,7 @@ class Browser:
             raise BrowserError(f"{method}: {reply['error'].get('message')}")
         return reply.get("result", {})
 
-    def page(self, allowed_origin: str) -> "Page":
+    def page(self, allowed_origin: str) -> Page:
         target = self.send("Target.createTarget", {"url": "about:blank"})["targetId"]
         session = self.send("Target.attachToTarget", {"targetId": target, "flatten": True})["sessionId"]
         return Page(self, session, allowed_origin)

@@ -58,7 +58,7 @@ class Server:
     def url(self) -> str:
         return f"http://127.0.0.1:{self.port}"
 
-    def start(self, timeout: float = 60.0) -> "Server":
+    def start(self, timeout: float = 60.0) -> Server:
         env = child_env(DEFORMREG_DATA_DIR=str(self.data_dir), **self.env)
         log = open(self.log_path, "ab")
         self.proc = subprocess.Popen(

@@ -122,7 +122,8 @@ def test_viewer_shows_a_finished_job(make_server, browser):
     assert page.evaluate("document.querySelectorAll('#plot polyline').length") == 1
     ticks = page.evaluate("[...document.querySelectorAll('#legend-ticks span')].map(s => s.textContent)")
     assert ticks[0] == "0 %" and ticks[-1].endswith(" %")
-    assert page.evaluate("document.getElementById('lines-count').textContent").endswith(f"of {job['metrics']['num_vertices']}")
+    lines_count = page.evaluate("document.getElementById('lines-count').textContent")
+    assert lines_count.endswith(f"of {job['metrics']['num_vertices']}")
 
     shown = _canvas(page, "viewer.png")
     print(f"viewer screenshot: {ARTIFACTS / 'viewer.png'} ({shown['fraction']:.1%} of the canvas drawn)")

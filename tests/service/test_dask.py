@@ -15,8 +15,18 @@ import time
 import numpy as np
 import pytest
 
-from .helpers import (ENDLESS, FAST, MEDIUM, REPO, load_glb, sphere, submit, upload_pair, wait_for,
-                      wait_running_with_progress)
+from .helpers import (
+    ENDLESS,
+    FAST,
+    MEDIUM,
+    REPO,
+    load_glb,
+    sphere,
+    submit,
+    upload_pair,
+    wait_for,
+    wait_running_with_progress,
+)
 
 try:
     import distributed

@@ -6,7 +6,7 @@ import signal
 
 import numpy as np
 
-from .helpers import FAST, MEDIUM, ENDLESS, load_glb, submit, upload_pair, wait_for, wait_running_with_progress
+from .helpers import ENDLESS, FAST, MEDIUM, load_glb, submit, upload_pair, wait_for, wait_running_with_progress
 
 
 def _kill_worker(server, job_id) -> int:

@@ -106,7 +106,7 @@ def mutated(draw, seed: bytes) -> bytes:
         else:  # replace every number in the first bytes (headers) by a hostile one
             big = draw(st.sampled_from([b"0", b"-1", b"4294967296", b"1000000000", b"99999999999999999999",
                                         b"nan", b"1e308", b"-7"]))
-            head = re.sub(rb"\d+", lambda _m: big if draw(st.booleans()) else _m.group(0), bytes(data[:400]))
+            head = re.sub(rb"\d+", lambda _m, big=big: big if draw(st.booleans()) else _m.group(0), bytes(data[:400]))
             data[:400] = head
     return bytes(data)
 

@@ -8,8 +8,19 @@ import httpx
 
 from service.jobs.store import JobStore
 
-from .helpers import (ENDLESS, FAST, long_pair, ply_bytes, run_app, sphere, squashed, submit, upload, upload_pair,
-                      wait_for)
+from .helpers import (
+    ENDLESS,
+    FAST,
+    long_pair,
+    ply_bytes,
+    run_app,
+    sphere,
+    squashed,
+    submit,
+    upload,
+    upload_pair,
+    wait_for,
+)
 
 
 def test_a_job_over_the_memory_cap_fails_and_the_service_stays_up(make_server):
@@ -105,7 +116,7 @@ def test_a_database_from_before_owners_is_upgraded_on_open(tmp_path):
                 worker_pid INTEGER);
             INSERT INTO jobs (id, status, source_id, target_id, params, request_hash, created_at)
                 VALUES ('%s', 'queued', '%s', '%s', '{}', 'h', 0);
-        """ % ("a" * 32, "b" * 32, "a" * 32, "a" * 32))
+        """ % ("a" * 32, "b" * 32, "a" * 32, "a" * 32))  # noqa: UP031 (SQL text with its quotes)
     store = JobStore(db)
     try:
         geom = store.get_geometry("a" * 32, owner="")

@@ -7,8 +7,19 @@ import struct
 import numpy as np
 import trimesh
 
-from .helpers import (FAST, ENDLESS, load_glb, long_pair, ply_bytes, sphere, squashed, submit, upload, upload_pair,
-                      wait_for)
+from .helpers import (
+    ENDLESS,
+    FAST,
+    load_glb,
+    long_pair,
+    ply_bytes,
+    sphere,
+    squashed,
+    submit,
+    upload,
+    upload_pair,
+    wait_for,
+)
 
 
 def _glb_json_chunk(data: bytes) -> dict:

@@ -19,7 +19,6 @@ from service.settings import Settings
 
 from .helpers import FAST, PROBLEM_JSON, ply_bytes, run_app, sphere
 
-
 PLY = ply_bytes(sphere(2))
 
 

@@ -18,7 +18,9 @@ def check_term(term, state, rng: np.random.Generator, n: int) -> None:
     np.testing.assert_allclose(r, term.residuals(state), atol=1e-12)
     for _ in range(3):
         direction = rng.normal(size=n)
-        fd = (term.residuals(state.updated(EPS * direction)) - term.residuals(state.updated(-EPS * direction))) / (2 * EPS)
+        forward = term.residuals(state.updated(EPS * direction))
+        backward = term.residuals(state.updated(-EPS * direction))
+        fd = (forward - backward) / (2 * EPS)
         np.testing.assert_allclose(jac @ direction, fd, rtol=1e-6, atol=1e-7 * max(1.0, np.abs(fd).max()))
     for col in rng.choice(n, 12, replace=False):
         e = np.zeros(n)

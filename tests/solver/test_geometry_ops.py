@@ -3,11 +3,11 @@ import numpy as np
 import trimesh
 
 from solver.deformation import rodrigues
+from solver.geometry import Surface
 from solver.graph import build_graph
 from solver.normals import mesh_boundary_vertices, point_cloud_normals
 from solver.rigid import horn_rigid
 from solver.target import closest_points_on_triangles, prepare_target
-from solver.geometry import Surface
 
 
 def test_horn_recovers_a_known_rigid_motion():

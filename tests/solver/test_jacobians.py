@@ -12,7 +12,6 @@ from solver.robust import arap_edge_weights
 from .fd import check_term
 
 
-
 def _random_state(seed=0, m=9, p=50, k=4):
     rng = np.random.default_rng(seed)
     nodes = rng.normal(size=(m, 3))

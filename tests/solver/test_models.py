@@ -127,6 +127,7 @@ def test_model_params_are_validated():
 
 def test_sequences_refuse_the_pair_only_models():
     from pydantic import ValidationError
+
     from solver.sequence import SequenceParams
     for field, value in (("regularizer", "elastic"), ("per_point", "refine"), ("robust_kernel", "welsch")):
         with pytest.raises(ValidationError, match="sequences track with the ARAP model"):

@@ -210,7 +210,8 @@ def test_disconnected_source_with_isolated_points():
     truth = verts + [0.05, 0.02, 0.0]
     result = solver.register(src, trimesh.Trimesh(truth, faces, process=False))
     assert np.isfinite(result.vertices).all() and result.vertices.shape == verts.shape
-    err = error_percent(result.vertices[: len(a.vertices) + len(b.vertices)], truth[: len(a.vertices) + len(b.vertices)])
+    both = len(a.vertices) + len(b.vertices)
+    err = error_percent(result.vertices[:both], truth[:both])
     assert err.mean() < 0.5
 
 

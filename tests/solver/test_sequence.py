@@ -99,7 +99,7 @@ def test_translation_prior_and_stacked_frame_terms_jacobian():
     rng, seq = _random_sequence(3, frames=3, m=6)
     m = seq.num_nodes
     per_frame = []
-    for t in range(seq.num_frames):
+    for _ in range(seq.num_frames):
         pts = rng.normal(size=(20, 3))
         pn = np.stack([rng.choice(m, 3, replace=False) for _ in range(20)])
         w = rng.random((20, 3))
@@ -162,7 +162,7 @@ def test_reused_factor_solves_nearby_systems_and_refactors_when_stale():
     rng = np.random.default_rng(8)
     base = _spd(rng, 60)
     solve = ReusedFactor(tolerance=1e-10, max_iterations=25)
-    for k in range(6):                       # small changes: CG on the first factor
+    for _ in range(6):                       # small changes: CG on the first factor
         matrix = (base + 0.02 * _spd(rng, 60, 0.3)).tocsr()
         rhs = rng.normal(size=60)
         np.testing.assert_allclose(matrix @ solve(matrix, rhs), rhs, atol=1e-8)

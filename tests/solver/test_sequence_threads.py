@@ -323,7 +323,8 @@ def test_point_ranges_and_a_shared_deformation_change_no_bit_of_the_data_term(mo
     assert len(own.points) < n                                     # a subset of the sample takes part
     np.testing.assert_array_equal(shared.residuals(transforms), own.residuals(transforms))
     for a, b in zip(shared.normal_equations(transforms), own.normal_equations(transforms)):
-        np.testing.assert_array_equal(a.toarray() if sparse.issparse(a) else a, b.toarray() if sparse.issparse(b) else b)
+        dense = [m.toarray() if sparse.issparse(m) else m for m in (a, b)]
+        np.testing.assert_array_equal(*dense)
     x = rng.normal(size=6 * m)
     np.testing.assert_array_equal(shared.normal_operator(transforms)[0] @ x, own.normal_operator(transforms)[0] @ x)
     np.testing.assert_array_equal(sample.deformation(transforms)[1],

@@ -91,7 +91,8 @@ async def create_sequence_job(
 async def list_sequence_jobs(
     services: ServicesDep, owner: OwnerDep,
     limit: Annotated[int, Query(ge=1, le=200)] = 50,
-    cursor: Annotated[str | None, Query(pattern=r"^[0-9]{1,18}$", description="next_cursor of the previous page")] = None,
+    cursor: Annotated[str | None,
+                      Query(pattern=r"^[0-9]{1,18}$", description="next_cursor of the previous page")] = None,
     status: JobStatus | None = None,
 ) -> SequenceJobList:
     page, next_cursor = await list_page(services, owner, "sequence", limit, cursor, status)

@@ -1,5 +1,5 @@
-"""GET /viewer/jobs/{id} and /viewer/sequence-jobs/{id}: the result viewer, a static page (viewer/ in the repository, built into
-service/static/viewer/). The page holds no data and needs no key: it reads the job through the
+"""GET /viewer/jobs/{id} and /viewer/sequence-jobs/{id}: the result viewer, a static page (viewer/ in the
+repository, built into service/static/viewer/). The page holds no data and needs no key: it reads the job through the
 public API with the key typed into it. Its assets are at /static/viewer/.
 """
 from __future__ import annotations

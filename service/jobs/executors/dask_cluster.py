@@ -130,7 +130,7 @@ class WarmUp(WorkerPlugin):
 
 # ---------------------------------------------------------------------------- in the service
 class _DaskHandle(JobHandle):
-    def __init__(self, executor: "DaskExecutor", job_id: str, key: str, future):
+    def __init__(self, executor: DaskExecutor, job_id: str, key: str, future):
         self.job_id = job_id
         self.key = key
         self._executor = executor
