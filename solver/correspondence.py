@@ -45,17 +45,21 @@ class Matches:
     points       : (P, 3) matched target positions
     normals      : (P, 3) unit normals at the matched positions (target normals)
     weights      : (P,) in [0, 1]
+    target_index : (P,) the target vertex at (or nearest) each matched position, or None
     """
 
     source_index: np.ndarray
     points: np.ndarray
     normals: np.ndarray
     weights: np.ndarray
+    target_index: np.ndarray | None = None
 
     @staticmethod
     def concatenate(parts: list["Matches"]) -> "Matches":
-        return Matches(*(np.concatenate([getattr(p, f) for p in parts]) for f in
-                         ("source_index", "points", "normals", "weights")))
+        fields = [np.concatenate([getattr(p, f) for p in parts]) for f in
+                  ("source_index", "points", "normals", "weights")]
+        known = all(p.target_index is not None for p in parts)
+        return Matches(*fields, np.concatenate([p.target_index for p in parts]) if known else None)
 
 
 def closest_on_target(target: PreparedTarget, queries: np.ndarray, project: bool):
@@ -129,7 +133,7 @@ def forward_matches(target: PreparedTarget, source_index: np.ndarray, points: np
         keep &= ~target.boundary[tvert]
     if params.reject_many_to_one and source_tree is not None:
         keep &= _reciprocal_keep(points, tpts, dist, spacing, source_tree, keep)
-    return Matches(source_index, tpts, tnrm, keep.astype(np.float64))
+    return Matches(source_index, tpts, tnrm, keep.astype(np.float64), tvert)
 
 
 def _reciprocal_keep(points: np.ndarray, matched: np.ndarray, dist: np.ndarray, spacing: float,
@@ -178,4 +182,4 @@ def backward_matches(target: PreparedTarget, target_sample: np.ndarray, source_i
                 raise ValueError(f"nearest_target must have one vertex per source point: {nearest_target.shape}")
             reverse = nearest_target[j]
         keep &= np.linalg.norm(target.points[reverse] - q, axis=1) <= RECIPROCAL_SPACINGS * spacing + RECIPROCAL_SLACK * dist
-    return Matches(source_index[j], q, qn, keep.astype(np.float64))
+    return Matches(source_index[j], q, qn, keep.astype(np.float64), target_sample)

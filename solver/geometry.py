@@ -28,7 +28,7 @@ class Surface:
 
     vertices : (V, 3) float64
     faces    : (F, 3) int64 or None
-    colors   : (V, 3) float64 in [0, 1] (sRGB) or None; carried through, not used by the registration
+    colors   : (V, 3) float64 in [0, 1] (sRGB) or None; the photometric term uses them when both inputs have them
     """
 
     vertices: np.ndarray

@@ -85,7 +85,7 @@ def global_pass(src: PreparedSource, tgt: PreparedTarget, graphs: list[Deformati
         timings["guided_" + key] = value
     kept = second if score_second < GUIDED_MARGIN * score_first else first
     report["kept"] = "guided" if kept is second else "first"
-    return Solve(kept.transforms, kept.history, kept.iterations, kept.converged, timings), report
+    return Solve(kept.transforms, kept.history, kept.iterations, kept.converged, timings, kept.color), report
 
 
 def _polish(src: PreparedSource, tgt: PreparedTarget, graphs: list[DeformationGraph], landmarks,

@@ -46,11 +46,19 @@ def pair_distances(transforms, rest, nodes_of, weights_of, matches: Matches) -> 
 
 
 def data_term(matches: Matches, pair_weight, rest, nodes_of, weights_of, num_nodes: int, plane_weight: float,
-              point_weight: float) -> PointPairTerm:
+              point_weight: float, extra_planes=None) -> PointPairTerm:
     """Point-to-plane (x plane_weight) plus point-to-point (x point_weight) on the matches; pair_weight (P,) holds
-    weight x normalization."""
-    return PointPairTerm(rest, nodes_of, weights_of, matches.source_index, matches.points, matches.normals,
-                         plane_weight * pair_weight, point_weight * pair_weight, num_nodes)
+    weight x normalization. extra_planes: (pair_point (E,), targets (E, 3), unit normals (E, 3), plane weights
+    (E,)) more point-to-plane pairs on the same points (the photometric pairs, solver.photometric.color_pairs), in
+    the same term: one point Jacobian for all."""
+    if extra_planes is None:
+        return PointPairTerm(rest, nodes_of, weights_of, matches.source_index, matches.points, matches.normals,
+                             plane_weight * pair_weight, point_weight * pair_weight, num_nodes)
+    pair_point, targets, normals, alpha = extra_planes
+    return PointPairTerm(rest, nodes_of, weights_of, np.concatenate([matches.source_index, pair_point]),
+                         np.concatenate([matches.points, targets]), np.concatenate([matches.normals, normals]),
+                         np.concatenate([plane_weight * pair_weight, alpha]),
+                         np.concatenate([point_weight * pair_weight, np.zeros(len(alpha))]), num_nodes)
 
 
 def landmark_term(landmarks, src: PreparedSource, graph: DeformationGraph, weight: float) -> PointPairTerm:

@@ -54,6 +54,9 @@ REGISTRATION_SECTIONS = (
             ("regularizer", "elastic_rigidity_start", "elastic_rigidity", "arap_robust_strain")),
     Section("schedule", "Stiffness schedule and landmarks",
             ("stiffness_start", "stiffness_end", "stiffness_stages", "landmark_weight", "landmark_decay")),
+    Section("color", "Colors (photometric term)",
+            ("color_weight", "color_mode", "color_max_stiffness", "color_normalize", "color_kernel_scale",
+             "color_match_scale")),
     Section("global_matching", "Global matching", ("global_matching", "guided_polish_stages")),
     Section("optimizer", "Optimizer", ("max_iterations", "tolerance", "motion_tolerance")),
 )
@@ -65,7 +68,7 @@ class RegistrationParams(BaseModel):
 
     The fields are flat (JSON keys like `node_spacing`) and grouped in REGISTRATION_SECTIONS: rigid pre-alignment,
     deformation graph, matching and rejection, robust data term, deformation model, stiffness schedule and
-    landmarks, global matching, optimizer.
+    landmarks, colors, global matching, optimizer.
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True, json_schema_extra=sectioned_schema(REGISTRATION_SECTIONS))
@@ -180,6 +183,38 @@ class RegistrationParams(BaseModel):
         10.0, ge=0.0, le=1e8, description="Weight of the landmark term, relative to the data term.")
     landmark_decay: bool = Field(
         True, description="Halve the landmark weight after each stage (landmarks guide, the data decides).")
+
+    # --- colors (photometric term) ----------------------------------------------
+    color_weight: float | None = Field(
+        None, ge=0.0, le=1e4,
+        description="Weight of the photometric term (colored ICP: the source's color against the target's color "
+                    "field at the deformed point, on its tangent plane), used only when both inputs carry colors. "
+                    "1 holds a pair along a typical color gradient as firmly as the point-to-plane term holds it "
+                    "along the normal; 0 turns it off; None: 1, the measured default (0 to 10000; bench/COLOR.md).")
+    color_mode: Literal["luminance", "rgb"] = Field(
+        "luminance",
+        description="Color channels compared: 'luminance' (one residual per pair) or 'rgb' (luma and two "
+                    "opponent channels, three residuals per pair).")
+    color_max_stiffness: float = Field(
+        0.4, gt=0.0, le=1e8,
+        description="The photometric term joins in the stiffness stages with a stiffness at most this (the "
+                    "schedule's softer stages): a color residual only points the right way within about a texture "
+                    "feature of the truth, so the stiff stages find the large motion from the geometry alone (0.4: the last two of the default "
+                    "five stages; measured, gallop 6 to 9: 1.0 let the texture pull a limb off, 0.494 % mean "
+                    "error against 0.176 %).")
+    color_normalize: bool = Field(
+        True,
+        description="Remove a global gain and offset between the two inputs' colors (per channel, per stiffness "
+                    "stage, from the median and spread of the matched pairs' colors).")
+    color_kernel_scale: float | None = Field(
+        0.1, gt=0.0, le=10.0,
+        description="Welsch kernel scale on the color residual, in color units (colors run from 0 to 1): pairs "
+                    "whose colors disagree by much more count less (color noise, shadows, specular spots); None: "
+                    "least squares.")
+    color_match_scale: float | None = Field(
+        None, gt=0.0, le=10.0,
+        description="When set, the geometric data term's matches are also down-weighted by a Welsch kernel of this "
+                    "scale (color units) on their color disagreement; None: colors do not affect the matching.")
 
     # --- global matching -------------------------------------------------------
     global_matching: bool = Field(

@@ -12,7 +12,7 @@ until the relative energy change falls below the tolerance; on every graph level
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -23,6 +23,7 @@ from .gauss_newton import LMState, lm_step
 from .graph import DeformationGraph, build_graph, per_point_graph
 from .matching import data_term, landmark_term, match, pair_distances
 from .params import RegistrationParams
+from .photometric import color_agreement, color_pairs, color_residuals, color_values, gain_offset, target_color_field
 from .progress import DEFORM_END, DEFORM_SPAN, RIGID_DONE, report
 from .regularizers import initial_transforms, regularizer_terms
 from .result import Progress
@@ -38,6 +39,10 @@ ROBUST_ARAP_MAX_STIFFNESS = 1.0
 """Robust ARAP (RegistrationParams.arap_robust_strain) reweights the edges only in stages this soft or softer:
 the stiff stages find the large motion with plain least squares, where a robust regularizer let wrong early
 matches fold a limb (measured, all stages robust: FAUST 000-007 with landmarks 0.90 -> 2.55 %)."""
+
+
+AUTO_COLOR_WEIGHT = 1.0
+"""color_weight None: the photometric term's weight when both inputs carry colors (bench/COLOR.md)."""
 
 
 @dataclass(frozen=True)
@@ -60,6 +65,8 @@ class Solve:
     iterations: int
     converged: bool
     timings: dict[str, float]
+    color: dict = field(default_factory=dict)
+    """The photometric term's report of the last level that ran it: used, pairs, gain, offset (empty: off)."""
 
     def then(self, later: Solve, prefix: str | None = None) -> Solve:
         """This run followed by `later` (from this one's transforms): later's transforms and convergence, the
@@ -72,7 +79,7 @@ class Solve:
         else:
             timings = {**self.timings, **{prefix + key: value for key, value in later.timings.items()}}
         return Solve(later.transforms, self.history + later.history, self.iterations + later.iterations,
-                     later.converged, timings)
+                     later.converged, timings, later.color or self.color)
 
 
 def graph_levels(src: PreparedSource, params: RegistrationParams) -> list[DeformationGraph]:
@@ -126,6 +133,14 @@ def solve_levels(src: PreparedSource, tgt: PreparedTarget, graphs: list[Deformat
     return solve
 
 
+def color_weight(params: RegistrationParams, src: PreparedSource, tgt: PreparedTarget) -> float:
+    """The photometric term's weight: 0 unless both inputs carry colors; color_weight, or AUTO_COLOR_WEIGHT when
+    None."""
+    if src.colors is None or tgt.colors is None:
+        return 0.0
+    return AUTO_COLOR_WEIGHT if params.color_weight is None else float(params.color_weight)
+
+
 def deform_level(src: PreparedSource, tgt: PreparedTarget, graph: DeformationGraph, transforms: NodeTransforms,
                  landmarks, params: RegistrationParams, progress, level: int, num_levels: int,
                  schedule: list[float], guides: Guides | None = None) -> Solve:
@@ -156,9 +171,16 @@ def deform_level(src: PreparedSource, tgt: PreparedTarget, graph: DeformationGra
     guide_weight = guides.weight if guides is not None else 0.0
     factors = StageFactors()
     robust_arap = params.regularizer == "arap" and params.arap_robust_strain is not None
+    photo_weight = color_weight(params, src, tgt)
+    field_t = target_color_field(tgt, params.color_mode) if photo_weight > 0 else None
+    if field_t is not None and field_t.median_norm <= 0:
+        field_t = None
+    src_values = color_values(src.colors[data_idx], params.color_mode) if field_t is not None else None
+    color_report: dict = {}
     for stage, stiffness in enumerate(schedule):
         previous = None
         converged = False
+        gain = offset = None
         for it in range(params.max_iterations):
             t0 = time.perf_counter()
             matches, pair_weight = match(transforms, rest, rest_normals, nodes_of, weights_of,
@@ -167,9 +189,21 @@ def deform_level(src: PreparedSource, tgt: PreparedTarget, graph: DeformationGra
                 pair_weight = pair_weight * kernel_weights(
                     params.robust_kernel, pair_distances(transforms, rest, nodes_of, weights_of, matches),
                     scales[stage])
+            photo = None
+            if field_t is not None and stiffness <= params.color_max_stiffness * (1 + 1e-9):
+                photo, gain, offset = _color_pairs(field_t, tgt, matches, pair_weight, src_values, transforms, rest,
+                                                   nodes_of, weights_of, params, gain, offset)
+                if params.color_match_scale is not None:
+                    pair_weight = pair_weight * color_agreement(photo[1], params.color_match_scale)
             timings["correspondences"] += time.perf_counter() - t0
+            extra = None
+            if photo is not None:
+                extra, pairs = color_pairs(field_t, tgt.points, matches.target_index, matches.source_index, photo[0],
+                                           photo[2], photo[1], photo_weight, params.color_kernel_scale)
+                color_report = {"used": True, "pairs": pairs, "gain": [float(g) for g in gain],
+                                "offset": [float(o) for o in offset]}
             terms = [data_term(matches, pair_weight, rest, nodes_of, weights_of, graph.num_nodes,
-                               params.point_to_plane_weight, params.point_to_point_weight)]
+                               params.point_to_plane_weight, params.point_to_point_weight, extra)]
             if landmarks is not None and lm_weight > 0:
                 terms.append(landmark_term(landmarks, src, graph, lm_weight))
             if guides is not None:
@@ -197,4 +231,23 @@ def deform_level(src: PreparedSource, tgt: PreparedTarget, graph: DeformationGra
             lm_weight *= 0.5
         guide_weight *= 0.5
     timings.update(state.timings)
-    return Solve(transforms, history, iterations, converged, timings)
+    return Solve(transforms, history, iterations, converged, timings, color_report)
+
+
+def _color_pairs(field_t, tgt: PreparedTarget, matches, pair_weight, src_values, transforms, rest, nodes_of,
+                 weights_of, params: RegistrationParams, gain, offset):
+    """The photometric term's inputs for this step's matches: ((source colors after gain and offset (P, C), their
+    color residuals (P, C), the pair weights (P,)), gain, offset). The gain and offset
+    are estimated at a stage's first step (gain None) from the kept pairs, then kept for the stage."""
+    values = src_values[matches.source_index]
+    kept = pair_weight > 0
+    if gain is None:
+        channels = values.shape[1]
+        gain, offset = np.ones(channels), np.zeros(channels)
+        if params.color_normalize and kept.sum() >= 10:
+            gain, offset = gain_offset(values[kept], field_t.values[matches.target_index[kept]])
+    corrected = gain * values + offset
+    i = matches.source_index
+    moved = transforms.apply(rest[i], nodes_of[i], weights_of[i])
+    resid = color_residuals(field_t, tgt.points, matches.target_index, corrected, moved)
+    return (corrected, resid, pair_weight), gain, offset

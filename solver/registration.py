@@ -67,4 +67,4 @@ def register(source, target, params: RegistrationParams | dict | None = None,
         energy_history=solve.history, iterations=solve.iterations, converged=solve.converged, timings=dict(timings),
         rigid_transform=frame.rigid_back(rot, trans), num_nodes=graphs[-1].num_nodes,
         node_positions=frame.back(solve.transforms.nodes + solve.transforms.translations),
-        global_matching=global_report)
+        global_matching=global_report, color=solve.color or {"used": False})

@@ -67,6 +67,8 @@ class RegistrationResult:
     node_positions : (M, 3) deformed node positions
     global_matching: the geodesic check's report (empty when off): anchors, guides, disagreement,
                      guided_solve, kept ("first" or "guided"), and the two coverage scores when it ran
+    color          : the photometric term's report: used (bool); when used, pairs (kept in its last step),
+                     gain and offset (per channel, last stage) applied to the source's colors
     """
 
     vertices: np.ndarray
@@ -80,6 +82,7 @@ class RegistrationResult:
     num_nodes: int
     node_positions: np.ndarray = field(repr=False, default_factory=lambda: np.zeros((0, 3)))
     global_matching: dict = field(default_factory=dict)
+    color: dict = field(default_factory=lambda: {"used": False})
 
     def metrics(self) -> dict:
         """A JSON-ready summary: residuals in absolute units and the solve's statistics."""
@@ -97,4 +100,5 @@ class RegistrationResult:
             "energy_history": [float(e) for e in self.energy_history],
             "timings": {k: float(v) for k, v in self.timings.items()},
             "global_matching": dict(self.global_matching),
+            "color": dict(self.color),
         }

@@ -36,7 +36,7 @@ class Frame:
 
     def surface(self, surface: Surface) -> Surface:
         """`surface` (caller units) in solver units."""
-        return Surface(self.to(surface.vertices), surface.faces)
+        return Surface(self.to(surface.vertices), surface.faces, surface.colors)
 
     def rigid_back(self, rot: np.ndarray, trans: np.ndarray) -> np.ndarray:
         """(4, 4) in caller units of the rigid motion x' = R x + t in solver units:
@@ -62,18 +62,20 @@ def solver_frame(surface: Surface, normal_neighbors: int) -> Frame:
 
 @dataclass(frozen=True)
 class PreparedSource:
-    """The source in solver units: points (N, 3), normals (N, 3), boundary (N,), sample spacing."""
+    """The source in solver units: points (N, 3), normals (N, 3), boundary (N,), sample spacing, and its colors
+    (N, 3) sRGB in [0, 1] or None."""
 
     points: np.ndarray
     faces: np.ndarray | None
     normals: np.ndarray
     boundary: np.ndarray
     spacing: float
+    colors: np.ndarray | None = None
 
     def moved(self, rot: np.ndarray, trans: np.ndarray) -> PreparedSource:
         """The source moved rigidly: x ↦ R x + t (normals rotated)."""
         return PreparedSource(self.points @ rot.T + trans, self.faces, self.normals @ rot.T, self.boundary,
-                              self.spacing)
+                              self.spacing, self.colors)
 
 
 def prepare_source(surface: Surface, normal_neighbors: int) -> PreparedSource:
@@ -91,7 +93,7 @@ def prepare_source(surface: Surface, normal_neighbors: int) -> PreparedSource:
     else:
         normals, boundary, knn = point_cloud_normals(pts, normal_neighbors)
         spacing = float(np.median(knn))
-    return PreparedSource(pts, surface.faces, normals, boundary, spacing)
+    return PreparedSource(pts, surface.faces, normals, boundary, spacing, surface.colors)
 
 
 def orient_target_like_source(tgt: PreparedTarget, points: np.ndarray, normals: np.ndarray) -> None:

@@ -5,7 +5,7 @@ for meshes the vertex-to-face table used to project a query onto the nearest tri
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -24,6 +24,8 @@ class PreparedTarget:
 
     For meshes: faces (F, 3) and vertex_faces (T, D) padded with -1.
     tree indexes points[usable_index].
+    colors (T, 3) sRGB in [0, 1] or None; color_fields caches their gradients per channel mode
+    (solver.photometric.target_color_field).
     """
 
     points: np.ndarray
@@ -34,6 +36,8 @@ class PreparedTarget:
     spacing: float
     faces: np.ndarray | None = None
     vertex_faces: np.ndarray | None = None
+    colors: np.ndarray | None = None
+    color_fields: dict = field(default_factory=dict, repr=False, compare=False)
 
     def flip_normals(self) -> None:
         self.normals = -self.normals
@@ -47,6 +51,7 @@ def prepare_target(surface: Surface, normal_neighbors: int, max_points: int) -> 
     matched as points): far denser than the source, the extra points only cost time.
     """
     pts = surface.vertices
+    colors = surface.colors
     if surface.is_mesh:
         faces = surface.faces
         normals = mesh_vertex_normals(pts, faces)
@@ -63,21 +68,24 @@ def prepare_target(surface: Surface, normal_neighbors: int, max_points: int) -> 
             keep = thin(len(pts), max_points)
             pts, normals, boundary = pts[keep], normals[keep], boundary[keep]
             return PreparedTarget(points=pts, normals=normals, boundary=boundary, usable_index=np.arange(len(pts)),
-                                  tree=cKDTree(pts), spacing=spacing * np.sqrt(len(used) / max_points))
+                                  tree=cKDTree(pts), spacing=spacing * np.sqrt(len(used) / max_points),
+                                  colors=None if colors is None else colors[keep])
         return PreparedTarget(
             points=pts, normals=normals, boundary=boundary, usable_index=np.arange(len(pts)),
             tree=cKDTree(pts), spacing=spacing, faces=faces,
-            vertex_faces=vertex_face_table(len(pts), faces),
+            vertex_faces=vertex_face_table(len(pts), faces), colors=colors,
         )
     if len(pts) > max_points:
-        pts = pts[thin(len(pts), max_points)]
+        keep = thin(len(pts), max_points)
+        pts = pts[keep]
+        colors = None if colors is None else colors[keep]
     tree_all = cKDTree(pts)
     normals, boundary, knn_dist = point_cloud_normals(pts, normal_neighbors, tree=tree_all)
     median = float(np.median(knn_dist))
     usable = np.flatnonzero(knn_inliers(knn_dist))
     tree = tree_all if len(usable) == len(pts) else cKDTree(pts[usable])
     return PreparedTarget(points=pts, normals=normals, boundary=boundary, usable_index=usable,
-                          tree=tree, spacing=median)
+                          tree=tree, spacing=median, colors=colors)
 
 
 MIN_INLIERS = 4
