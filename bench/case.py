@@ -18,6 +18,8 @@ class Case:
     gt_faces        : (F, 3) int    triangles for the flip test on gt_vertices (normally source_faces)
     diagonal        : float         bbox diagonal of the full, clean target: the unit of every error
     landmarks       : ((L,) int, (L, 3) float) or None  source vertex indices and their target points
+    source_colors   : (N, 3) float in [0, 1] or None  per-vertex sRGB colors of the source (bench/color.py)
+    target_colors   : (M, 3) float in [0, 1] or None  per-point colors of the target
     """
 
     name: str
@@ -32,6 +34,8 @@ class Case:
     diagonal: float
     landmarks: tuple[np.ndarray, np.ndarray] | None = None
     notes: tuple[str, ...] = field(default_factory=tuple)
+    source_colors: np.ndarray | None = None
+    target_colors: np.ndarray | None = None
 
     @property
     def target_kind(self) -> str:

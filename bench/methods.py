@@ -4,7 +4,8 @@ Every method gets the same Case: the same source mesh, the same target (mesh or 
 the case has them, the same landmarks. Nothing is tuned per case.
 
     ours     solver.register with default RegistrationParams
-    ours-*   the same with one deformation model or robust kernel chosen (MODEL_VARIANTS); `--params` adds
+    ours-*   the same with one deformation model or robust kernel chosen, or the colors ignored (MODEL_VARIANTS;
+             ours-nocolor for the textured cases of bench/color.py); `--params` adds
              overrides to every ours* method
     amberg   trimesh.registration.nricp_amberg, library defaults (use_faces=False for point targets)
     sumner   trimesh.registration.nricp_sumner, library defaults (use_faces=False for point targets)
@@ -53,6 +54,7 @@ MODEL_VARIANTS: dict[str, dict] = {
     "ours-elastic-welsch": {"regularizer": "elastic", "robust_kernel": "welsch"},
     "ours-per-point": {"per_point": "refine"},
     "ours-elastic-c2f": {"regularizer": "elastic", "coarse_levels": 1, "per_point": "refine"},
+    "ours-nocolor": {"color_weight": 0.0},
 }
 """Method name -> the RegistrationParams fields it sets (the rest are defaults)."""
 
@@ -60,8 +62,8 @@ MODEL_VARIANTS: dict[str, dict] = {
 def run_ours(case: Case, options: Options, fast: bool = False, overrides: dict | None = None) -> Output:
     import solver
 
-    src = solver.validate_surface(case.source_vertices, case.source_faces, name="source")
-    tgt = solver.validate_surface(case.target_vertices, case.target_faces, name="target")
+    src = solver.validate_surface(case.source_vertices, case.source_faces, case.source_colors, name="source")
+    tgt = solver.validate_surface(case.target_vertices, case.target_faces, case.target_colors, name="target")
     fields = {**(overrides or {}), **dict(options.ours_params)}
     params = solver.RegistrationParams.fast(**fields) if fast else solver.RegistrationParams(**fields)
     res = solver.register(src, tgt, params=params, landmarks=case.landmarks)
