@@ -2,9 +2,10 @@
 
 The stages, in turn: the inputs checked (inputs.py), the template chosen (template.py: given, frame 0, or an
 urshape), frame 0 registered (first_frame.py), frames 1 .. T-1 tracked (tracker.py), all frames refined jointly
-(refine.py), and the result assembled (assemble.py). The timings report each stage's wall time under its name
-(validate, urshape, first_frame, tracking, refine, finalize) and process time as cpu_first_frame (everything up to
-frame 0's registration), cpu_tracking, cpu_refine and cpu_total.
+(refine.py), the template refitted to all frames (fuse.py, without a template given), and the result assembled
+(assemble.py). The timings report each stage's wall time under its name
+(validate, urshape, first_frame, tracking, refine, fuse when fused, finalize) and process time as cpu_first_frame
+(everything up to frame 0's registration), cpu_tracking, cpu_refine, cpu_fuse when fused, and cpu_total.
 """
 from __future__ import annotations
 
@@ -16,10 +17,13 @@ import numpy as np
 from ..geometry import Surface
 from ..params import coerce_params
 from ..progress import report
+from ..source import PreparedSource
 from ..timings import Timings
 from .assemble import frame_results, sequence_result
 from .first_frame import FirstFrame, register_first_frame
+from .fuse import refit_source
 from .inputs import check_request, frame_surfaces
+from .noise import NOISE_CLEAN
 from .parallel import thread_budget
 from .params import SequenceParams
 from .prepared import PreparedSequence
@@ -77,25 +81,58 @@ def _register_sequence(template, frames, params, landmarks, progress, template_i
         with timings.cpu("cpu_refine"), timings.stage("refine"):
             refinement = _refine_jointly(prepared, first, tracker, progress)
             timings.update(refinement.timings)
+        fused = None
+        if _fuses(params, template, prepared.num_frames, tracker.noise):
+            with timings.cpu("cpu_fuse"), timings.stage("fuse"):
+                fused, refinement = _fuse_template(prepared, first, tracker, refinement, progress)
         with timings.stage("finalize"):
-            results = frame_results(prepared, first, tracker, refinement)
+            results = frame_results(prepared, first, tracker, refinement, fused)
     report(progress, finalized(prepared.num_frames, refinement.history[-1] if refinement.history else float("nan")))
-    return sequence_result(chosen, prepared, first, tracker, refinement, results, dict(timings))
+    return sequence_result(chosen, prepared, first, tracker, refinement, results, dict(timings), fused)
 
 
-def _refine_jointly(prepared: PreparedSequence, first: FirstFrame, tracker: Tracker, progress) -> Refinement:
+def _refine_jointly(prepared: PreparedSequence, first: FirstFrame, tracker: Tracker, progress,
+                    source: PreparedSource | None = None, start: SequenceTransforms | None = None) -> Refinement:
     """The joint refinement of the tracked frames (refine.py), on refine_data_points when set apart from the
-    tracking's; without refinement passes (or with one frame), the tracking as it is."""
+    tracking's; without refinement passes (or with one frame), the tracking as it is. source / start: another
+    template (the fused one, on the same graph) and the transforms to start from (default: the tracked ones)."""
     params, count = tracker.params, prepared.num_frames
-    tracked = SequenceTransforms(tracker.transforms)
+    tracked = SequenceTransforms(tracker.transforms) if start is None else start
     if params.refine_iterations <= 0 or count <= 1:
         return Refinement(tracked, [], {}, tracker.terms)
     sample = tracker.sample
-    if params.refine_data_points is not None and params.refine_data_points != params.tracking_data_points:
+    if source is not None:
+        sample = DataSample(source, first.graph, params.refine_data_points or params.tracking_data_points)
+    elif params.refine_data_points is not None and params.refine_data_points != params.tracking_data_points:
         sample = DataSample(first.source, first.graph, params.refine_data_points)
     landmarks = [prepared.landmarks(i) for i in range(count)]
-    return refine(tracked, sample, first.source, tracker.targets, first.graph, params, landmarks,
+    return refine(tracked, sample, source or first.source, tracker.targets, first.graph, params, landmarks,
                   refine_passes(progress, count, params.refine_iterations), tracker.last_factor())
+
+
+def _fuses(params: SequenceParams, template, count: int, noise: float) -> bool:
+    """Whether the template is refitted to all frames (SequenceParams.fuse_template; 'auto': when none is given and
+    the frames' measured noise σ (solver units, NaN when not measured) is above noise.NOISE_CLEAN: on clean frames the
+    plane fits' bias at curved parts costs more than the noise they remove)."""
+    if count < 2 or params.fuse_template == "off":
+        return False
+    return params.fuse_template == "on" or (template is None and bool(noise > NOISE_CLEAN))
+
+
+def _fuse_template(prepared: PreparedSequence, first: FirstFrame, tracker: Tracker, refinement: Refinement,
+                   progress) -> tuple[PreparedSource, Refinement]:
+    """The template refitted to all frames at the refined motion (fuse.refit_source), fuse_rounds times, the
+    refinement run again on the fused template between rounds: the fused template (solver units, frame 0's rigid
+    pre-alignment applied) and the last refinement (its timings added up over the runs)."""
+    params = tracker.params
+    neighbors = params.registration.normal_neighbors
+    fused = refit_source(first.source, first.graph, refinement.transforms.frames, tracker.targets, neighbors)
+    for _ in range(params.fuse_rounds - 1):
+        again = _refine_jointly(prepared, first, tracker, progress, fused, refinement.transforms)
+        timings = {k: refinement.timings.get(k, 0) + v for k, v in again.timings.items()}
+        refinement = Refinement(again.transforms, refinement.history + again.history, timings, again.terms)
+        fused = refit_source(fused, first.graph, refinement.transforms.frames, tracker.targets, neighbors)
+    return fused, refinement
 
 
 def _track_template(template: Surface, surfaces: list[Surface], params: SequenceParams, progress) -> list[np.ndarray]:

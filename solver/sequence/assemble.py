@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from ..matching import final_matches
+from ..source import PreparedSource
 from .first_frame import FirstFrame
 from .parallel import frame_threads, map_frames
 from .prepared import PreparedSequence
@@ -14,12 +15,14 @@ from .trajectory import TrajectoryTerm
 
 
 def frame_results(prepared: PreparedSequence, first: FirstFrame, tracker: Tracker,
-                  refinement: Refinement) -> list[FrameResult]:
+                  refinement: Refinement, fused: PreparedSource | None = None) -> list[FrameResult]:
     """One FrameResult per frame at the refined transforms (the tracked ones without a refinement), on
-    parallel.map_frames: the template deformed and matched once more (solver.matching.final_matches), and its energies
-    with each frame's last terms (of the refinement, or of the tracking) plus its share of the trajectory terms."""
+    parallel.map_frames: the template (the fused one when given, solver units) deformed and matched once more
+    (solver.matching.final_matches), and its energies with each frame's last terms (of the refinement, or of the
+    tracking) plus its share of the trajectory terms. tracked_vertices are the template's as tracked (not fused)."""
     params = tracker.params
-    src, graph, frame = first.source, first.graph, prepared.frame
+    graph, frame = first.graph, prepared.frame
+    src = first.source if fused is None else fused
     seq = refinement.transforms
     trajectory = TrajectoryTerm(seq.num_frames, graph.num_nodes, params.acceleration_weight, params.velocity_weight)
     trajectory_share = trajectory.per_frame_energy(seq)
@@ -30,7 +33,8 @@ def frame_results(prepared: PreparedSequence, first: FirstFrame, tracker: Tracke
         energies["total"] = float(sum(energies.values()))
         kept = None
         if params.keep_tracking:
-            kept = frame.back(tracker.transforms[i].apply(src.points, graph.point_nodes, graph.point_weights))
+            kept = frame.back(tracker.transforms[i].apply(first.source.points, graph.point_nodes,
+                                                          graph.point_weights))
         return FrameResult(vertices=frame.back(deformed), target_points=frame.back(final.points),
                            weights=final.weights, energies=energies, iterations=tracker.steps[i],
                            tracked_vertices=kept)
@@ -39,9 +43,14 @@ def frame_results(prepared: PreparedSequence, first: FirstFrame, tracker: Tracke
 
 
 def sequence_result(template: Template, prepared: PreparedSequence, first: FirstFrame, tracker: Tracker,
-                    refinement: Refinement, frames: list[FrameResult], timings: dict[str, float]) -> SequenceResult:
-    """The SequenceResult of the stages' outputs (caller units; `frames` from frame_results)."""
+                    refinement: Refinement, frames: list[FrameResult], timings: dict[str, float],
+                    fused: PreparedSource | None = None) -> SequenceResult:
+    """The SequenceResult of the stages' outputs (caller units; `frames` from frame_results; fused: the fused
+    template in solver units with frame 0's rigid pre-alignment applied, returned in the template's own pose)."""
     frame = prepared.frame
+    fused_template = None
+    if fused is not None:       # undo x' = R x + t: x = Rᵀ (x' - t), rows: (x' - t) R
+        fused_template = frame.back((fused.points - first.translation) @ first.rotation)
     return SequenceResult(
         frames=frames,
         node_trajectories=frame.back(refinement.transforms.positions()),
@@ -56,4 +65,5 @@ def sequence_result(template: Template, prepared: PreparedSequence, first: First
         frame_noise=tracker.noise * frame.scale,
         frame_stiffness=tracker.params.frame_stiffness(),
         threads=frame_threads(),
+        fused_template=fused_template,
     )

@@ -20,7 +20,8 @@ SEQUENCE_SECTIONS = (
     Section("refinement", "Joint refinement over all frames",
             ("refine_iterations", "refine_tolerance", "refine_rms_motion", "refine_robust_arap", "refine_solver",
              "refine_data_points")),
-    Section("template", "Template and output", ("urshape", "urshape_method", "keep_tracking")),
+    Section("template", "Template and output",
+            ("urshape", "urshape_method", "fuse_template", "fuse_rounds", "keep_tracking")),
 )
 """SequenceParams' fields by group, in declaration order (tests check the cover)."""
 
@@ -127,6 +128,22 @@ class SequenceParams(BaseModel):
                     "frame showing it, carried back through the tracking; solver.sequence.urshape.grow_urshape) or "
                     "'hierarchical' (the seeds' merging and alignment of frame pairs, level by level, each pair by "
                     "a pair registration).")
+    fuse_template: Literal["auto", "on", "off"] = Field(
+        "auto",
+        description="Refit the template's shape to the data of all frames after the refinement "
+                    "(solver.sequence.fuse): every frame's points are carried back into the template's pose through "
+                    "the inverse of their frame's deformation and each template point is projected, along the normal, "
+                    "onto a robust plane fit to that fused cloud, so the frames' noise averages out of the template "
+                    "(the result's fused_template; the frames' vertices are the fused template deformed). 'auto': on "
+                    "when no template is given (frame 0's points or an urshape are the template) and the frames' "
+                    "measured noise (frame_noise, see noise_stiffness) is above the clean level, 0.0014 of the "
+                    "diagonal; off for a given template and on clean frames. 'on' / 'off': always / never.")
+    fuse_rounds: int = Field(
+        1, ge=1, le=5,
+        description="Rounds of the template fit (1 to 5), with fuse_template on: each round after the first runs "
+                    "the joint refinement again on the fused template, then refits it to the refined motion "
+                    "(measured on the noisy cow without a template: 2 rounds 1.687 -> 1.685 % error, the template "
+                    "0.215 -> 0.265 % from the true surface, 10x the fusion's time; bench/SEQUENCES.md).")
     keep_tracking: bool = Field(
         False, description="Also return each frame's vertices before the refinement (for comparisons).")
 

@@ -90,6 +90,9 @@ class SequenceResult:
     frame_stiffness: float = float("nan")
     """The ARAP weight of the frame fits and the refinement (SequenceParams.tracking_stiffness, or the one chosen
     from frame_noise; measured on frame 1, it applies from frame 2 on and in the refinement)."""
+    fused_template: np.ndarray | None = field(default=None, repr=False)
+    """(N, 3) the template's vertices refitted to all frames' data (SequenceParams.fuse_template), in the template's
+    own pose and order (its faces, template_faces, kept); None when not fused. The frames' vertices are it deformed."""
     threads: int = 1
     """The threads per-frame work ran on (register_sequence's `threads`, or the default by the machine's cores)."""
 
@@ -108,4 +111,5 @@ class SequenceResult:
             "frame_noise": float(self.frame_noise),
             "frame_stiffness": float(self.frame_stiffness),
             "threads": int(self.threads),
+            "fused_template": self.fused_template is not None,
         }

@@ -374,11 +374,13 @@ def test_frame_stiffness_follows_the_noise_of_the_frames(bar, truth, clean_resul
     assert 0 < resampled.frame_noise < NOISE_CLEAN * diag
     assert resampled.frame_stiffness == pytest.approx(0.1)
     # no template: frame 0 is the template, so the noise is measured on frame 1's fit (its offsets hold the noise of
-    # both noisy surfaces) and the stiffness raised from frame 2 on (measured 0.0030 x diagonal, 0.245)
-    untemplated = solver.register_sequence(None, frames[:3], solver.SequenceParams(refine_iterations=0))
+    # both noisy surfaces) and the stiffness raised from frame 2 on (measured 0.0030 x diagonal, 0.245); without the
+    # fused template, which the motion of frame 2 changes, so frames 0 and 1 can be compared
+    untemplated = solver.register_sequence(None, frames[:3], solver.SequenceParams(refine_iterations=0,
+                                                                                   fuse_template="off"))
     assert 0.002 * diag < untemplated.frame_noise < 0.004 * diag
     assert 0.15 < untemplated.frame_stiffness < 0.1 * NOISE_MAX_FACTOR
-    kept = solver.register_sequence(None, frames[:3], solver.SequenceParams(refine_iterations=0,
+    kept = solver.register_sequence(None, frames[:3], solver.SequenceParams(refine_iterations=0, fuse_template="off",
                                                                              noise_stiffness=False))
     assert kept.frame_noise == untemplated.frame_noise and kept.frame_stiffness == pytest.approx(0.1)
     for t in (0, 1):         # fit at stiffness_end either way; the raised stiffness fits frame 2

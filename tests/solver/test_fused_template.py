@@ -1,0 +1,116 @@
+"""The fused template (solver.sequence.fuse): with no template given, frame 0's noisy points are refitted to the data
+of all frames, pulled back through the inverse of each frame's deformation.
+
+A bumpy bar bent over 6 frames, each frame the bar's vertices with fresh Gaussian noise (0.5 % of the diagonal per
+coordinate) as a point cloud, so template point i's truth in frame t is the bent bar's vertex i. Bounds from measured
+values with a margin (in the comments).
+"""
+import numpy as np
+import pytest
+import trimesh
+
+import solver
+from solver.deformation import NodeTransforms, rodrigues
+from solver.graph import build_graph
+from solver.sequence.fuse import blended_rotations, mls_project, pull_back
+
+from .shapes import add_noise, bend, bumpy_bar, error_percent
+
+FRAMES = 6
+NOISE = 0.005
+
+
+@pytest.fixture(scope="module")
+def bar():
+    return bumpy_bar(4)
+
+
+@pytest.fixture(scope="module")
+def truth(bar):
+    return [bend(bar.vertices, a) if a > 0 else bar.vertices.copy() for a in np.linspace(0.0, 0.8, FRAMES)]
+
+
+@pytest.fixture(scope="module")
+def noisy(truth):
+    return [trimesh.PointCloud(add_noise(v, NOISE, seed=10 + t)) for t, v in enumerate(truth)]
+
+
+@pytest.fixture(scope="module")
+def runs(noisy):
+    return {mode: solver.register_sequence(None, noisy, {"fuse_template": mode}) for mode in ("auto", "off")}
+
+
+def _surface_distance(mesh: trimesh.Trimesh, points: np.ndarray) -> float:
+    """Mean distance of `points` to the surface of `mesh`, in % of its diagonal."""
+    _, dist, _ = trimesh.proximity.closest_point(mesh, points)
+    return float(dist.mean() / np.linalg.norm(np.ptp(mesh.vertices, axis=0)) * 100)
+
+
+def _errors(result, truth) -> np.ndarray:
+    return np.array([error_percent(f.vertices, g).mean() for f, g in zip(result.frames, truth)])
+
+
+def test_pull_back_inverts_the_local_rigid_motion():
+    """Points moved by a rigid motion of all nodes come back exactly: p = x + R̄ᵀ (q - f(x))."""
+    rng = np.random.default_rng(0)
+    points = rng.normal(size=(400, 3))
+    graph = build_graph(points, None, 0.5, None, 4)
+    rot = np.tile(rodrigues(np.array([[0.3, -0.2, 0.5]])), (graph.num_nodes, 1, 1))
+    b = np.array([0.4, -1.0, 2.0])       # x -> R x + b at every node: t_j = R g_j + b - g_j
+    transforms = NodeTransforms(graph.nodes, rot, graph.nodes @ rot[0].T + b - graph.nodes)
+    np.testing.assert_allclose(blended_rotations(transforms, graph), np.tile(rot[0], (len(points), 1, 1)),
+                               atol=1e-12)
+    offsets = rng.normal(scale=0.01, size=points.shape)
+    data = (points + offsets) @ rot[0].T + b
+    back = pull_back(points, graph, transforms, data, max_distance=1.0)
+    np.testing.assert_allclose(back, points + offsets, atol=1e-10)
+
+
+def test_mls_projection_denoises_along_the_normal_only():
+    """A noisy plane's points projected onto the fit of a dense noisy copy: their heights shrink, their positions in
+    the plane move little (only by the fitted normal's tilt; measured: height RMS 0.019 -> 0.004, in-plane shift
+    at most 0.008, mean 0.001)."""
+    rng = np.random.default_rng(1)
+    cloud = np.c_[rng.uniform(-1, 1, (20000, 2)), rng.normal(scale=0.02, size=20000)]
+    points = np.c_[rng.uniform(-0.8, 0.8, (500, 2)), rng.normal(scale=0.02, size=500)]
+    fitted = mls_project(points, cloud, 96)
+    assert np.sqrt(np.mean(fitted[:, 2] ** 2)) < 0.3 * np.sqrt(np.mean(points[:, 2] ** 2))
+    shift = np.linalg.norm(fitted[:, :2] - points[:, :2], axis=1)
+    assert shift.mean() < 0.004 and shift.max() < 0.02
+
+
+def test_the_fused_template_is_closer_to_the_true_surface(bar, noisy, runs):
+    """Without a template the noisy frames fuse by default (measured: frame 0's points 0.41 % of the diagonal from
+    the true surface, the fused template 0.13 %); the result's fused_template is in frame 0's pose, the template
+    as given stays frame 0's points."""
+    fused, plain = runs["auto"], runs["off"]
+    assert plain.fused_template is None
+    assert fused.fused_template is not None and fused.fused_template.shape == noisy[0].vertices.shape
+    np.testing.assert_array_equal(fused.template_vertices, noisy[0].vertices)
+    before = _surface_distance(bar, noisy[0].vertices)
+    after = _surface_distance(bar, fused.fused_template)
+    assert after < 0.5 * before, (before, after)
+    assert "fuse" in fused.timings and "cpu_fuse" in fused.timings and "fuse" not in plain.timings
+
+
+def test_the_registered_frames_error_drops(truth, runs):
+    """Each frame's vertices are the fused template deformed: their error against the truth drops in every frame
+    (measured: mean 1.156 -> 1.052 %, frame 0 0.797 -> 0.664; the template's tangential noise stays in both)."""
+    fused, plain = (_errors(runs[k], truth) for k in ("auto", "off"))
+    assert fused.mean() < 0.95 * plain.mean(), (fused, plain)
+    assert np.all(fused < plain), (fused, plain)
+
+
+def test_clean_frames_and_a_given_template_are_not_fused(bar, truth):
+    """Clean frames (measured noise below the clean level) and a given template keep 'auto' off: the same result
+    bit for bit as 'off'."""
+    frames = [trimesh.Trimesh(v, bar.faces, process=False) for v in truth[:3]]
+    params = {"refine_iterations": 2}
+    auto = solver.register_sequence(None, frames, params)
+    off = solver.register_sequence(None, frames, {**params, "fuse_template": "off"})
+    assert auto.fused_template is None
+    for a, b in zip(auto.frames, off.frames):
+        np.testing.assert_array_equal(a.vertices, b.vertices)
+    given = solver.register_sequence(bar, [trimesh.PointCloud(add_noise(v, NOISE, seed=t))
+                                           for t, v in enumerate(truth[:3])], params)
+    assert given.fused_template is None
