@@ -20,7 +20,11 @@ face), so every frame's error includes the template's own noise (~0.8 % at 0.5 %
 Measures, per frame: the mean over template vertices of |registered - true| in % of the frame's
 bounding-box diagonal (the full, clean frame's); drift = the least-squares slope of that error over
 the frame index (% per frame); frames/s = (T - 1) / (time after the first frame's registration);
-"tracked" is the same solve before the global refinement. "pairwise" registers the template into a
+"tracked" is the same solve before the global refinement (and before the template's fusion). "template to true
+surface": the mean distance of the template used (the fused one when SequenceParams.fuse_template fused it) to frame
+0's true surface; "anchored": the per-frame error against each template point's truth taken at its closest point on
+frame 0's true surface (barycentric in its face, carried to every frame), the motion's error without the template's
+offset along the surface. "pairwise" registers the template into a
 few frames independently with solver.register (default: the middle and the last frame).
 """
 from __future__ import annotations
@@ -111,6 +115,16 @@ def errors(vertices, truth, diag: float | None = None) -> float:
     return float(100.0 * np.linalg.norm(vertices - truth, axis=1).mean() / diag)
 
 
+def template_surface_error(mesh0: trimesh.Trimesh, template: np.ndarray, faces):
+    """The template's (N, 3) mean distance to frame 0's true surface `mesh0` (the template is in frame 0's pose),
+    and each template point's anchor there: the face (N,) of its closest point and that point's barycentric
+    coordinates (N, 3), which carried to frame t give the template point's truth in that frame whatever its position
+    along the surface (the 'anchored' error: the motion's error, without the template's tangential offset)."""
+    closest, dist, tri = trimesh.proximity.closest_point(mesh0, template)
+    bary = trimesh.triangles.points_to_barycentric(mesh0.vertices[faces[tri]], closest)
+    return float(dist.mean()), tri, bary
+
+
 def drift(errs) -> float:
     t = np.arange(len(errs))
     return float(np.polyfit(t, errs, 1)[0]) if len(errs) > 1 else 0.0
@@ -121,6 +135,7 @@ def run_case(root, name, variant, frames, pairwise, params, noise: float = NOISE
     data = make_frames(truth, faces, variant, noise=noise)
     template = trimesh.Trimesh(truth[0], faces, process=False)
     diags = [float(np.linalg.norm(np.ptp(v, axis=0))) for v in truth]     # of the meshes, for every variant
+    raw_truth, truth0 = truth, truth[0]
     if variant == "noise_self":           # no template: frame 0's noisy points, measured against their own truth
         template, truth = None, noisy_template_truth(truth, faces)
     t0 = time.perf_counter()
@@ -129,6 +144,11 @@ def run_case(root, name, variant, frames, pairwise, params, noise: float = NOISE
     refined = [errors(f.vertices, g, d) for f, g, d in zip(res.frames, truth, diags)]
     tracked = [errors(f.tracked_vertices, g, d) for f, g, d in zip(res.frames, truth, diags)]
     after_first = total - res.timings.get("first_frame", 0.0) - res.timings.get("urshape", 0.0)
+    mesh0 = trimesh.Trimesh(truth0, faces, process=False)
+    used = res.template_vertices if res.fused_template is None else res.fused_template
+    tdist, tri, bary = template_surface_error(mesh0, used, faces)
+    anchored_err = [errors(f.vertices, np.einsum("pk,pkd->pd", bary, v[faces[tri]]), d)
+                    for f, v, d in zip(res.frames, raw_truth, diags)]
     row = {
         "sequence": name, "variant": variant, "frames": len(truth), "vertices": len(truth[0]),
         "nodes": int(res.node_trajectories.shape[1]),
@@ -144,6 +164,9 @@ def run_case(root, name, variant, frames, pairwise, params, noise: float = NOISE
         "cpu_tracking_fps": (len(truth) - 1) / max(res.timings.get("cpu_tracking", 0.0), 1e-9),
         "seconds": total, "first_frame_seconds": res.timings.get("first_frame", 0.0),
         "refine_seconds": res.timings.get("refine", 0.0),
+        "template_distance": 100.0 * tdist / diags[0], "fused": res.fused_template is not None,
+        "error_anchored_mean": float(np.mean(anchored_err)),
+        "fuse_seconds": res.timings.get("fuse", 0.0), "cpu_fuse_seconds": res.timings.get("cpu_fuse", 0.0),
         "per_frame": refined, "per_frame_tracked": tracked, "timings": res.timings,
         "load": os.getloadavg()[0],
     }
@@ -269,8 +292,8 @@ def markdown(rows) -> str:
     out = [("| sequence | variant | frames | verts | nodes | mean err % | tracked % | first / last / worst frame % | "
             "drift %/frame | cropped frames: refined / tracked % | frames/s after 1st | CPU frames/s after 1st | "
             "tracking frames/s: wall / CPU | load | pairwise % (frames) | sequence % same frames | pairwise s/frame | "
-            "measured noise σ % / frame stiffness |"),
-           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+            "measured noise σ % / frame stiffness | template to true surface % | anchored err % | fuse s (CPU) |"),
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         crop = (f"{r['cropped_frames_refined']:.3f} / {r['cropped_frames_tracked']:.3f}"
                 if r.get("cropped_frames_refined") is not None else "")
@@ -284,7 +307,9 @@ def markdown(rows) -> str:
                    f"{r.get('cpu_tracking_fps', float('nan')):.2f} | "
                    f"{r.get('load', float('nan')):.1f} | "
                    f"{pw} | {same} | {pws} | {100 * r.get('frame_noise', float('nan')):.2f} / "
-                   f"{r.get('frame_stiffness', float('nan')):.3f} |")
+                   f"{r.get('frame_stiffness', float('nan')):.3f} | {r.get('template_distance', float('nan')):.3f}"
+                   f"{' (fused)' if r.get('fused') else ''} | {r.get('error_anchored_mean', float('nan')):.3f} | "
+                   f"{r.get('cpu_fuse_seconds', 0.0):.1f} |")
     return "\n".join(out)
 
 
