@@ -16,8 +16,8 @@ MODULE_MARKERS = {
     "test_dask.py": ("dask", "slow"),
 }
 SLOW_MODULES = {
-    "test_sequence.py", "test_sequence_speed.py", "test_sequence_threads.py", "test_sequence_jobs.py",
-    "test_crash_drill.py", "test_schemathesis.py", "test_registration.py", "test_models.py",
+    "test_sequence.py", "test_fused_template.py", "test_sequence_speed.py", "test_sequence_threads.py",
+    "test_sequence_jobs.py", "test_crash_drill.py", "test_schemathesis.py", "test_registration.py", "test_models.py",
     "test_geodesic_match.py", "test_faults.py", "test_storage_faults.py",
 }
 
