@@ -9,7 +9,7 @@ so the frames' noise averages out over the frames instead of staying in the temp
 no template is given).
 
 Pull-back: a frame's point q nearest the deformed template point f_t(x_i) is carried back through the local rigid
-motion of x_i, the blended rotation R̄_i = polar(Σ_j w_ij R_j) of its nodes:
+motion of x_i, R̄_i the rotation of its heaviest blend node (local_rotations):
 
     p = x_i + R̄_iᵀ (q - f_t(x_i)).
 
@@ -50,13 +50,11 @@ template at 0.5 % noise, the fused template's mean distance to the true surface 
 crane (16) - / 0.221 / 0.171 / 0.153; frame 0's points 0.38-0.39; bench/SEQUENCES.md)."""
 
 
-def blended_rotations(transforms: NodeTransforms, graph: DeformationGraph) -> np.ndarray:
-    """(N, 3, 3) the rotation nearest (polar decomposition) to Σ_j w_ij R_j at every template point."""
-    blended = np.einsum("nk,nkij->nij", graph.point_weights, transforms.rotations[graph.point_nodes])
-    u, _, vt = np.linalg.svd(blended)
-    fix = np.where(np.linalg.det(u @ vt) < 0, -1.0, 1.0)
-    u[:, :, 2] *= fix[:, None]
-    return u @ vt
+def local_rotations(transforms: NodeTransforms, graph: DeformationGraph) -> np.ndarray:
+    """(N, 3, 3) the local rotation R̄_i of every template point: that of its heaviest blend node (measured against
+    the polar part of Σ_j w_ij R_j: the same fused templates to 0.001 % on the noisy crane and cow, 25 % less time)."""
+    heaviest = graph.point_nodes[np.arange(len(graph.point_nodes)), np.argmax(graph.point_weights, axis=1)]
+    return transforms.rotations[heaviest]
 
 
 def pull_back(points: np.ndarray, graph: DeformationGraph, transforms: NodeTransforms, data: np.ndarray,
@@ -67,7 +65,7 @@ def pull_back(points: np.ndarray, graph: DeformationGraph, transforms: NodeTrans
     dist, i = cKDTree(deformed).query(data, k=1, workers=query_workers(len(data)))
     keep = dist <= max_distance
     i, q = i[keep], data[keep]
-    rot = blended_rotations(transforms, graph)
+    rot = local_rotations(transforms, graph)
     return points[i] + np.einsum("nji,nj->ni", rot[i], q - deformed[i])      # R̄ᵀ (q - f(x))
 
 

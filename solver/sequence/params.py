@@ -141,9 +141,8 @@ class SequenceParams(BaseModel):
     fuse_rounds: int = Field(
         1, ge=1, le=5,
         description="Rounds of the template fit (1 to 5), with fuse_template on: each round after the first runs "
-                    "the joint refinement again on the fused template, then refits it to the refined motion "
-                    "(measured on the noisy cow without a template: 2 rounds 1.687 -> 1.685 % error, the template "
-                    "0.215 -> 0.265 % from the true surface, 10x the fusion's time; bench/SEQUENCES.md).")
+                    "the joint refinement again on the fused template, then refits it to the refined motion; each "
+                    "costs a refinement (bench/SEQUENCES.md).")
     keep_tracking: bool = Field(
         False, description="Also return each frame's vertices before the refinement (for comparisons).")
 

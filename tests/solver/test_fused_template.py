@@ -12,7 +12,7 @@ import trimesh
 import solver
 from solver.deformation import NodeTransforms, rodrigues
 from solver.graph import build_graph
-from solver.sequence.fuse import blended_rotations, mls_project, pull_back
+from solver.sequence.fuse import local_rotations, mls_project, pull_back
 
 from .shapes import add_noise, bend, bumpy_bar, error_percent
 
@@ -58,7 +58,7 @@ def test_pull_back_inverts_the_local_rigid_motion():
     rot = np.tile(rodrigues(np.array([[0.3, -0.2, 0.5]])), (graph.num_nodes, 1, 1))
     b = np.array([0.4, -1.0, 2.0])       # x -> R x + b at every node: t_j = R g_j + b - g_j
     transforms = NodeTransforms(graph.nodes, rot, graph.nodes @ rot[0].T + b - graph.nodes)
-    np.testing.assert_allclose(blended_rotations(transforms, graph), np.tile(rot[0], (len(points), 1, 1)),
+    np.testing.assert_allclose(local_rotations(transforms, graph), np.tile(rot[0], (len(points), 1, 1)),
                                atol=1e-12)
     offsets = rng.normal(scale=0.01, size=points.shape)
     data = (points + offsets) @ rot[0].T + b
