@@ -73,8 +73,14 @@ class AffineNodeTransforms:
 
     def apply(self, points: np.ndarray, point_nodes: np.ndarray, point_weights: np.ndarray) -> np.ndarray:
         """(N, 3) deformed points f(v) for points (N, 3) with blend nodes/weights (N, K)."""
-        moved = self.arms(points, point_nodes) + self.nodes[point_nodes] + self.translations[point_nodes]
-        return np.einsum("nk,nki->ni", point_weights, moved)
+        return self.deform(points, point_nodes, point_weights)[1]
+
+    def deform(self, points: np.ndarray, point_nodes: np.ndarray,
+               point_weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The mapped offsets (N, K, 3) of `arms` and the deformed points (N, 3) of `apply`, computed once."""
+        arms = self.arms(points, point_nodes)
+        moved = arms + self.nodes[point_nodes] + self.translations[point_nodes]
+        return arms, np.einsum("nk,nki->ni", point_weights, moved)
 
     def rotate_normals(self, normals: np.ndarray, point_nodes: np.ndarray, point_weights: np.ndarray) -> np.ndarray:
         """(N, 3) unit normals under the blended map: normalize(cof(Σ w_j A_j) n)."""

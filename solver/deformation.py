@@ -20,6 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .kernels import blend
+
 DOF = 6
 """Unknowns per node: rotation increment ω (3), translation increment δt (3)."""
 
@@ -74,26 +76,20 @@ class NodeTransforms:
 
     def arms(self, points: np.ndarray, point_nodes: np.ndarray) -> np.ndarray:
         """(N, K, 3) rotated offsets a_jk = R_j (v - g_j) of each point from its blend nodes."""
-        offset = points[:, None, :] - self.nodes[point_nodes]
-        return np.einsum("nkij,nkj->nki", self.rotations[point_nodes], offset)
+        return self.deform(points, point_nodes, np.zeros(np.shape(point_nodes)))[0]
 
     def apply(self, points: np.ndarray, point_nodes: np.ndarray, point_weights: np.ndarray) -> np.ndarray:
         """(N, 3) deformed points f(v) for points (N, 3) with blend nodes/weights (N, K)."""
-        return self.deform(points, point_nodes, point_weights)[1]
+        return blend.apply(self.rotations, self.translations, self.nodes, points, point_nodes, point_weights)
 
     def deform(self, points: np.ndarray, point_nodes: np.ndarray,
                point_weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The arms (N, K, 3) of `arms` and the deformed points (N, 3) of `apply`, computed once."""
-        arms = self.arms(points, point_nodes)
-        moved = arms + self.nodes[point_nodes] + self.translations[point_nodes]
-        return arms, np.einsum("nk,nki->ni", point_weights, moved)
+        return blend.deform(self.rotations, self.translations, self.nodes, points, point_nodes, point_weights)
 
     def rotate_normals(self, normals: np.ndarray, point_nodes: np.ndarray, point_weights: np.ndarray) -> np.ndarray:
         """(N, 3) unit normals turned by the blended rotation."""
-        rot = np.einsum("nk,nkij->nij", point_weights, self.rotations[point_nodes])
-        out = np.einsum("nij,nj->ni", rot, normals)
-        length = np.linalg.norm(out, axis=1, keepdims=True)
-        return np.divide(out, length, out=np.zeros_like(out), where=length > 0)
+        return blend.rotate_normals(self.rotations, normals, point_nodes, point_weights)
 
 
 def skew(v: np.ndarray) -> np.ndarray:

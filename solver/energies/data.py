@@ -15,8 +15,8 @@ solver.deformation). So
 
 and all pairs of one source point share one 3x3 metric Q_v = Σ_pairs (α n nᵀ + β I):
 the normal equations are JᵀJ = Bᵀ Q B and Jᵀr = Bᵀ Q (f - c) summed per point, which is
-how `normal_equations` assembles them (fewer, sparser products than JᵀJ of the stacked
-rows; `linearize` builds the stacked rows themselves, for checks).
+how `normal_equations` assembles them: per point and pair of its blend nodes one block of Bᵀ Q B, compiled
+(solver.kernels); `linearize` builds the stacked rows themselves, for checks.
 
 Forward matches, symmetric (backward) matches and landmarks are all such pairs.
 
@@ -30,8 +30,10 @@ import numpy as np
 from scipy import sparse
 
 from ..affine import AFFINE_DOF
-from ..deformation import DOF, NodeTransforms, skew
-from .operator import FactoredPart, NormalOperator, block_metrics, metric_product
+from ..deformation import DOF, NodeTransforms
+from ..kernels import blocks
+from ..kernels.pairs import pair_metrics
+from .operator import FactoredPart, NormalOperator
 
 
 class PointPairTerm:
@@ -87,70 +89,48 @@ class PointPairTerm:
 
     # -- pieces ---------------------------------------------------------------
     def _deformed(self, transforms: NodeTransforms):
+        """arms (U, K, 3) and deformed points (U, 3) of the term's points."""
         if self.shared_deformation is not None:
             arms, moved = self.shared_deformation(transforms)
             return arms[self.source_index], moved[self.source_index]
-        arms = transforms.arms(self.points, self.point_nodes)
-        moved = arms + transforms.nodes[self.point_nodes] + transforms.translations[self.point_nodes]
-        return arms, np.einsum("uk,uki->ui", self.point_weights, moved)
+        return transforms.deform(self.points, self.point_nodes, self.point_weights)
 
-    def point_jacobian(self, arms: np.ndarray) -> sparse.csr_matrix:
-        """B (3U, 6M): rows 3u + d, the derivative of deformed point u's coordinate d.
+    def _moved(self, transforms: NodeTransforms) -> np.ndarray:
+        """The deformed points (U, 3) alone."""
+        if self.shared_deformation is not None:
+            return self.shared_deformation(transforms)[1][self.source_index]
+        return transforms.apply(self.points, self.point_nodes, self.point_weights)
 
-        Only the true nonzeros are stored: in row d, ω's columns (d+1)%3 and (d+2)%3 with
-        values w a_{(d+2)%3} and -w a_{(d+1)%3} (the row of -[a]×), and t's column d with w.
-        """
-        u, k = self.point_nodes.shape
-        w = self.point_weights
-        base = self.point_nodes * DOF                                    # (U, K)
-        d = np.arange(3)
-        cols = np.stack([
-            base[:, None, :] + ((d + 1) % 3)[None, :, None],
-            base[:, None, :] + ((d + 2) % 3)[None, :, None],
-            base[:, None, :] + 3 + d[None, :, None],
-        ], axis=3)                                                       # (U, 3, K, 3)
-        a_next = arms[:, :, (d + 2) % 3].transpose(0, 2, 1)              # (U, 3, K)
-        a_prev = arms[:, :, (d + 1) % 3].transpose(0, 2, 1)
-        wk = np.broadcast_to(w[:, None, :], (u, 3, k))
-        vals = np.stack([wk * a_next, -wk * a_prev, wk], axis=3)         # (U, 3, K, 3)
-        indptr = np.arange(0, 3 * u * 3 * k + 1, 3 * k)
-        return sparse.csr_matrix((vals.ravel(), cols.ravel(), indptr), shape=(3 * u, DOF * self.num_nodes))
-
-    def affine_point_jacobian(self, offsets: np.ndarray) -> sparse.csr_matrix:
-        """B (3U, 12M) for affine nodes, from the rest offsets (U, K, 3) v - g_j.
-
-        In row d: A's columns 12j + 3d + e with values w_j (v - g_j)_e, and t's column 12j + 9 + d with w_j.
-        """
-        u, k = self.point_nodes.shape
-        w = self.point_weights
-        base = self.point_nodes * AFFINE_DOF                                       # (U, K)
-        d = np.arange(3)
-        cols = np.concatenate([
-            base[:, None, :, None] + 3 * d[None, :, None, None] + d[None, None, None, :],
-            base[:, None, :, None] + 9 + d[None, :, None, None],
-        ], axis=3)                                                                  # (U, 3, K, 4)
-        vals = np.concatenate([
-            np.broadcast_to((w[:, :, None] * offsets)[:, None, :, :], (u, 3, k, 3)),
-            np.broadcast_to(w[:, None, :, None], (u, 3, k, 1)),
-        ], axis=3)
-        indptr = np.arange(0, 3 * u * 4 * k + 1, 4 * k)
-        return sparse.csr_matrix((vals.ravel(), cols.ravel(), indptr), shape=(3 * u, AFFINE_DOF * self.num_nodes))
-
-    def _jacobian(self, transforms, arms: np.ndarray) -> sparse.csr_matrix:
-        """B for the transforms' kind: rotation nodes (6 unknowns) or affine nodes (12)."""
+    def local_blocks(self, transforms, arms: np.ndarray | None = None) -> np.ndarray:
+        """The point Jacobian's blocks L (U, K, 3, dof) for the transforms' kind (solver.kernels.blocks): rotation
+        nodes (6 unknowns, from the arms (U, K, 3), computed when not given) or affine nodes (12)."""
         if getattr(transforms, "dof", DOF) == AFFINE_DOF:
-            return self.affine_point_jacobian(transforms.offsets(self.points, self.point_nodes))
-        return self.point_jacobian(arms)
+            return self.affine_blocks(transforms.offsets(self.points, self.point_nodes))
+        return blocks.rotation_blocks(self._deformed(transforms)[0] if arms is None else arms, self.point_weights)
+
+    def affine_blocks(self, offsets: np.ndarray) -> np.ndarray:
+        """L (U, K, 3, 12) for affine nodes from the rest offsets (U, K, 3) v - g_j: in row d, A's columns 3d + e
+        hold w_j (v - g_j)_e, t's column 9 + d holds w_j."""
+        u, k = self.point_nodes.shape
+        out = np.zeros((u, k, 3, AFFINE_DOF))
+        for d in range(3):
+            out[:, :, d, 3 * d:3 * d + 3] = self.point_weights[:, :, None] * offsets
+            out[:, :, d, 9 + d] = self.point_weights
+        return out
+
+    def point_jacobian(self, transforms) -> sparse.csr_matrix:
+        """B (3U, dof M): rows 3u + d, the derivative of deformed point u's coordinate d."""
+        return blocks.jacobian_matrix(self.local_blocks(transforms), self.point_nodes, self.num_nodes)
 
     def plane_offsets(self, transforms: NodeTransforms) -> np.ndarray:
         """(P,) signed distances nᵀ(f(v) - c) of the deformed source points from their targets' tangent planes
         (unweighted; pairs with a zero plane weight included)."""
-        _, p = self._deformed(transforms)
+        p = self._moved(transforms)
         return np.einsum("pi,pi->p", self.normals, p[self.pair_point] - self.targets)
 
     # -- the term interface -----------------------------------------------------
     def residuals(self, transforms: NodeTransforms) -> np.ndarray:
-        _, p = self._deformed(transforms)
+        p = self._moved(transforms)
         diff = p[self.pair_point] - self.targets
         r_pl = np.sqrt(self.plane_weight) * np.einsum("pi,pi->p", self.normals, diff)
         r_pt = (np.sqrt(self.point_weight)[:, None] * diff).ravel()
@@ -158,8 +138,8 @@ class PointPairTerm:
 
     def linearize(self, transforms: NodeTransforms):
         """Stacked residuals (4P,) and Jacobian (4P, dof M): plane rows first, then point rows."""
-        arms, p = self._deformed(transforms)
-        b = self._jacobian(transforms, arms)
+        p = self._moved(transforms)
+        b = self.point_jacobian(transforms)
         pairs = len(self.targets)
         diff = p[self.pair_point] - self.targets
         sa, sb = np.sqrt(self.plane_weight), np.sqrt(self.point_weight)
@@ -176,56 +156,24 @@ class PointPairTerm:
             shape=(4 * pairs, 3 * len(self.points)))
         return r, (mix @ b).tocsr()
 
-    def _metrics(self, transforms: NodeTransforms):
-        """arms (U, K, 3), the per-point metrics Q (U, 3, 3), Q (f - c) summed per point (U, 3), and r·r."""
+    def _metrics(self, transforms):
+        """The local blocks L (U, K, 3, dof), the per-point metrics Q (U, 3, 3), Q (f - c) summed per point (U, 3),
+        and r·r."""
         arms, p = self._deformed(transforms)
-        u = len(self.points)
-        diff = p[self.pair_point] - self.targets                                 # (P, 3)
-        nn = np.einsum("pi,pj->pij", self.normals, self.normals)
-        metric = self.plane_weight[:, None, None] * nn + self.point_weight[:, None, None] * np.eye(3)
-        q = _sum_by(self.pair_point, metric.reshape(-1, 9), u).reshape(u, 3, 3)
-        qr = _sum_by(self.pair_point, np.einsum("pij,pj->pi", metric, diff), u)    # (U, 3)
-        energy = float(np.einsum("pi,pij,pj->", diff, metric, diff))
-        return arms, q, qr, energy
+        q, qr, energy = pair_metrics(p, self.pair_point, self.targets, self.normals, self.plane_weight,
+                                     self.point_weight)
+        return self.local_blocks(transforms, arms), q, qr, energy
 
-    def normal_equations(self, transforms: NodeTransforms):
-        """JᵀJ (6M, 6M), Jᵀr (6M,) and r·r, assembled as Bᵀ Q B and Bᵀ Q (f - c)."""
-        arms, q, qr, energy = self._metrics(transforms)
-        b = self._jacobian(transforms, arms)
-        return metric_product(b, q), b.T @ qr.ravel(), energy
+    def normal_equations(self, transforms):
+        """JᵀJ (dof M, dof M), Jᵀr (dof M,) and r·r, assembled as Bᵀ Q B and Bᵀ Q (f - c) in one pass over the
+        points (solver.kernels.blocks)."""
+        local, q, qr, energy = self._metrics(transforms)
+        hess = blocks.normal_matrix(local, self.point_nodes, self.point_weights, q, self.num_nodes)
+        return hess, blocks.gradient(local, self.point_nodes, qr, self.num_nodes), energy
 
-    def normal_operator(self, transforms: NodeTransforms):
+    def normal_operator(self, transforms):
         """normal_equations with JᵀJ as a NormalOperator (Bᵀ Q B kept factored: products with vectors, its
         diagonal, assembled on demand; solver.energies.operator), Jᵀr and r·r."""
-        arms, q, qr, energy = self._metrics(transforms)
-        b = self._jacobian(transforms, arms)
-        if getattr(transforms, "dof", DOF) == DOF and not self._repeated_nodes():
-            diagonal = self._diagonal(arms, q)
-        else:
-            diagonal = np.asarray(b.multiply(block_metrics(q) @ b).sum(axis=0)).ravel()
-        part = FactoredPart(b, q, diagonal)
-        return NormalOperator(b.shape[1], (part,)), b.T @ qr.ravel(), energy
-
-    def _repeated_nodes(self) -> bool:
-        """Whether a point lists one node twice with non-zero weights (then its two blocks share columns and the
-        per-node _diagonal misses their cross terms; graph-built points never do: padding nodes have weight 0)."""
-        k = self.point_nodes.shape[1]
-        nodes = np.sort(np.where(self.point_weights != 0, self.point_nodes, -1 - np.arange(k)), axis=1)
-        return bool(np.any((nodes[:, 1:] == nodes[:, :-1]) & (nodes[:, 1:] >= 0)))
-
-    def _diagonal(self, arms: np.ndarray, q: np.ndarray) -> np.ndarray:
-        """diag(Bᵀ Q B) (6M,) for rotation nodes with distinct blend nodes per point (_repeated_nodes): per point u
-        and blend node j with weight w, the ω entries w² s_cᵀ Q s_c for the columns s_c = e_c × a of -[a]×, and
-        the t entries w² Q_cc."""
-        w2 = self.point_weights ** 2                                                # (U, K)
-        s = -skew(arms)                                                             # (U, K, 3, 3): [.., d, c]
-        omega = (s * (q[:, None] @ s)).sum(axis=2) * w2[:, :, None]                  # Σ_de s_dc Q_de s_ec
-        trans = np.diagonal(q, axis1=1, axis2=2)[:, None, :] * w2[:, :, None]        # (U, K, 3)
-        values = np.concatenate([omega, trans], axis=2)                             # (U, K, 6)
-        cols = self.point_nodes[:, :, None] * DOF + np.arange(DOF)
-        return np.bincount(cols.ravel(), weights=values.ravel(), minlength=DOF * self.num_nodes)
-
-
-def _sum_by(index: np.ndarray, values: np.ndarray, size: int) -> np.ndarray:
-    """(size, C) column-wise sums of values (P, C) grouped by index (P,)."""
-    return np.stack([np.bincount(index, weights=values[:, c], minlength=size) for c in range(values.shape[1])], axis=1)
+        local, q, qr, energy = self._metrics(transforms)
+        part = FactoredPart(local, self.point_nodes, self.point_weights, q, self.num_nodes)
+        return NormalOperator(part.size, (part,)), blocks.gradient(local, self.point_nodes, qr, self.num_nodes), energy

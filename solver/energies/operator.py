@@ -1,13 +1,12 @@
 """JᵀJ of a sum of terms, applied to vectors without forming the data terms' products.
 
 The data terms' normal matrix is Bᵀ Q B (solver.energies.data: B (3U, n) the sparse point Jacobian, Q the
-per-point 3x3 metrics). Forming it is the dearest part of a Gauss-Newton step on a point sample (two sparse
-products, ~12 ms for 3000 points and 318 nodes), while conjugate gradients on a reused factor
-(solver.reused_factor) only needs products with it,
+per-point 3x3 metrics). Forming it is the dearest part of a Gauss-Newton step on a point sample, while conjugate
+gradients on a reused factor (solver.reused_factor) only needs products with it,
 
     (Bᵀ Q B) x = Bᵀ (Q (B x)),
 
-two sparse matrix-vector products and 3x3 blocks (~0.3 ms), a handful of times per step. NormalOperator keeps
+one pass over the points' Jacobian blocks (solver.kernels.blocks), a handful of times per step. NormalOperator keeps
 the data parts factored (B, Q), the other terms as one assembled sparse matrix S and a diagonal d,
 
     A = Σ_i B_iᵀ Q_i B_i + S + diag(d),
@@ -18,38 +17,39 @@ and, when a factor has to be rebuilt, the assembled matrix (tocsr).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from scipy import sparse
 
-
-def block_metrics(q: np.ndarray) -> sparse.csr_matrix:
-    """(3U, 3U) block-diagonal CSR matrix of the per-point metrics q (U, 3, 3)."""
-    u = len(q)
-    rows = np.repeat(np.arange(3 * u), 3)
-    cols = (3 * np.arange(u)[:, None, None] + np.zeros((1, 3, 1), dtype=np.int64) + np.arange(3)).ravel()
-    return sparse.csr_matrix((q.ravel(), (rows, cols)), shape=(3 * u, 3 * u))
-
-
-def metric_product(b: sparse.csr_matrix, q: np.ndarray) -> sparse.csr_matrix:
-    """Bᵀ Q B (n, n) CSR for the point Jacobian B (3U, n) and the per-point metrics q (U, 3, 3)."""
-    return (b.T.tocsr() @ (block_metrics(q) @ b)).tocsr()
+from ..kernels import blocks
 
 
 @dataclass(frozen=True)
 class FactoredPart:
-    """Bᵀ Q B with jacobian B (3U, n) CSR, metrics Q (U, 3, 3) symmetric, and its diagonal (n,) precomputed."""
+    """Bᵀ Q B (n, n), n = D M, kept as the point Jacobian's local blocks L (U, K, 3, D) at the blend nodes
+    (U, K) with weights (U, K), and the symmetric metrics Q (U, 3, 3) (solver.kernels.blocks); its diagonal (n,)
+    computed once."""
 
-    jacobian: sparse.csr_matrix
+    local: np.ndarray
+    point_nodes: np.ndarray
+    point_weights: np.ndarray
     metrics: np.ndarray
-    diagonal: np.ndarray
+    num_nodes: int
+
+    @property
+    def size(self) -> int:
+        return self.local.shape[3] * self.num_nodes
+
+    @cached_property
+    def diagonal(self) -> np.ndarray:
+        return blocks.normal_diagonal(self.local, self.point_nodes, self.metrics, self.num_nodes)
 
     def apply(self, x: np.ndarray) -> np.ndarray:
-        bx = (self.jacobian @ x).reshape(-1, 3)
-        return self.jacobian.T @ np.einsum("uij,uj->ui", self.metrics, bx).ravel()
+        return blocks.apply_normal(self.local, self.point_nodes, self.metrics, x)
 
     def assemble(self) -> sparse.csr_matrix:
-        return metric_product(self.jacobian, self.metrics)
+        return blocks.normal_matrix(self.local, self.point_nodes, self.point_weights, self.metrics, self.num_nodes)
 
 
 class NormalOperator:

@@ -87,14 +87,15 @@ def test_lm_steps_on_a_reused_factor_match_the_assembled_ones():
 
 def test_diagonal_with_a_node_listed_twice():
     """A point may list one node twice (its two blocks then share columns): the operator's diagonal is still the
-    assembled one (the per-node formula would miss the cross terms)."""
+    assembled one (with the cross terms of the two blocks), and both are JᵀJ of the stacked rows."""
     rng, transforms, terms = _problem(4)
     data = terms[0]
     nodes = data.point_nodes.copy()
     nodes[::3, 1] = nodes[::3, 0]
     twice = PointPairTerm(data.points, nodes, data.point_weights, data.pair_point, data.targets, data.normals,
                           data.plane_weight, data.point_weight, data.num_nodes)
-    assert twice._repeated_nodes() and not data._repeated_nodes()
     hess, _, _ = twice.normal_equations(transforms)
     operator, _, _ = twice.normal_operator(transforms)
     np.testing.assert_allclose(operator.diagonal(), hess.diagonal(), rtol=1e-12, atol=1e-14)
+    _, jac = twice.linearize(transforms)
+    np.testing.assert_allclose(hess.toarray(), (jac.T @ jac).toarray(), rtol=1e-12, atol=1e-12)

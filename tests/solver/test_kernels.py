@@ -1,0 +1,185 @@
+"""The compiled kernels (solver.kernels) against straightforward numpy references, over a grid of sizes and the
+edge cases: zero weights, a single node, one blend node per point (K = 1), a node listed twice by a point."""
+import numpy as np
+import pytest
+from scipy import sparse
+
+from solver.deformation import rodrigues
+from solver.kernels import blend, blocks
+from solver.kernels.pairs import pair_metrics
+
+RTOL = 1e-12
+
+SIZES = [  # (points N, nodes M, blend nodes K)
+    (1, 1, 1), (7, 1, 1), (5, 3, 1), (40, 6, 2), (200, 12, 4), (1000, 60, 4), (300, 25, 8)]
+
+
+def _state(seed, n, m, k, zero_weights=False, repeated=False):
+    rng = np.random.default_rng(seed)
+    nodes = rng.normal(size=(m, 3))
+    rotations = rodrigues(rng.normal(size=(m, 3)))
+    translations = rng.normal(size=(m, 3))
+    points = rng.normal(size=(n, 3))
+    point_nodes = rng.integers(0, m, (n, k))
+    weights = rng.random((n, k))
+    if zero_weights:
+        weights[rng.random((n, k)) < 0.3] = 0.0
+        weights[::5] = 0.0                                   # points without any weight
+    if repeated and k > 1:
+        point_nodes[::3, 1] = point_nodes[::3, 0]
+    return rng, rotations, translations, nodes, points, point_nodes, weights
+
+
+def _close(actual, expected):
+    scale = max(1.0, float(np.abs(expected).max(initial=0.0)))
+    np.testing.assert_allclose(actual, expected, rtol=RTOL, atol=RTOL * scale)
+
+
+# -- references --------------------------------------------------------------------------------------------------
+def _deform_reference(rotations, translations, nodes, points, point_nodes, weights):
+    arms = np.einsum("nkij,nkj->nki", rotations[point_nodes], points[:, None, :] - nodes[point_nodes])
+    moved = arms + nodes[point_nodes] + translations[point_nodes]
+    return arms, np.einsum("nk,nki->ni", weights, moved)
+
+
+def _normals_reference(rotations, normals, point_nodes, weights):
+    out = np.einsum("nij,nj->ni", np.einsum("nk,nkij->nij", weights, rotations[point_nodes]), normals)
+    length = np.linalg.norm(out, axis=1, keepdims=True)
+    return np.divide(out, length, out=np.zeros_like(out), where=length > 0)
+
+
+def _metrics_reference(moved, pair_point, targets, normals, alpha, beta):
+    u = len(moved)
+    q, qr, energy = np.zeros((u, 3, 3)), np.zeros((u, 3)), 0.0
+    for p, i in enumerate(pair_point):
+        metric = alpha[p] * np.outer(normals[p], normals[p]) + beta[p] * np.eye(3)
+        diff = moved[i] - targets[p]
+        q[i] += metric
+        qr[i] += metric @ diff
+        energy += diff @ metric @ diff
+    return q, qr, energy
+
+
+def _dense_jacobian(local, point_nodes, m):
+    """B (3U, D M) dense, by loops."""
+    u, k, _, dof = local.shape
+    b = np.zeros((3 * u, dof * m))
+    for i in range(u):
+        for a in range(k):
+            b[3 * i:3 * i + 3, dof * point_nodes[i, a]:dof * point_nodes[i, a] + dof] += local[i, a]
+    return b
+
+
+def _rotation_blocks_reference(arms, weights):
+    skew = np.zeros(arms.shape + (3,))
+    x, y, z = arms[..., 0], arms[..., 1], arms[..., 2]
+    skew[..., 0, 1], skew[..., 0, 2], skew[..., 1, 0] = -z, y, z
+    skew[..., 1, 2], skew[..., 2, 0], skew[..., 2, 1] = -x, -y, x
+    eye = np.broadcast_to(np.eye(3), skew.shape)
+    return weights[..., None, None] * np.concatenate([-skew, eye], axis=-1)
+
+
+# -- blends -------------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("n, m, k", SIZES)
+@pytest.mark.parametrize("zero_weights", [False, True])
+def test_blends_match_the_einsum_reference(n, m, k, zero_weights):
+    rng, rotations, translations, nodes, points, point_nodes, weights = _state(n * m + k, n, m, k, zero_weights)
+    arms, moved = blend.deform(rotations, translations, nodes, points, point_nodes, weights)
+    arms_ref, moved_ref = _deform_reference(rotations, translations, nodes, points, point_nodes, weights)
+    _close(arms, arms_ref)
+    _close(moved, moved_ref)
+    np.testing.assert_array_equal(blend.apply(rotations, translations, nodes, points, point_nodes, weights), moved)
+    normals = rng.normal(size=(n, 3))
+    _close(blend.rotate_normals(rotations, normals, point_nodes, weights),
+           _normals_reference(rotations, normals, point_nodes, weights))
+
+
+def test_blends_take_any_layout_and_index_type():
+    """Read-only, strided and int32 inputs give the results of contiguous float64 / int64 ones."""
+    _, rotations, translations, nodes, points, point_nodes, weights = _state(1, 50, 8, 4)
+    expected = blend.deform(rotations, translations, nodes, points, point_nodes, weights)
+    rotations.flags.writeable = False
+    wide = np.repeat(points, 2, axis=0)[::2]
+    got = blend.deform(rotations, translations, nodes, wide, point_nodes.astype(np.int32), weights)
+    for a, b in zip(got, expected):
+        np.testing.assert_array_equal(a, b)
+    assert blend.rotate_normals(rotations, np.zeros((3, 3)), point_nodes[:3], weights[:3]).tolist() == [[0.0] * 3] * 3
+
+
+# -- pair metrics -------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("u, pairs", [(1, 1), (1, 5), (10, 3), (50, 120), (400, 900)])
+def test_pair_metrics_match_the_reference(u, pairs):
+    rng = np.random.default_rng(u + pairs)
+    moved = rng.normal(size=(u, 3))
+    pair_point = rng.integers(0, u, pairs)
+    targets = rng.normal(size=(pairs, 3))
+    normals = rng.normal(size=(pairs, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    alpha, beta = rng.random(pairs), rng.random(pairs)
+    alpha[::4] = 0.0
+    beta[1::3] = 0.0
+    q, qr, energy = pair_metrics(moved, pair_point, targets, normals, alpha, beta)
+    q_ref, qr_ref, energy_ref = _metrics_reference(moved, pair_point, targets, normals, alpha, beta)
+    _close(q, q_ref)
+    _close(qr, qr_ref)
+    assert energy == pytest.approx(energy_ref, rel=RTOL)
+
+
+# -- Bᵀ Q B and friends ---------------------------------------------------------------------------------------
+def _symmetric_metrics(rng, u):
+    a = rng.normal(size=(u, 3, 3))
+    return a @ a.transpose(0, 2, 1)
+
+
+@pytest.mark.parametrize("n, m, k", SIZES)
+@pytest.mark.parametrize("case", ["plain", "zero_weights", "repeated", "affine"])
+def test_normal_equations_match_the_dense_products(n, m, k, case):
+    rng, rotations, translations, nodes, points, point_nodes, weights = _state(
+        n + 7 * m + k, n, m, k, zero_weights=case == "zero_weights", repeated=case == "repeated")
+    arms, _ = blend.deform(rotations, translations, nodes, points, point_nodes, weights)
+    local = blocks.rotation_blocks(arms, weights)
+    _close(local, _rotation_blocks_reference(arms, weights))
+    if case == "affine":                                     # any dense blocks: D = 12
+        local = rng.normal(size=(n, k, 3, 12)) * weights[:, :, None, None]
+    dof = local.shape[3]
+    q = _symmetric_metrics(rng, n)
+    qr = rng.normal(size=(n, 3))
+    b = _dense_jacobian(local, point_nodes, m)
+    qb = np.zeros((3 * n, 3 * n))
+    for i in range(n):
+        qb[3 * i:3 * i + 3, 3 * i:3 * i + 3] = q[i]
+    expected = b.T @ qb @ b
+
+    hess = blocks.normal_matrix(local, point_nodes, weights, q, m)
+    assert hess.shape == (dof * m, dof * m) and hess.has_canonical_format
+    _close(hess.toarray(), expected)
+    _close(blocks.gradient(local, point_nodes, qr, m), b.T @ qr.ravel())
+    x = rng.normal(size=dof * m)
+    _close(blocks.apply_normal(local, point_nodes, q, x), expected @ x)
+    _close(blocks.normal_diagonal(local, point_nodes, q, m), np.diag(expected))
+    _close(blocks.jacobian_matrix(local, point_nodes, m).toarray(), b)
+
+
+@pytest.mark.parametrize("n, m, k", SIZES)
+def test_node_pattern_is_the_node_pairs_of_the_weighted_blend_nodes(n, m, k):
+    _, *_, point_nodes, weights = _state(3 * n + m, n, m, k, zero_weights=True, repeated=True)
+    indptr, neighbours = blocks.node_pattern(point_nodes, weights, m)
+    expected = set()
+    for nodes_u, w_u in zip(point_nodes, weights):
+        used = nodes_u[w_u != 0]
+        expected.update((int(j), int(l)) for j in used for l in used)
+    got = {(j, int(l)) for j in range(m) for l in neighbours[indptr[j]:indptr[j + 1]]}
+    assert got == expected
+    for j in range(m):
+        row = neighbours[indptr[j]:indptr[j + 1]]
+        assert np.all(np.diff(row) > 0)
+
+
+def test_no_weight_at_all_gives_an_empty_matrix():
+    _, rotations, translations, nodes, points, point_nodes, weights = _state(5, 20, 4, 3)
+    weights[:] = 0.0
+    arms, moved = blend.deform(rotations, translations, nodes, points, point_nodes, weights)
+    np.testing.assert_array_equal(moved, 0.0)
+    hess = blocks.normal_matrix(blocks.rotation_blocks(arms, weights), point_nodes, weights, np.ones((20, 3, 3)), 4)
+    assert hess.nnz == 0 and hess.shape == (24, 24)
+    assert sparse.issparse(hess)
