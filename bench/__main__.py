@@ -75,6 +75,8 @@ def select_cases(args) -> tuple[dict, list[str]]:
         builders.update(realdata.builders(args.data, full=not args.quick))
         skipped += [f"{k}: {v}" for k, v in realdata.SKIPPED.items()]
     if args.cases:
+        if data_dir is not None:  # the variants are run only when named
+            builders.update(realdata.variant_builders(args.data))
         chosen = {n: b for n, b in builders.items() if any(fnmatch.fnmatch(n, pat) for pat in args.cases)}
     elif args.quick:
         chosen = {n: builders[n] for n in QUICK_CASES if n in builders}

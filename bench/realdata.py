@@ -8,6 +8,11 @@ target, which the target no longer contains).
 farthest-point sampling on the ground truth, the same for every method. jumping-noisy cases use the
 landmark files that ship with them (`source_idx target_idx` per line).
 
+Variants (variant_builders, not in the default run: select them with --cases 'variants/*'): the gallop pairs
+with the target as a noisy point cloud with uniform outliers (`points+outliers-PP`: points sampled on the target
+surface, as many as its vertices, Gaussian noise of POINT_NOISE of the diagonal per coordinate, then PP % of the
+final points uniform in the noisy cloud's bounding box).
+
 Left out, each for a stated reason (see SKIPPED): catlion (no dense ground truth; 20 landmarks only),
 the raw Stanford range scans (no ground truth), horse-collapse (its own vertex order; kept short).
 """
@@ -23,6 +28,11 @@ from .case import Case, bbox_diagonal, crop_mesh, farthest_point_indices
 
 LANDMARK_COUNT = 12
 CROP_FRACTION = 0.30
+POINT_NOISE = 0.003
+"""Noise of the point-cloud variants: Gaussian, sigma this fraction of the diagonal per coordinate."""
+OUTLIER_SHARES = (0.0, 0.05, 0.10, 0.20)
+"""Uniform outliers of the point-cloud variants, as shares of the final point count."""
+VARIANT_SEED = 20240601
 
 SKIPPED = {
     "catlion-landmarks": "no dense ground truth (20 landmark pairs only; lion2cat's provenance is unknown)",
@@ -157,6 +167,47 @@ def builders(root: Path, full: bool) -> dict[str, Callable[[], Case]]:
                       notes=("faces of centaur0 used for both (centaur3 has 376 flipped faces)",
                              "TOSCA units (diagonal about 290)")))
     return {name: make for name, (files, make) in specs.items() if all(f.is_file() for f in files)}
+
+
+def points_with_outliers(case: Case, share: float, seed: int = VARIANT_SEED) -> Case:
+    """`case` with its target replaced by a noisy point cloud with uniform outliers: points sampled uniformly on
+    the (full) target surface, as many as its vertices, Gaussian noise of POINT_NOISE x the diagonal per
+    coordinate, then outliers making `share` of the final count, uniform in the noisy cloud's bounding box. The
+    ground truth and the diagonal stay the clean target's."""
+    rng = np.random.default_rng(seed)
+    surface = trimesh.Trimesh(case.gt_vertices, case.gt_faces, process=False)
+    points, _ = trimesh.sample.sample_surface(surface, len(case.gt_vertices), seed=seed)
+    points = np.asarray(points, dtype=np.float64) + rng.normal(scale=POINT_NOISE * case.diagonal,
+                                                                size=(len(points), 3))
+    n_out = int(round(share / (1.0 - share) * len(points)))
+    outliers = rng.uniform(points.min(axis=0), points.max(axis=0), size=(n_out, 3))
+    points = np.vstack([points, outliers])[rng.permutation(len(points) + n_out)]
+    notes = (*case.notes, f"target: {len(case.gt_vertices)} points sampled on the surface, noise sigma "
+             f"{POINT_NOISE:.1%} of the diagonal per coordinate, {n_out} uniform outliers in its bounding box "
+             f"({share:.0%} of the points)")
+    name = case.name.replace("real/", "variants/", 1) + f"/points+outliers-{round(100 * share):02d}"
+    return Case(name=name, group="variants", description=case.description + ", target as noisy points with outliers",
+                source_vertices=case.source_vertices, source_faces=case.source_faces, target_vertices=points,
+                target_faces=None, gt_vertices=case.gt_vertices, gt_faces=case.gt_faces, diagonal=case.diagonal,
+                landmarks=case.landmarks, notes=notes)
+
+
+VARIANT_BASES = ("real/gallop/0001-0004", "real/gallop/0006-0009")
+"""The real pairs variant_builders makes point-cloud variants of."""
+
+
+def variant_builders(root: Path) -> dict[str, Callable[[], Case]]:
+    """Name -> builder of the point-cloud variants (points_with_outliers at every OUTLIER_SHARES) of the
+    VARIANT_BASES pairs whose files exist under `root`; not part of the default run."""
+    base = builders(root, full=True)
+    out: dict[str, Callable[[], Case]] = {}
+    for name in VARIANT_BASES:
+        if name not in base:
+            continue
+        for share in OUTLIER_SHARES:
+            variant = name.replace("real/", "variants/", 1) + f"/points+outliers-{round(100 * share):02d}"
+            out[variant] = lambda make=base[name], share=share: points_with_outliers(make(), share)
+    return out
 
 
 def missing(root: Path) -> list[str]:

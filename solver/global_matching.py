@@ -3,8 +3,6 @@ disagree, solved again guided by them, then polished; the guided result is kept 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -17,7 +15,7 @@ from .progress import GUIDED_END, scaled
 from .result import Progress
 from .source import PreparedSource
 from .spatial import query_workers
-from .target import PreparedTarget, thin
+from .target import PreparedTarget, closest_points_on_triangles, thin, vertex_face_table
 
 DISAGREEMENT_DISTANCE = 0.1
 """A geodesic match this far (fraction of the source diagonal) from the registered position disagrees."""
@@ -35,13 +33,22 @@ RELIABLE_RESIDUAL = 0.01
 (or twice the sample spacing, whichever is larger)."""
 COVERAGE_CAP = 0.1
 """Distances are capped at this in the coverage score, so a few far outliers do not decide it."""
-COVERAGE_SURFACE_SAMPLES = 20000
-"""Points on a mesh source's triangles added to its vertices in the coverage score (uniform per triangle)."""
 COVERAGE_TARGET_POINTS = 20000
 """The coverage score measures from at most this many usable target points (a fixed subset)."""
+NOISE_FLOOR_SCALES = 2.0
+"""The coverage score charges a target point only for its distance beyond this x the noise scale (_noise_scale):
+the distance every fit leaves on a noisy target (or between a point sample and a surface) is no evidence for
+either solve, and counted in full it pulls the ratio of two scores toward 1."""
+EXPLAINED_SCALES = 8.0
+EXPLAINED_SPACINGS = 2.0
+"""A target point farther than this x the noise scale, and than this x the target's sample spacing, from both
+solves' surfaces is explained by neither (an outlier the k-NN test kept, a part the source lacks): it is left out
+of both scores, as it would count the same in each and pull their ratio toward 1."""
 GUIDED_MARGIN = 0.8
-"""The guided solve is kept when its coverage score is below this x the first solve's (the ratio measured 0.3
-on swapped legs, 2 on a cropped target where the guided solve is worse)."""
+"""The guided solve is kept when its coverage score is below this x the first solve's (swapped legs: 0.03-0.1,
+against a noisy point cloud with 0-20 % outliers too; a cropped target, where the guided solve is worse: 2)."""
+FACE_CHUNK = 4096
+"""Target points per batch in the point-to-triangle distances (bounds the temporary arrays)."""
 
 
 def global_pass(src: PreparedSource, tgt: PreparedTarget, graphs: list[DeformationGraph], landmarks,
@@ -51,7 +58,7 @@ def global_pass(src: PreparedSource, tgt: PreparedTarget, graphs: list[Deformati
     Returns the solve kept and a report: anchors, guides (sampled points that found a geodesic match),
     disagreement (the share of the sampled points whose geodesic match lies over DISAGREEMENT_DISTANCE
     from where `first` put them), guided_solve, kept ("first" or "guided"), and, when the guided solve
-    ran, its steps and the two coverage scores (_coverage_score).
+    ran, its steps, the two coverage scores (coverage_scores) and the noise scale they were measured with.
     """
     graph = graphs[-1]
     if progress is not None:
@@ -74,12 +81,11 @@ def global_pass(src: PreparedSource, tgt: PreparedTarget, graphs: list[Deformati
         second = _polish(src, tgt, graphs, landmarks, params, second,
                          scaled(progress, GUIDED_END, 1.0, phase="polish"))
         report["polish_iterations"] = second.iterations - guided_steps
-    surface = _SurfaceSample.of(src.faces)
-    score_first = _coverage_score(surface.points(deformed), tgt)
-    score_second = _coverage_score(surface.points(second.transforms.apply(src.points, graph.point_nodes,
-                                                                          graph.point_weights)), tgt)
+    scores, noise = coverage_scores(tgt, src.faces, [deformed, second.transforms.apply(
+        src.points, graph.point_nodes, graph.point_weights)])
+    score_first, score_second = scores
     report.update(guided_solve=True, guided_iterations=second.iterations, score_first=score_first,
-                  score_guided=score_second)
+                  score_guided=score_second, noise_scale=noise)
     timings = dict(first.timings)
     for key, value in second.timings.items():
         timings["guided_" + key] = value
@@ -123,36 +129,53 @@ def _geodesic_guides(src: PreparedSource, tgt: PreparedTarget, deformed: np.ndar
     return geodesic_matches(src_side, tgt_side, anchor_src, anchor_tgt, queries), len(queries)
 
 
-@dataclass(frozen=True)
-class _SurfaceSample:
-    """COVERAGE_SURFACE_SAMPLES fixed points on a mesh's triangles: face ids (S,) and barycentric weights (S, 3);
-    none for a point cloud."""
+def coverage_scores(tgt: PreparedTarget, faces: np.ndarray | None,
+                    surfaces: list[np.ndarray]) -> tuple[list[float], float]:
+    """How well each deformed source (vertices (N, 3) of `surfaces`, on the source's faces (F, 3) or a point
+    cloud's points when `faces` is None) explains the target, comparably: the mean over the usable target points
+    (COVERAGE_TARGET_POINTS of them at most) of the distance to the surface beyond the noise floor,
+    max(0, d - NOISE_FLOOR_SCALES x the noise scale), capped at COVERAGE_CAP; the points no surface explains
+    (farther than EXPLAINED_SCALES noise scales and EXPLAINED_SPACINGS sample spacings from all of them) left out.
+    A part left on the wrong target part leaves target points unexplained and raises the score; the noise, the
+    outliers and what the source lacks count for no solve. Returns the scores and the noise scale.
 
-    faces: np.ndarray | None
-    face: np.ndarray | None = None
-    bary: np.ndarray | None = None
-
-    @classmethod
-    def of(cls, faces: np.ndarray | None) -> _SurfaceSample:
-        if faces is None or not len(faces):
-            return cls(None)
-        rng = np.random.default_rng(0)
-        return cls(faces, rng.integers(0, len(faces), COVERAGE_SURFACE_SAMPLES),
-                   rng.dirichlet(np.ones(3), COVERAGE_SURFACE_SAMPLES))
-
-    def points(self, vertices: np.ndarray) -> np.ndarray:
-        """The vertices (N, 3) followed by the sample points on the triangles they span."""
-        if self.faces is None:
-            return vertices
-        return np.concatenate([vertices, np.einsum("sk,skd->sd", self.bary, vertices[self.faces[self.face]])])
-
-
-def _coverage_score(surface: np.ndarray, tgt: PreparedTarget) -> float:
-    """Mean distance (capped at COVERAGE_CAP) from the usable target points to the deformed source surface
-    (points (P, 3): its vertices plus, for a mesh, fixed points on its triangles — _SurfaceSample — so a coarse
-    source is not charged for its vertex spacing): a part left on the wrong target part leaves target points
-    unexplained and raises it. The other direction is not counted: on a partial target the source has parts
-    with no counterpart."""
+    The other direction (source to target) is not counted: on a partial target the source has parts with no
+    counterpart."""
     usable = tgt.usable_index[thin(len(tgt.usable_index), COVERAGE_TARGET_POINTS)]
-    backward, _ = cKDTree(surface).query(tgt.points[usable], k=1, workers=query_workers(len(usable)))
-    return float(np.minimum(backward, COVERAGE_CAP).mean())
+    points = tgt.points[usable]
+    distances = np.stack([surface_distances(points, vertices, faces) for vertices in surfaces])
+    nearest = distances.min(axis=0)
+    noise = _noise_scale(nearest)
+    explained = nearest <= max(EXPLAINED_SCALES * noise, EXPLAINED_SPACINGS * tgt.spacing)
+    if not explained.any():
+        return [0.0] * len(surfaces), noise
+    charged = np.clip(distances[:, explained] - NOISE_FLOOR_SCALES * noise, 0.0, COVERAGE_CAP)
+    return [float(x) for x in charged.mean(axis=1)], noise
+
+
+def _noise_scale(distances: np.ndarray) -> float:
+    """The scale σ of the target's noise (and of the gap between its samples and a surface) seen in the distances
+    (P,) of its points to the surface that explains each best: their median is 0.674 σ for Gaussian noise across
+    the surface (the median of a half-normal), and a wrong part, an outlier or a missing part moves the median
+    little as long as most points are fitted."""
+    return float(np.median(distances)) / 0.6745 if len(distances) else 0.0
+
+
+def surface_distances(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray | None) -> np.ndarray:
+    """(P,) distance from points (P, 3) to the surface of vertices (N, 3) on faces (F, 3): to the closest point on
+    the triangles around the vertex nearest each point (the nearest vertex itself when it is in no face); to the
+    nearest vertex when `faces` is None (a point cloud)."""
+    distance, nearest = cKDTree(vertices).query(points, k=1, workers=query_workers(len(points)))
+    if faces is None or not len(faces):
+        return distance
+    table = vertex_face_table(len(vertices), faces)
+    for start in range(0, len(points), FACE_CHUNK):
+        rows = slice(start, start + FACE_CHUNK)
+        around = table[nearest[rows]]                                  # (C, D), -1 padded
+        valid = around >= 0
+        corners = faces[np.where(valid, around, 0)]                    # (C, D, 3)
+        query = points[rows][:, None, :]
+        closest, _ = closest_points_on_triangles(query, *(vertices[corners[..., k]] for k in range(3)))
+        gap = np.where(valid, np.linalg.norm(closest - query, axis=2), np.inf).min(axis=1)
+        distance[rows] = np.minimum(distance[rows], gap)
+    return distance

@@ -66,7 +66,8 @@ class RegistrationResult:
     num_nodes      : deformation-graph size
     node_positions : (M, 3) deformed node positions
     global_matching: the geodesic check's report (empty when off): anchors, guides, disagreement,
-                     guided_solve, kept ("first" or "guided"), and the two coverage scores when it ran
+                     guided_solve, kept ("first" or "guided"), and the two coverage scores and the noise scale they
+                     were measured with when it ran
     """
 
     vertices: np.ndarray

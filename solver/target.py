@@ -15,7 +15,17 @@ from .normals import mesh_boundary_vertices, mesh_vertex_normals, point_cloud_no
 from .spatial import query_workers
 
 OUTLIER_KNN_RATIO = 3.0
-"""A point-cloud target point is an outlier when its mean k-NN distance exceeds this x the median."""
+"""A point-cloud target point is an outlier when its mean k-NN distance exceeds this x the median (at most; see
+OUTLIER_KNN_SPREAD)."""
+OUTLIER_KNN_SPREAD = 4.0
+"""... or, when its neighbourhood is less planar than the typical point's (knn_inliers), exceeds the median by more
+than this many robust standard deviations of the log k-NN distances (1.4826 x their median absolute deviation).
+On an evenly sampled surface the distances vary little (99th percentile 1.4-1.7x the median), so uniform outliers
+dense enough to pass the 3x test alone (with a fifth of the points uniform in the bounding box, a third of them
+did) stand out; the planarity condition keeps the points of a sparser part of the surface, which lie as far apart
+but on a plane."""
+VARIATION_SAMPLE = 2000
+"""Points whose neighbourhood planarity sets the typical value (a fixed subset)."""
 
 
 @dataclass
@@ -74,7 +84,7 @@ def prepare_target(surface: Surface, normal_neighbors: int, max_points: int) -> 
     tree_all = cKDTree(pts)
     normals, boundary, knn_dist = point_cloud_normals(pts, normal_neighbors, tree=tree_all)
     median = float(np.median(knn_dist))
-    usable = np.flatnonzero(knn_inliers(knn_dist))
+    usable = np.flatnonzero(knn_inliers(knn_dist, pts, tree_all, normal_neighbors))
     tree = tree_all if len(usable) == len(pts) else cKDTree(pts[usable])
     return PreparedTarget(points=pts, normals=normals, boundary=boundary, usable_index=usable,
                           tree=tree, spacing=median)
@@ -84,11 +94,37 @@ MIN_INLIERS = 4
 """When fewer points pass the outlier test, it keeps them all."""
 
 
-def knn_inliers(knn_dist: np.ndarray) -> np.ndarray:
-    """(N,) bool: not an outlier, by the mean distance to its k nearest neighbours (N,) against the median (all,
-    when fewer than MIN_INLIERS pass)."""
-    keep = knn_dist <= OUTLIER_KNN_RATIO * float(np.median(knn_dist))
+def knn_inliers(knn_dist: np.ndarray, points: np.ndarray | None = None, tree: cKDTree | None = None,
+                k: int = 12) -> np.ndarray:
+    """(N,) bool: not an outlier, by the mean distance to its k nearest neighbours (N,) against the median: at most
+    OUTLIER_KNN_RATIO x; and, given the points (N, 3) (and their KD-tree), not both over OUTLIER_KNN_SPREAD robust
+    standard deviations above it in log scale and less planar (surface_variation) than the median of
+    VARIATION_SAMPLE points. All, when fewer than MIN_INLIERS pass."""
+    median = float(np.median(knn_dist))
+    if median <= 0:
+        return np.ones(len(knn_dist), dtype=bool)
+    log = np.log(np.maximum(knn_dist, 1e-300) / median)
+    keep = log <= np.log(OUTLIER_KNN_RATIO)
+    if points is not None:
+        spread = 1.4826 * float(np.median(np.abs(log)))
+        doubt = np.flatnonzero(keep & (log > OUTLIER_KNN_SPREAD * spread))
+        if len(doubt):
+            tree = tree if tree is not None else cKDTree(points)
+            typical = float(np.median(surface_variation(points, tree, thin(len(points), VARIATION_SAMPLE), k)))
+            keep[doubt] = surface_variation(points, tree, doubt, k) <= typical
     return keep if keep.sum() >= MIN_INLIERS else np.ones(len(knn_dist), dtype=bool)
+
+
+def surface_variation(points: np.ndarray, tree: cKDTree, index: np.ndarray, k: int) -> np.ndarray:
+    """(len(index),) λ0 / (λ0 + λ1 + λ2) of the covariance of each indexed point's k + 1 nearest points: 0 on a
+    plane, 1/3 for an isotropic blob (the smallest eigenvalue's share)."""
+    k = int(min(k, len(points) - 1))
+    _, idx = tree.query(points[index], k=k + 1, workers=query_workers(len(index)))
+    nbr = points[idx]
+    centered = nbr - nbr.mean(axis=1, keepdims=True)
+    eig = np.linalg.eigvalsh(np.einsum("nki,nkj->nij", centered, centered))
+    total = eig.sum(axis=1)
+    return np.divide(eig[:, 0], total, out=np.zeros(len(index)), where=total > 0)
 
 
 def point_cloud_inliers(surface: Surface, k: int) -> np.ndarray:
@@ -97,8 +133,9 @@ def point_cloud_inliers(surface: Surface, k: int) -> np.ndarray:
     pts = surface.vertices
     if surface.is_mesh or len(pts) <= k:
         return np.ones(len(pts), dtype=bool)
-    dist, _ = cKDTree(pts).query(pts, k=k + 1, workers=query_workers(len(pts)))
-    return knn_inliers(dist[:, 1:].mean(axis=1))
+    tree = cKDTree(pts)
+    dist, _ = tree.query(pts, k=k + 1, workers=query_workers(len(pts)))
+    return knn_inliers(dist[:, 1:].mean(axis=1), pts, tree, k)
 
 
 def thin(n: int, limit: int) -> np.ndarray:

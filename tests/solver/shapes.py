@@ -121,3 +121,73 @@ def elbow(v: np.ndarray, angle: float = 1.05, blend: float = 0.15) -> np.ndarray
     a = angle * t * t * (3 - 2 * t)
     c, s = np.cos(a), np.sin(a)
     return np.stack([c * v[:, 0] - s * v[:, 2], v[:, 1], s * v[:, 0] + c * v[:, 2]], axis=1)
+
+
+def _tube(centres: np.ndarray, radii: np.ndarray, sections: int) -> trimesh.Trimesh:
+    """A closed tube around the polyline `centres` (R, 3), ring i of radius radii (R,) (or (R, 2): an ellipse's two
+    semi-axes), `sections` vertices per ring, each end closed by a fan around one vertex. Frames by parallel transport
+    along the polyline (smooth paths only)."""
+    tangent = np.gradient(centres, axis=0)
+    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+    normal = np.cross(tangent[0], [0.0, 0.0, 1.0] if abs(tangent[0, 2]) < 0.9 else [1.0, 0.0, 0.0])
+    frames = []
+    for t in tangent:
+        normal = normal - (normal @ t) * t
+        normal /= np.linalg.norm(normal)
+        frames.append((normal, np.cross(t, normal)))
+    u = np.array([f[0] for f in frames])
+    w = np.array([f[1] for f in frames])
+    radii = np.asarray(radii, dtype=np.float64).reshape(len(centres), -1)
+    angle = 2 * np.pi * np.arange(sections) / sections
+    ring = (centres[:, None, :] + radii[:, :1, None] * np.cos(angle)[None, :, None] * u[:, None, :]
+            + radii[:, -1:, None] * np.sin(angle)[None, :, None] * w[:, None, :])
+    rings, k = len(centres), sections
+    vertices = np.concatenate([ring.reshape(-1, 3), centres[[0, -1]]])
+    i = np.arange(rings - 1)[:, None] * k
+    j = np.arange(k)[None, :]
+    a, b, c, d = i + j, i + (j + 1) % k, i + k + (j + 1) % k, i + k + j
+    faces = [np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)]
+    first, last = rings * k, rings * k + 1
+    faces.append(np.stack([np.full(k, first), (np.arange(k) + 1) % k, np.arange(k)], 1))
+    end = (rings - 1) * k
+    faces.append(np.stack([np.full(k, last), end + np.arange(k), end + (np.arange(k) + 1) % k], 1))
+    mesh = trimesh.Trimesh(vertices, np.concatenate(faces), process=False)
+    if mesh.volume < 0:
+        mesh.invert()
+    return mesh
+
+
+def striding_body(swing: float = 0.0, step: float = 0.03) -> trimesh.Trimesh:
+    """One closed tube: leg A (x = -0.15, z = +0.35, 1.0 long, hanging down -y) up into a thick, lumpy body that
+    runs to leg B (x = +0.15, z = -0.35), down leg B; both legs lumpy too, so no part is symmetric. Leg A swings
+    about its hip by +swing and leg B by -swing radians about x (blended by a smoothstep over 0.15 of the path on
+    either side of each hip, as a rig bends); at 0.7 each foot ends beside where the other was, the case where
+    closest points put each leg on the other. The same vertices for every swing (the truth is the identity)."""
+    hip_a, hip_b = np.array([-0.15, 0.0, 0.35]), np.array([0.15, 0.0, -0.35])
+    leg = np.linspace(0.0, 1.0, 201)[:, None] * np.array([0.0, 1.0, 0.0])
+    body = hip_a + np.linspace(0.0, 1.0, 161)[:, None] * (hip_b - hip_a) + np.array([0.0, 0.12, 0.0]) * np.sin(
+        np.linspace(0.0, np.pi, 161))[:, None]
+    path = np.concatenate([hip_a - leg[::-1], body[1:-1], hip_b - leg])
+    kernel = np.exp(-0.5 * (np.arange(-40, 41) / 12.0) ** 2)
+    kernel /= kernel.sum()
+    padded = np.concatenate([np.repeat(path[:1], 40, 0), path, np.repeat(path[-1:], 40, 0)])
+    smooth = np.stack([np.convolve(padded[:, d], kernel, mode="valid") for d in range(3)], axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(smooth, axis=0), axis=1))])
+    s = np.linspace(0.0, arc[-1], int(round(arc[-1] / step)) + 1)
+    centres = np.stack([np.interp(s, arc, smooth[:, d]) for d in range(3)], axis=1)
+    hip_arc = [arc[200], arc[len(path) - 201]]
+    body_part = np.clip(np.minimum(s - hip_arc[0], hip_arc[1] - s) / 0.15, 0.0, 1.0)
+    lumps = 1 + 0.18 * np.sin(9.0 * s + 0.7) * np.cos(4.3 * s)
+    radii = np.stack([(0.07 + 0.11 * body_part) * lumps, (0.06 + 0.09 * body_part) * (2 - lumps)], axis=1)
+    mesh = _tube(centres, radii, 20)
+    ring_of = np.concatenate([np.repeat(np.arange(len(centres)), 20), [0, len(centres) - 1]])
+    v = mesh.vertices.copy()
+    for hip, hip_s, sign, side in [(hip_a, hip_arc[0], 1.0, s < hip_arc[0] + 0.15),
+                                   (hip_b, hip_arc[1], -1.0, s > hip_arc[1] - 0.15)]:
+        t = np.clip((hip_s + 0.15 - s) / 0.3 if sign > 0 else (s - hip_s + 0.15) / 0.3, 0.0, 1.0)
+        angle = sign * swing * (t * t * (3 - 2 * t))[ring_of] * side[ring_of]
+        c, sn = np.cos(angle), np.sin(angle)
+        rel = v - hip
+        v = np.where(side[ring_of][:, None], hip + np.stack(
+            [rel[:, 0], c * rel[:, 1] - sn * rel[:, 2], sn * rel[:, 1] + c * rel[:, 2]], axis=1), v)
+    return trimesh.Trimesh(v, mesh.faces, process=False)

@@ -91,12 +91,19 @@ def outliers(source):
     return truth, target, error_percent(solver.register(source, target).vertices, truth).mean()
 
 
+def test_least_squares_with_30_percent_outliers(outliers):
+    """The target's outlier test removes most of the uniform outliers itself (the spread and planarity test,
+    solver.target.knn_inliers): measured 0.72 % mean (1.09 with the 3x median test alone)."""
+    assert outliers[2] < 0.85
+
+
 @pytest.mark.parametrize("kernel", ["welsch", "geman_mcclure"])
-def test_robust_kernels_beat_least_squares_with_30_percent_outliers(source, outliers, kernel):
-    """Measured: none 0.99 %, welsch 0.80 %, geman_mcclure 0.72 % mean."""
+def test_robust_kernels_with_30_percent_outliers(source, outliers, kernel):
+    """Measured: none 0.72 %, welsch 0.76 %, geman_mcclure 0.71 % mean (with the 3x median outlier test alone, which
+    kept a third of these outliers: 1.09, 0.84, 0.71; the kernels then did what the outlier test does now)."""
     truth, target, plain = outliers
     err = error_percent(solver.register(source, target, params={"robust_kernel": kernel}).vertices, truth)
-    assert err.mean() < 0.9 * plain and err.mean() < 0.9, f"{kernel} {err.mean():.3f}% vs none {plain:.3f}%"
+    assert err.mean() < 1.15 * plain and err.mean() < 0.9, f"{kernel} {err.mean():.3f}% vs none {plain:.3f}%"
     assert np.percentile(err, 95) < 2.2
 
 
