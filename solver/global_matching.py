@@ -47,6 +47,12 @@ of both scores, as it would count the same in each and pull their ratio toward 1
 GUIDED_MARGIN = 0.8
 """The guided solve is kept when its coverage score is below this x the first solve's (swapped legs: 0.03-0.1,
 against a noisy point cloud with 0-20 % outliers too; a cropped target, where the guided solve is worse: 2)."""
+TIE_MARGIN = 1.1
+"""... or when it covers the target about as well (its score below this x the first's) and agrees with the geodesic
+matches where the first did not (at most half as many of them over DISAGREEMENT_DISTANCE away): the coverage
+cannot tell two legs that both cover the target's legs apart from the same legs with their places swapped (gallop
+6-9 as noisy points with 20 % outliers: a foot on the other foot's place, 1.79 % mean error, scored as the guided
+0.78 %), the geodesic matches can."""
 FACE_CHUNK = 4096
 """Target points per batch in the point-to-triangle distances (bounds the temporary arrays)."""
 
@@ -58,7 +64,9 @@ def global_pass(src: PreparedSource, tgt: PreparedTarget, graphs: list[Deformati
     Returns the solve kept and a report: anchors, guides (sampled points that found a geodesic match),
     disagreement (the share of the sampled points whose geodesic match lies over DISAGREEMENT_DISTANCE
     from where `first` put them), guided_solve, kept ("first" or "guided"), and, when the guided solve
-    ran, its steps, the two coverage scores (coverage_scores) and the noise scale they were measured with.
+    ran, its steps, the two coverage scores (coverage_scores) and the noise scale they were measured with, and the
+    guided result's own disagreement with the same matches. The guided solve is kept when it covers the target
+    clearly better (GUIDED_MARGIN), or about as well while agreeing with the geodesic matches (TIE_MARGIN).
     """
     graph = graphs[-1]
     if progress is not None:
@@ -89,7 +97,13 @@ def global_pass(src: PreparedSource, tgt: PreparedTarget, graphs: list[Deformati
     timings = dict(first.timings)
     for key, value in second.timings.items():
         timings["guided_" + key] = value
-    kept = second if score_second < GUIDED_MARGIN * score_first else first
+    guided_points = second.transforms.apply(src.points[guides.source_index], graph.point_nodes[guides.source_index],
+                                            graph.point_weights[guides.source_index])
+    guided_off = int(np.sum(np.linalg.norm(guided_points - guides.points, axis=1) > DISAGREEMENT_DISTANCE))
+    report["guided_disagreement"] = guided_off / samples
+    clearly = score_second < GUIDED_MARGIN * score_first
+    alike = score_second < TIE_MARGIN * score_first and 2 * guided_off <= off
+    kept = second if clearly or alike else first
     report["kept"] = "guided" if kept is second else "first"
     return Solve(kept.transforms, kept.history, kept.iterations, kept.converged, timings, kept.color), report
 
