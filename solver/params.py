@@ -51,7 +51,8 @@ REGISTRATION_SECTIONS = (
              "reject_boundary", "reject_many_to_one", "max_data_points", "max_target_points")),
     Section("robust", "Robust data term", ("robust_kernel", "robust_scale_start", "robust_scale_end")),
     Section("model", "Deformation model",
-            ("regularizer", "elastic_rigidity_start", "elastic_rigidity", "arap_robust_strain")),
+            ("regularizer", "elastic_rigidity_start", "elastic_rigidity", "arap_robust_strain", "stretch_refinement",
+             "stretch_stages", "stretch_rigidity")),
     Section("schedule", "Stiffness schedule and landmarks",
             ("stiffness_start", "stiffness_end", "stiffness_stages", "landmark_weight", "landmark_decay")),
     Section("color", "Colors (photometric term)",
@@ -171,6 +172,23 @@ class RegistrationParams(BaseModel):
                     "more than this count less, so the deformation concentrates at joints instead of spreading "
                     "over (and sliding along) whole limbs. None: plain least squares (better on a strong uneven "
                     "stretch, like the elastic cow's frames 2 to 8; regularizer='elastic' is better still there).")
+    stretch_refinement: bool = Field(
+        True,
+        description="For regularizer='arap': after the solve (and global matching), run its softest stretch_stages "
+                    "stiffness stages again with the elastic model (affine nodes) from its result, and keep that "
+                    "refinement when it explains the target clearly better (the global matching's coverage score, "
+                    "beyond the target's noise, below 0.8x the ARAP result's): a shape that stretches is fitted "
+                    "without choosing the model beforehand, a pose ARAP fits stays ARAP's. The refinement costs "
+                    "about a third to a half of the solve's time, also when it is not kept; false turns it off. "
+                    "result.stretch reports what was decided.")
+    stretch_stages: int = Field(
+        4, ge=1, le=50,
+        description="Stiffness stages of the stretch refinement: the last this many of the finest graph's schedule "
+                    "(1 to 50; at most stiffness_stages; a per-vertex refinement level runs its one stage).")
+    stretch_rigidity: float = Field(
+        0.03, gt=0.0, le=1e4,
+        description="The elastic rigidity (as elastic_rigidity) of the stretch refinement: stretch costs about this "
+                    "fraction of what ARAP charges (1 charges it the same, smaller lets the shape stretch more).")
 
     # --- stiffness schedule and landmarks --------------------------------------
     stiffness_start: float = Field(

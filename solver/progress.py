@@ -15,6 +15,9 @@ LOCAL_END = 0.7
 """With global matching, the first (local) solve's pass maps onto [0, LOCAL_END] of the whole."""
 GLOBAL_END = 0.99
 """... and the global pass onto [LOCAL_END, GLOBAL_END]."""
+STRETCH_START = 0.8
+"""With the stretch refinement (RegistrationParams.stretch_refinement), the passes before it map onto
+[0, STRETCH_START] of the whole and the refinement onto [STRETCH_START, GLOBAL_END]."""
 GUIDED_END = 0.85
 """Within the global pass, the guided solve maps onto [0, GUIDED_END] when a polish follows it."""
 

@@ -13,9 +13,10 @@ from .matching import final_matches
 from .params import RegistrationParams, coerce_params
 from .pipeline import graph_levels, solve_levels
 from .prealign import rigid_icp
-from .progress import RIGID_DONE, pair_passes, report
+from .progress import GLOBAL_END, RIGID_DONE, STRETCH_START, pair_passes, report, scaled
 from .result import Progress, RegistrationResult
 from .source import check_landmarks, orient_target_like_source, prepare_source, solver_frame
+from .stretch import stretch_pass
 from .target import prepare_target
 from .timings import Timings
 
@@ -38,7 +39,9 @@ def register(source, target, params: RegistrationParams | dict | None = None,
         tgt = prepare_target(frame.surface(tgt_surface), params.normal_neighbors, params.max_target_points)
         src = prepare_source(frame.surface(src_surface), params.normal_neighbors)
         landmarks_n = (lm_index, frame.to(lm_points)) if lm_points is not None else None
-    local_progress, global_progress = pair_passes(progress, params.global_matching)
+    stretching = params.stretch_refinement and params.regularizer == "arap"
+    local_progress, global_progress = pair_passes(scaled(progress, 0.0, STRETCH_START) if stretching else progress,
+                                                  params.global_matching)
     with timings.stage("rigid"):
         rot, trans = np.eye(3), np.zeros(3)
         if params.rigid_prealign and params.rigid_iterations > 0:
@@ -58,6 +61,12 @@ def register(source, target, params: RegistrationParams | dict | None = None,
         with timings.stage("global"):
             solve, global_report = global_pass(src, tgt, graphs, landmarks_n, params, solve, global_progress)
             timings.update(solve.timings)  # adds the guided solve's phases as guided_*
+    stretch_report: dict = {}
+    if stretching:
+        with timings.stage("stretch"):
+            solve, stretch_report = stretch_pass(src, tgt, graphs, landmarks_n, params, solve,
+                                                 scaled(progress, STRETCH_START, GLOBAL_END))
+            timings.update(solve.timings)  # adds the refinement's phases as stretch_*
     with timings.stage("finalize"):
         deformed, final = final_matches(src, tgt, graphs[-1], solve.transforms, params)
     report(progress, Progress("finalize", params.stiffness_stages - 1, params.stiffness_stages, solve.iterations,
@@ -67,4 +76,4 @@ def register(source, target, params: RegistrationParams | dict | None = None,
         energy_history=solve.history, iterations=solve.iterations, converged=solve.converged, timings=dict(timings),
         rigid_transform=frame.rigid_back(rot, trans), num_nodes=graphs[-1].num_nodes,
         node_positions=frame.back(solve.transforms.nodes + solve.transforms.translations),
-        global_matching=global_report, color=solve.color or {"used": False})
+        global_matching=global_report, color=solve.color or {"used": False}, stretch=stretch_report)

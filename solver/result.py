@@ -22,9 +22,10 @@ class Progress:
     level       : 0-based graph level of a "deform" step (coarse to fine)
     num_levels  : graph levels of the solve
     phase       : the solve a "deform" step belongs to: "" the first one, "guided" (global matching's guided
-                  solve), "polish" (its polish)
+                  solve), "polish" (its polish), "stretch" (the stretch refinement)
     stage_name  : all of it in words, counted from 1: "rigid", "level 1/2, stiffness stage 3/5",
                   "global check", "guided solve, level 2/2, stiffness stage 1/5", "polish, stiffness stage 1/2",
+                  "stretch refinement, stiffness stage 1/4",
                   "finalize" (a single level is not named)
     """
 
@@ -44,8 +45,9 @@ class Progress:
             return "global check"
         if self.stage != "deform":
             return self.stage
-        parts = [{"guided": "guided solve", "polish": "polish"}.get(self.phase, self.phase)]
-        if self.num_levels > 1 and self.phase != "polish":
+        parts = [{"guided": "guided solve", "polish": "polish", "stretch": "stretch refinement"}.get(self.phase,
+                                                                                                    self.phase)]
+        if self.num_levels > 1 and self.phase not in ("polish", "stretch"):
             parts.append(f"level {self.level + 1}/{self.num_levels}")
         parts.append(f"stiffness stage {self.stage_index + 1}/{self.num_stages}")
         return ", ".join(p for p in parts if p)
@@ -70,6 +72,9 @@ class RegistrationResult:
                      were measured with when it ran
     color          : the photometric term's report: used (bool); when used, pairs (kept in its last step),
                      gain and offset (per channel, last stage) applied to the source's colors
+    stretch        : the stretch refinement's report (empty when off; solver.stretch.stretch_pass): kept ("arap"
+                     or "elastic"), its steps, the two coverage scores and their noise scale, the graph's edge
+                     strain in both results
     """
 
     vertices: np.ndarray
@@ -84,6 +89,7 @@ class RegistrationResult:
     node_positions: np.ndarray = field(repr=False, default_factory=lambda: np.zeros((0, 3)))
     global_matching: dict = field(default_factory=dict)
     color: dict = field(default_factory=lambda: {"used": False})
+    stretch: dict = field(default_factory=dict)
 
     def metrics(self) -> dict:
         """A JSON-ready summary: residuals in absolute units and the solve's statistics."""
@@ -102,4 +108,5 @@ class RegistrationResult:
             "timings": {k: float(v) for k, v in self.timings.items()},
             "global_matching": dict(self.global_matching),
             "color": dict(self.color),
+            "stretch": dict(self.stretch),
         }

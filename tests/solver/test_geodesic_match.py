@@ -115,8 +115,9 @@ def test_local_matching_alone_puts_each_leg_on_the_other(swung_legs):
 
 
 def test_global_matching_puts_the_legs_back(swung_legs):
+    """(The stretch refinement off: this compares the guided solve with and without its polish.)"""
     rest, swung, foot_errors = swung_legs
-    result = solver.register(rest, swung)
+    result = solver.register(rest, swung, {"stretch_refinement": False})
     report = result.global_matching
     assert report["guided_solve"] and report["kept"] == "guided", report
     assert report["score_guided"] < 0.8 * report["score_first"]
@@ -127,7 +128,7 @@ def test_global_matching_puts_the_legs_back(swung_legs):
     assert json.loads(json.dumps(result.metrics()))["global_matching"] == report
     # the polish (the softest stages again without the guides) ran and did not lose: measured 2.863 -> 2.828 %
     assert report["polish_iterations"] > 0
-    unpolished = solver.register(rest, swung, {"guided_polish_stages": 0})
+    unpolished = solver.register(rest, swung, {"guided_polish_stages": 0, "stretch_refinement": False})
     assert "polish_iterations" not in unpolished.global_matching
     assert (error_percent(result.vertices, swung.vertices).mean()
             <= error_percent(unpolished.vertices, swung.vertices).mean() + 0.005)

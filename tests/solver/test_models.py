@@ -30,7 +30,8 @@ def small():
 def warp(source):
     truth = smooth_warp(source.vertices, amplitude=0.02)
     target = trimesh.Trimesh(truth, source.faces, process=False)
-    return truth, target, error_percent(solver.register(source, target).vertices, truth).mean()
+    arap = solver.register(source, target, {"stretch_refinement": False})  # ARAP alone (tests/solver/test_stretch.py)
+    return truth, target, error_percent(arap.vertices, truth).mean()
 
 
 @pytest.mark.parametrize("regularizer, bound", [("elastic", 0.15), ("tps", 0.3)])
@@ -57,8 +58,10 @@ def test_robust_arap_bends_at_the_joint(source, kind, bound):
     target = trimesh.Trimesh(truth, source.faces, process=False)
     if kind == "points":
         target = resample(target, 3 * len(truth), seed=5)
-    plain = error_percent(solver.register(source, target, {"arap_robust_strain": None}).vertices, truth).mean()
-    robust = error_percent(solver.register(source, target).vertices, truth).mean()   # the default: 0.3
+    alone = {"stretch_refinement": False}  # ARAP's two forms themselves (the refinement: tests/solver/test_stretch.py)
+    plain = error_percent(solver.register(source, target, {**alone, "arap_robust_strain": None}).vertices,
+                          truth).mean()
+    robust = error_percent(solver.register(source, target, alone).vertices, truth).mean()   # the default: 0.3
     assert robust < bound and robust < 0.7 * plain, f"robust {robust:.3f} %, plain {plain:.3f} %"
 
 

@@ -1,0 +1,81 @@
+"""The stretch pass: after an ARAP solve, the softest stages again with the elastic model (affine nodes), from its
+result; kept when it explains the target clearly better.
+
+ARAP (robust ARAP more so) charges stretch like bending, so where the shape itself stretches (an elastic cow, skin
+over a growing neck, two people of different build) it leaves parts of the target uncovered or slides the surface
+to cover them. Whether the shape stretches is not known beforehand, and a stretchy model from the start lets limbs
+stretch onto the wrong part on large poses. So the pass starts from the ARAP result, which has the pose, lets the
+stiffness stages from stretch_stages before the end run again with affine nodes at a moderate rigidity
+(stretch_rigidity: stretch costs that fraction of what ARAP charges), and compares the two results by the coverage
+score of the global matching step (solver.global_matching.coverage_scores: the target's distance to each surface
+beyond its noise floor, what neither explains left out). Extra freedom that only slides an articulated shape along
+itself covers no more of the target (measured: its score rises, 1.1-3.6x, on the gallop, horse and centaur pairs);
+a real stretch leaves target parts that only the elastic result reaches (0.4-0.7x on the elastic cow's pairs).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .affine import AffineNodeTransforms
+from .global_matching import coverage_scores
+from .graph import DeformationGraph
+from .params import RegistrationParams
+from .pipeline import Solve, deform_level, level_schedule
+from .progress import scaled
+from .source import PreparedSource
+from .target import PreparedTarget
+
+STRETCH_MARGIN = 0.8
+"""The elastic refinement is kept when its coverage score is below this x the ARAP result's (the global matching's
+GUIDED_MARGIN). Measured over the benchmark's pairs: better where it scored 0.1-0.75 (the cow pairs, the crane, the
+partial target, FAUST's two people, the smoothly warped synthetic shapes); worse where it scored 0.85 and above (a
+noisy point cloud's sampling fitted, a limb slid along itself)."""
+
+
+def stretch_pass(src: PreparedSource, tgt: PreparedTarget, graphs: list[DeformationGraph], landmarks,
+                 params: RegistrationParams, arap: Solve, progress) -> tuple[Solve, dict]:
+    """Refine the ARAP solve `arap` with the elastic model over its last params.stretch_stages stages (on the finest
+    graph); keep whichever covers the target better by STRETCH_MARGIN.
+
+    Returns the solve kept and a report: kept ("arap" or "elastic"), iterations (the refinement's steps), the two
+    coverage scores (score_arap, score_elastic) and their noise scale, and the graph's edge strain (the 90th
+    percentile of |log(deformed length / rest length)| over its edges) of both results (strain_arap,
+    strain_elastic)."""
+    level = len(graphs) - 1
+    graph = graphs[level]
+    schedule = level_schedule(params, level, len(graphs))
+    stages = min(params.stretch_stages, len(schedule))
+    skipped = len(schedule) - stages
+    elastic = params.model_copy(update={
+        "regularizer": "elastic", "elastic_rigidity_start": params.stretch_rigidity,
+        "elastic_rigidity": params.stretch_rigidity,
+        # the landmarks' weight as it would be at the first stage refined
+        "landmark_weight": params.landmark_weight * (0.5**skipped if params.landmark_decay else 1.0)})
+    refined = deform_level(src, tgt, graph, AffineNodeTransforms.from_rigid(arap.transforms), landmarks, elastic,
+                           scaled(progress, 0.0, 1.0, phase="stretch"), level, len(graphs), schedule[skipped:])
+    surfaces = [t.apply(src.points, graph.point_nodes, graph.point_weights) for t in (arap.transforms,
+                                                                                      refined.transforms)]
+    (score_arap, score_elastic), noise = coverage_scores(tgt, src.faces, surfaces)
+    keep = score_elastic < STRETCH_MARGIN * score_arap
+    report = {"kept": "elastic" if keep else "arap", "iterations": refined.iterations, "score_arap": score_arap,
+              "score_elastic": score_elastic, "noise_scale": noise,
+              "strain_arap": edge_strain(graph, arap.transforms), "strain_elastic": edge_strain(graph,
+                                                                                               refined.transforms)}
+    if keep:
+        return arap.then(refined, prefix="stretch_"), report
+    timings = {**arap.timings, **{"stretch_" + key: value for key, value in refined.timings.items()}}
+    return Solve(arap.transforms, arap.history, arap.iterations, arap.converged, timings), report
+
+
+def edge_strain(graph: DeformationGraph, transforms) -> float:
+    """The 90th percentile over the graph's edges of |log(l' / l)|, l and l' an edge's length between the rest and
+    the deformed node positions (0 for an isometry of the nodes; 0.1 when a tenth of the edges change by over
+    10 %)."""
+    j, k = graph.edges[:, 0], graph.edges[:, 1]
+    rest = np.linalg.norm(graph.nodes[k] - graph.nodes[j], axis=1)
+    moved = graph.nodes + transforms.translations
+    length = np.linalg.norm(moved[k] - moved[j], axis=1)
+    ok = (rest > 0) & (length > 0)
+    if not ok.any():
+        return 0.0
+    return float(np.percentile(np.abs(np.log(length[ok] / rest[ok])), 90))
