@@ -72,6 +72,8 @@ def run_ours(case: Case, options: Options, fast: bool = False, overrides: dict |
         "num_nodes": int(res.num_nodes),
         "timings": {k: float(v) for k, v in res.timings.items()},
         "solver_file": solver.__file__,
+        "global_matching": dict(getattr(res, "global_matching", {})),
+        "stretch": dict(getattr(res, "stretch", {})),
     })
 
 

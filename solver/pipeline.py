@@ -143,11 +143,12 @@ def color_weight(params: RegistrationParams, src: PreparedSource, tgt: PreparedT
 
 def deform_level(src: PreparedSource, tgt: PreparedTarget, graph: DeformationGraph, transforms: NodeTransforms,
                  landmarks, params: RegistrationParams, progress, level: int, num_levels: int,
-                 schedule: list[float], guides: Guides | None = None) -> Solve:
+                 schedule: list[float], guides: Guides | None = None, factors: StageFactors | None = None) -> Solve:
     """The stiff-to-soft deformable ICP loop on one graph (level `level` of `num_levels`), from `transforms`.
 
     schedule : stiffness per stage (level_schedule: the stiff half on a coarse level)
     guides   : soft landmarks (global_matching's geodesic guides), or None
+    factors  : the linear solves' reused factors (a StageFactors per stage by default)
     """
     data_idx = thin(len(src.points), params.max_data_points)
     rest = src.points[data_idx]
@@ -169,7 +170,7 @@ def deform_level(src: PreparedSource, tgt: PreparedTarget, graph: DeformationGra
     converged = False
     lm_weight = params.landmark_weight
     guide_weight = guides.weight if guides is not None else 0.0
-    factors = StageFactors()
+    factors = factors if factors is not None else StageFactors()
     robust_arap = params.regularizer == "arap" and params.arap_robust_strain is not None
     photo_weight = color_weight(params, src, tgt)
     field_t = target_color_field(tgt, params.color_mode) if photo_weight > 0 else None

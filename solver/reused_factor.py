@@ -143,13 +143,18 @@ class ReusedFactor:
 class StageFactors:
     """One ReusedFactor per stiffness stage: the stages' systems differ by their ARAP weight (a factor 10), so a
     factor from one stage preconditions the other poorly (measured: gallop refactored 37 times in 94 solves
-    with one shared factor). slots: each ReusedFactor's."""
+    with one shared factor). slots: each ReusedFactor's. shared: one ReusedFactor for every stage instead (the
+    stretch refinement's soft elastic stages, whose systems the data term dominates: measured 2 factorizations
+    instead of 4, of 12 unknowns per node, on most benchmark pairs, with the same steps)."""
 
-    def __init__(self, slots: int = 1):
+    def __init__(self, slots: int = 1, shared: bool = False):
         self.slots = slots
+        self.shared = shared
         self.by_stage: dict = {}
 
     def stage(self, key) -> ReusedFactor:
+        if self.shared:
+            key = 0
         if key not in self.by_stage:
             self.by_stage[key] = ReusedFactor(slots=self.slots)
         return self.by_stage[key]

@@ -14,6 +14,8 @@ a real stretch leaves target parts that only the elastic result reaches (0.4-0.7
 """
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from .affine import AffineNodeTransforms
@@ -22,6 +24,7 @@ from .graph import DeformationGraph
 from .params import RegistrationParams
 from .pipeline import Solve, deform_level, level_schedule
 from .progress import scaled
+from .reused_factor import StageFactors
 from .source import PreparedSource
 from .target import PreparedTarget
 
@@ -52,7 +55,8 @@ def stretch_pass(src: PreparedSource, tgt: PreparedTarget, graphs: list[Deformat
         # the landmarks' weight as it would be at the first stage refined
         "landmark_weight": params.landmark_weight * (0.5**skipped if params.landmark_decay else 1.0)})
     refined = deform_level(src, tgt, graph, AffineNodeTransforms.from_rigid(arap.transforms), landmarks, elastic,
-                           scaled(progress, 0.0, 1.0, phase="stretch"), level, len(graphs), schedule[skipped:])
+                           scaled(progress, 0.0, 1.0, phase="stretch"), level, len(graphs), schedule[skipped:],
+                           factors=StageFactors(shared=True))
     surfaces = [t.apply(src.points, graph.point_nodes, graph.point_weights) for t in (arap.transforms,
                                                                                       refined.transforms)]
     (score_arap, score_elastic), noise = coverage_scores(tgt, src.faces, surfaces)
@@ -64,7 +68,7 @@ def stretch_pass(src: PreparedSource, tgt: PreparedTarget, graphs: list[Deformat
     if keep:
         return arap.then(refined, prefix="stretch_"), report
     timings = {**arap.timings, **{"stretch_" + key: value for key, value in refined.timings.items()}}
-    return Solve(arap.transforms, arap.history, arap.iterations, arap.converged, timings), report
+    return replace(arap, timings=timings), report
 
 
 def edge_strain(graph: DeformationGraph, transforms) -> float:
