@@ -62,6 +62,7 @@ def register(source, target, params: RegistrationParams | dict | None = None,
             solve, global_report = global_pass(src, tgt, graphs, landmarks_n, params, solve, global_progress)
             timings.update(solve.timings)  # adds the guided solve's phases as guided_*
     stretch_report: dict = {}
+    color_report = solve.color
     if stretching:
         with timings.stage("stretch"):
             solve, stretch_report = stretch_pass(src, tgt, graphs, landmarks_n, params, solve,
@@ -76,4 +77,5 @@ def register(source, target, params: RegistrationParams | dict | None = None,
         energy_history=solve.history, iterations=solve.iterations, converged=solve.converged, timings=dict(timings),
         rigid_transform=frame.rigid_back(rot, trans), num_nodes=graphs[-1].num_nodes,
         node_positions=frame.back(solve.transforms.nodes + solve.transforms.translations),
-        global_matching=global_report, color=solve.color or {"used": False}, stretch=stretch_report)
+        global_matching=global_report, color=solve.color or color_report or {"used": False},
+        stretch=stretch_report)
