@@ -147,16 +147,17 @@ class StageFactors:
     stretch refinement's soft elastic stages, whose systems the data term dominates: measured 2 factorizations
     instead of 4, of 12 unknowns per node, on most benchmark pairs, with the same steps)."""
 
-    def __init__(self, slots: int = 1, shared: bool = False):
+    def __init__(self, slots: int = 1, shared: bool = False, tolerance: float = REUSE_TOLERANCE):
         self.slots = slots
         self.shared = shared
+        self.tolerance = tolerance
         self.by_stage: dict = {}
 
     def stage(self, key) -> ReusedFactor:
         if self.shared:
             key = 0
         if key not in self.by_stage:
-            self.by_stage[key] = ReusedFactor(slots=self.slots)
+            self.by_stage[key] = ReusedFactor(self.tolerance, slots=self.slots)
         return self.by_stage[key]
 
     @property

@@ -34,6 +34,11 @@ GUIDED_MARGIN). Measured over the benchmark's pairs: better where it scored 0.1-
 partial target, FAUST's two people, the smoothly warped synthetic shapes); worse where it scored 0.85 and above (a
 noisy point cloud's sampling fitted, a limb slid along itself)."""
 
+STRETCH_CG_TOLERANCE = 1e-3
+"""The refinement's linear solves stop at ‖r‖ ≤ this x ‖b‖ (conjugate gradients on a reused factor; the other
+solves use REUSE_TOLERANCE, 1e-4): measured on the cow pairs, the crane, the partial target, FAUST 7-17 and
+jumping d07, the same errors to 0.001 % and a third less time in the refinement's linear solves."""
+
 
 def stretch_pass(src: PreparedSource, tgt: PreparedTarget, graphs: list[DeformationGraph], landmarks,
                  params: RegistrationParams, arap: Solve, progress) -> tuple[Solve, dict]:
@@ -56,7 +61,7 @@ def stretch_pass(src: PreparedSource, tgt: PreparedTarget, graphs: list[Deformat
         "landmark_weight": params.landmark_weight * (0.5**skipped if params.landmark_decay else 1.0)})
     refined = deform_level(src, tgt, graph, AffineNodeTransforms.from_rigid(arap.transforms), landmarks, elastic,
                            scaled(progress, 0.0, 1.0, phase="stretch"), level, len(graphs), schedule[skipped:],
-                           factors=StageFactors(shared=True))
+                           factors=StageFactors(shared=True, tolerance=STRETCH_CG_TOLERANCE))
     surfaces = [t.apply(src.points, graph.point_nodes, graph.point_weights) for t in (arap.transforms,
                                                                                       refined.transforms)]
     (score_arap, score_elastic), noise = coverage_scores(tgt, src.faces, surfaces)
