@@ -9,8 +9,9 @@ stiffness stages from stretch_stages before the end run again with affine nodes 
 (stretch_rigidity: stretch costs that fraction of what ARAP charges), and compares the two results by the coverage
 score of the global matching step (solver.global_matching.coverage_scores: the target's distance to each surface
 beyond its noise floor, what neither explains left out). Extra freedom that only slides an articulated shape along
-itself covers no more of the target (measured: its score rises, 1.1-3.6x, on the gallop, horse and centaur pairs);
-a real stretch leaves target parts that only the elastic result reaches (0.4-0.7x on the elastic cow's pairs).
+itself covers no more of the target (measured over the benchmark's 43 pairs: 1.0-1.6x ARAP's score on the gallop,
+horse and centaur pairs, 1.05-1.9x on the synthetic elbow); a real stretch leaves target parts that only the elastic
+result reaches (0.40x and 0.55x on the elastic cow's frames 1-3 and 2-8, bench/ACCURACY.md).
 """
 from __future__ import annotations
 
@@ -30,9 +31,10 @@ from .target import PreparedTarget
 
 STRETCH_MARGIN = 0.8
 """The elastic refinement is kept when its coverage score is below this x the ARAP result's (the global matching's
-GUIDED_MARGIN). Measured over the benchmark's pairs: better where it scored 0.1-0.75 (the cow pairs, the crane, the
-partial target, FAUST's two people, the smoothly warped synthetic shapes); worse where it scored 0.85 and above (a
-noisy point cloud's sampling fitted, a limb slid along itself)."""
+GUIDED_MARGIN). Measured over the benchmark's 43 pairs: kept at 0.08-0.63, better on every one (the cow pairs 1-3
+and 2-8, the crane, the partial target, FAUST's two people, the smoothly warped and cropped synthetic shapes); at
+0.86 and above no better or worse (FAUST 0-7 with landmarks, the noisy synthetic clouds, the articulated shapes),
+but the cow 5-8 (0.95, 0.36 -> 0.33 %)."""
 
 STRETCH_CG_TOLERANCE = 1e-3
 """The refinement's linear solves stop at ‖r‖ ≤ this x ‖b‖ (conjugate gradients on a reused factor; the other
