@@ -13,6 +13,7 @@ import solver
 from solver.deformation import NodeTransforms, rodrigues
 from solver.graph import build_graph
 from solver.sequence.fuse import local_rotations, mls_project, pull_back
+from solver.target import closest_points_on_triangles
 
 from .shapes import add_noise, bend, bumpy_bar, error_percent
 
@@ -41,8 +42,15 @@ def runs(noisy):
 
 
 def _surface_distance(mesh: trimesh.Trimesh, points: np.ndarray) -> float:
-    """Mean distance of `points` to the surface of `mesh`, in % of its diagonal."""
-    _, dist, _ = trimesh.proximity.closest_point(mesh, points)
+    """Mean distance of `points` to the surface of `mesh`, in % of its diagonal: exact point-to-triangle distances
+    over all triangles (trimesh's closest_point needs rtree, which is not a test dependency)."""
+    triangles = mesh.triangles                                          # (F, 3, 3)
+    dist = np.empty(len(points))
+    for start in range(0, len(points), 64):
+        query = points[start:start + 64, None, :]                      # (C, 1, 3)
+        closest, _ = closest_points_on_triangles(query, triangles[None, :, 0], triangles[None, :, 1],
+                                                 triangles[None, :, 2])
+        dist[start:start + 64] = np.linalg.norm(closest - query, axis=2).min(axis=1)
     return float(dist.mean() / np.linalg.norm(np.ptp(mesh.vertices, axis=0)) * 100)
 
 
