@@ -42,7 +42,7 @@ def sectioned_schema(sections: tuple[Section, ...]):
 
 
 REGISTRATION_SECTIONS = (
-    Section("rigid", "Rigid pre-alignment", ("rigid_prealign", "rigid_iterations")),
+    Section("rigid", "Rigid pre-alignment", ("rigid_prealign", "rigid_iterations", "rigid_orientation_search")),
     Section("graph", "Deformation graph (the subspace)",
             ("node_spacing", "node_count", "coarse_levels", "per_point", "per_point_max_points", "blend_neighbors")),
     Section("matching", "Matching and rejection",
@@ -77,6 +77,11 @@ class RegistrationParams(BaseModel):
     # --- rigid pre-alignment ---------------------------------------------------
     rigid_prealign: bool = Field(True, description="Run rigid ICP (Horn's closed form) before deforming.")
     rigid_iterations: int = Field(30, ge=0, le=500, description="Rigid ICP steps.")
+    rigid_orientation_search: bool = Field(
+        True, description="Without landmarks, also start the rigid ICP from orientations spread over all rotations "
+                          "and from local-descriptor matches (RANSAC), and keep another orientation when local shape "
+                          "agrees with it clearly better than with the one given: finds a target turned by any "
+                          "angle. Reported in metrics()['orientation'].")
 
     # --- deformation graph (the subspace) --------------------------------------
     node_spacing: float = Field(

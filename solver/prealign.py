@@ -3,12 +3,24 @@
 Two starts are tried, the source as given and the source moved onto the target's
 centroid, and the one whose trimmed match distance ends lower is kept. With landmarks,
 Horn's solution on the landmark pairs is the start and the landmarks stay in every fit.
+
+Without landmarks, and given the source's normals, an orientation search follows: more starts, from
+orientation_search (ORIENTATION_STARTS rotations spread over SO(3), the best few by trimmed distance) and from
+solver.orientation's RANSAC over local-descriptor matches, each refined like the two starts. A trimmed distance
+cannot tell a body from the same body turned 180° (both fit about as well), so among the results within
+SCORE_MARGIN of the lowest trimmed distance the one with the highest descriptor consensus
+(solver.orientation.OrientationCues.consensus) wins, and it replaces the given orientation's result only when it is
+another orientation (ROTATION_SEPARATION away) with clearly more consensus (MIN_CONSENSUS, CONSENSUS_MARGIN,
+CONSENSUS_SIGNIFICANCE): a
+shape turned by any angle, lying down or upside down is found, and inputs given roughly aligned keep the given
+orientation's result.
 """
 from __future__ import annotations
 
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .orientation import orientation_cues, ransac_hypotheses, rotation_angle
 from .rigid import horn_rigid
 from .spatial import query_workers
 from .target import PreparedTarget, thin
@@ -22,11 +34,37 @@ TRIM_QUANTILE = 0.8
 """Each rigid step fits the closest 80% of the matches (a trimmed ICP)."""
 RIGID_TOLERANCE = 1e-7
 """Stop when the step moves points by less than this (fraction of the diagonal)."""
+ORIENTATION_STARTS = 64
+"""Rotations the orientation search starts from (super-Fibonacci samples of SO(3): any rotation is within 58° of
+one, half of them within 31°)."""
+SCREEN_SOURCE, SCREEN_TARGET, SCREEN_STEPS = 400, 4000, 8
+"""Each searched start runs SCREEN_STEPS rigid ICP steps of SCREEN_SOURCE source points against SCREEN_TARGET
+target points."""
+REFINED_STARTS = 2
+"""The searched starts with the lowest screened distances compared with the given orientation's result."""
+COMPARE_SOURCE, COMPARE_TARGET, COMPARE_STEPS = 1500, 6000, 20
+"""The candidates are refined and compared on these samples (the given result scored on them as it is); only the
+one kept is refined on the full samples."""
+SCORE_MARGIN = 1.3
+"""Results whose trimmed distance is within this x the lowest compete on consensus."""
+CONSENSUS_MARGIN = 1.3
+CONSENSUS_SIGNIFICANCE = 4.0
+MIN_CONSENSUS = 0.06
+ROTATION_SEPARATION = 30.0
+"""Another orientation (at least ROTATION_SEPARATION degrees from the given one's result) replaces it when its
+consensus is at least MIN_CONSENSUS and CONSENSUS_MARGIN x the given one's, and the difference is significant:
+with k_1 and k_0 the samples that agree with each, k_1 - k_0 >= CONSENSUS_SIGNIFICANCE sqrt(k_1 + k_0) (a Poisson
+count's noise). The best of many hypotheses gathers more than its share by chance: on the benchmark's synthetic
+articulated bar, whose descriptors say little, a turned hypothesis had 0.053 against the given 0.027 (z = 4.2)."""
 
 
 def rigid_icp(points: np.ndarray, target: PreparedTarget, iterations: int,
-              landmarks: tuple[np.ndarray, np.ndarray] | None = None, landmark_weight: float = 10.0):
-    """Rigid transform (R (3, 3), t (3,)) taking points (N, 3) onto the target, and the steps taken."""
+              landmarks: tuple[np.ndarray, np.ndarray] | None = None, landmark_weight: float = 10.0,
+              normals: np.ndarray | None = None):
+    """Rigid transform (R (3, 3), t (3,)) taking points (N, 3) onto the target, the steps taken, and a report of
+    the orientation search (run when the source's unit normals (N, 3) are given and there are no landmarks; {}
+    otherwise): kept ("given" or "searched"), the consensus of the given and the kept orientation, and the angle in
+    degrees between them."""
     sample = points[thin(len(points), RIGID_SAMPLE)]
     usable = target.points[target.usable_index]
     target_points = usable[thin(len(usable), RIGID_TARGET_SAMPLE)]
@@ -44,7 +82,60 @@ def rigid_icp(points: np.ndarray, target: PreparedTarget, iterations: int,
                                              lm_tgt, landmark_weight)
         if best is None or score < best[3]:
             best = (rot, trans, steps, score)
-    return best[0], best[1], best[2]
+    if normals is None or lm_src is not None or iterations == 0:
+        return best[0], best[1], best[2], {}
+    cues = orientation_cues(points, usable)
+    small = points[thin(len(points), COMPARE_SOURCE)]
+    small_target = usable[thin(len(usable), COMPARE_TARGET)]
+    small_tree = cKDTree(small_target)
+    compared = [_icp_from(small, small_target, small_tree, best[0], best[1], 0, None, None, 0.0)]
+    for rot, trans in orientation_search(points, usable) + ransac_hypotheses(cues):
+        compared.append(_icp_from(small, small_target, small_tree, rot, trans, COMPARE_STEPS, None, None, 0.0))
+    consensus = [cues.consensus(rot, trans) for rot, trans, _, _ in compared]
+    lowest = min(score for *_, score in compared)
+    eligible = [i for i, (*_, score) in enumerate(compared) if score <= SCORE_MARGIN * lowest]
+    winner = max(eligible, key=lambda i: (consensus[i], -i))
+    turned = rotation_angle(compared[winner][0], best[0])
+    report = {"kept": "given", "consensus_given": consensus[0], "consensus_kept": consensus[0], "turned_deg": 0.0,
+              "candidates": len(compared)}
+    k_win, k_given = consensus[winner] * len(cues.source), consensus[0] * len(cues.source)
+    if (turned >= ROTATION_SEPARATION and consensus[winner] >= max(MIN_CONSENSUS, CONSENSUS_MARGIN * consensus[0])
+            and k_win - k_given >= CONSENSUS_SIGNIFICANCE * np.sqrt(k_win + k_given)):
+        rot, trans = compared[winner][:2]
+        best = _icp_from(sample, target_points, target_tree, rot, trans, iterations, None, None, 0.0)
+        report.update(kept="searched", consensus_kept=cues.consensus(best[0], best[1]),
+                      turned_deg=rotation_angle(best[0], compared[0][0]))
+    return best[0], best[1], best[2], report
+
+
+def orientation_search(points: np.ndarray, target_points: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The REFINED_STARTS best rigid transforms (R (3, 3), t (3,)) of a short trimmed ICP from each of
+    ORIENTATION_STARTS rotations about the centroids, points (N, 3) onto target_points (M, 3), best first."""
+    source = points[thin(len(points), SCREEN_SOURCE)]
+    target = target_points[thin(len(target_points), SCREEN_TARGET)]
+    tree = cKDTree(target)
+    centre_src, centre_tgt = source.mean(axis=0), target.mean(axis=0)
+    screened = []
+    for rot in uniform_rotations(ORIENTATION_STARTS):
+        rot, trans, _, score = _icp_from(source, target, tree, rot, centre_tgt - rot @ centre_src, SCREEN_STEPS,
+                                         None, None, 0.0)
+        screened.append((score, rot, trans))
+    screened.sort(key=lambda item: item[0])
+    return [(rot, trans) for _, rot, trans in screened[:REFINED_STARTS]]
+
+
+def uniform_rotations(n: int) -> np.ndarray:
+    """(n, 3, 3) rotations spread evenly over SO(3), deterministic: super-Fibonacci samples of the unit quaternions
+    (Alexa 2022, "Super-Fibonacci Spirals: Fast, Low-Discrepancy Sampling of SO(3)")."""
+    phi, psi = np.sqrt(2.0), 1.533751168755204288118041
+    s = np.arange(n) + 0.5
+    r, big_r = np.sqrt(s / n), np.sqrt(1.0 - s / n)
+    alpha, beta = 2 * np.pi * s / phi, 2 * np.pi * s / psi
+    w, x, y, z = r * np.sin(alpha), r * np.cos(alpha), big_r * np.sin(beta), big_r * np.cos(beta)
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], axis=-1),
+        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], axis=-1),
+        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=-1)], axis=1)
 
 
 def _icp_from(sample, target_points, target_tree, rot, trans, iterations, lm_src, lm_tgt, landmark_weight):

@@ -43,10 +43,11 @@ def register(source, target, params: RegistrationParams | dict | None = None,
     local_progress, global_progress = pair_passes(scaled(progress, 0.0, STRETCH_START) if stretching else progress,
                                                   params.global_matching)
     with timings.stage("rigid"):
-        rot, trans = np.eye(3), np.zeros(3)
+        rot, trans, orientation = np.eye(3), np.zeros(3), {}
         if params.rigid_prealign and params.rigid_iterations > 0:
-            rot, trans, steps = rigid_icp(src.points, tgt, params.rigid_iterations, landmarks_n,
-                                          params.landmark_weight)
+            rot, trans, steps, orientation = rigid_icp(
+                src.points, tgt, params.rigid_iterations, landmarks_n, params.landmark_weight,
+                src.normals if params.rigid_orientation_search else None)
             report(local_progress, Progress("rigid", 0, params.stiffness_stages, max(int(steps), 1), float("nan"),
                                             RIGID_DONE))
         src = src.moved(rot, trans)
@@ -78,4 +79,4 @@ def register(source, target, params: RegistrationParams | dict | None = None,
         rigid_transform=frame.rigid_back(rot, trans), num_nodes=graphs[-1].num_nodes,
         node_positions=frame.back(solve.transforms.nodes + solve.transforms.translations),
         global_matching=global_report, color=solve.color or color_report or {"used": False},
-        stretch=stretch_report)
+        stretch=stretch_report, orientation=orientation)

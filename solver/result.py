@@ -75,6 +75,9 @@ class RegistrationResult:
     stretch        : the stretch refinement's report (empty when off; solver.stretch.stretch_pass): kept ("arap"
                      or "elastic"), its steps, the two coverage scores and their noise scale, the graph's edge
                      strain in both results
+    orientation    : the rigid pre-alignment's orientation search (empty when it did not run;
+                     solver.prealign.rigid_icp): kept ("given" or "searched"), the descriptor consensus of the given
+                     and the kept orientation, the angle between them, the candidates compared
     """
 
     vertices: np.ndarray
@@ -90,6 +93,7 @@ class RegistrationResult:
     global_matching: dict = field(default_factory=dict)
     color: dict = field(default_factory=lambda: {"used": False})
     stretch: dict = field(default_factory=dict)
+    orientation: dict = field(default_factory=dict)
 
     def metrics(self) -> dict:
         """A JSON-ready summary: residuals in absolute units and the solve's statistics."""
@@ -109,4 +113,5 @@ class RegistrationResult:
             "global_matching": dict(self.global_matching),
             "color": dict(self.color),
             "stretch": dict(self.stretch),
+            "orientation": dict(self.orientation),
         }

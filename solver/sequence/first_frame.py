@@ -57,7 +57,9 @@ def register_first_frame(prepared: PreparedSequence, params: RegistrationParams,
     # the grown urshape's error 1.50 -> 2.56 %, the hierarchical 1.86 -> 2.06)
     skip_rigid = in_frame0_pose and not prepared.surfaces[0].is_mesh
     if params.rigid_prealign and params.rigid_iterations > 0 and not skip_rigid:
-        rot, trans, _ = rigid_icp(src.points, target, params.rigid_iterations, landmarks, params.landmark_weight)
+        search = params.rigid_orientation_search and not in_frame0_pose
+        rot, trans, _, _ = rigid_icp(src.points, target, params.rigid_iterations, landmarks, params.landmark_weight,
+                                     src.normals if search else None)
     src = src.moved(rot, trans)
     orient_target_like_source(target, src.points, src.normals)
     graphs = graph_levels(src, params)

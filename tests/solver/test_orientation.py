@@ -1,0 +1,88 @@
+"""The orientation search of the rigid pre-alignment (solver.prealign, solver.orientation, solver.descriptors).
+
+The bumpy bar (an ellipsoid 4 x 1 x 1 with random bumps) is symmetric in outline, so a rigid fit of the target
+turned end over end converges to the bar's outline with its ends swapped; only the bumps tell the ends apart.
+Bounds from measured values with a margin (in the comments).
+"""
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial.transform import Rotation
+
+import solver
+from solver.descriptors import local_descriptors, voxel_sample, voxel_size_for
+from solver.orientation import kabsch, rotation_angle
+from solver.prealign import uniform_rotations
+
+from .shapes import add_noise, bend, bumpy_bar, error_percent
+
+
+@pytest.fixture(scope="module")
+def bar():
+    return bumpy_bar(4)
+
+
+def _turned(vertices: np.ndarray, rotvec) -> np.ndarray:
+    return vertices @ Rotation.from_rotvec(rotvec).as_matrix().T + [0.3, -0.2, 0.1]
+
+
+def test_kabsch_recovers_rotations_and_never_returns_a_reflection():
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=(6, 4, 3))
+    rot = Rotation.random(6, random_state=1).as_matrix()
+    q = np.einsum("bij,bkj->bki", rot, p) + [1.0, 2.0, 3.0]
+    found, trans = kabsch(p, q)
+    np.testing.assert_allclose(found, rot, atol=1e-12)
+    np.testing.assert_allclose(trans, np.tile([1.0, 2.0, 3.0], (6, 1)), atol=1e-12)
+    mirrored, _ = kabsch(p, p * [-1.0, 1.0, 1.0])           # a reflection fits best: a rotation comes back
+    np.testing.assert_allclose(np.linalg.det(mirrored), 1.0, atol=1e-12)
+
+
+def test_uniform_rotations_are_rotations_that_cover_so3():
+    rots = uniform_rotations(64)
+    np.testing.assert_allclose(rots @ rots.transpose(0, 2, 1), np.tile(np.eye(3), (64, 1, 1)), atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(rots), 1.0, atol=1e-12)
+    probes = Rotation.random(2000, random_state=3).as_matrix()
+    cos = (np.einsum("aij,bij->ab", probes, rots) - 1.0) / 2.0
+    nearest = np.degrees(np.arccos(np.clip(cos.max(axis=1), -1.0, 1.0)))
+    assert nearest.max() < 60.0                              # measured: 58.3° over 20 000 probes
+
+
+def test_descriptors_do_not_change_under_a_rotation(bar):
+    points = np.asarray(bar.vertices)[voxel_sample(bar.vertices, voxel_size_for(bar.vertices, 800))]
+    turned = _turned(points, [0.4, -1.9, 2.2])
+    np.testing.assert_allclose(local_descriptors(turned), local_descriptors(points), atol=1e-9)
+
+
+def test_voxel_size_keeps_about_the_asked_count(bar):
+    size = voxel_size_for(bar.vertices, 1000)
+    assert 800 <= len(voxel_sample(bar.vertices, size)) <= 1200
+
+
+@pytest.mark.parametrize("kind, rotvec", [("mesh", [0.0, 0.0, np.pi]),           # end over end
+                                          ("points", [2.0, 1.0, -0.5])])         # any angle, noisy points
+def test_a_target_turned_end_over_end_is_found(bar, kind, rotvec):
+    """Measured: mean 0.055 % (mesh) and 0.29 % (points, 0.3 % noise) with the search; 48.6 % and 14.3 % without it
+    (the bar's ends swapped). The search's consensus: 0.34-0.55 for the true orientation, 0.002-0.02 for the
+    given one's."""
+    truth = _turned(bend(bar.vertices, 0.8), rotvec)
+    target = (trimesh.Trimesh(truth, bar.faces, process=False) if kind == "mesh"
+              else trimesh.PointCloud(add_noise(truth, 0.003)))
+    found = solver.register(bar, target)
+    assert found.orientation["kept"] == "searched"
+    assert found.orientation["consensus_kept"] > 5 * found.orientation["consensus_given"]
+    assert error_percent(found.vertices, truth).mean() < 0.5
+    if kind == "mesh":
+        plain = solver.register(bar, target, {"rigid_orientation_search": False})
+        assert plain.orientation == {}
+        assert error_percent(plain.vertices, truth).mean() > 10.0
+
+
+def test_a_target_given_aligned_keeps_the_given_orientation_bit_for_bit(bar):
+    truth = _turned(bend(bar.vertices, 0.8), [0.3, 0.0, 0.0])
+    target = trimesh.PointCloud(add_noise(truth, 0.003))
+    searched = solver.register(bar, target)
+    plain = solver.register(bar, target, {"rigid_orientation_search": False})
+    assert searched.orientation["kept"] == "given"
+    np.testing.assert_array_equal(searched.vertices, plain.vertices)
+    assert rotation_angle(searched.rigid_transform[:3, :3], plain.rigid_transform[:3, :3]) == 0.0
