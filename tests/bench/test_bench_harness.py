@@ -182,3 +182,20 @@ def test_limits_split_errors_and_measure_stretch():
     rot = trimesh.transformations.rotation_matrix(0.7, [1, 2, 3])[:3, :3]
     np.testing.assert_allclose(vertex_stretch(v, v @ rot.T, f), 0.0, atol=1e-12)
     np.testing.assert_allclose(vertex_stretch(v, 1.1 * v, f), np.log(1.1), rtol=1e-9)
+
+
+def test_faust_protocol_pairs_error_and_rotations():
+    """bench.faust: the 90 pairs tr_reg_0i0 -> tr_reg_0ij, Fast_RNRR's normalized RMSE, uniform random rotations."""
+    from bench import faust
+
+    names = faust.pair_names()
+    assert len(names) == 90 and len(set(names)) == 90
+    assert names[0] == "000-001" and names[-1] == "090-099" and "050-050" not in names
+    source = np.array([[0.0, 0.0, 0.0], [3.0, 0.0, 0.0]])
+    target = np.array([[0.0, 4.0, 0.0], [3.0, 4.0, 0.0]])            # joint box 3 x 4: diagonal 5
+    vertices = target + [[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]]           # every vertex 1 off: RMSE 1
+    assert faust.normalized_rmse(vertices, target, source, target) == pytest.approx(0.2)
+    rng = np.random.default_rng(0)
+    rots = np.array([faust.random_rotation(rng) for _ in range(2000)])
+    np.testing.assert_allclose(np.linalg.det(rots), 1.0, atol=1e-12)
+    np.testing.assert_allclose(rots.mean(axis=0), np.zeros((3, 3)), atol=0.05)   # Haar: every entry has mean 0
