@@ -101,26 +101,19 @@ class PointPairTerm:
             return self.shared_deformation(transforms)[1][self.source_index]
         return transforms.apply(self.points, self.point_nodes, self.point_weights)
 
-    def local_blocks(self, transforms, arms: np.ndarray | None = None) -> np.ndarray:
-        """The point Jacobian's blocks L (U, K, 3, dof) for the transforms' kind (solver.kernels.blocks): rotation
-        nodes (6 unknowns, from the arms (U, K, 3), computed when not given) or affine nodes (12)."""
+    def point_jacobian_blocks(self, transforms, arms: np.ndarray | None = None) -> blocks.PointJacobian:
+        """The point Jacobian by its local blocks (solver.kernels.blocks.PointJacobian) for the transforms' kind:
+        rotation nodes (6 unknowns, from the arms (U, K, 3), computed when not given) or affine nodes (12, from the
+        rest offsets v - g_j)."""
         if getattr(transforms, "dof", DOF) == AFFINE_DOF:
-            return self.affine_blocks(transforms.offsets(self.points, self.point_nodes))
-        return blocks.rotation_blocks(self._deformed(transforms)[0] if arms is None else arms, self.point_weights)
-
-    def affine_blocks(self, offsets: np.ndarray) -> np.ndarray:
-        """L (U, K, 3, 12) for affine nodes from the rest offsets (U, K, 3) v - g_j: in row d, A's columns 3d + e
-        hold w_j (v - g_j)_e, t's column 9 + d holds w_j."""
-        u, k = self.point_nodes.shape
-        out = np.zeros((u, k, 3, AFFINE_DOF))
-        for d in range(3):
-            out[:, :, d, 3 * d:3 * d + 3] = self.point_weights[:, :, None] * offsets
-            out[:, :, d, 9 + d] = self.point_weights
-        return out
+            return blocks.PointJacobian(transforms.offsets(self.points, self.point_nodes), self.point_nodes,
+                                        self.point_weights, AFFINE_DOF)
+        return blocks.PointJacobian(self._deformed(transforms)[0] if arms is None else arms, self.point_nodes,
+                                    self.point_weights, DOF)
 
     def point_jacobian(self, transforms) -> sparse.csr_matrix:
         """B (3U, dof M): rows 3u + d, the derivative of deformed point u's coordinate d."""
-        return blocks.jacobian_matrix(self.local_blocks(transforms), self.point_nodes, self.num_nodes)
+        return blocks.jacobian_matrix(self.point_jacobian_blocks(transforms), self.num_nodes)
 
     def plane_offsets(self, transforms: NodeTransforms) -> np.ndarray:
         """(P,) signed distances nᵀ(f(v) - c) of the deformed source points from their targets' tangent planes
@@ -158,23 +151,22 @@ class PointPairTerm:
         return r, (mix @ b).tocsr()
 
     def _metrics(self, transforms):
-        """The local blocks L (U, K, 3, dof), the per-point metrics Q (U, 3, 3), Q (f - c) summed per point (U, 3),
-        and r·r."""
+        """The point Jacobian's blocks (PointJacobian), the per-point metrics Q (U, 3, 3), Q (f - c) summed per point
+        (U, 3), and r·r."""
         arms, p = self._deformed(transforms)
         q, qr, energy = pair_metrics(p, self.pair_point, self.targets, self.normals, self.plane_weight,
                                      self.point_weight)
-        return self.local_blocks(transforms, arms), q, qr, energy
+        return self.point_jacobian_blocks(transforms, arms), q, qr, energy
 
     def normal_equations(self, transforms):
         """JᵀJ (dof M, dof M), Jᵀr (dof M,) and r·r, assembled as Bᵀ Q B and Bᵀ Q (f - c) in one pass over the
         points (solver.kernels.blocks)."""
-        local, q, qr, energy = self._metrics(transforms)
-        hess = blocks.normal_matrix(local, self.point_nodes, self.point_weights, q, self.num_nodes)
-        return hess, blocks.gradient(local, self.point_nodes, qr, self.num_nodes), energy
+        jac, q, qr, energy = self._metrics(transforms)
+        return blocks.normal_matrix(jac, q, self.num_nodes), blocks.gradient(jac, qr, self.num_nodes), energy
 
     def normal_operator(self, transforms):
         """normal_equations with JᵀJ as a NormalOperator (Bᵀ Q B kept factored: products with vectors, its
         diagonal, assembled on demand; solver.energies.operator), Jᵀr and r·r."""
-        local, q, qr, energy = self._metrics(transforms)
-        part = FactoredPart(local, self.point_nodes, self.point_weights, q, self.num_nodes)
-        return NormalOperator(part.size, (part,)), blocks.gradient(local, self.point_nodes, qr, self.num_nodes), energy
+        jac, q, qr, energy = self._metrics(transforms)
+        part = FactoredPart(jac, q, self.num_nodes)
+        return NormalOperator(part.size, (part,)), blocks.gradient(jac, qr, self.num_nodes), energy

@@ -27,29 +27,26 @@ from ..kernels import blocks
 
 @dataclass(frozen=True)
 class FactoredPart:
-    """Bᵀ Q B (n, n), n = D M, kept as the point Jacobian's local blocks L (U, K, 3, D) at the blend nodes
-    (U, K) with weights (U, K), and the symmetric metrics Q (U, 3, 3) (solver.kernels.blocks); its diagonal (n,)
-    computed once."""
+    """Bᵀ Q B (n, n), n = D M, kept as the point Jacobian's local blocks (solver.kernels.blocks.PointJacobian) and
+    the symmetric metrics Q (U, 3, 3); its diagonal (n,) computed once."""
 
-    local: np.ndarray
-    point_nodes: np.ndarray
-    point_weights: np.ndarray
+    jacobian: blocks.PointJacobian
     metrics: np.ndarray
     num_nodes: int
 
     @property
     def size(self) -> int:
-        return self.local.shape[3] * self.num_nodes
+        return self.jacobian.dof * self.num_nodes
 
     @cached_property
     def diagonal(self) -> np.ndarray:
-        return blocks.normal_diagonal(self.local, self.point_nodes, self.metrics, self.num_nodes)
+        return blocks.normal_diagonal(self.jacobian, self.metrics, self.num_nodes)
 
     def apply(self, x: np.ndarray) -> np.ndarray:
-        return blocks.apply_normal(self.local, self.point_nodes, self.metrics, x)
+        return blocks.apply_normal(self.jacobian, self.metrics, x)
 
     def assemble(self) -> sparse.csr_matrix:
-        return blocks.normal_matrix(self.local, self.point_nodes, self.point_weights, self.metrics, self.num_nodes)
+        return blocks.normal_matrix(self.jacobian, self.metrics, self.num_nodes)
 
 
 class NormalOperator:

@@ -71,12 +71,23 @@ def _dense_jacobian(local, point_nodes, m):
 
 
 def _rotation_blocks_reference(arms, weights):
+    """w [-[a]×  I] (U, K, 3, 6)."""
     skew = np.zeros(arms.shape + (3,))
     x, y, z = arms[..., 0], arms[..., 1], arms[..., 2]
     skew[..., 0, 1], skew[..., 0, 2], skew[..., 1, 0] = -z, y, z
     skew[..., 1, 2], skew[..., 2, 0], skew[..., 2, 1] = -x, -y, x
     eye = np.broadcast_to(np.eye(3), skew.shape)
     return weights[..., None, None] * np.concatenate([-skew, eye], axis=-1)
+
+
+def _affine_blocks_reference(offsets, weights):
+    """w [I ⊗ oᵀ  I] (U, K, 3, 12): the derivative of A o + t by (vec A row-major, t)."""
+    u, k = weights.shape
+    out = np.zeros((u, k, 3, 12))
+    for i in range(u):
+        for b in range(k):
+            out[i, b] = weights[i, b] * np.hstack([np.kron(np.eye(3), offsets[i, b][None, :]), np.eye(3)])
+    return out
 
 
 # -- blends -------------------------------------------------------------------------------------------------------
@@ -132,32 +143,50 @@ def _symmetric_metrics(rng, u):
 
 
 @pytest.mark.parametrize("n, m, k", SIZES)
-@pytest.mark.parametrize("case", ["plain", "zero_weights", "repeated", "affine"])
-def test_normal_equations_match_the_dense_products(n, m, k, case):
+@pytest.mark.parametrize("case", ["plain", "zero_weights", "repeated"])
+@pytest.mark.parametrize("dof", [6, 12])
+def test_normal_equations_match_the_dense_products(n, m, k, case, dof):
+    """Bᵀ Q B, Bᵀ Q r, (Bᵀ Q B) x and the diagonal from the blocks' zeros against the dense local blocks, for
+    rotation nodes (the arms of a deformation) and affine nodes (rest offsets)."""
     rng, rotations, translations, nodes, points, point_nodes, weights = _state(
-        n + 7 * m + k, n, m, k, zero_weights=case == "zero_weights", repeated=case == "repeated")
-    arms, _ = blend.deform(rotations, translations, nodes, points, point_nodes, weights)
-    local = blocks.rotation_blocks(arms, weights)
-    _close(local, _rotation_blocks_reference(arms, weights))
-    if case == "affine":                                     # any dense blocks: D = 12
-        local = rng.normal(size=(n, k, 3, 12)) * weights[:, :, None, None]
-    dof = local.shape[3]
+        n + 7 * m + k + dof, n, m, k, zero_weights=case == "zero_weights", repeated=case == "repeated")
+    if dof == 6:
+        vectors, _ = blend.deform(rotations, translations, nodes, points, point_nodes, weights)
+        reference = _rotation_blocks_reference(vectors, weights)
+    else:
+        vectors = points[:, None, :] - nodes[point_nodes]
+        reference = _affine_blocks_reference(vectors, weights)
+    jac = blocks.PointJacobian(vectors, point_nodes, weights, dof)
+    _close(jac.local(), reference)
     q = _symmetric_metrics(rng, n)
     qr = rng.normal(size=(n, 3))
-    b = _dense_jacobian(local, point_nodes, m)
+    b = _dense_jacobian(reference, point_nodes, m)
     qb = np.zeros((3 * n, 3 * n))
     for i in range(n):
         qb[3 * i:3 * i + 3, 3 * i:3 * i + 3] = q[i]
     expected = b.T @ qb @ b
 
-    hess = blocks.normal_matrix(local, point_nodes, weights, q, m)
+    hess = blocks.normal_matrix(jac, q, m)
     assert hess.shape == (dof * m, dof * m) and hess.has_canonical_format
     _close(hess.toarray(), expected)
-    _close(blocks.gradient(local, point_nodes, qr, m), b.T @ qr.ravel())
+    _close(blocks.gradient(jac, qr, m), b.T @ qr.ravel())
     x = rng.normal(size=dof * m)
-    _close(blocks.apply_normal(local, point_nodes, q, x), expected @ x)
-    _close(blocks.normal_diagonal(local, point_nodes, q, m), np.diag(expected))
-    _close(blocks.jacobian_matrix(local, point_nodes, m).toarray(), b)
+    _close(blocks.apply_normal(jac, q, x), expected @ x)
+    _close(blocks.normal_diagonal(jac, q, m), np.diag(expected))
+    _close(blocks.jacobian_matrix(jac, m).toarray(), b)
+    pattern = {(j, l) for j, l in zip(*hess.nonzero())}      # only node pairs that share a weighted point
+    indptr, neighbours = blocks.node_pattern(point_nodes, weights, m)
+    allowed = {(dof * j + r, dof * int(l) + c) for j in range(m) for l in neighbours[indptr[j]:indptr[j + 1]]
+               for r in range(dof) for c in range(dof)}
+    assert pattern <= allowed
+    dense = hess.toarray()                                   # the blocks off the diagonal are exact transposes
+    off_diagonal = (np.arange(dof * m)[:, None] // dof) != (np.arange(dof * m)[None, :] // dof)
+    np.testing.assert_array_equal(dense[off_diagonal], dense.T[off_diagonal])
+
+
+def test_point_jacobian_takes_six_or_twelve_unknowns():
+    with pytest.raises(ValueError):
+        blocks.PointJacobian(np.zeros((2, 1, 3)), np.zeros((2, 1), dtype=int), np.ones((2, 1)), 9)
 
 
 @pytest.mark.parametrize("n, m, k", SIZES)
@@ -180,6 +209,8 @@ def test_no_weight_at_all_gives_an_empty_matrix():
     weights[:] = 0.0
     arms, moved = blend.deform(rotations, translations, nodes, points, point_nodes, weights)
     np.testing.assert_array_equal(moved, 0.0)
-    hess = blocks.normal_matrix(blocks.rotation_blocks(arms, weights), point_nodes, weights, np.ones((20, 3, 3)), 4)
-    assert hess.nnz == 0 and hess.shape == (24, 24)
-    assert sparse.issparse(hess)
+    for dof, vectors in ((6, arms), (12, points[:, None, :] - nodes[point_nodes])):
+        jac = blocks.PointJacobian(vectors, point_nodes, weights, dof)
+        hess = blocks.normal_matrix(jac, np.ones((20, 3, 3)), 4)
+        assert hess.nnz == 0 and hess.shape == (4 * dof, 4 * dof)
+        assert sparse.issparse(hess)
