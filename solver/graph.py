@@ -23,6 +23,7 @@ from scipy import sparse
 from scipy.sparse import csgraph
 from scipy.spatial import cKDTree
 
+from .kernels.sampling import farthest_points
 from .spatial import query_workers
 
 FPS_CANDIDATES = 60000
@@ -101,18 +102,11 @@ def sample_nodes(points: np.ndarray, spacing: float, node_count: int | None):
     pts = points[cand]
     limit = min(node_count, len(pts)) if node_count else len(pts)
     first = int(np.argmin(np.linalg.norm(pts - pts.mean(axis=0), axis=1)))
-    chosen = [first]
-    min_d = np.linalg.norm(pts - pts[first], axis=1)
-    while len(chosen) < limit:
-        nxt = int(np.argmax(min_d))
-        if node_count is None and min_d[nxt] <= spacing:
-            break
-        chosen.append(nxt)
-        np.minimum(min_d, np.linalg.norm(pts - pts[nxt], axis=1), out=min_d)
+    chosen, min_d = farthest_points(pts, first, limit, spacing if node_count is None else None)
     if node_count is not None:
         spacing = float(min_d.max()) if len(chosen) < len(pts) else spacing
         spacing = max(spacing, 1e-12)
-    return cand[np.asarray(chosen)], float(spacing)
+    return cand[chosen], float(spacing)
 
 
 def surface_graph(points: np.ndarray, faces: np.ndarray | None, spacing: float) -> sparse.csr_matrix:

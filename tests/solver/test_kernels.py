@@ -1,11 +1,12 @@
 """The compiled kernels (solver.kernels) against straightforward numpy references, over a grid of sizes and the
-edge cases: zero weights, a single node, one blend node per point (K = 1), a node listed twice by a point."""
+edge cases: zero weights, a single node, one blend node per point (K = 1), a node listed twice by a point; both
+node kinds (6 and 12 unknowns); farthest-point sampling against the numpy loop, bit for bit."""
 import numpy as np
 import pytest
 from scipy import sparse
 
 from solver.deformation import rodrigues
-from solver.kernels import blend, blocks
+from solver.kernels import blend, blocks, sampling
 from solver.kernels.pairs import pair_metrics
 
 RTOL = 1e-12
@@ -214,3 +215,33 @@ def test_no_weight_at_all_gives_an_empty_matrix():
         hess = blocks.normal_matrix(jac, np.ones((20, 3, 3)), 4)
         assert hess.nnz == 0 and hess.shape == (4 * dof, 4 * dof)
         assert sparse.issparse(hess)
+
+
+# -- farthest-point sampling ----------------------------------------------------------------------------------
+def _farthest_reference(points, first, limit, stop_spacing):
+    chosen = [first]
+    min_d = np.linalg.norm(points - points[first], axis=1)
+    while len(chosen) < limit:
+        nxt = int(np.argmax(min_d))
+        if stop_spacing is not None and min_d[nxt] <= stop_spacing:
+            break
+        chosen.append(nxt)
+        np.minimum(min_d, np.linalg.norm(points - points[nxt], axis=1), out=min_d)
+    return np.asarray(chosen), min_d
+
+
+@pytest.mark.parametrize("n", [1, 2, 7, 300, 2000])
+@pytest.mark.parametrize("lattice", [False, True])
+def test_farthest_points_choose_as_the_numpy_loop(n, lattice):
+    """The same points in the same order (ties to the lowest index) and the same distances, bit for bit, with a
+    count limit and with a spacing to stop at."""
+    rng = np.random.default_rng(n)
+    points = rng.normal(size=(n, 3))
+    if lattice:
+        points = np.round(points * 2) / 2                   # many equal distances
+    first = int(rng.integers(n))
+    for limit, stop in ((n, 0.3), (min(n, 40), None), (1, None), (n, None)):
+        chosen, min_d = sampling.farthest_points(points, first, limit, stop)
+        chosen_ref, min_d_ref = _farthest_reference(points, first, limit, stop)
+        np.testing.assert_array_equal(chosen, chosen_ref)
+        np.testing.assert_array_equal(min_d, min_d_ref)
