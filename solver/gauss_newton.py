@@ -52,8 +52,9 @@ def lm_step(terms, transforms: NodeTransforms, state: LMState,
     floor = DIAG_FLOOR * max(float(diag.mean()), 1e-300)
     t1 = time.perf_counter()
     state.timings["assembly"] += t1 - t0
+    damping = Damping(hess)
     for _ in range(MAX_RETRIES):
-        damped = hess + sparse.diags(state.mu * (diag + floor), format="csr")
+        damped = damping(state.mu * (diag + floor))
         t2 = time.perf_counter()
         step = solve(damped, -grad)
         t3 = time.perf_counter()
@@ -66,3 +67,34 @@ def lm_step(terms, transforms: NodeTransforms, state: LMState,
             return candidate, energy0, energy1
         state.mu = min(state.mu * MU_UP, MU_MAX)
     return transforms, energy0, energy0
+
+
+class Damping:
+    """matrix + diag(values) for one matrix and several values (the retries of a step), the same as
+    `matrix + sparse.diags(values, format="csr")` bit for bit.
+
+    A CSR matrix with sorted indices, no explicit zeros and every diagonal entry stored gets the values added on a
+    copy of its diagonal (the sum scipy forms: the same pattern, the same additions); any other matrix (or a
+    NormalOperator) is added to the diagonal matrix, built as CSR directly."""
+
+    def __init__(self, matrix):
+        self.matrix = matrix
+        self.positions = None
+        if isinstance(matrix, sparse.csr_matrix) and matrix.shape[0] == matrix.shape[1] and matrix.has_canonical_format:
+            n = matrix.shape[0]
+            rows = np.repeat(np.arange(n, dtype=matrix.indices.dtype), np.diff(matrix.indptr))
+            positions = np.flatnonzero(matrix.indices == rows)
+            if len(positions) == n and np.all(matrix.data != 0):
+                self.positions = positions
+
+    def __call__(self, values: np.ndarray):
+        values = np.asarray(values, dtype=np.float64)
+        if self.positions is not None and np.all(values != 0):
+            out = self.matrix.copy()
+            out.data[self.positions] += values
+            return out
+        n = len(values)
+        keep = np.flatnonzero(values != 0)                 # sparse.diags stores no zeros either
+        indptr = np.zeros(n + 1, dtype=np.int32)
+        indptr[1:] = np.cumsum(values != 0)
+        return self.matrix + sparse.csr_matrix((values[keep], keep.astype(np.int32), indptr), shape=(n, n))

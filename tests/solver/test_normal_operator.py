@@ -5,7 +5,7 @@ import pytest
 from scipy import sparse
 
 from solver.energies import ArapTerm, NormalOperator, PointPairTerm, normal_equations_all, normal_operator_all
-from solver.gauss_newton import LMState, lm_step
+from solver.gauss_newton import Damping, LMState, lm_step
 from solver.linear import solve_spd
 from solver.reused_factor import ReusedFactor, factor_spd
 
@@ -99,3 +99,46 @@ def test_diagonal_with_a_node_listed_twice():
     np.testing.assert_allclose(operator.diagonal(), hess.diagonal(), rtol=1e-12, atol=1e-14)
     _, jac = twice.linearize(transforms)
     np.testing.assert_allclose(hess.toarray(), (jac.T @ jac).toarray(), rtol=1e-12, atol=1e-12)
+
+
+def _with_explicit_zero(matrix):
+    out = matrix.copy()
+    out.data[1] = 0.0
+    return out
+
+
+def _unsorted(matrix):
+    out = matrix.copy()
+    for i in range(out.shape[0]):                             # each row's entries reversed
+        lo, hi = out.indptr[i], out.indptr[i + 1]
+        out.indices[lo:hi] = out.indices[lo:hi][::-1].copy()
+        out.data[lo:hi] = out.data[lo:hi][::-1].copy()
+    out.has_sorted_indices = False
+    return out
+
+
+@pytest.mark.parametrize("kind", ["sorted", "unsorted", "explicit zero", "no diagonal", "zero values"])
+def test_damping_is_the_sparse_sum_bit_for_bit(kind):
+    """Damping(matrix)(values) is matrix + sparse.diags(values): the same pattern, order and values."""
+    rng, transforms, terms = _problem(3)
+    hess, _, _ = normal_equations_all(terms, transforms)
+    hess = hess.sorted_indices()
+    values = rng.random(hess.shape[0])
+    if kind == "unsorted":
+        hess = _unsorted(hess)
+    elif kind == "explicit zero":
+        hess = _with_explicit_zero(hess)
+    elif kind == "no diagonal":
+        hess = sparse.csr_matrix(hess - sparse.diags(hess.diagonal()))
+    elif kind == "zero values":
+        values[::3] = 0.0
+    before = hess.data.copy()
+    damping = Damping(hess)
+    assert (damping.positions is not None) == (kind in ("sorted", "zero values"))
+    for scale in (1e-3, 1.0):
+        got = damping(scale * values)
+        expected = hess + sparse.diags(scale * values, format="csr")
+        np.testing.assert_array_equal(got.indptr, expected.indptr)
+        np.testing.assert_array_equal(got.indices, expected.indices)
+        np.testing.assert_array_equal(got.data, expected.data)
+    np.testing.assert_array_equal(hess.data, before)            # the matrix itself is left as it was
