@@ -36,13 +36,35 @@ def _normal_equations(term, transforms):
 
 
 class AffineConsistencyTerm:
-    """edges (E, 2) directed node pairs; weight λ; spacing h. Linear in the unknowns: J is constant."""
+    """edges (E, 2) directed node pairs; weight λ; spacing h. Linear in the unknowns: J is constant.
+
+    A stage makes a new term each step with the same edges, node positions and weight: J, Jᵀ and JᵀJ are kept for
+    the CONSTANT_PARTS_KEPT most recent (edges, nodes, scale) (the same arrays, by identity), so the steps after the
+    first reuse them (the same matrices bit for bit; never modified in place)."""
+
+    CONSTANT_PARTS_KEPT = 4
+    _constant_parts: dict = {}
 
     def __init__(self, edges: np.ndarray, weight: float, spacing: float, num_nodes: int):
         self.edges = edges
         self.num_nodes = num_nodes
         self.scale = np.sqrt(weight / max(len(edges), 1)) * REFERENCE_SPACING / spacing
         self._jac = None
+
+    def _constant(self, nodes: np.ndarray):
+        """(J, Jᵀ, JᵀJ) for these nodes, kept or computed."""
+        key = (id(self.edges), id(nodes), float(self.scale), self.num_nodes)
+        kept = self._constant_parts.get(key)
+        if kept is not None and kept[0] is self.edges and kept[1] is nodes:
+            return kept[2:]
+        jac = self.jacobian(nodes)
+        jt = jac.T.tocsr()
+        parts = (jac, jt, (jt @ jac).tocsr())
+        cache = AffineConsistencyTerm._constant_parts
+        cache[key] = (self.edges, nodes) + parts     # the arrays stay referenced, so their ids are not reused
+        while len(cache) > self.CONSTANT_PARTS_KEPT:
+            cache.pop(next(iter(cache)))
+        return parts
 
     def residuals(self, transforms: AffineNodeTransforms) -> np.ndarray:
         j, l = self.edges[:, 0], self.edges[:, 1]
@@ -73,7 +95,9 @@ class AffineConsistencyTerm:
 
     def normal_equations(self, transforms: AffineNodeTransforms):
         """JᵀJ (12M, 12M), Jᵀr (12M,) and r·r."""
-        return _normal_equations(self, transforms)
+        _, jt, gram = self._constant(transforms.nodes)
+        r = self.residuals(transforms)
+        return gram, jt @ r, float(r @ r)
 
 
 class OrthogonalityTerm:

@@ -130,6 +130,26 @@ def test_affine_consistency_jacobian():
     _check(AffineConsistencyTerm(_edges(rng, m), weight=3.0, spacing=0.5, num_nodes=m), transforms, rng, m)
 
 
+def test_affine_consistency_keeps_its_constant_parts_per_edges_nodes_and_weight():
+    """A new term on the same edges, nodes and weight (the next step of a stage) reuses JᵀJ; other nodes or another
+    weight get their own, each equal to JᵀJ of its Jacobian."""
+    rng, transforms, *_ = _affine_state(11)
+    m = len(transforms.nodes)
+    edges = _edges(rng, m)
+    first = AffineConsistencyTerm(edges, 3.0, 0.5, m).normal_equations(transforms)
+    again = AffineConsistencyTerm(edges, 3.0, 0.5, m).normal_equations(transforms)
+    assert again[0] is first[0]
+    np.testing.assert_array_equal(again[1], first[1])
+    moved = AffineNodeTransforms(transforms.nodes + 0.1, transforms.matrices, transforms.translations)
+    for term, state in ((AffineConsistencyTerm(edges, 3.0, 0.5, m), moved),
+                        (AffineConsistencyTerm(edges, 2.0, 0.5, m), transforms)):
+        hess, grad, energy = term.normal_equations(state)
+        assert hess is not first[0]
+        r, jac = term.linearize(state)
+        np.testing.assert_allclose(hess.toarray(), (jac.T @ jac).toarray(), atol=1e-12)
+        np.testing.assert_allclose(grad, jac.T @ r, atol=1e-12)
+
+
 def test_orthogonality_jacobian():
     rng, transforms, *_ = _affine_state(10)
     m = len(transforms.nodes)
