@@ -21,6 +21,16 @@ except ImportError:  # pragma: no cover - depends on the environment
     HAVE_CHOLESPY = False
 
 
+def cholesky(matrix: sparse.spmatrix):
+    """cholespy's sparse Cholesky factorization of a symmetric positive-definite matrix (n, n), given its lower
+    triangle: the factorization reads that triangle only (the same factor as from the whole matrix, bit for bit),
+    so the upper one is not converted and copied."""
+    coo = sparse.coo_matrix(matrix)
+    lower = coo.row >= coo.col
+    return CholeskySolverD(matrix.shape[0], coo.row[lower].astype(np.int32), coo.col[lower].astype(np.int32),
+                           coo.data[lower].astype(np.float64), MatrixType.COO)
+
+
 def solve_spd(matrix: sparse.spmatrix, rhs: np.ndarray, backend: str = "auto") -> np.ndarray:
     """x with matrix @ x = rhs, for a symmetric positive-definite sparse matrix (n, n) (or a
     solver.energies.NormalOperator, assembled here)."""
@@ -28,11 +38,8 @@ def solve_spd(matrix: sparse.spmatrix, rhs: np.ndarray, backend: str = "auto") -
     if backend == "auto":
         backend = "cholespy" if HAVE_CHOLESPY else "splu"
     if backend == "cholespy":
-        coo = sparse.coo_matrix(matrix)
-        solver = CholeskySolverD(matrix.shape[0], coo.row.astype(np.int32), coo.col.astype(np.int32),
-                                 coo.data.astype(np.float64), MatrixType.COO)
         x = np.zeros_like(rhs)
-        solver.solve(np.ascontiguousarray(rhs, dtype=np.float64), x)
+        cholesky(matrix).solve(np.ascontiguousarray(rhs, dtype=np.float64), x)
         return x
     if backend == "splu":
         return splinalg.splu(sparse.csc_matrix(matrix), permc_spec="COLAMD").solve(rhs)

@@ -20,7 +20,7 @@ import numpy as np
 from scipy import sparse
 
 from .energies.operator import as_matrix
-from .linear import HAVE_CHOLESPY
+from .linear import HAVE_CHOLESPY, cholesky
 
 REUSE_TOLERANCE = 1e-4
 """CG on a reused factor stops at ‖r‖ ≤ this x ‖b‖ (Gauss-Newton steps need no more; measured against 1e-6 on
@@ -35,10 +35,7 @@ def factor_spd(matrix: sparse.spmatrix):
     (a sparse matrix, or a solver.energies.NormalOperator, assembled for it)."""
     matrix = as_matrix(matrix)
     if HAVE_CHOLESPY:
-        from cholespy import CholeskySolverD, MatrixType  # type: ignore
-        coo = sparse.coo_matrix(matrix)
-        chol = CholeskySolverD(matrix.shape[0], coo.row.astype(np.int32), coo.col.astype(np.int32),
-                               coo.data.astype(np.float64), MatrixType.COO)
+        chol = cholesky(matrix)
 
         def solve(b):
             b = np.ascontiguousarray(b, dtype=np.float64)
