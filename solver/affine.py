@@ -23,6 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .kernels import blend
+
 AFFINE_DOF = 12
 """Unknowns per node: δA row-major (9), δt (3)."""
 
@@ -69,25 +71,21 @@ class AffineNodeTransforms:
 
     def arms(self, points: np.ndarray, point_nodes: np.ndarray) -> np.ndarray:
         """(N, K, 3) mapped offsets A_j (v - g_j)."""
-        return np.einsum("nkij,nkj->nki", self.matrices[point_nodes], self.offsets(points, point_nodes))
+        return self.deform(points, point_nodes, np.zeros(point_nodes.shape))[0]
 
     def apply(self, points: np.ndarray, point_nodes: np.ndarray, point_weights: np.ndarray) -> np.ndarray:
         """(N, 3) deformed points f(v) for points (N, 3) with blend nodes/weights (N, K)."""
-        return self.deform(points, point_nodes, point_weights)[1]
+        return blend.apply(self.matrices, self.translations, self.nodes, points, point_nodes, point_weights, True)
 
     def deform(self, points: np.ndarray, point_nodes: np.ndarray,
                point_weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The mapped offsets (N, K, 3) of `arms` and the deformed points (N, 3) of `apply`, computed once."""
-        arms = self.arms(points, point_nodes)
-        moved = arms + self.nodes[point_nodes] + self.translations[point_nodes]
-        return arms, np.einsum("nk,nki->ni", point_weights, moved)
+        """The mapped offsets (N, K, 3) of `arms` and the deformed points (N, 3) of `apply`, computed once (the
+        blend of solver.kernels.blend, as for rotation nodes)."""
+        return blend.deform(self.matrices, self.translations, self.nodes, points, point_nodes, point_weights, True)
 
     def rotate_normals(self, normals: np.ndarray, point_nodes: np.ndarray, point_weights: np.ndarray) -> np.ndarray:
         """(N, 3) unit normals under the blended map: normalize(cof(Σ w_j A_j) n)."""
-        blended = np.einsum("nk,nkij->nij", point_weights, self.matrices[point_nodes])
-        out = np.einsum("nij,nj->ni", cofactor(blended), normals)
-        length = np.linalg.norm(out, axis=1, keepdims=True)
-        return np.divide(out, length, out=np.zeros_like(out), where=length > 0)
+        return blend.cofactor_normals(self.matrices, normals, point_nodes, point_weights)
 
 
 def cofactor(a: np.ndarray) -> np.ndarray:

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 from scipy import sparse
 
+from solver.affine import cofactor
 from solver.deformation import rodrigues
 from solver.kernels import blend, blocks, sampling
 from solver.kernels.pairs import pair_metrics
@@ -104,6 +105,26 @@ def test_blends_match_the_einsum_reference(n, m, k, zero_weights):
     normals = rng.normal(size=(n, 3))
     _close(blend.rotate_normals(rotations, normals, point_nodes, weights),
            _normals_reference(rotations, normals, point_nodes, weights))
+
+
+@pytest.mark.parametrize("n, m, k", SIZES)
+@pytest.mark.parametrize("zero_weights", [False, True])
+def test_affine_blends_match_the_einsum_reference(n, m, k, zero_weights):
+    """Affine nodes (any matrices): the same blend, normals by the cofactor of the blended matrix."""
+    rng, _, translations, nodes, points, point_nodes, weights = _state(n * m + k + 1, n, m, k, zero_weights)
+    matrices = np.eye(3) + 0.4 * rng.normal(size=(m, 3, 3))
+    arms, moved = blend.deform(matrices, translations, nodes, points, point_nodes, weights, affine=True)
+    arms_ref, moved_ref = _deform_reference(matrices, translations, nodes, points, point_nodes, weights)
+    _close(arms, arms_ref)
+    _close(moved, moved_ref)
+    np.testing.assert_array_equal(blend.apply(matrices, translations, nodes, points, point_nodes, weights, True), moved)
+    normals = rng.normal(size=(n, 3))
+    normals[::4] = 0.0
+    blended = np.einsum("nk,nkij->nij", weights, matrices[point_nodes])
+    expected = np.einsum("nij,nj->ni", cofactor(blended), normals)
+    length = np.linalg.norm(expected, axis=1, keepdims=True)
+    expected = np.divide(expected, length, out=np.zeros_like(expected), where=length > 0)
+    _close(blend.cofactor_normals(matrices, normals, point_nodes, weights), expected)
 
 
 def test_blends_take_any_layout_and_index_type():
