@@ -161,7 +161,7 @@ def _node_pattern(point_nodes, point_weights, num_nodes):
     return indptr, neighbours[:count].copy(), upper, start, incident
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def _slot(neighbours, lo, hi, l):
     """The position of l in the sorted neighbours[lo:hi] (where it is)."""
     hi -= 1
@@ -181,7 +181,7 @@ _ROW1 = (1, 0, 0)
 _ROW2 = (2, 2, 1)
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def _block_columns(vectors, point_weights, u, b, affine, cols):
     """cols[b] (3, 2): rotation nodes, column c's two non-zero entries of L_ub's ω part, at rows _ROW1[c] and
     _ROW2[c]; affine nodes, cols[b, e, 0] = w o_e (the entries of A's columns)."""
@@ -202,7 +202,7 @@ def _block_columns(vectors, point_weights, u, b, affine, cols):
         cols[b, 2, 1] = w * a0                       # L[1, 2]
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def _metric_times_block(q, u, w, affine, cols, b, ql):
     """ql[b] (3, D) = Q_u L_ub."""
     if affine:
@@ -221,7 +221,7 @@ def _metric_times_block(q, u, w, affine, cols, b, ql):
                 ql[b, d, 3 + e] = q[u, d, e] * w
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def _block_entry(r, c, affine, w, cols, a, ql, b):
     """(L_uaᵀ Q L_ub)[r, c] for L_ua's columns (w, cols[a]) and ql[b] = Q L_ub."""
     if affine:
@@ -233,7 +233,7 @@ def _block_entry(r, c, affine, w, cols, a, ql, b):
     return w * ql[b, r - 3, c]
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def _add_block(blocks, s, affine, w, cols, a, ql, b):
     """blocks[s] (D, D) += L_uaᵀ (Q L_ub), row by row."""
     if affine:
@@ -258,7 +258,7 @@ def _add_block(blocks, s, affine, w, cols, a, ql, b):
                 blocks[s, 3 + e, c] += w * ql[b, e, c]
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def _add_block_transposed(blocks, s, affine, w, cols, a, ql, b):
     """blocks[s] (D, D) += (L_uaᵀ (Q L_ub))ᵀ, row by row."""
     if affine:
@@ -279,26 +279,29 @@ def _add_block_transposed(blocks, s, affine, w, cols, a, ql, b):
 
 @numba.njit(cache=True, nogil=True)
 def _assemble(vectors, point_nodes, point_weights, q, indptr, neighbours, upper, start, incident, affine):
-    if affine:
-        return _assemble_kind(vectors, point_nodes, point_weights, q, indptr, neighbours, upper, True)
-    return _assemble_kind(vectors, point_nodes, point_weights, q, indptr, neighbours, upper, False)
-
-
-@numba.njit(cache=True, nogil=True, inline="always")
-def _assemble_kind(vectors, point_nodes, point_weights, q, indptr, neighbours, upper, affine):
-    n, k = point_nodes.shape
-    dof = 12 if affine else 6
     num_nodes = len(indptr) - 1
-    shift = np.empty(num_nodes, dtype=np.int64)
+    shift = np.empty(num_nodes, dtype=np.int64)                 # upper slot of full slot s in row j: s - shift[j]
     lower = 0
     for j in range(num_nodes):
         lower += upper[j] - indptr[j]
         shift[j] = lower
+    if affine:                                                  # one body per node kind, its branches folded
+        blocks = _accumulate(vectors, point_nodes, point_weights, q, indptr, neighbours, upper, shift, lower, True)
+    else:
+        blocks = _accumulate(vectors, point_nodes, point_weights, q, indptr, neighbours, upper, shift, lower, False)
+    return _to_csr(blocks, indptr, neighbours, upper, shift)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _accumulate(vectors, point_nodes, point_weights, q, indptr, neighbours, upper, shift, lower, affine):
+    """The blocks (j, l), l >= j, of Bᵀ Q B (nb_upper, D, D), in one pass over the points."""
+    n, k = point_nodes.shape
+    dof = 12 if affine else 6
     blocks = np.zeros((len(neighbours) - lower, dof, dof))
     ql = np.empty((k, 3, dof))
     cols = np.empty((k, 3, 2))
     for u in range(n):
-        for b in range(k):
+        for b in range(k):                                          # Q_u L_ub
             _block_columns(vectors, point_weights, u, b, affine, cols)
             _metric_times_block(q, u, point_weights[u, b], affine, cols, b, ql)
         for a in range(k):
@@ -306,27 +309,43 @@ def _assemble_kind(vectors, point_nodes, point_weights, q, indptr, neighbours, u
             if wa == 0.0:
                 continue
             j = point_nodes[u, a]
-            for b in range(a, k):
+            for b in range(a, k):                                   # blocks (a, b), b >= a
                 if point_weights[u, b] == 0.0:
                     continue
                 l = point_nodes[u, b]
-                if b == a:
+                if b == a:                                          # L_uaᵀ (Q_u L_ua)
                     _add_block(blocks, _slot(neighbours, upper[j], indptr[j + 1], j) - shift[j], affine, wa, cols,
                                a, ql, b)
-                elif l == j:
-                    s = _slot(neighbours, upper[j], indptr[j + 1], j) - shift[j]
-                    for r in range(dof):
-                        for c in range(dof):
-                            v = _block_entry(r, c, affine, wa, cols, a, ql, b)
-                            blocks[s, r, c] += v
-                            blocks[s, c, r] += v
-                elif j < l:
+                elif l == j:                                        # a node listed twice: the block and its transpose
+                    _add_block_twice(blocks, _slot(neighbours, upper[j], indptr[j + 1], j) - shift[j], affine, wa,
+                                     cols, a, ql, b)
+                elif j < l:                                         # block (j, l); (l, j) is its transpose
                     _add_block(blocks, _slot(neighbours, upper[j], indptr[j + 1], l) - shift[j], affine, wa, cols,
                                a, ql, b)
-                else:
+                else:                                               # block (l, j) gets the transpose
                     _add_block_transposed(blocks, _slot(neighbours, upper[l], indptr[l + 1], j) - shift[l], affine,
                                           wa, cols, a, ql, b)
-    rows = np.empty(dof * num_nodes + 1, dtype=np.int64)              # CSR: row D j + r, the blocks of row j
+    return blocks
+
+
+@numba.njit(cache=True, nogil=True)
+def _add_block_twice(blocks, s, affine, w, cols, a, ql, b):
+    """blocks[s] += L_uaᵀ (Q L_ub) and its transpose, entry by entry (two blend nodes of a point on one node)."""
+    dof = blocks.shape[1]
+    for r in range(dof):
+        for c in range(dof):
+            v = _block_entry(r, c, affine, w, cols, a, ql, b)
+            blocks[s, r, c] += v
+            blocks[s, c, r] += v
+
+
+@numba.njit(cache=True, nogil=True)
+def _to_csr(blocks, indptr, neighbours, upper, shift):
+    """CSR (data, indices, row pointers) of Bᵀ Q B: row D j + r, the blocks of row j in order, those below the
+    diagonal read transposed from the blocks above it."""
+    num_nodes = len(indptr) - 1
+    dof = blocks.shape[1]
+    rows = np.empty(dof * num_nodes + 1, dtype=np.int64)
     rows[0] = 0
     data = np.empty(len(neighbours) * dof * dof)
     indices = np.empty(len(neighbours) * dof * dof, dtype=np.int64)
@@ -355,7 +374,7 @@ def _assemble_kind(vectors, point_nodes, point_weights, q, indptr, neighbours, u
     return data, indices, rows
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def _transpose_times(vectors, point_weights, u, b, affine, z, out, base):
     """out[base + c] += (L_ubᵀ z)[c] for z (3,)."""
     w = point_weights[u, b]
