@@ -56,7 +56,11 @@ class PointPairTerm:
     def __init__(self, points, point_nodes, point_weights, pair_point, targets, normals,
                  plane_weight, point_weight, num_nodes):
         keep = (plane_weight > 0) | (point_weight > 0)
-        used, local = np.unique(pair_point[keep], return_inverse=True)
+        kept = pair_point[keep]
+        present = np.zeros(len(points), dtype=bool)        # np.unique(kept, return_inverse=True), by a mask
+        present[kept] = True
+        used = np.flatnonzero(present)
+        local = (np.cumsum(present) - 1)[kept]
         self.source_index = used
         self.points = points[used]
         self.point_nodes = point_nodes[used]

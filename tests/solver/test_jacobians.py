@@ -196,3 +196,20 @@ def test_affine_transforms_move_points_and_normals():
     np.testing.assert_allclose(cofactor(a), np.linalg.det(a) * np.linalg.inv(a).T, atol=1e-12)
     fine = aff.resampled(points, point_nodes, weights)
     np.testing.assert_allclose(fine.translations + points, points @ a.T + [0.1, 0.2, 0.3], atol=1e-12)
+
+
+def test_point_pair_term_keeps_the_points_of_weighted_pairs_in_order():
+    """source_index: the points with a pair of non-zero weight, increasing; pair_point: each kept pair's row in
+    them (np.unique's values and inverse)."""
+    rng, transforms, points, point_nodes, weights = _random_state(12)
+    pairs = 300
+    pair_point = rng.integers(0, len(points), pairs)
+    alpha, beta = rng.random(pairs), rng.random(pairs)
+    alpha[::3] = 0.0
+    beta[::3] = 0.0
+    term = PointPairTerm(points, point_nodes, weights, pair_point, rng.normal(size=(pairs, 3)),
+                         rng.normal(size=(pairs, 3)), alpha, beta, len(transforms.nodes))
+    used, inverse = np.unique(pair_point[(alpha > 0) | (beta > 0)], return_inverse=True)
+    np.testing.assert_array_equal(term.source_index, used)
+    np.testing.assert_array_equal(term.pair_point, inverse.reshape(-1))
+    np.testing.assert_array_equal(term.points, points[used])
