@@ -161,7 +161,7 @@ def _node_pattern(point_nodes, point_weights, num_nodes):
     return indptr, neighbours[:count].copy(), upper, start, incident
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, inline="always")
 def _slot(neighbours, lo, hi, l):
     """The position of l in the sorted neighbours[lo:hi] (where it is)."""
     hi -= 1
@@ -181,7 +181,7 @@ _ROW1 = (1, 0, 0)
 _ROW2 = (2, 2, 1)
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, inline="always")
 def _block_columns(vectors, point_weights, u, b, affine, cols):
     """cols[b] (3, 2): rotation nodes, column c's two non-zero entries of L_ub's ω part, at rows _ROW1[c] and
     _ROW2[c]; affine nodes, cols[b, e, 0] = w o_e (the entries of A's columns)."""
@@ -202,7 +202,7 @@ def _block_columns(vectors, point_weights, u, b, affine, cols):
         cols[b, 2, 1] = w * a0                       # L[1, 2]
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, inline="always")
 def _metric_times_block(q, u, w, affine, cols, b, ql):
     """ql[b] (3, D) = Q_u L_ub."""
     if affine:
@@ -221,7 +221,7 @@ def _metric_times_block(q, u, w, affine, cols, b, ql):
                 ql[b, d, 3 + e] = q[u, d, e] * w
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, inline="always")
 def _block_entry(r, c, affine, w, cols, a, ql, b):
     """(L_uaᵀ Q L_ub)[r, c] for L_ua's columns (w, cols[a]) and ql[b] = Q L_ub."""
     if affine:
@@ -233,7 +233,7 @@ def _block_entry(r, c, affine, w, cols, a, ql, b):
     return w * ql[b, r - 3, c]
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, inline="always")
 def _add_block(blocks, s, affine, w, cols, a, ql, b):
     """blocks[s] (D, D) += L_uaᵀ (Q L_ub), row by row."""
     if affine:
@@ -258,7 +258,7 @@ def _add_block(blocks, s, affine, w, cols, a, ql, b):
                 blocks[s, 3 + e, c] += w * ql[b, e, c]
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, inline="always")
 def _add_block_transposed(blocks, s, affine, w, cols, a, ql, b):
     """blocks[s] (D, D) += (L_uaᵀ (Q L_ub))ᵀ, row by row."""
     if affine:
@@ -374,25 +374,33 @@ def _to_csr(blocks, indptr, neighbours, upper, shift):
     return data, indices, rows
 
 
-@numba.njit(cache=True, nogil=True)
-def _transpose_times(vectors, point_weights, u, b, affine, z, out, base):
-    """out[base + c] += (L_ubᵀ z)[c] for z (3,)."""
+@numba.njit(cache=True, nogil=True, inline="always")
+def _transpose_times(vectors, point_weights, u, b, affine, z, i, out, base):
+    """out[base + c] += (L_ubᵀ z[i])[c] for z (., 3)."""
     w = point_weights[u, b]
+    z0 = z[i, 0]
+    z1 = z[i, 1]
+    z2 = z[i, 2]
     if affine:
-        for d in range(3):
-            for e in range(3):
-                out[base + 3 * d + e] += w * vectors[u, b, e] * z[d]
         for e in range(3):
-            out[base + 9 + e] += w * z[e]
+            out[base + e] += w * vectors[u, b, e] * z0
+        for e in range(3):
+            out[base + 3 + e] += w * vectors[u, b, e] * z1
+        for e in range(3):
+            out[base + 6 + e] += w * vectors[u, b, e] * z2
+        out[base + 9] += w * z0
+        out[base + 10] += w * z1
+        out[base + 11] += w * z2
     else:
         a0 = vectors[u, b, 0]
         a1 = vectors[u, b, 1]
         a2 = vectors[u, b, 2]
-        out[base] += -w * a2 * z[1] + w * a1 * z[2]
-        out[base + 1] += w * a2 * z[0] + -w * a0 * z[2]
-        out[base + 2] += -w * a1 * z[0] + w * a0 * z[1]
-        for e in range(3):
-            out[base + 3 + e] += w * z[e]
+        out[base] += -w * a2 * z1 + w * a1 * z2
+        out[base + 1] += w * a2 * z0 + -w * a0 * z2
+        out[base + 2] += -w * a1 * z0 + w * a0 * z1
+        out[base + 3] += w * z0
+        out[base + 4] += w * z1
+        out[base + 5] += w * z2
 
 
 @numba.njit(cache=True, nogil=True)
@@ -401,7 +409,7 @@ def _gradient(vectors, point_nodes, point_weights, qr, affine, out):
     dof = 12 if affine else 6
     for u in range(n):
         for b in range(k):
-            _transpose_times(vectors, point_weights, u, b, affine, qr[u], out, dof * point_nodes[u, b])
+            _transpose_times(vectors, point_weights, u, b, affine, qr, u, out, dof * point_nodes[u, b])
 
 
 @numba.njit(cache=True, nogil=True)
@@ -409,7 +417,7 @@ def _apply(vectors, point_nodes, point_weights, q, x, affine, out):
     n, k = point_nodes.shape
     dof = 12 if affine else 6
     y = np.empty(3)
-    z = np.empty(3)
+    z = np.empty((1, 3))
     for u in range(n):
         y[:] = 0.0
         for b in range(k):                                          # y = B_u x
@@ -430,9 +438,9 @@ def _apply(vectors, point_nodes, point_weights, q, x, affine, out):
                 y[1] += -w * a2 * x[base] + w * a0 * x[base + 2] + w * x[base + 4]
                 y[2] += w * a1 * x[base] + -w * a0 * x[base + 1] + w * x[base + 5]
         for d in range(3):
-            z[d] = q[u, d, 0] * y[0] + q[u, d, 1] * y[1] + q[u, d, 2] * y[2]
+            z[0, d] = q[u, d, 0] * y[0] + q[u, d, 1] * y[1] + q[u, d, 2] * y[2]
         for b in range(k):
-            _transpose_times(vectors, point_weights, u, b, affine, z, out, dof * point_nodes[u, b])
+            _transpose_times(vectors, point_weights, u, b, affine, z, 0, out, dof * point_nodes[u, b])
 
 
 @numba.njit(cache=True, nogil=True)
