@@ -153,7 +153,13 @@ def _node_pattern(point_nodes, point_weights, num_nodes):
                     marker[l] = j
                     neighbours[count] = l
                     count += 1
-        neighbours[first:count] = np.sort(neighbours[first:count])
+        for s in range(first + 1, count):                      # insertion sort: rows are short (tens of nodes),
+            l = neighbours[s]                                    # and np.sort costs seconds to compile
+            t = s
+            while t > first and neighbours[t - 1] > l:
+                neighbours[t] = neighbours[t - 1]
+                t -= 1
+            neighbours[t] = l
         indptr[j + 1] = count
         upper[j] = first
         while upper[j] < count and neighbours[upper[j]] < j:
