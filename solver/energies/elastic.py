@@ -63,7 +63,7 @@ class AffineConsistencyTerm:
         cache = AffineConsistencyTerm._constant_parts
         cache[key] = (self.edges, nodes) + parts     # the arrays stay referenced, so their ids are not reused
         while len(cache) > self.CONSTANT_PARTS_KEPT:
-            cache.pop(next(iter(cache)))
+            cache.pop(next(iter(cache)), None)
         return parts
 
     def residuals(self, transforms: AffineNodeTransforms) -> np.ndarray:
