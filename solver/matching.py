@@ -55,10 +55,14 @@ def data_term(matches: Matches, pair_weight, rest, nodes_of, weights_of, num_nod
         return PointPairTerm(rest, nodes_of, weights_of, matches.source_index, matches.points, matches.normals,
                              plane_weight * pair_weight, point_weight * pair_weight, num_nodes)
     pair_point, targets, normals, alpha = extra_planes
-    return PointPairTerm(rest, nodes_of, weights_of, np.concatenate([matches.source_index, pair_point]),
+    plane = np.concatenate([plane_weight * pair_weight, alpha])
+    point = np.concatenate([point_weight * pair_weight, np.zeros(len(alpha))])
+    term = PointPairTerm(rest, nodes_of, weights_of, np.concatenate([matches.source_index, pair_point]),
                          np.concatenate([matches.points, targets]), np.concatenate([matches.normals, normals]),
-                         np.concatenate([plane_weight * pair_weight, alpha]),
-                         np.concatenate([point_weight * pair_weight, np.zeros(len(alpha))]), num_nodes)
+                         plane, point, num_nodes)
+    extra = np.concatenate([np.zeros(len(pair_weight), dtype=bool), np.ones(len(alpha), dtype=bool)])
+    term.photometric = extra[(plane > 0) | (point > 0)]      # the pairs the term kept, as its constructor does
+    return term
 
 
 def landmark_term(landmarks, src: PreparedSource, graph: DeformationGraph, weight: float) -> PointPairTerm:

@@ -213,8 +213,9 @@ class SequenceJobOut(BaseModel):
     metrics: dict[str, Any] | None = Field(description=(
         "num_frames, num_nodes, timings, energy_history, first_frame_global_matching, frame_noise (the frames' "
         "noise, null when not measurable: a single frame without a template, or under 3 points per graph node), "
-        "frame_stiffness, threads (the threads per-frame work ran on, SEQUENCE_THREADS), and per frame: residuals, "
-        "matched fraction, energies."))
+        "frame_stiffness, threads (the threads per-frame work ran on, SEQUENCE_THREADS), color (the photometric "
+        "term: used, and when used whether the refinement ran it and per frame its pairs, gain and offset; it runs "
+        "when the template and every frame carry colors), and per frame: residuals, matched fraction, energies."))
     results_expired: bool
     links: SequenceJobLinks
 

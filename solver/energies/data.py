@@ -52,6 +52,9 @@ class PointPairTerm:
     """
 
     shared_deformation = None
+    photometric = None
+    """(P,) bool, set by solver.matching.data_term when photometric pairs were appended: which pairs they are (the
+    geometric pairs' statistics, e.g. solver.sequence.noise.residual_noise, leave them out); None: none."""
 
     def __init__(self, points, point_nodes, point_weights, pair_point, targets, normals,
                  plane_weight, point_weight, num_nodes):
@@ -83,6 +86,8 @@ class PointPairTerm:
         part.normals = self.normals[pick]
         part.plane_weight = self.plane_weight[pick]
         part.point_weight = self.point_weight[pick]
+        if self.photometric is not None:
+            part.photometric = self.photometric[pick]
         part.num_nodes = self.num_nodes
         part.shared_deformation = self.shared_deformation
         return part

@@ -3,7 +3,8 @@
 The stages, in turn: the inputs checked (inputs.py), the template chosen (template.py: given, frame 0, or an
 urshape), frame 0 registered (first_frame.py), frames 1 .. T-1 tracked (tracker.py), all frames refined jointly
 (refine.py), the template refitted to all frames (fuse.py, without a template given), and the result assembled
-(assemble.py). The timings report each stage's wall time under its name
+(assemble.py); the photometric term runs in the fits when the template and all frames carry colors (color.py).
+The timings report each stage's wall time under its name
 (validate, urshape, first_frame, tracking, refine, fuse when fused, finalize) and process time as cpu_first_frame
 (everything up to frame 0's registration), cpu_tracking, cpu_refine, cpu_fuse when fused, and cpu_total.
 """
@@ -20,6 +21,7 @@ from ..progress import report
 from ..source import PreparedSource
 from ..timings import Timings
 from .assemble import frame_results, sequence_result
+from .color import with_sequence_colors
 from .first_frame import FirstFrame, register_first_frame
 from .fuse import refit_source
 from .inputs import check_request, frame_surfaces
@@ -70,6 +72,7 @@ def _register_sequence(template, frames, params, landmarks, progress, template_i
             with timings.stage("urshape"):
                 track = partial(_track_template, surfaces=surfaces, params=params, progress=progress)
                 chosen = choose_template(template, surfaces, params, track, progress, template_is_frame0)
+                params = with_sequence_colors(params, chosen.surface, surfaces)
             with timings.stage("first_frame"):
                 prepared = PreparedSequence(chosen.surface, surfaces, landmarks, params)
                 first = register_first_frame(prepared, params.registration, chosen.in_frame0_pose, progress)

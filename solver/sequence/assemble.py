@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from ..matching import final_matches
 from ..source import PreparedSource
+from .color import color_report
 from .first_frame import FirstFrame
 from .parallel import frame_threads, map_frames
 from .prepared import PreparedSequence
@@ -66,4 +67,5 @@ def sequence_result(template: Template, prepared: PreparedSequence, first: First
         frame_stiffness=tracker.params.frame_stiffness(),
         threads=frame_threads(),
         fused_template=fused_template,
+        color=color_report(refinement.terms, tracker.terms, bool(refinement.history)),
     )

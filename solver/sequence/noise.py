@@ -67,11 +67,15 @@ MAD_TO_SIGMA = 1.4826
 
 def residual_noise(term: PointPairTerm, transforms: NodeTransforms) -> float:
     """σ of a converged data term's point-to-plane offsets (robust: 1.4826 x the median absolute offset) over its
-    pairs with a plane weight (forward and symmetric); 0 for a term without such pairs (e.g. point_to_plane_weight 0).
+    geometric pairs with a plane weight (forward and symmetric; not the photometric pairs); 0 for a term without such
+    pairs (e.g. point_to_plane_weight 0).
 
     Besides the noise, σ holds what the fit leaves (misfit, sampling: NOISE_CLEAN) and depends a little on the
     target's density; the thresholds were calibrated with the default 3000 data points on 3k-10k-point frames."""
-    offsets = np.abs(term.plane_offsets(transforms))[term.plane_weight > 0]
+    geometric = term.plane_weight > 0
+    if term.photometric is not None:        # the photometric pairs' offsets are along color gradients, not normals
+        geometric &= ~term.photometric
+    offsets = np.abs(term.plane_offsets(transforms))[geometric]
     return float(MAD_TO_SIGMA * np.median(offsets)) if len(offsets) else 0.0
 
 

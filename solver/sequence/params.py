@@ -19,7 +19,7 @@ SEQUENCE_SECTIONS = (
     Section("trajectories", "Trajectories", ("acceleration_weight", "velocity_weight", "causal_prior")),
     Section("refinement", "Joint refinement over all frames",
             ("refine_iterations", "refine_tolerance", "refine_rms_motion", "refine_robust_arap", "refine_solver",
-             "refine_data_points")),
+             "refine_data_points", "refine_color")),
     Section("template", "Template and output",
             ("urshape", "urshape_method", "fuse_template", "fuse_rounds", "keep_tracking")),
 )
@@ -116,6 +116,11 @@ class SequenceParams(BaseModel):
     refine_data_points: int | None = Field(
         None, ge=100, le=10_000_000,
         description="Template points in the data term of the refinement; None takes tracking_data_points.")
+    refine_color: bool = Field(
+        True,
+        description="The refinement's data terms hold the photometric pairs too, as the tracking's do (when the "
+                    "template and every frame carry colors and registration.color_weight is not 0; "
+                    "bench/COLOR.md); false: the refinement matches geometry alone.")
 
     # --- template and output ---------------------------------------------------------
     urshape: bool = Field(

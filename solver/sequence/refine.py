@@ -65,7 +65,8 @@ def refine(seq: SequenceTransforms, samples, src, targets, graph, params, landma
             # noisy crane 0.298 -> 0.310 %, noisy gallop 1.180 -> 1.185, noisy cow 1.700 -> 1.711; elastic cow
             # clean 0.409 -> 0.385)
             per_frame = map_frames(lambda f, tgt, lm: frame_terms(f, samples, src, tgt, graph, params, lm,
-                                                                  edge_weights=robust_edge_weights(f, graph, params)),
+                                                                  edge_weights=robust_edge_weights(f, graph, params),
+                                                                  color=params.refine_color),
                                    seq.frames, targets, landmarks_per_frame)
             timings["refine_match"] += time.perf_counter() - t0
             start = seq

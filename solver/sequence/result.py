@@ -95,6 +95,9 @@ class SequenceResult:
     own pose and order (its faces, template_faces, kept); None when not fused. The frames' vertices are it deformed."""
     threads: int = 1
     """The threads per-frame work ran on (register_sequence's `threads`, or the default by the machine's cores)."""
+    color: dict = field(default_factory=lambda: {"used": False})
+    """The photometric term's report (solver.sequence.color.color_report): used; when used, refine (whether the
+    refinement ran it) and per frame its pairs, gain and offset in the final terms."""
 
     @property
     def num_frames(self) -> int:
@@ -112,4 +115,5 @@ class SequenceResult:
             "frame_stiffness": float(self.frame_stiffness),
             "threads": int(self.threads),
             "fused_template": self.fused_template is not None,
+            "color": dict(self.color),
         }

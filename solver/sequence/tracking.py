@@ -25,6 +25,8 @@ from ..energies import ArapTerm, PointPairTerm, normal_equations_all, normal_ope
 from ..gauss_newton import LMState, lm_step
 from ..graph import DeformationGraph
 from ..matching import data_term, landmark_term, match
+from ..photometric import color_agreement, color_pairs, color_residuals, color_values, gain_offset, target_color_field
+from ..pipeline import color_weight
 from ..source import PreparedSource
 from ..target import PreparedTarget, prepare_target, thin
 from .arap_pattern import ArapPattern, PatternArapTerm, PatternPoseArapTerm, PatternSum
@@ -56,10 +58,23 @@ class DataSample:
         self.nodes_of = graph.point_nodes[idx]
         self.weights_of = graph.point_weights[idx]
         self.boundary = src.boundary[idx]
+        colors = getattr(src, "colors", None)
+        self.colors = None if colors is None else colors[idx]
         self.arap = ArapPattern(graph.edges, graph.num_nodes)
+        self._color_values: dict[str, np.ndarray] = {}
         self._deformations: dict[int, tuple] = {}       # id(transforms) -> (transforms, arms, deformed points)
         self._kept = self._fitting(DEFORMATIONS_KEPT)
         self._lock = threading.Lock()
+
+    def color_values(self, mode: str) -> np.ndarray | None:
+        """(S, C) the sample's color channels for color_mode `mode` (solver.photometric.color_values), or None
+        without colors."""
+        if self.colors is None:
+            return None
+        values = self._color_values.get(mode)
+        if values is None:
+            values = self._color_values.setdefault(mode, color_values(self.colors, mode))
+        return values
 
     def keep_deformations(self, count: int) -> None:
         """Keep the deformed sample at the `count` most recently used transforms (at least DEFORMATIONS_KEPT), as
@@ -102,24 +117,35 @@ class DataSample:
 
 def frame_terms(transforms: NodeTransforms, sample: DataSample, src: PreparedSource, tgt: PreparedTarget,
                 graph: DeformationGraph, params: SequenceParams, landmarks=None, stiffness: float | None = None,
-                reference: NodeTransforms | None = None, helper=None, edge_weights: np.ndarray | None = None) -> list:
+                reference: NodeTransforms | None = None, helper=None, edge_weights: np.ndarray | None = None,
+                color: bool = True) -> list:
     """Data (fresh correspondences at `transforms`), ARAP (at `stiffness`, default the frame stiffness) and
     landmark terms of one frame. With a `reference` pose (frame t-1, while tracking) and
     params.pose_stiffness_share = s > 0, the ARAP weight λ is split: (1 - s) λ against the template,
     s λ against the reference (PoseArapTerm, appended last). With a `helper` (parallel.Helper), the backward
     matches are found on its thread while this one finds the forward matches (same matches). edge_weights (E,):
-    the template ARAP's per-edge weights (robust ARAP, refine.robust_edge_weights), None for all 1."""
+    the template ARAP's per-edge weights (robust ARAP, refine.robust_edge_weights), None for all 1.
+
+    With `color`, colors on the template and the frame and a stiffness of at most registration.color_max_stiffness,
+    the data term also holds the photometric pairs of its matches (frame_color_pairs); its `color` attribute then
+    reports them (pairs, gain, offset), else it is None."""
     reg = params.registration
     target_sample = tgt.usable_index[thin(len(tgt.usable_index), params.tracking_data_points)]
     spacing = max(src.spacing, tgt.spacing)
+    moved = sample.deformation(transforms)[1]
     matches, pair_weight = match(transforms, sample.rest, sample.normals, sample.nodes_of, sample.weights_of,
-                                 sample.boundary, tgt, target_sample, reg, spacing,
-                                 moved=sample.deformation(transforms)[1], helper=helper)
+                                 sample.boundary, tgt, target_sample, reg, spacing, moved=moved, helper=helper)
     weight = params.frame_stiffness() if stiffness is None else stiffness
     share = params.pose_stiffness_share if reference is not None else 0.0
+    extra, report = None, None
+    if color and weight <= reg.color_max_stiffness * (1 + 1e-9):
+        photo = frame_color_pairs(sample, src, tgt, matches, pair_weight, moved, reg)
+        if photo is not None:
+            extra, pair_weight, report = photo
     data = data_term(matches, pair_weight, sample.rest, sample.nodes_of, sample.weights_of, graph.num_nodes,
-                     reg.point_to_plane_weight, reg.point_to_point_weight)
+                     reg.point_to_plane_weight, reg.point_to_point_weight, extra)
     data.shared_deformation = sample.deformation
+    data.color = report
     terms = [data]
     if share < 1.0:
         terms.append(PatternArapTerm(graph.edges, (1.0 - share) * weight, graph.spacing, graph.num_nodes, sample.arap,
@@ -130,6 +156,36 @@ def frame_terms(transforms: NodeTransforms, sample: DataSample, src: PreparedSou
         terms.append(PatternPoseArapTerm(graph.edges, share * weight, graph.spacing, graph.num_nodes, reference,
                                          sample.arap))
     return terms
+
+
+def frame_color_pairs(sample: DataSample, src: PreparedSource, tgt: PreparedTarget, matches, pair_weight: np.ndarray,
+                      moved: np.ndarray, reg):
+    """The photometric pairs of one frame's matches, as the pair registration's soft stages have them
+    (solver.pipeline.deform_level, solver.photometric): (the extra point-to-plane pairs for data_term, the geometric
+    pair weights (times the color agreement with registration.color_match_scale), the report {pairs, gain,
+    offset}), or None when the term is off (color_weight 0, colors missing on either side, or a flat target color).
+    moved (S, 3): the sample deformed at the frame's transforms. The gain and offset between the template's and the
+    frame's colors are estimated from these matches (registration.color_normalize)."""
+    weight = color_weight(reg, src, tgt)
+    if weight <= 0 or sample.colors is None:
+        return None
+    field = target_color_field(tgt, reg.color_mode)
+    if field is None or field.median_norm <= 0:
+        return None
+    values = sample.color_values(reg.color_mode)[matches.source_index]
+    channels = values.shape[1]
+    gain, offset = np.ones(channels), np.zeros(channels)
+    kept = pair_weight > 0
+    if reg.color_normalize and kept.sum() >= 10:
+        gain, offset = gain_offset(values[kept], field.values[matches.target_index[kept]])
+    corrected = gain * values + offset
+    residuals = color_residuals(field, tgt.points, matches.target_index, corrected, moved[matches.source_index])
+    extra, pairs = color_pairs(field, tgt.points, matches.target_index, matches.source_index, corrected, pair_weight,
+                               residuals, weight, reg.color_kernel_scale)
+    if reg.color_match_scale is not None:
+        pair_weight = pair_weight * color_agreement(residuals, reg.color_match_scale)
+    return extra, pair_weight, {"pairs": pairs, "gain": [float(g) for g in gain],
+                                "offset": [float(o) for o in offset]}
 
 
 def split_by_points(term: PointPairTerm, parts: int) -> list[PointPairTerm]:
@@ -326,4 +382,4 @@ class TargetCache:
         spacing = float(np.linalg.norm(edge, axis=2).mean())
         return PreparedTarget(points=pts, normals=normals, boundary=boundary.copy(),
                               usable_index=np.arange(len(pts)), tree=cKDTree(pts), spacing=spacing, faces=faces,
-                              vertex_faces=vertex_faces)
+                              vertex_faces=vertex_faces, colors=surface.colors)
