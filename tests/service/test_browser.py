@@ -24,6 +24,7 @@ from .helpers import (
     long_pair,
     ply_bytes,
     sphere,
+    squashed,
     submit,
     upload,
     upload_pair,
@@ -154,6 +155,32 @@ def test_viewer_shows_a_finished_job(make_server, browser):
     assert all("401" in e for e in page.errors), page.errors  # only the reload's first, keyless try
 
 
+def test_viewer_shows_the_result_in_the_source_colors(shared_server, browser):
+    """A pair with vertex colors: the result.glb carries the source's (COLOR_0), and the 'colors' box shows the
+    result in them (here all green) instead of the residual heat map, and back."""
+    source = sphere()
+    source.visual.vertex_colors = np.tile([40, 200, 60, 255], (len(source.vertices), 1)).astype(np.uint8)
+    target = squashed(source)
+    target.visual.vertex_colors = source.visual.vertex_colors.copy()
+    with shared_server.client() as c:
+        src_id, tgt_id = upload_pair(c, source, target)
+        job = wait_for(c, submit(c, src_id, tgt_id, FAST)["id"])
+        assert job["status"] == "succeeded"
+    page = browser.page(allowed_origin=shared_server.url)
+    page.goto(f"{shared_server.url}/viewer/jobs/{job['id']}")
+    page.wait_for("document.body.dataset.state === 'ready'", timeout=30)
+    assert not page.evaluate("document.getElementById('show-colors').disabled")
+    residuals = _set_layers(page, source=False, target=False, lines=False, colors=False)
+    colored = _set_layers(page, colors=True)
+    assert page.evaluate("document.body.dataset.colors") == "source"
+    r, g, b = colored["mean"]
+    assert colored["fraction"] > 0.05 and g > r + 40 and g > b + 40, colored    # green, shaded
+    page.screenshot(_artifact("viewer-colors.png"))
+    back = _set_layers(page, colors=False)
+    assert max(abs(x - y) for x, y in zip(back["mean"], residuals["mean"])) < 2, (back, residuals)
+    assert page.errors == [] and page.blocked == []
+
+
 def test_viewer_waits_for_a_queued_job_then_shows_it(shared_server, browser):
     with shared_server.client() as c:
         src_id, tgt_id = upload_pair(c)
@@ -200,6 +227,7 @@ def test_viewer_plays_a_sequence_job(shared_server, browser):
     assert not page.evaluate("document.getElementById('frames-panel').hidden")
     assert page.evaluate("document.getElementById('frame-slider').max") == "3"
     assert page.evaluate("document.getElementById('label-source').textContent") == "template"
+    assert page.evaluate("document.getElementById('show-colors').disabled")   # the frames carry no colors
     first = _set_layers(page, source=False, target=False, lines=False)
     assert first["fraction"] > 0.02, first  # geometry, not a blank frame
     page.screenshot(_artifact("viewer-sequence-0.png"))

@@ -1,12 +1,13 @@
 // A minimal reader for the GLB files this service writes (service/exports/export.py,
 // service/exports/gltf_animation.py): one mesh with one primitive, float32 POSITION, optional indices;
-// mode 4 (triangles) or 0 (points); for sequence results one morph target per frame. Node transforms
-// are not applied: the service writes none.
+// mode 4 (triangles) or 0 (points); for sequence results one morph target per frame; optional COLOR_0
+// (the source's or template's colors: float VEC3, linear as glTF has them; VEC4 and normalized
+// unsigned components read too). Node transforms are not applied: the service writes none.
 
 const GLB_MAGIC = 0x46546c67; // "glTF"
 const CHUNK_JSON = 0x4e4f534a;
 const CHUNK_BIN = 0x004e4942;
-const COMPONENTS = { SCALAR: 1, VEC3: 3 };
+const COMPONENTS = { SCALAR: 1, VEC3: 3, VEC4: 4 };
 const ARRAYS = { 5121: Uint8Array, 5123: Uint16Array, 5125: Uint32Array, 5126: Float32Array };
 
 export function parseGlb(buffer) {
@@ -30,7 +31,23 @@ export function parseGlb(buffer) {
   const mode = primitive.mode === undefined ? 4 : primitive.mode;
   // a sequence result: one morph target (POSITION displacement) per frame
   const targets = (primitive.targets || []).map((target) => readAccessor(json, bin, target.POSITION));
-  return { positions: Float32Array.from(positions), indices: indices ? Uint32Array.from(indices) : null, mode, targets };
+  const colors = primitive.attributes.COLOR_0 === undefined ? null
+    : linearColors(json, readAccessor(json, bin, primitive.attributes.COLOR_0), primitive.attributes.COLOR_0);
+  return {
+    positions: Float32Array.from(positions), indices: indices ? Uint32Array.from(indices) : null, mode, targets, colors,
+  };
+}
+
+// COLOR_0 as linear RGB floats, 3 per vertex (alpha dropped; normalized integers scaled to [0, 1]).
+function linearColors(json, values, index) {
+  const accessor = json.accessors[index];
+  const size = COMPONENTS[accessor.type];
+  const scale = accessor.componentType === 5126 ? 1 : 1 / (2 ** (8 * values.BYTES_PER_ELEMENT) - 1);
+  const out = new Float32Array(accessor.count * 3);
+  for (let i = 0; i < accessor.count; i++) {
+    for (let c = 0; c < 3; c++) out[3 * i + c] = values[size * i + c] * scale;
+  }
+  return out;
 }
 
 // The positions of morph target `index` applied with weight 1: base + displacement.

@@ -129,6 +129,25 @@ function surface(glb, material, Material = MeshLambertMaterial) {
   return new Mesh(geometry, new Material({ side: DoubleSide, ...material }));
 }
 
+// The 'colors' checkbox: the result shown in its own colors (the GLB's COLOR_0: the source's, or the template's)
+// instead of the residual heat map, and back; residual() gives the heat map's current colours. Disabled when the
+// result has no colors. Returns a function telling whether the colors are shown.
+function colourToggle(object, colours, residual) {
+  const box = $('show-colors');
+  box.checked = false;
+  box.disabled = !colours;
+  $('label-colors').title = colours ? '' : 'the inputs carry no colors';
+  if (!colours) return () => false;
+  box.addEventListener('change', () => {
+    const attribute = object.geometry.getAttribute('color');
+    attribute.array.set(box.checked ? colours : residual());
+    attribute.needsUpdate = true;
+    document.body.dataset.colors = box.checked ? 'source' : 'residuals';
+    requestRender();
+  });
+  return () => box.checked;
+}
+
 function addLayer(name, object, visible) {
   object.visible = visible;
   scene.add(object);
@@ -265,7 +284,7 @@ async function load() {
     if (isSequence) {
       await showSequence(job, {
         api, optional, surface, addLayer, residualColours, correspondenceLines, boundsOf, frameCamera, table,
-        showLegend, requestRender, setStatus, fmt, distance, percent, showJob,
+        showLegend, requestRender, setStatus, fmt, distance, percent, showJob, colourToggle,
       });
       loaded = true;
       document.body.dataset.state = 'ready';
@@ -283,7 +302,8 @@ async function load() {
     showJob(job, diagonal);
     const residuals = residualColours(doc, diagonal);
     const deformed = surface(deformedGlb, { vertexColors: true });
-    deformed.geometry.setAttribute('color', new BufferAttribute(residuals.colours, 3));
+    deformed.geometry.setAttribute('color', new BufferAttribute(Float32Array.from(residuals.colours), 3));
+    colourToggle(deformed, deformedGlb.colors, () => residuals.colours);
     const shown = [deformed];
     const missing = [];
     if (sourceFile) {

@@ -29,6 +29,9 @@ export async function showSequence(job, ui) {
   const template = ui.surface(glb, { color: new Color(0x3b6fd8), transparent: true, opacity: 0.85 });
   const deformed = ui.surface({ ...glb, positions: morphed(glb, 0) }, { vertexColors: true });
   deformed.geometry.setAttribute('color', new BufferAttribute(new Float32Array(glb.positions.length), 3));
+  let current = -1;
+  const residuals = () => ui.residualColours(doc.frames[current], diagonal, scale).colours;
+  const showingColours = ui.colourToggle(deformed, glb.colors, residuals);
   const targets = new Group();
   const lines = ui.correspondenceLines(doc.frames[0]).lines;
   ui.addLayer('source', template, false);
@@ -38,6 +41,7 @@ export async function showSequence(job, ui) {
   $('label-source').textContent = 'template';
   $('label-target').textContent = 'frame geometry';
   $('diagonal-of').textContent = 'template';
+  $('colors-of').textContent = 'template';
 
   const frameMeshes = new Map(); // geometry id -> Promise of its mesh (null when it is no longer stored)
   const frameMesh = (id) => {
@@ -50,7 +54,6 @@ export async function showSequence(job, ui) {
   };
 
   const slider = $('frame-slider');
-  let current = -1;
   async function setFrame(index) {
     current = index;
     const position = deformed.geometry.getAttribute('position');
@@ -60,7 +63,7 @@ export async function showSequence(job, ui) {
     deformed.geometry.computeBoundingSphere();
     const frame = doc.frames[index];
     const colours = deformed.geometry.getAttribute('color');
-    colours.array.set(ui.residualColours(frame, diagonal, scale).colours);
+    colours.array.set(showingColours() ? glb.colors : residuals());
     colours.needsUpdate = true;
     const corr = ui.correspondenceLines(frame);
     lines.geometry.dispose();
