@@ -26,6 +26,12 @@ surface": the mean distance of the template used (the fused one when SequencePar
 frame 0's true surface (barycentric in its face, carried to every frame), the motion's error without the template's
 offset along the surface. "pairwise" registers the template into a
 few frames independently with solver.register (default: the middle and the last frame).
+
+--texture paints the template (the clean frame 0) with bench.color.procedural_texture and carries the colors to
+every frame through the ground truth (vertex i's color on the meshes, cropped ones keeping their vertices'; on the
+resampled point clouds each point's barycentric color in its face, before its noise), so the photometric term runs
+(solver.sequence.color); `--texture gain` / `--texture noise` also change the frames' colors as bench.color's
+variants do; `--params '{"registration": {"color_weight": 0}}'` runs the same frames without the term.
 """
 from __future__ import annotations
 
@@ -67,28 +73,58 @@ def load_sequence(root: Path, name: str, frames: int | None):
     return [np.asarray(m.vertices, dtype=np.float64) for m in meshes], faces
 
 
-def make_frames(truth, faces, variant: str, seed: int = 0, noise: float = NOISE):
+def make_frames(truth, faces, variant: str, seed: int = 0, noise: float = NOISE, colors: np.ndarray | None = None):
     """The frames of one variant: 'clean' meshes, 'noise' (point clouds resampled per frame with Gaussian noise of
     `noise` x the diagonal per coordinate), 'noise_self' (the same frames, registered with no template: the first
-    noisy frame is the template, see noisy_template_truth), 'crop' (every CROP_EVERY-th frame cropped)."""
+    noisy frame is the template, see noisy_template_truth), 'crop' (every CROP_EVERY-th frame cropped).
+
+    colors (N, 3): the template vertices' colors, carried to every frame through the ground truth (the frames are
+    then solver.Surface objects with colors; see the module's --texture)."""
     out = []
     for t, v in enumerate(truth):
         diag = float(np.linalg.norm(v.max(0) - v.min(0)))
         if variant == "clean":
-            out.append(trimesh.Trimesh(v, faces, process=False))
+            out.append(_frame(v, faces, colors))
         elif variant in ("noise", "noise_self"):
-            pts, _ = sample_frame(v, faces, seed + t)
+            pts, face_index = sample_frame(v, faces, seed + t)
             rng = np.random.default_rng(seed + 100 + t)
-            out.append(trimesh.PointCloud(pts + rng.normal(scale=noise * diag, size=pts.shape)))
+            noisy = pts + rng.normal(scale=noise * diag, size=pts.shape)
+            if colors is None:
+                out.append(trimesh.PointCloud(noisy))
+            else:
+                bary = trimesh.triangles.points_to_barycentric(v[faces[face_index]], pts)
+                carried = np.clip(np.einsum("pk,pkc->pc", bary, colors[faces[face_index]]), 0.0, 1.0)
+                out.append(solver.validate_surface(noisy, None, carried, name=f"frame {t}"))
         elif variant == "crop":
             if t % CROP_EVERY == CROP_EVERY - 1:
-                cv, cf = crop_mesh(v, faces, CROP)
-                out.append(trimesh.Trimesh(cv, cf, process=False))
+                cv, cf, index = _crop_with_index(v, faces, CROP)
+                out.append(_frame(cv, cf, None if colors is None else colors[index]))
             else:
-                out.append(trimesh.Trimesh(v, faces, process=False))
+                out.append(_frame(v, faces, colors))
         else:
             raise ValueError(variant)
     return out
+
+
+def _recolored(frame, texture: str, seed: int):
+    """A textured frame with bench.color's 'gain' (colors x GAIN + OFFSET) or 'noise' (+ Gaussian COLOR_NOISE per
+    channel) applied to its colors (the template keeps its own)."""
+    from .color import COLOR_NOISE, GAIN, OFFSET
+    colors = frame.colors
+    if texture == "gain":
+        colors = GAIN * colors + OFFSET
+    elif texture == "noise":
+        colors = colors + np.random.default_rng(1000 + seed).normal(scale=COLOR_NOISE, size=colors.shape)
+    else:
+        raise ValueError(f"unknown texture variant {texture!r}")
+    return solver.validate_surface(frame.vertices, frame.faces, np.clip(colors, 0.0, 1.0), name="frame")
+
+
+def _frame(vertices, faces, colors):
+    """A mesh frame: a trimesh.Trimesh without colors (as before colors existed), else a solver.Surface."""
+    if colors is None:
+        return trimesh.Trimesh(vertices, faces, process=False)
+    return solver.validate_surface(vertices, faces, colors, name="frame")
 
 
 def sample_frame(vertices, faces, seed: int):
@@ -130,17 +166,25 @@ def drift(errs) -> float:
     return float(np.polyfit(t, errs, 1)[0]) if len(errs) > 1 else 0.0
 
 
-def run_case(root, name, variant, frames, pairwise, params, noise: float = NOISE):
+def run_case(root, name, variant, frames, pairwise, params, noise: float = NOISE, texture: str | None = None):
     truth, faces = load_sequence(root, name, frames)
-    data = make_frames(truth, faces, variant, noise=noise)
-    template = trimesh.Trimesh(truth[0], faces, process=False)
+    colors = None
+    if texture:
+        from .color import procedural_texture
+        colors = procedural_texture(truth[0], float(np.linalg.norm(np.ptp(truth[0], axis=0))))
+    data = make_frames(truth, faces, variant, noise=noise, colors=colors)
+    if texture and texture != "tex":
+        data = [_recolored(frame, texture, seed=t) for t, frame in enumerate(data)]
+    template = _frame(truth[0], faces, colors)
     diags = [float(np.linalg.norm(np.ptp(v, axis=0))) for v in truth]     # of the meshes, for every variant
     raw_truth, truth0 = truth, truth[0]
     if variant == "noise_self":           # no template: frame 0's noisy points, measured against their own truth
         template, truth = None, noisy_template_truth(truth, faces)
     t0 = time.perf_counter()
+    c0 = time.process_time()
     res = solver.register_sequence(template, data, params)
     total = time.perf_counter() - t0
+    cpu = time.process_time() - c0
     refined = [errors(f.vertices, g, d) for f, g, d in zip(res.frames, truth, diags)]
     tracked = [errors(f.tracked_vertices, g, d) for f, g, d in zip(res.frames, truth, diags)]
     after_first = total - res.timings.get("first_frame", 0.0) - res.timings.get("urshape", 0.0)
@@ -150,7 +194,8 @@ def run_case(root, name, variant, frames, pairwise, params, noise: float = NOISE
     anchored_err = [errors(f.vertices, np.einsum("pk,pkd->pd", bary, v[faces[tri]]), d)
                     for f, v, d in zip(res.frames, raw_truth, diags)]
     row = {
-        "sequence": name, "variant": variant, "frames": len(truth), "vertices": len(truth[0]),
+        "sequence": name, "variant": variant + (f"/{texture}" if texture else ""), "frames": len(truth),
+        "vertices": len(truth[0]), "cpu_seconds": cpu, "color": res.metrics()["color"],
         "nodes": int(res.node_trajectories.shape[1]),
         "noise": noise if variant in ("noise", "noise_self") else 0.0,
         "frame_noise": res.frame_noise / diags[0],
@@ -325,6 +370,10 @@ def main(argv=None):
     ap.add_argument("--no-pairwise", action="store_true", help="skip the independent pairwise baseline")
     ap.add_argument("--params", default=None, help="SequenceParams as JSON")
     ap.add_argument("--json", default=None, help="write the rows (with per-frame errors) here")
+    ap.add_argument("--texture", nargs="?", const="tex", default=None, choices=("tex", "gain", "noise"),
+                    help="paint the template with a procedural texture, carried to every frame by the ground truth; "
+                         "'gain' / 'noise': the frames' colors also x 0.8 + 0.12 / with 5 %% color noise "
+                         "(bench.color's variants)")
     ap.add_argument("--scaling", action="store_true", help="only the joint-solve time against the frame count")
     ap.add_argument("--scaling-frames", default="5,10,25,50,100")
     ap.add_argument("--urshape", action="store_true",
@@ -367,10 +416,11 @@ def main(argv=None):
     rows = []
     for name in args.sequences.split(","):
         for variant in args.variants.split(","):
-            row = run_case(root, name, variant, args.frames, not args.no_pairwise, params, args.noise)
+            row = run_case(root, name, variant, args.frames, not args.no_pairwise, params, args.noise, args.texture)
             rows.append(row)
             brief = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()
-                     if k not in ("per_frame", "per_frame_tracked", "timings")}
+                     if k not in ("per_frame", "per_frame_tracked", "timings", "color")}
+            brief["color_used"] = row["color"]["used"]
             print(json.dumps(brief), flush=True)
             print("  per-frame %:", " ".join(f"{e:.3f}" for e in row["per_frame"]), flush=True)
             print("  tracked   %:", " ".join(f"{e:.3f}" for e in row["per_frame_tracked"]), flush=True)
