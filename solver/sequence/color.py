@@ -2,7 +2,8 @@
 the template and every frame carry colors, and the result reports it.
 
 With colors on some inputs only, the term is off everywhere, frame 0's pair registration included (a sequence
-is fit with one energy); without any colors nothing changes. Within the fits the pair registration's rules hold:
+is fit with one energy); without any colors nothing changes. An urshape built from colored frames takes each point's
+color from the frame it came from (template.with_origin_colors). Within the fits the pair registration's rules hold:
 registration.color_weight (0 turns the term off), color_mode, color_kernel_scale, color_match_scale, the gain and
 offset between the template's and each frame's colors estimated from that frame's matches (color_normalize), and
 the term only in stages whose stiffness is at most color_max_stiffness: with the defaults the tracking's second

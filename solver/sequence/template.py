@@ -52,5 +52,19 @@ def choose_template(template, surfaces: list[Surface], params: SequenceParams,
         else:
             surface, origin = build_urshape(surfaces, params.registration,
                                             progress=urshape_merges(progress, len(surfaces)))
-        return Template(surface, origin, holds_frame0=True, in_frame0_pose=True)
+        return Template(with_origin_colors(surface, origin, surfaces), origin, holds_frame0=True,
+                        in_frame0_pose=True)
     return Template(surfaces[0], None, holds_frame0=True, in_frame0_pose=False)
+
+
+def with_origin_colors(surface: Surface, origin: np.ndarray, surfaces: list[Surface]) -> Surface:
+    """An urshape `surface` with each point's color in the frame it came from (origin (N, 2): frame, vertex), when
+    every frame carries colors (so the photometric term can run, solver.sequence.color); else `surface` as it is."""
+    if surface.colors is not None or any(s.colors is None for s in surfaces):
+        return surface
+    origin = np.asarray(origin, dtype=np.int64).reshape(-1, 2)
+    colors = np.empty((len(origin), 3))
+    for t in np.unique(origin[:, 0]):
+        rows = origin[:, 0] == t
+        colors[rows] = surfaces[t].colors[origin[rows, 1]]
+    return Surface(surface.vertices, surface.faces, colors)

@@ -176,3 +176,28 @@ def test_the_noise_measure_leaves_the_photometric_pairs_out():
     assert both.photometric.sum() == 100 and geometric.photometric is None
     assert residual_noise(both, transforms) == residual_noise(geometric, transforms)
     assert both.point_range(0, 100).photometric.sum() == 100
+
+
+def test_an_urshape_takes_its_points_colors_from_their_frames(bar_frames):
+    from .shapes import crop
+
+    bar, truth = bar_frames
+    colors = _texture(bar.vertices)
+    part = crop(trimesh.Trimesh(truth[0], bar.faces, process=False), 0.75)      # frame 0 lacks the far end
+    from scipy.spatial import cKDTree
+    _, kept = cKDTree(truth[0]).query(part.vertices)                            # its vertices in the bar's order
+    frames = [solver.validate_surface(part.vertices, part.faces, colors[kept])] + \
+             [solver.validate_surface(v, bar.faces, colors) for v in truth[1:]]
+    params = {"urshape": True, "urshape_method": "hierarchical", "refine_iterations": 1,
+              "registration": {"stiffness_stages": 3, "max_iterations": 8}}
+    result = solver.register_sequence(None, frames, params)
+    assert result.metrics()["color"]["used"]
+    origin = result.template_origin
+    assert len(origin) > len(part.vertices) and (origin[len(part.vertices):, 0] > 0).all()
+    from solver.sequence.template import with_origin_colors
+    surface = with_origin_colors(solver.validate_surface(result.template_vertices, result.template_faces), origin,
+                                 frames)
+    expected = np.vstack([frames[t].colors[v] for t, v in origin])
+    np.testing.assert_array_equal(surface.colors, expected)
+    plain = [solver.validate_surface(f.vertices, f.faces) for f in frames]
+    assert solver.register_sequence(None, plain, params).metrics()["color"] == {"used": False}
