@@ -94,6 +94,20 @@ def test_colored_sequence_animation(shared_server):
         assert state["status"] == "succeeded", state
         glb = c.get(state["links"]["result_glb"]).content
         np.testing.assert_allclose(_color_0(glb), srgb_to_linear(colors), atol=1e-6)
+        assert state["metrics"]["color"] == {"used": False}     # the frames carry no colors: the term stays off
+        # colored frames too: the photometric term runs in the tracking and the refinement
+        for f in frames:
+            f.visual.vertex_colors = template.visual.vertex_colors.copy()
+        fids = [upload(c, ply_bytes(f), f"c{k}.ply").json()["id"] for k, f in enumerate(frames)]
+        r = c.post("/v1/sequence-jobs", json={"template": tid, "frames": fids, "params": params})
+        assert r.status_code == 202, r.text
+        deadline = time.monotonic() + 90
+        while (state := c.get(r.json()["links"]["self"]).json())["status"] in ("queued", "running"):
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        assert state["status"] == "succeeded", state
+        report = state["metrics"]["color"]
+        assert report["used"] and report["refine"] and len(report["pairs"]) == len(frames), report
 
 
 def test_stored_npz_keeps_colors_and_old_files_load_as_before(tmp_path):
