@@ -35,8 +35,8 @@ def color_report(terms: list[list], tracked_terms: list[list], refined: bool) ->
     solver.sequence.tracking.frame_terms'): used (whether any fit ran the photometric term), refine (whether the
     refinement's last pass did), and per frame of the final terms the photometric pairs kept (0 without) and the
     gain and offset applied to the template's colors (None without)."""
-    final = [frame[0].color if frame else None for frame in terms]
-    tracked = [frame[0].color if frame else None for frame in tracked_terms]
+    final = [getattr(frame[0], "color", None) if frame else None for frame in terms]
+    tracked = [getattr(frame[0], "color", None) if frame else None for frame in tracked_terms]
     used = any(c is not None for c in final + tracked)
     if not used:
         return {"used": False}
