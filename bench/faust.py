@@ -114,11 +114,21 @@ def summarize(rows: list[dict], published: dict) -> dict:
 
 
 def markdown(rows: list[dict], published: dict) -> str:
-    lines = ["| pair | target | ours | Fast_RNRR | ours s | Fast_RNRR s |", "|---|---|---|---|---|---|"]
+    """One line per pair: ours per target (normalized RMSE, seconds) beside Fast_RNRR's."""
+    targets = [t for t in ("mesh", "rotated") if any(r["target"] == t for r in rows)]
+    by_pair: dict[str, dict] = {}
     for r in rows:
-        theirs = published.get(r["pair"], {})
-        lines.append(f"| {r['pair']} | {r['target']} | {r['rmse_n']:.5f} | {theirs.get('rmse_n', float('nan')):.5f} "
-                     f"| {r['seconds']:.1f} | {theirs.get('seconds', float('nan')):.2f} |")
+        by_pair.setdefault(r["pair"], {})[r["target"]] = r
+    head = " | ".join(f"ours, {t} | s" for t in targets)
+    lines = [f"| pair | {head} | Fast_RNRR | s |", "|---" * (2 * len(targets) + 3) + "|"]
+    for pair in sorted(by_pair):
+        cells = []
+        for t in targets:
+            r = by_pair[pair].get(t)
+            cells += [f"{r['rmse_n']:.4f}", f"{r['seconds']:.1f}"] if r else ["", ""]
+        theirs = published.get(pair, {})
+        cells += [f"{theirs['rmse_n']:.4f}", f"{theirs['seconds']:.2f}"] if theirs else ["", ""]
+        lines.append(f"| {pair} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
