@@ -6,8 +6,10 @@ validation errors (-> 422, with a JSON-safe `errors` list) into problem response
 """
 from __future__ import annotations
 
+import difflib
 import logging
 import sqlite3
+from functools import lru_cache
 from http import HTTPStatus
 from typing import Any
 
@@ -56,8 +58,29 @@ def _validation_errors(exc: RequestValidationError) -> list[dict[str, Any]]:
             msg = f"not valid JSON ({reason} at character {where})" if reason else \
                 f"not valid JSON (at character {where})"
             err = {**err, "loc": ("body",)}
+        if err.get("type") == "extra_forbidden" and err.get("loc"):
+            msg += _did_you_mean(str(err["loc"][-1]))
         out.append({"loc": [str(p) for p in err.get("loc", ())], "msg": msg, "type": str(err.get("type", ""))})
     return out
+
+
+def _did_you_mean(name: str) -> str:
+    """' (did you mean 'x'?)' for an unknown field `name` close to a parameter's or a request's field, else ''."""
+    close = difflib.get_close_matches(name, _known_fields(), n=1, cutoff=0.75)
+    return f" (did you mean '{close[0]}'?)" if close else ""
+
+
+@lru_cache(maxsize=1)
+def _known_fields() -> tuple[str, ...]:
+    """The field names a request can carry: the registration and sequence parameters and the request bodies."""
+    import solver
+
+    from . import schemas
+
+    models = [solver.RegistrationParams, solver.SequenceParams]
+    models += [m for m in vars(schemas).values()
+               if isinstance(m, type) and issubclass(m, schemas.BaseModel) and m is not schemas.BaseModel]
+    return tuple(sorted({name for model in models for name in model.model_fields}))
 
 
 def _summary(errors: list[dict[str, Any]]) -> str:

@@ -159,6 +159,12 @@ def test_bad_job_requests(shared_server, pair):
             assert name and body["detail"]
         for params in ({"limit": 0}, {"limit": 10_000}, {"cursor": "abc"}, {"status": "bogus"}):
             _assert_problem(c.get("/v1/jobs", params=params), 422)
+        typo = {"source": src, "target": tgt, "params": {"stifness_end": 0.1}, "landmark": None}
+        body = _assert_problem(c.post("/v1/jobs", json=typo), 422)
+        assert "params.stifness_end: Extra inputs are not permitted (did you mean 'stiffness_end'?)" in body["detail"]
+        assert "(did you mean 'landmarks'?)" in body["detail"]
+        assert all("did you mean" not in e["msg"] for e in _assert_problem(c.post("/v1/jobs", json={
+            "source": src, "target": tgt, "params": {"speed": 11}}), 422)["errors"])
 
 
 def test_finished_job_cannot_be_cancelled(shared_server, pair):
