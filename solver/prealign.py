@@ -4,16 +4,15 @@ Two starts are tried, the source as given and the source moved onto the target's
 centroid, and the one whose trimmed match distance ends lower is kept. With landmarks,
 Horn's solution on the landmark pairs is the start and the landmarks stay in every fit.
 
-Without landmarks, and given the source's normals, an orientation search follows: more starts, from
+Without landmarks, and when asked, an orientation search follows (search_orientation): more starts, from
 orientation_search (ORIENTATION_STARTS rotations spread over SO(3), the best few by trimmed distance) and from
 solver.orientation's RANSAC over local-descriptor matches, each refined like the two starts. A trimmed distance
 cannot tell a body from the same body turned 180° (both fit about as well), so among the results within
 SCORE_MARGIN of the lowest trimmed distance the one with the highest descriptor consensus
 (solver.orientation.OrientationCues.consensus) wins, and it replaces the given orientation's result only when it is
 another orientation (ROTATION_SEPARATION away) with clearly more consensus (MIN_CONSENSUS, CONSENSUS_MARGIN,
-CONSENSUS_SIGNIFICANCE): a
-shape turned by any angle, lying down or upside down is found, and inputs given roughly aligned keep the given
-orientation's result.
+CONSENSUS_SIGNIFICANCE): a shape turned by any angle, lying down or upside down is found, and inputs given roughly
+aligned keep the given orientation's result.
 """
 from __future__ import annotations
 
@@ -60,11 +59,10 @@ articulated bar, whose descriptors say little, a turned hypothesis had 0.053 aga
 
 def rigid_icp(points: np.ndarray, target: PreparedTarget, iterations: int,
               landmarks: tuple[np.ndarray, np.ndarray] | None = None, landmark_weight: float = 10.0,
-              normals: np.ndarray | None = None):
-    """Rigid transform (R (3, 3), t (3,)) taking points (N, 3) onto the target, the steps taken, and a report of
-    the orientation search (run when the source's unit normals (N, 3) are given and there are no landmarks; {}
-    otherwise): kept ("given" or "searched"), the consensus of the given and the kept orientation, and the angle in
-    degrees between them."""
+              search: bool = False):
+    """Rigid transform (R (3, 3), t (3,)) taking points (N, 3) onto the target, the steps taken, and the
+    orientation search's report (search_orientation; {} when it did not run: `search` off, landmarks given or no
+    iterations)."""
     sample = points[thin(len(points), RIGID_SAMPLE)]
     usable = target.points[target.usable_index]
     target_points = usable[thin(len(usable), RIGID_TARGET_SAMPLE)]
@@ -82,30 +80,49 @@ def rigid_icp(points: np.ndarray, target: PreparedTarget, iterations: int,
                                              lm_tgt, landmark_weight)
         if best is None or score < best[3]:
             best = (rot, trans, steps, score)
-    if normals is None or lm_src is not None or iterations == 0:
+    if not search or lm_src is not None or iterations == 0:
         return best[0], best[1], best[2], {}
-    cues = orientation_cues(points, usable)
+    searched, report = search_orientation(points, usable, best[:2])
+    if searched is not None:
+        best = _icp_from(sample, target_points, target_tree, *searched, iterations, None, None, 0.0)
+        report["turned_deg"] = rotation_angle(best[0], report.pop("given_rotation"))
+    else:
+        report.pop("given_rotation")
+    return best[0], best[1], best[2], report
+
+
+def search_orientation(points: np.ndarray, target_points: np.ndarray,
+                       given: tuple[np.ndarray, np.ndarray]) -> tuple[tuple[np.ndarray, np.ndarray] | None, dict]:
+    """Another orientation for points (N, 3) on target_points (M, 3) than the given rigid result (R, t), when local
+    shape clearly prefers it (the module's docstring), or None; and the report: kept ("given" or "searched"), the
+    descriptor consensus of the given and of the kept orientation, the angle turned (0 here: the caller measures it
+    after refining), the candidates compared, and given_rotation (the given result as compared)."""
+    cues = orientation_cues(points, target_points)
     small = points[thin(len(points), COMPARE_SOURCE)]
-    small_target = usable[thin(len(usable), COMPARE_TARGET)]
+    small_target = target_points[thin(len(target_points), COMPARE_TARGET)]
     small_tree = cKDTree(small_target)
-    compared = [_icp_from(small, small_target, small_tree, best[0], best[1], 0, None, None, 0.0)]
-    for rot, trans in orientation_search(points, usable) + ransac_hypotheses(cues):
+    compared = [_icp_from(small, small_target, small_tree, *given, 0, None, None, 0.0)]
+    for rot, trans in orientation_search(points, target_points) + ransac_hypotheses(cues):
         compared.append(_icp_from(small, small_target, small_tree, rot, trans, COMPARE_STEPS, None, None, 0.0))
     consensus = [cues.consensus(rot, trans) for rot, trans, _, _ in compared]
     lowest = min(score for *_, score in compared)
     eligible = [i for i, (*_, score) in enumerate(compared) if score <= SCORE_MARGIN * lowest]
     winner = max(eligible, key=lambda i: (consensus[i], -i))
-    turned = rotation_angle(compared[winner][0], best[0])
     report = {"kept": "given", "consensus_given": consensus[0], "consensus_kept": consensus[0], "turned_deg": 0.0,
-              "candidates": len(compared)}
-    k_win, k_given = consensus[winner] * len(cues.source), consensus[0] * len(cues.source)
-    if (turned >= ROTATION_SEPARATION and consensus[winner] >= max(MIN_CONSENSUS, CONSENSUS_MARGIN * consensus[0])
-            and k_win - k_given >= CONSENSUS_SIGNIFICANCE * np.sqrt(k_win + k_given)):
-        rot, trans = compared[winner][:2]
-        best = _icp_from(sample, target_points, target_tree, rot, trans, iterations, None, None, 0.0)
-        report.update(kept="searched", consensus_kept=cues.consensus(best[0], best[1]),
-                      turned_deg=rotation_angle(best[0], compared[0][0]))
-    return best[0], best[1], best[2], report
+              "candidates": len(compared), "given_rotation": compared[0][0]}
+    turned = rotation_angle(compared[winner][0], compared[0][0])
+    if not _clearly_better(consensus[winner], consensus[0], len(cues.source), turned):
+        return None, report
+    report.update(kept="searched", consensus_kept=consensus[winner])
+    return compared[winner][:2], report
+
+
+def _clearly_better(winner: float, given: float, samples: int, turned: float) -> bool:
+    """Whether a consensus `winner` (a share of `samples`) of an orientation `turned` degrees from the given one
+    beats the given one's `given` by the margins documented at ROTATION_SEPARATION."""
+    k_win, k_given = winner * samples, given * samples
+    return (turned >= ROTATION_SEPARATION and winner >= max(MIN_CONSENSUS, CONSENSUS_MARGIN * given)
+            and k_win - k_given >= CONSENSUS_SIGNIFICANCE * np.sqrt(k_win + k_given))
 
 
 def orientation_search(points: np.ndarray, target_points: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:

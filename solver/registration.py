@@ -47,7 +47,7 @@ def register(source, target, params: RegistrationParams | dict | None = None,
         if params.rigid_prealign and params.rigid_iterations > 0:
             rot, trans, steps, orientation = rigid_icp(
                 src.points, tgt, params.rigid_iterations, landmarks_n, params.landmark_weight,
-                src.normals if params.rigid_orientation_search else None)
+                params.rigid_orientation_search)
             report(local_progress, Progress("rigid", 0, params.stiffness_stages, max(int(steps), 1), float("nan"),
                                             RIGID_DONE))
         src = src.moved(rot, trans)

@@ -59,7 +59,7 @@ def register_first_frame(prepared: PreparedSequence, params: RegistrationParams,
     if params.rigid_prealign and params.rigid_iterations > 0 and not skip_rigid:
         search = params.rigid_orientation_search and not in_frame0_pose
         rot, trans, _, _ = rigid_icp(src.points, target, params.rigid_iterations, landmarks, params.landmark_weight,
-                                     src.normals if search else None)
+                                     search)
     src = src.moved(rot, trans)
     orient_target_like_source(target, src.points, src.normals)
     graphs = graph_levels(src, params)
