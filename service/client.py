@@ -252,6 +252,9 @@ class Job(_JobState):
 
 @dataclass(frozen=True)
 class SequenceProgress:
+    """A sequence job's latest step (the API's SequenceProgressOut); stage_name says where the solve is in words
+    ("tracking frame 4/10"; None from an older server)."""
+
     stage: str
     frames_done: int
     num_frames: int
@@ -259,12 +262,13 @@ class SequenceProgress:
     iteration: int
     energy: float | None
     fraction: float
+    stage_name: str | None = None
 
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> SequenceProgress:
         return cls(stage=d["stage"], frames_done=d["frames_done"], num_frames=d["num_frames"],
                    refine_pass=d.get("refine_pass"), iteration=d["iteration"], energy=d.get("energy"),
-                   fraction=d["fraction"])
+                   fraction=d["fraction"], stage_name=d.get("stage_name"))
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -176,8 +176,16 @@ class JobOut(BaseModel):
 
 
 class SequenceProgressOut(BaseModel):
+    """The sequence solve's latest step (written at most every PROGRESS_INTERVAL_S); stage_name says it in words,
+    counted from 1."""
+
     stage: str = Field(description='"urshape" (building one from the frames), "first" (the full registration '
-                                   'of the first frame), "track", "refine" or "finalize"')
+                                   'of the first frame), "track", "refine", "fuse" (the template refitted to all '
+                                   'frames, as it starts; only when it runs) or "finalize"')
+    stage_name: str | None = Field(None, description=(
+        'In words: "building the urshape", "first frame, level 1/2, stiffness stage 3/5" (the first frame\'s '
+        'registration\'s own stage), "tracking frame 4/10", "refinement pass 2/10" (of at most refine_iterations), '
+        '"fusing the template", "finalize".'))
     frames_done: int = Field(description="Frames tracked so far (0 while the first frame registers; all of them "
                                          "once the refinement runs).")
     num_frames: int

@@ -90,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
     line = ProgressLine()      # redrawn on a terminal, a line per stage as it ends in a log
 
     def progress(p) -> None:
-        line.update(sequence_stage_name(p.stage, p.frame, p.num_frames), p.iteration, p.energy, p.fraction)
+        line.update(p.stage_name, p.iteration, p.energy, p.fraction)
 
     t0 = time.perf_counter()
     try:
@@ -131,16 +131,12 @@ def run(args: argparse.Namespace) -> int:
 
 
 def sequence_stage_name(stage: str, frame: int, num_frames: int) -> str:
-    """A sequence solve's stage in words, counted from 1 (solver.SequenceProgress's stage and frame)."""
-    if stage == "refine":
-        return f"refine, pass {frame + 1}"
-    if stage == "first":
-        return f"first frame (full registration), frame 1/{num_frames}"
-    if stage == "track":
-        return f"track, frame {frame + 1}/{num_frames}"
-    if stage == "urshape":
-        return "urshape (built from the frames)"
-    return stage
+    """A sequence solve's stage in words, counted from 1, from its stage and frame alone (solver.SequenceProgress's
+    stage_name without the first frame's pair stage and the refinement's pass budget: for a server that sends no
+    stage_name)."""
+    import solver
+
+    return solver.SequenceProgress(stage, frame, num_frames, 0, float("nan"), 0.0).stage_name
 
 
 def sequence_summary(frames_metrics: list[dict], seconds: float | None, diagonal: float) -> str:
@@ -234,7 +230,8 @@ def submit(args: argparse.Namespace) -> int:
                 if p:
                     frame = p.refine_pass if p.stage == "refine" and p.refine_pass is not None else (
                         p.frames_done - 1 if p.stage == "track" else 0)
-                    line.update(sequence_stage_name(p.stage, frame, p.num_frames), p.iteration, p.energy, p.fraction)
+                    line.update(p.stage_name or sequence_stage_name(p.stage, frame, p.num_frames), p.iteration,
+                                p.energy, p.fraction)
 
             job = client.wait_sequence(job_id, on_progress=show)
             line.close()

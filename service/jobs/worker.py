@@ -163,11 +163,12 @@ class SequenceProgressReporter(ProgressReporter):
 
     def __call__(self, p: solver.SequenceProgress) -> None:
         self._check_stop()
-        # "urshape" and "first" report before any frame is tracked, "track" after frame p.frame's fit
+        # "urshape" and "first" report before any frame is tracked, "track" after frame p.frame's fit; "refine",
+        # "fuse" and "finalize" once all are
         done = (0 if p.stage in ("urshape", "first") else int(p.frame) + 1 if p.stage == "track"
                 else int(p.num_frames))
         self._latest = {
-            "stage": p.stage, "num_frames": int(p.num_frames), "frames_done": done,
+            "stage": p.stage, "stage_name": p.stage_name, "num_frames": int(p.num_frames), "frames_done": done,
             "refine_pass": int(p.frame) if p.stage == "refine" else None,
             "iteration": int(p.iteration), "energy": export.json_safe(float(p.energy)),
             "fraction": float(min(max(p.fraction, 0.0), 1.0)),

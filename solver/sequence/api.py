@@ -29,7 +29,7 @@ from .noise import NOISE_CLEAN
 from .parallel import thread_budget
 from .params import SequenceParams
 from .prepared import PreparedSequence
-from .progress import as_urshape, finalized, refine_passes
+from .progress import as_urshape, finalized, fusing, refine_passes
 from .refine import Refinement, refine
 from .result import SequenceResult
 from .template import choose_template
@@ -86,12 +86,17 @@ def _register_sequence(template, frames, params, landmarks, progress, template_i
             timings.update(refinement.timings)
         fused = None
         if _fuses(params, template, prepared.num_frames, tracker.noise):
+            report(progress, fusing(prepared.num_frames, _last_energy(refinement)))
             with timings.cpu("cpu_fuse"), timings.stage("fuse"):
                 fused, refinement = _fuse_template(prepared, first, tracker, refinement, progress)
         with timings.stage("finalize"):
             results = frame_results(prepared, first, tracker, refinement, fused)
-    report(progress, finalized(prepared.num_frames, refinement.history[-1] if refinement.history else float("nan")))
+    report(progress, finalized(prepared.num_frames, _last_energy(refinement)))
     return sequence_result(chosen, prepared, first, tracker, refinement, results, dict(timings), fused)
+
+
+def _last_energy(refinement: Refinement) -> float:
+    return refinement.history[-1] if refinement.history else float("nan")
 
 
 def _refine_jointly(prepared: PreparedSequence, first: FirstFrame, tracker: Tracker, progress,

@@ -5,6 +5,7 @@ and callbacks of its stages (solver.progress does the same for a pair solve).
     first frame   [0, FIRST_END]                            the pair registration's own fraction, scaled
     tracking      (FIRST_END, FIRST_END + TRACK_SPAN]       evenly per frame 1 .. T-1
     refinement    (TRACK_END, TRACK_END + REFINE_SPAN]      evenly per pass of refine_iterations
+    fuse          FUSE_FRACTION                             as the template fit starts (when it runs)
     finalize      FINALIZE_FRACTION
 """
 from __future__ import annotations
@@ -22,6 +23,8 @@ TRACK_END = 0.6
 """Where the refinement starts: FIRST_END + TRACK_SPAN."""
 REFINE_SPAN = 0.35
 """The refinement passes' share after TRACK_END: pass k (1-based) of n reports TRACK_END + REFINE_SPAN k / n."""
+FUSE_FRACTION = TRACK_END + REFINE_SPAN
+"""The template fit (solver.sequence.fuse) reports this as it starts."""
 FINALIZE_FRACTION = 1.0
 """The last record, once every frame's result is assembled."""
 
@@ -33,7 +36,8 @@ def first_frame_steps(progress, num_frames: int):
         return None
 
     def first(p: Progress) -> None:
-        progress(SequenceProgress("first", 0, num_frames, p.iteration, p.energy, FIRST_END * p.fraction))
+        progress(SequenceProgress("first", 0, num_frames, p.iteration, p.energy, FIRST_END * p.fraction,
+                                  pair_stage=p.stage_name))
     return first
 
 
@@ -51,8 +55,13 @@ def refine_passes(progress, num_frames: int, passes: int):
 
     def refined(index: int, energy: float) -> None:
         progress(SequenceProgress("refine", index, num_frames, index + 1, energy,
-                                  TRACK_END + REFINE_SPAN * (index + 1) / passes))
+                                  TRACK_END + REFINE_SPAN * (index + 1) / passes, num_passes=passes))
     return refined
+
+
+def fusing(num_frames: int, energy: float) -> SequenceProgress:
+    """The record as the template fit starts; `energy` the refinement's last (NaN without)."""
+    return SequenceProgress("fuse", num_frames - 1, num_frames, 0, energy, FUSE_FRACTION)
 
 
 def finalized(num_frames: int, energy: float) -> SequenceProgress:

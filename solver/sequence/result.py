@@ -11,13 +11,18 @@ class SequenceProgress:
     """One step of a sequence solve.
 
     stage      : "urshape" (building one: the steps of its tracking runs and pair registrations; fraction 0),
-                 "first" (the full registration of frame 0), "track", "refine" or "finalize"
+                 "first" (the full registration of frame 0), "track", "refine", "fuse" (the template refitted to
+                 all frames, as it starts) or "finalize"
     frame      : 0-based frame just finished (for "refine": the pass index; for "urshape": the frame its tracking
                  run finished, 0 in a registration, or for urshape_method "hierarchical" the frame pairs merged)
     num_frames : frames in the sequence
     iteration  : steps taken in this frame fit / refinement pass
     energy     : energy after the step
     fraction   : rough overall completion in [0, 1]
+    num_passes : the refinement's pass budget (SequenceParams.refine_iterations; it may stop sooner), for "refine"
+    pair_stage : the pair registration's own stage name (solver.Progress.stage_name), for "first"
+    stage_name : all of it in words, counted from 1: "building the urshape", "first frame, level 1/2, stiffness
+                 stage 3/5", "tracking frame 4/10", "refinement pass 2/10", "fusing the template", "finalize"
     """
 
     stage: str
@@ -26,6 +31,22 @@ class SequenceProgress:
     iteration: int
     energy: float
     fraction: float
+    num_passes: int = 0
+    pair_stage: str = ""
+
+    @property
+    def stage_name(self) -> str:
+        if self.stage == "first":
+            return ", ".join(p for p in ("first frame", self.pair_stage) if p)
+        if self.stage == "track":
+            return f"tracking frame {self.frame + 1}/{self.num_frames}"
+        if self.stage == "refine":
+            return f"refinement pass {self.frame + 1}" + (f"/{self.num_passes}" if self.num_passes else "")
+        if self.stage == "fuse":
+            return "fusing the template"
+        if self.stage == "urshape":
+            return "building the urshape"
+        return self.stage
 
 
 @dataclass(frozen=True)

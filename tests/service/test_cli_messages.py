@@ -221,8 +221,9 @@ def test_progress_lines_in_a_log_one_per_stage_with_its_iterations():
         "global check                                                              [##############......]  70.0 %"]
     assert progress_text("finalize", 40, 2e-6, 1.0) == (
         "finalize                                     iter  40  energy 2.000e-06   [####################] 100.0 %")
-    assert [sequence_stage_name(*a) for a in (("first", 0, 5), ("track", 2, 5), ("refine", 0, 5), ("finalize", 4, 5))] \
-        == ["first frame (full registration), frame 1/5", "track, frame 3/5", "refine, pass 1", "finalize"]
+    assert [sequence_stage_name(*a) for a in (("first", 0, 5), ("track", 2, 5), ("refine", 0, 5), ("fuse", 4, 5),
+                                              ("finalize", 4, 5))] \
+        == ["first frame", "tracking frame 3/5", "refinement pass 1", "fusing the template", "finalize"]
 
 
 def test_submit_wait_delete_downloads_then_deletes(shared_server, inputs):

@@ -46,3 +46,15 @@ def test_the_api_shows_the_stage_name(shared_server):
         p = job["progress"]
         assert p["stage"] == "finalize" and p["stage_name"] == "finalize" and p["iteration"] >= 1
         assert p["num_levels"] >= 1 and p["phase"] == ""
+
+
+def test_sequence_stage_names_count_from_one():
+    S = solver.SequenceProgress
+    assert S("urshape", 0, 4, 3, 1.0, 0.0).stage_name == "building the urshape"
+    assert S("first", 0, 4, 2, 1.0, 0.05, pair_stage="level 1/2, stiffness stage 3/5").stage_name == \
+        "first frame, level 1/2, stiffness stage 3/5"
+    assert S("first", 0, 4, 2, 1.0, 0.05).stage_name == "first frame"
+    assert S("track", 1, 4, 7, 1.0, 0.3).stage_name == "tracking frame 2/4"
+    assert S("refine", 0, 4, 1, 1.0, 0.7, num_passes=10).stage_name == "refinement pass 1/10"
+    assert S("fuse", 3, 4, 0, 1.0, 0.95).stage_name == "fusing the template"
+    assert S("finalize", 3, 4, 0, 1.0, 1.0).stage_name == "finalize"
