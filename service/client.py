@@ -424,6 +424,11 @@ class Client:
         """A sequence job's result.glb (animated: a morph target per frame) or result.json."""
         return self._stream(f"/v1/sequence-jobs/{job_id}/result.{kind}", Path(out))
 
+    def download_fused_template(self, job_id: str, out: str | Path) -> Path:
+        """A sequence job's fused template as GLB (the template refitted to all frames); NotFound when it has none
+        (its metrics' fused_template is false)."""
+        return self._stream(f"/v1/sequence-jobs/{job_id}/fused_template.glb", Path(out))
+
     # ------------------------------------------------------------------ downloads
     def download(self, job_id: str, kind: ResultKind, out: str | Path) -> Path:
         """Stream result.<kind> ("glb" or "json") to `out` (written to a temp name, then renamed)."""

@@ -8,10 +8,12 @@ import os
 from fastapi import Request, Response
 from fastapi.responses import StreamingResponse
 
+from ..files.layout import RESULT_FILES
 from ..jobs.records import JobStatus
 from .problems import ProblemError
 
-MEDIA_TYPES = {"glb": "model/gltf-binary", "json": "application/json"}
+MEDIA_TYPES = {".glb": "model/gltf-binary", ".json": "application/json"}
+"""By the result file's extension (service.files.layout.RESULT_FILES)."""
 
 
 def require_results(job, services, what: str = "results exist") -> None:
@@ -25,9 +27,12 @@ def require_results(job, services, what: str = "results exist") -> None:
         raise ProblemError(410, "the results were deleted after the retention period", title="Result expired")
 
 
-async def result_response(job, kind: str, request: Request, services) -> Response:
-    """A finished job's result file (any job kind), streamed, with its ETag; 409 before success, 410 when gone."""
+async def result_response(job, kind: str, request: Request, services, absent: str | None = None) -> Response:
+    """A finished job's result file (any job kind), streamed, with its ETag; 409 before success, 410 when gone;
+    404 when the job succeeded without a file of that kind (an optional one: `absent` says why)."""
     require_results(job, services)
+    if kind not in (job.result_etags or {}):
+        raise ProblemError(404, absent or f"this job has no {RESULT_FILES[kind]}", title="No such result")
     etag = f'"{job.result_etags[kind]}"'
     headers = {"ETag": etag, "Cache-Control": "private, max-age=0, must-revalidate"}
     if _etag_matches(request.headers.get("if-none-match"), etag):
@@ -37,8 +42,16 @@ async def result_response(job, kind: str, request: Request, services) -> Respons
     if handle is None:
         raise ProblemError(410, "the result file is gone from the data directory", title="Result missing")
     headers["Content-Length"] = str(os.fstat(handle.fileno()).st_size)
-    headers["Content-Disposition"] = f'attachment; filename="deformreg-{job.id}.{kind}"'
-    return StreamingResponse(_stream(handle), media_type=MEDIA_TYPES[kind], headers=headers)
+    headers["Content-Disposition"] = f'attachment; filename="{download_name(job.id, kind)}"'
+    return StreamingResponse(_stream(handle), media_type=MEDIA_TYPES[os.path.splitext(RESULT_FILES[kind])[1]],
+                             headers=headers)
+
+
+def download_name(job_id: str, kind: str) -> str:
+    """The file name a download suggests: deformreg-<id>.glb / .json, deformreg-<id>-fused_template.glb."""
+    name = RESULT_FILES[kind]
+    return f"deformreg-{job_id}{name.removeprefix('result')}" if name.startswith("result.") else \
+        f"deformreg-{job_id}-{name}"
 
 
 DOWNLOAD_CHUNK = 1 << 20

@@ -201,6 +201,9 @@ class SequenceJobLinks(BaseModel):
     result_glb: str = Field(description="The template with a morph target per frame and an animation over them.")
     result_json: str = Field(description="Per frame: vertices, correspondences, metrics; the node trajectories.")
     viewer: str = Field(description="A page that plays the result in the browser (enter the API key there).")
+    fused_template_glb: str | None = Field(None, description=(
+        "The fused template (the template refitted to all frames) as GLB, once the job succeeded with one "
+        "(metrics.fused_template); null otherwise."))
 
 
 class SequenceJobOut(BaseModel):
@@ -221,7 +224,8 @@ class SequenceJobOut(BaseModel):
     metrics: dict[str, Any] | None = Field(description=(
         "num_frames, num_nodes, timings, energy_history, first_frame_global_matching, frame_noise (the frames' "
         "noise, null when not measurable: a single frame without a template, or under 3 points per graph node), "
-        "frame_stiffness, threads (the threads per-frame work ran on, SEQUENCE_THREADS), color (the photometric "
+        "frame_stiffness, threads (the threads per-frame work ran on, SEQUENCE_THREADS), fused_template (whether the "
+        "template was refitted to all frames: links.fused_template_glb), color (the photometric "
         "term: used, and when used whether the refinement ran it and per frame its pairs, gain and offset; it runs "
         "when the template and every frame carry colors), and per frame: residuals, matched fraction, energies."))
     results_expired: bool
@@ -236,7 +240,9 @@ class SequenceJobOut(BaseModel):
             num_landmarks=len(rec.landmarks["template_indices"]) if rec.landmarks else 0,
             progress=SequenceProgressOut.model_validate(rec.progress) if rec.progress else None, **_record_fields(rec),
             links=SequenceJobLinks(self=base, result_glb=f"{base}/result.glb", result_json=f"{base}/result.json",
-                                   viewer=f"/viewer/sequence-jobs/{rec.id}"),
+                                   viewer=f"/viewer/sequence-jobs/{rec.id}",
+                                   fused_template_glb=f"{base}/fused_template.glb"
+                                   if "fused_template" in (rec.result_etags or {}) else None),
         )
 
 

@@ -3,13 +3,17 @@
 
     deformreg register-sequence FRAME [FRAME ...] [--template T] [--urshape] [--params P.json]
                                 [-o OUT.json] [--glb OUT.glb] [--frame-rate F] [--npz OUT.npz] [--threads N]
+                                [--fused-template OUT.glb|.gltf|.ply|.obj|.json]
 
 Frames are registered in the order given (sort your file names). Without --template the first frame is
 the template (or, with --urshape, an urshape built from all frames). OUT.json is the service's result.json
 (service.exports.export.sequence_json_bytes): the template (and an urshape's origin of every point), per frame the
 deformed template vertices (template order), the correspondences (target points, weights) and the metrics,
 plus the node trajectories; --glb writes the animated GLB (a morph target per frame), --npz the arrays
-compactly.
+compactly, --fused-template the fused template (the template refitted to all frames, in its own pose and vertex
+order; made without --template on noisy frames, SequenceParams.fuse_template) as its extension says; a .json holds
+{"vertices", "faces" (null for points)}. Without one (metrics.fused_template false) that file is not written and
+stderr says so.
 """
 from __future__ import annotations
 
@@ -32,6 +36,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--glb", help="also write the animated GLB (the template, a morph target per frame) here")
     p.add_argument("--frame-rate", type=float, default=10.0, help="the GLB animation's frames per second")
     p.add_argument("--npz", help="also write the arrays to this .npz")
+    p.add_argument("--fused-template", help="also write the fused template (the template refitted to all frames, "
+                                            "when it was: no --template, noisy frames) here, as its extension "
+                                            "says: .glb, .gltf, .ply, .obj or .json")
     p.add_argument("--threads", type=int, help="threads the solve starts, KD-tree queries included (default: up "
                                                "to 4, by the machine's cores; the results are the same for any "
                                                "value); numpy's BLAS threads are set apart, by OPENBLAS_NUM_THREADS")
@@ -73,7 +80,9 @@ def run(args: argparse.Namespace) -> int:
             output_type(args.glb, "--glb", (".glb",))
         if args.npz:
             output_type(args.npz, "--npz", (".npz",))
-        check_writable([args.output, args.glb, args.npz])
+        if args.fused_template:
+            output_type(args.fused_template, "--fused-template", FUSED_TEMPLATE_TYPES)
+        check_writable([args.output, args.glb, args.npz, args.fused_template])
         params = read_params(args.params, solver.SequenceParams)
         if args.urshape:
             params = params.model_copy(update={"urshape": True})
@@ -121,6 +130,14 @@ def run(args: argparse.Namespace) -> int:
                                 node_trajectories=result.node_trajectories,
                                 template_vertices=result.template_vertices)
             written.append(args.npz)
+        if args.fused_template:
+            if result.fused_template is None:
+                print(f"deformreg: no fused template (metrics.fused_template is false: a template was given, or "
+                      f"the frames are clean); {args.fused_template} not written", file=sys.stderr)
+            else:
+                note = write_fused_template(Path(args.fused_template), result,
+                                            template_colors(result, template, frames))
+                written.append(args.fused_template + note)
     except OSError as exc:
         print(f"deformreg: error: could not write the result: {exc}", file=sys.stderr)
         return EXIT_ERROR
@@ -128,6 +145,29 @@ def run(args: argparse.Namespace) -> int:
     print(sequence_summary(metrics.get("frames") or [], time.perf_counter() - t0,
                            _diagonal(frames[0].vertices)))
     return 0
+
+
+FUSED_TEMPLATE_TYPES = (".glb", ".gltf", ".ply", ".obj", ".json")
+
+
+def write_fused_template(path: Path, result, colors=None) -> str:
+    """Write a sequence result's fused template as `path`'s extension says (FUSED_TEMPLATE_TYPES): a geometry
+    (inputs.write_geometry: the template's faces, else points; `colors` the template's), or a .json of
+    {"vertices", "faces" (null for points)}. Returns write_geometry's note ('' for JSON)."""
+    import json
+
+    import numpy as np
+
+    from ..files.atomic import atomic_write_bytes
+    from .inputs import write_geometry
+
+    faces = result.template_faces
+    if path.suffix.lower() != ".json":
+        return write_geometry(path, result.fused_template, faces, colors)
+    doc = {"vertices": np.asarray(result.fused_template, dtype=np.float64).tolist(),
+           "faces": None if faces is None or not len(faces) else np.asarray(faces, dtype=np.int64).tolist()}
+    atomic_write_bytes(path, json.dumps(doc, allow_nan=False, separators=(",", ":")).encode("utf-8"))
+    return ""
 
 
 def sequence_stage_name(stage: str, frame: int, num_frames: int) -> str:

@@ -1,5 +1,5 @@
 """Result writers: the deformed source as binary glTF, and the result JSON; for a sequence job the
-animated GLB (service.exports.gltf_animation) and the per-frame JSON.
+animated GLB (service.exports.gltf_animation), the per-frame JSON and the fused template's GLB.
 
 The GLB keeps the source's vertex count and order exactly: one primitive, no merging,
 no reordering (trimesh with process=False); triangles when the source had faces, a glTF
@@ -20,9 +20,10 @@ from ..files.atomic import atomic_write_bytes
 from .gltf_animation import add_vertex_colors, animated_glb_bytes
 
 
-def glb_bytes(vertices: np.ndarray, faces: np.ndarray | None, colors: np.ndarray | None = None) -> bytes:
+def glb_bytes(vertices: np.ndarray, faces: np.ndarray | None, colors: np.ndarray | None = None,
+              name: str = "deformed_source") -> bytes:
     """vertices (N, 3), faces (F, 3) or None, colors (N, 3) sRGB in [0, 1] or None -> a GLB with exactly N
-    vertices in the given order (and COLOR_0 with colors)."""
+    vertices in the given order (and COLOR_0 with colors), its mesh and node named `name`."""
     vertices = np.asarray(vertices, dtype=np.float64)
     if faces is not None and len(faces):
         geometry = trimesh.Trimesh(vertices=vertices, faces=np.asarray(faces, dtype=np.int64),
@@ -30,7 +31,7 @@ def glb_bytes(vertices: np.ndarray, faces: np.ndarray | None, colors: np.ndarray
     else:
         geometry = trimesh.PointCloud(vertices)
     scene = trimesh.Scene()
-    scene.add_geometry(geometry, geom_name="deformed_source", node_name="deformed_source")
+    scene.add_geometry(geometry, geom_name=name, node_name=name)
     glb = trimesh.exchange.gltf.export_glb(scene, include_normals=False)
     return glb if colors is None else add_vertex_colors(glb, colors)
 
@@ -126,10 +127,23 @@ def template_colors(result, template, frames) -> np.ndarray | None:
     return colors if colors is not None and len(colors) == len(result.template_vertices) else None
 
 
+def fused_template_glb_bytes(result, colors: np.ndarray | None = None) -> bytes | None:
+    """A sequence result's fused template (solver.SequenceResult.fused_template: the template's vertices refitted to
+    all frames, in its own pose and order) as a GLB: a mesh with the template's faces, else points; COLOR_0 from
+    `colors` (the template's). None when the result has none."""
+    if result.fused_template is None:
+        return None
+    return glb_bytes(result.fused_template, result.template_faces, colors, name="fused_template")
+
+
 def sequence_result_files(result, metrics: dict[str, Any], frame_rate: float,
                           colors: np.ndarray | None = None) -> dict[str, bytes]:
     """A sequence job's result files as bytes: the animated GLB (a morph target per frame; COLOR_0 from `colors`,
-    the template's (N, 3) sRGB, when given) and result.json."""
+    the template's (N, 3) sRGB, when given), result.json, and the fused template's GLB when it has one."""
     frames = np.stack([f.vertices for f in result.frames])
     glb = animated_glb_bytes(result.template_vertices, result.template_faces, frames, frame_rate, colors=colors)
-    return {"glb": glb, "json": sequence_json_bytes(result, metrics)}
+    files = {"glb": glb, "json": sequence_json_bytes(result, metrics)}
+    fused = fused_template_glb_bytes(result, colors)
+    if fused is not None:
+        files["fused_template"] = fused
+    return files

@@ -1,7 +1,8 @@
 """A finished job's result files, written into the data directory by the service (whatever ran the job).
 
 The job function returns the files as bytes (service.jobs.worker.JobOutput.files); here each one is written
-atomically (temp file, fsync, rename: see service.files.atomic) to DATA_DIR/jobs/<id>/result.<kind>.
+atomically (temp file, fsync, rename: see service.files.atomic) to DATA_DIR/jobs/<id>/, named by kind
+(service.files.layout.RESULT_FILES).
 """
 from __future__ import annotations
 

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import solver
 
 from ..files import orphans
-from ..files.layout import DataLayout
+from ..files.layout import RESULT_FILES, DataLayout
 from ..files.storage_errors import classify
 from ..metrics import Histogram
 from ..settings import Settings
@@ -441,7 +441,7 @@ class Runner:
         Returns (job ids whose results went, geometry ids that went)."""
         expired = await asyncio.to_thread(self._store.expire_results, before)
         for job_id in expired:
-            for kind in ("glb", "json"):
+            for kind in RESULT_FILES:
                 await asyncio.to_thread(self._layout.result_path(job_id, kind).unlink, True)
         geometries = await asyncio.to_thread(self._store.expire_geometries, before)
         for geometry_id in geometries:

@@ -53,7 +53,8 @@ class SequenceJobSpec:
 
 @dataclass(frozen=True)
 class JobOutput:
-    """What a job returns: its metrics, and its result files by kind ("glb", "json") as bytes."""
+    """What a job returns: its metrics, and its result files by kind ("glb", "json", and for a sequence job
+    "fused_template" when it has one; service.files.layout.RESULT_FILES) as bytes."""
 
     metrics: dict[str, Any]
     files: dict[str, bytes]

@@ -135,6 +135,28 @@ def squashed(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     return trimesh.Trimesh(v, mesh.faces, process=False)
 
 
+def noisy_frames(count: int = 4, noise: float = 0.005, seed: int = 3) -> list[trimesh.PointCloud]:
+    """`count` frames of a stretching, bending 642-point sphere as point clouds with Gaussian noise (`noise` x the
+    diagonal per coordinate): noisy enough that a sequence without a template fuses its template (frame_noise above
+    the clean level), small enough to run in about a second with SEQ_FAST. The coordinates are float32 values, so a
+PLY upload (trimesh writes float32) holds exactly these points."""
+    mesh = sphere(3)
+    rng = np.random.default_rng(seed)
+    diagonal = float(np.linalg.norm(np.ptp(mesh.vertices, axis=0)))
+    frames = []
+    for k in range(count):
+        v = np.asarray(mesh.vertices).copy()
+        v[:, 0] *= 1.0 + 0.04 * k
+        v[:, 2] += 0.12 * k * v[:, 0] ** 2
+        noisy = v + rng.normal(scale=noise * diagonal, size=v.shape)
+        frames.append(trimesh.PointCloud(noisy.astype(np.float32).astype(np.float64)))   # as a PLY stores them
+    return frames
+
+
+SEQ_FAST = {"registration": {"node_count": 60, "stiffness_stages": 3, "max_iterations": 8}}
+"""Sequence parameters that track a few small frames in about a second."""
+
+
 def ply_bytes(mesh: trimesh.Trimesh | trimesh.PointCloud) -> bytes:
     return mesh.export(file_type="ply")
 

@@ -12,9 +12,8 @@ import trimesh
 from service.exports.gltf_animation import accessor_array, read_glb
 from solver.sequence import parallel
 
-from .helpers import ENDLESS, PROBLEM_JSON, ply_bytes, sphere, upload
+from .helpers import ENDLESS, PROBLEM_JSON, SEQ_FAST, ply_bytes, sphere, upload
 
-SEQ_FAST = {"registration": {"node_count": 60, "stiffness_stages": 3, "max_iterations": 8}}
 TERMINAL = ("succeeded", "failed", "cancelled")
 
 

@@ -3,7 +3,7 @@
 Sequence jobs share the job queue, the solver processes, cancellation, retries, quotas and retention
 with registration jobs (one `jobs` table, kind "sequence"); this router only speaks their shape:
 a template (or none) and frames in, per-frame progress, and results as an animated GLB (a morph
-target per frame) and JSON (per frame, plus the node trajectories).
+target per frame) and JSON (per frame, plus the node trajectories), and the fused template when there is one.
 """
 from __future__ import annotations
 
@@ -135,3 +135,17 @@ async def sequence_result_glb(job: SequenceJobDep, request: Request, services: S
     304: {"description": "Not modified (If-None-Match)"}}, summary="Per-frame results and node trajectories")
 async def sequence_result_json(job: SequenceJobDep, request: Request, services: ServicesDep) -> Response:
     return await result_response(job, "json", request, services)
+
+
+NO_FUSED_TEMPLATE = ("this sequence job has no fused template (metrics.fused_template is false): the template is "
+                     "fused when none is given and the frames are noisy, or with params.fuse_template 'on'")
+
+
+@router.get("/{job_id}/fused_template.glb", response_class=Response, responses={
+    **_PROBLEMS, 200: {"content": {"model/gltf-binary": {}}, "description": (
+        "The template's vertices refitted to the data of all frames (params.fuse_template), in the template's pose "
+        "and vertex order: a mesh with the template's faces, else points. 404 when the job has none "
+        "(metrics.fused_template false; links.fused_template_glb null).")},
+    304: {"description": "Not modified (If-None-Match)"}}, summary="The fused template as GLB")
+async def sequence_fused_template_glb(job: SequenceJobDep, request: Request, services: ServicesDep) -> Response:
+    return await result_response(job, "fused_template", request, services, absent=NO_FUSED_TEMPLATE)
