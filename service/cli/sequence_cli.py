@@ -231,10 +231,14 @@ def submit(args: argparse.Namespace) -> int:
         params = read_params_dict(args.params) if args.params else {}
         validated_params({**params, **({"urshape": True} if args.urshape else {})}, solver.SequenceParams,
                          f"--params {args.params}")
+        if args.fused_template and not args.wait:
+            raise CliError("--fused-template downloads the fused template once the job is done: it needs --wait")
         if args.wait:                                           # checked before the uploads and the solve
             output_type(glb, "-o", (".glb",))
             output_type(doc, "--json", (".json",))
-            check_writable([glb, doc])
+            if args.fused_template:
+                output_type(args.fused_template, "--fused-template", (".glb",))
+            check_writable([glb, doc, args.fused_template])
     except CliError as exc:
         for text in exc.lines:
             print(f"deformreg: error: {text}", file=sys.stderr)
@@ -281,6 +285,13 @@ def submit(args: argparse.Namespace) -> int:
                 return EXIT_ERROR
             client.download_sequence(job_id, "glb", glb)
             client.download_sequence(job_id, "json", doc)
+            fused = None
+            if args.fused_template:
+                if (job.metrics or {}).get("fused_template"):
+                    fused = client.download_fused_template(job_id, args.fused_template)
+                else:
+                    print(f"deformreg: no fused template (metrics.fused_template is false: a template was given, "
+                          f"or the frames are clean); {args.fused_template} not written", file=sys.stderr)
             if args.delete:
                 client.delete_sequence_job(job_id)
         except ServiceError as exc:
@@ -299,7 +310,8 @@ def submit(args: argparse.Namespace) -> int:
     seconds = (job.finished_at - job.started_at).total_seconds() if job.finished_at and job.started_at else None
     bounds = frames[0].bounds
     diagonal = sum((hi - lo) ** 2 for lo, hi in zip(*bounds)) ** 0.5 if len(bounds) == 2 else 0.0
-    print(f"sequence job {job_id} succeeded; wrote {glb} (animated) and {doc}")
+    written = f"{glb} (animated), {doc} and {fused} (the fused template)" if fused else f"{glb} (animated) and {doc}"
+    print(f"sequence job {job_id} succeeded; wrote {written}")
     print(sequence_summary((job.metrics or {}).get("frames") or [], seconds, diagonal))
     if args.delete:
         print(f"deleted sequence job {job_id} and its results on the server", file=sys.stderr)

@@ -191,3 +191,25 @@ def test_register_sequence_writes_the_fused_template(tmp_path, frames, reference
     bad = subprocess.run([*base, "--fused-template", "fused.stl"], cwd=tmp_path, capture_output=True, text=True,
                          timeout=60)
     assert bad.returncode == 2 and "--fused-template" in bad.stderr, bad.stderr
+
+
+def test_submit_sequence_wait_downloads_the_fused_template(shared_server, tmp_path, frames, reference):
+    """deformreg submit --sequence --wait --fused-template OUT.glb: the job's fused template, as served."""
+    result, _ = reference
+    paths = []
+    for k, f in enumerate(frames):
+        paths.append(str(tmp_path / f"frame{k}.ply"))
+        (tmp_path / f"frame{k}.ply").write_bytes(ply_bytes(f))
+    (tmp_path / "p.json").write_text(json.dumps(SEQ_FAST))
+    done = subprocess.run([sys.executable, "-m", "service.cli", "submit", "--sequence", *paths, "--params", "p.json",
+                           "--server", shared_server.url, "--wait", "-o", "anim.glb", "--fused-template", "fused.glb",
+                           "--delete"], cwd=tmp_path, capture_output=True, text=True, timeout=240)
+    assert done.returncode == 0, done.stderr
+    assert "fused.glb (the fused template)" in done.stdout, done.stdout
+    gltf, blob = read_glb((tmp_path / "fused.glb").read_bytes())
+    fused = accessor_array(gltf, blob, gltf["meshes"][0]["primitives"][0]["attributes"]["POSITION"])
+    np.testing.assert_allclose(fused, result.fused_template, rtol=0, atol=2e-7)
+    bad = subprocess.run([sys.executable, "-m", "service.cli", "submit", "--sequence", *paths, "--server",
+                          "http://127.0.0.1:9", "--fused-template", "fused.glb"], cwd=tmp_path, capture_output=True,
+                         text=True, timeout=60)
+    assert bad.returncode == 2 and "needs --wait" in bad.stderr, bad.stderr
