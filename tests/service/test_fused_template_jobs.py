@@ -213,3 +213,17 @@ def test_submit_sequence_wait_downloads_the_fused_template(shared_server, tmp_pa
                           "http://127.0.0.1:9", "--fused-template", "fused.glb"], cwd=tmp_path, capture_output=True,
                          text=True, timeout=60)
     assert bad.returncode == 2 and "needs --wait" in bad.stderr, bad.stderr
+
+
+def test_retention_deletes_the_fused_template_with_the_other_results(make_server, frames):
+    server = make_server(DEFORMREG_WORKERS=1, DEFORMREG_RESULT_TTL_S=3)
+    with server.client() as c:
+        fids = [_upload(c, f, f"frame{k}.ply") for k, f in enumerate(frames)]
+        job = _run(c, {"frames": fids, "params": SEQ_FAST})
+        path = server.data_dir / "jobs" / job["id"] / "fused_template.glb"
+        assert path.exists()
+        deadline = time.monotonic() + 20
+        while c.get(job["links"]["fused_template_glb"]).status_code != 410:
+            assert time.monotonic() < deadline, "the fused template was never deleted"
+            time.sleep(0.2)
+        assert not path.exists() and not (path.parent / "result.glb").exists()
