@@ -3,13 +3,17 @@
 
     deformreg register-sequence FRAME [FRAME ...] [--template T] [--urshape] [--params P.json]
                                 [-o OUT.json] [--glb OUT.glb] [--frame-rate F] [--npz OUT.npz] [--threads N]
+                                [--fused-template OUT.glb|.gltf|.ply|.obj|.json]
 
 Frames are registered in the order given (sort your file names). Without --template the first frame is
 the template (or, with --urshape, an urshape built from all frames). OUT.json is the service's result.json
 (service.exports.export.sequence_json_bytes): the template (and an urshape's origin of every point), per frame the
 deformed template vertices (template order), the correspondences (target points, weights) and the metrics,
 plus the node trajectories; --glb writes the animated GLB (a morph target per frame), --npz the arrays
-compactly.
+compactly, --fused-template the fused template (the template refitted to all frames, in its own pose and vertex
+order; made without --template on noisy frames, SequenceParams.fuse_template) as its extension says; a .json holds
+{"vertices", "faces" (null for points)}. Without one (metrics.fused_template false) that file is not written and
+stderr says so.
 """
 from __future__ import annotations
 
@@ -32,6 +36,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--glb", help="also write the animated GLB (the template, a morph target per frame) here")
     p.add_argument("--frame-rate", type=float, default=10.0, help="the GLB animation's frames per second")
     p.add_argument("--npz", help="also write the arrays to this .npz")
+    p.add_argument("--fused-template", help="also write the fused template (the template refitted to all frames, "
+                                            "when it was: no --template, noisy frames) here, as its extension "
+                                            "says: .glb, .gltf, .ply, .obj or .json")
     p.add_argument("--threads", type=int, help="threads the solve starts, KD-tree queries included (default: up "
                                                "to 4, by the machine's cores; the results are the same for any "
                                                "value); numpy's BLAS threads are set apart, by OPENBLAS_NUM_THREADS")
@@ -73,7 +80,9 @@ def run(args: argparse.Namespace) -> int:
             output_type(args.glb, "--glb", (".glb",))
         if args.npz:
             output_type(args.npz, "--npz", (".npz",))
-        check_writable([args.output, args.glb, args.npz])
+        if args.fused_template:
+            output_type(args.fused_template, "--fused-template", FUSED_TEMPLATE_TYPES)
+        check_writable([args.output, args.glb, args.npz, args.fused_template])
         params = read_params(args.params, solver.SequenceParams)
         if args.urshape:
             params = params.model_copy(update={"urshape": True})
@@ -90,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
     line = ProgressLine()      # redrawn on a terminal, a line per stage as it ends in a log
 
     def progress(p) -> None:
-        line.update(sequence_stage_name(p.stage, p.frame, p.num_frames), p.iteration, p.energy, p.fraction)
+        line.update(p.stage_name, p.iteration, p.energy, p.fraction)
 
     t0 = time.perf_counter()
     try:
@@ -121,6 +130,14 @@ def run(args: argparse.Namespace) -> int:
                                 node_trajectories=result.node_trajectories,
                                 template_vertices=result.template_vertices)
             written.append(args.npz)
+        if args.fused_template:
+            if result.fused_template is None:
+                print(f"deformreg: no fused template (metrics.fused_template is false: a template was given, or "
+                      f"the frames are clean); {args.fused_template} not written", file=sys.stderr)
+            else:
+                note = write_fused_template(Path(args.fused_template), result,
+                                            template_colors(result, template, frames))
+                written.append(args.fused_template + note)
     except OSError as exc:
         print(f"deformreg: error: could not write the result: {exc}", file=sys.stderr)
         return EXIT_ERROR
@@ -130,17 +147,36 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+FUSED_TEMPLATE_TYPES = (".glb", ".gltf", ".ply", ".obj", ".json")
+
+
+def write_fused_template(path: Path, result, colors=None) -> str:
+    """Write a sequence result's fused template as `path`'s extension says (FUSED_TEMPLATE_TYPES): a geometry
+    (inputs.write_geometry: the template's faces, else points; `colors` the template's), or a .json of
+    {"vertices", "faces" (null for points)}. Returns write_geometry's note ('' for JSON)."""
+    import json
+
+    import numpy as np
+
+    from ..files.atomic import atomic_write_bytes
+    from .inputs import write_geometry
+
+    faces = result.template_faces
+    if path.suffix.lower() != ".json":
+        return write_geometry(path, result.fused_template, faces, colors)
+    doc = {"vertices": np.asarray(result.fused_template, dtype=np.float64).tolist(),
+           "faces": None if faces is None or not len(faces) else np.asarray(faces, dtype=np.int64).tolist()}
+    atomic_write_bytes(path, json.dumps(doc, allow_nan=False, separators=(",", ":")).encode("utf-8"))
+    return ""
+
+
 def sequence_stage_name(stage: str, frame: int, num_frames: int) -> str:
-    """A sequence solve's stage in words, counted from 1 (solver.SequenceProgress's stage and frame)."""
-    if stage == "refine":
-        return f"refine, pass {frame + 1}"
-    if stage == "first":
-        return f"first frame (full registration), frame 1/{num_frames}"
-    if stage == "track":
-        return f"track, frame {frame + 1}/{num_frames}"
-    if stage == "urshape":
-        return "urshape (built from the frames)"
-    return stage
+    """A sequence solve's stage in words, counted from 1, from its stage and frame alone (solver.SequenceProgress's
+    stage_name without the first frame's pair stage and the refinement's pass budget: for a server that sends no
+    stage_name)."""
+    import solver
+
+    return solver.SequenceProgress(stage, frame, num_frames, 0, float("nan"), 0.0).stage_name
 
 
 def sequence_summary(frames_metrics: list[dict], seconds: float | None, diagonal: float) -> str:
@@ -195,10 +231,14 @@ def submit(args: argparse.Namespace) -> int:
         params = read_params_dict(args.params) if args.params else {}
         validated_params({**params, **({"urshape": True} if args.urshape else {})}, solver.SequenceParams,
                          f"--params {args.params}")
+        if args.fused_template and not args.wait:
+            raise CliError("--fused-template downloads the fused template once the job is done: it needs --wait")
         if args.wait:                                           # checked before the uploads and the solve
             output_type(glb, "-o", (".glb",))
             output_type(doc, "--json", (".json",))
-            check_writable([glb, doc])
+            if args.fused_template:
+                output_type(args.fused_template, "--fused-template", (".glb",))
+            check_writable([glb, doc, args.fused_template])
     except CliError as exc:
         for text in exc.lines:
             print(f"deformreg: error: {text}", file=sys.stderr)
@@ -234,7 +274,8 @@ def submit(args: argparse.Namespace) -> int:
                 if p:
                     frame = p.refine_pass if p.stage == "refine" and p.refine_pass is not None else (
                         p.frames_done - 1 if p.stage == "track" else 0)
-                    line.update(sequence_stage_name(p.stage, frame, p.num_frames), p.iteration, p.energy, p.fraction)
+                    line.update(p.stage_name or sequence_stage_name(p.stage, frame, p.num_frames), p.iteration,
+                                p.energy, p.fraction)
 
             job = client.wait_sequence(job_id, on_progress=show)
             line.close()
@@ -244,6 +285,13 @@ def submit(args: argparse.Namespace) -> int:
                 return EXIT_ERROR
             client.download_sequence(job_id, "glb", glb)
             client.download_sequence(job_id, "json", doc)
+            fused = None
+            if args.fused_template:
+                if (job.metrics or {}).get("fused_template"):
+                    fused = client.download_fused_template(job_id, args.fused_template)
+                else:
+                    print(f"deformreg: no fused template (metrics.fused_template is false: a template was given, "
+                          f"or the frames are clean); {args.fused_template} not written", file=sys.stderr)
             if args.delete:
                 client.delete_sequence_job(job_id)
         except ServiceError as exc:
@@ -262,7 +310,8 @@ def submit(args: argparse.Namespace) -> int:
     seconds = (job.finished_at - job.started_at).total_seconds() if job.finished_at and job.started_at else None
     bounds = frames[0].bounds
     diagonal = sum((hi - lo) ** 2 for lo, hi in zip(*bounds)) ** 0.5 if len(bounds) == 2 else 0.0
-    print(f"sequence job {job_id} succeeded; wrote {glb} (animated) and {doc}")
+    written = f"{glb} (animated), {doc} and {fused} (the fused template)" if fused else f"{glb} (animated) and {doc}"
+    print(f"sequence job {job_id} succeeded; wrote {written}")
     print(sequence_summary((job.metrics or {}).get("frames") or [], seconds, diagonal))
     if args.delete:
         print(f"deleted sequence job {job_id} and its results on the server", file=sys.stderr)
