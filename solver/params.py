@@ -278,8 +278,10 @@ class RegistrationParams(BaseModel):
     @classmethod
     def fast(cls, **overrides) -> RegistrationParams:
         """A quicker setting: three stages of at most five steps on 2000 data points, a coarser
-        graph, no symmetric term. On the benchmark's pairs it runs 5-8x faster than the defaults
-        at roughly twice their error (see bench/RESULTS.md, method `ours-fast`)."""
+        graph, no symmetric term, no orientation search (inputs given roughly aligned, or with
+        landmarks: the search costs about 0.5 s, as much as the rest of a fast solve). On the
+        benchmark's pairs it runs 5-8x faster than the defaults at roughly twice their error (see
+        bench/RESULTS.md, method `ours-fast`)."""
         return cls(**{**FAST_SETTINGS, **overrides})
 
     def stiffness_schedule(self) -> list[float]:
@@ -306,5 +308,6 @@ FAST_SETTINGS = {
     "symmetric_weight": 0.0,
     "node_spacing": 0.04,
     "guided_polish_stages": 1,
+    "rigid_orientation_search": False,
 }
 """The fields RegistrationParams.fast() changes from the defaults."""
