@@ -46,18 +46,16 @@ SEED = 1
 
 @dataclass(frozen=True)
 class OrientationCues:
-    """Source samples (S, 3), target samples (T, 3), and for each source sample the index (S,) of the target sample
-    with the nearest descriptor."""
+    """Source samples (S, 3) and, for each, the target sample with the nearest descriptor (S, 3)."""
 
     source: np.ndarray
-    target: np.ndarray
-    matches: np.ndarray
+    matched: np.ndarray
 
     def consensus(self, rot: np.ndarray, trans: np.ndarray) -> float:
         """The share of source samples whose match lies within CONSENSUS_DISTANCE of where x -> rot x + trans puts
         them."""
         moved = self.source @ rot.T + trans
-        return float(np.mean(np.linalg.norm(moved - self.target[self.matches], axis=1) < CONSENSUS_DISTANCE))
+        return float(np.mean(np.linalg.norm(moved - self.matched, axis=1) < CONSENSUS_DISTANCE))
 
 
 def orientation_cues(src_points: np.ndarray, tgt_points: np.ndarray) -> OrientationCues:
@@ -67,13 +65,13 @@ def orientation_cues(src_points: np.ndarray, tgt_points: np.ndarray) -> Orientat
     source, target = src_points[si], tgt_points[ti]
     src_desc, tgt_desc = local_descriptors(source), local_descriptors(target)
     _, matches = cKDTree(tgt_desc).query(src_desc, k=1)
-    return OrientationCues(source, target, np.asarray(matches, dtype=np.int64))
+    return OrientationCues(source, target[matches])
 
 
 def ransac_hypotheses(cues: OrientationCues) -> list[tuple[np.ndarray, np.ndarray]]:
     """Up to HYPOTHESES rigid motions (R (3, 3), t (3,)) with the highest screened consensus, best first."""
     rng = np.random.default_rng(SEED)
-    p, q = cues.source, cues.target[cues.matches]
+    p, q = cues.source, cues.matched
     if len(p) < 3:
         return []
     triples = rng.integers(0, len(p), size=(RANSAC_TRIPLES, 3))

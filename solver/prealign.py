@@ -84,10 +84,9 @@ def rigid_icp(points: np.ndarray, target: PreparedTarget, iterations: int,
         return best[0], best[1], best[2], {}
     searched, report = search_orientation(points, usable, best[:2])
     if searched is not None:
+        given_rotation = best[0]
         best = _icp_from(sample, target_points, target_tree, *searched, iterations, None, None, 0.0)
-        report["turned_deg"] = rotation_angle(best[0], report.pop("given_rotation"))
-    else:
-        report.pop("given_rotation")
+        report["turned_deg"] = rotation_angle(best[0], given_rotation)
     return best[0], best[1], best[2], report
 
 
@@ -96,7 +95,7 @@ def search_orientation(points: np.ndarray, target_points: np.ndarray,
     """Another orientation for points (N, 3) on target_points (M, 3) than the given rigid result (R, t), when local
     shape clearly prefers it (the module's docstring), or None; and the report: kept ("given" or "searched"), the
     descriptor consensus of the given and of the kept orientation, the angle turned (0 here: the caller measures it
-    after refining), the candidates compared, and given_rotation (the given result as compared)."""
+    after refining), the candidates compared."""
     cues = orientation_cues(points, target_points)
     small = points[thin(len(points), COMPARE_SOURCE)]
     small_target = target_points[thin(len(target_points), COMPARE_TARGET)]
@@ -109,7 +108,7 @@ def search_orientation(points: np.ndarray, target_points: np.ndarray,
     eligible = [i for i, (*_, score) in enumerate(compared) if score <= SCORE_MARGIN * lowest]
     winner = max(eligible, key=lambda i: (consensus[i], -i))
     report = {"kept": "given", "consensus_given": consensus[0], "consensus_kept": consensus[0], "turned_deg": 0.0,
-              "candidates": len(compared), "given_rotation": compared[0][0]}
+              "candidates": len(compared)}
     turned = rotation_angle(compared[winner][0], compared[0][0])
     if not _clearly_better(consensus[winner], consensus[0], len(cues.source), turned):
         return None, report
