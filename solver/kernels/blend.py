@@ -97,6 +97,20 @@ def _deform(rotations, translations, nodes, points, point_nodes, point_weights, 
         moved[u, 2] = m2
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _write_unit(out, u, y0, y1, y2):
+    """out[u] = (y0, y1, y2) / its length, or 0 for a zero vector."""
+    length = np.sqrt(y0 * y0 + y1 * y1 + y2 * y2)
+    if length > 0:
+        out[u, 0] = y0 / length
+        out[u, 1] = y1 / length
+        out[u, 2] = y2 / length
+    else:
+        out[u, 0] = 0.0
+        out[u, 1] = 0.0
+        out[u, 2] = 0.0
+
+
 @numba.njit(cache=True, nogil=True)
 def _rotate_normals(rotations, normals, point_nodes, point_weights, out):
     n, k = point_nodes.shape
@@ -113,15 +127,7 @@ def _rotate_normals(rotations, normals, point_nodes, point_weights, out):
             y0 += w * (rotations[j, 0, 0] * x0 + rotations[j, 0, 1] * x1 + rotations[j, 0, 2] * x2)
             y1 += w * (rotations[j, 1, 0] * x0 + rotations[j, 1, 1] * x1 + rotations[j, 1, 2] * x2)
             y2 += w * (rotations[j, 2, 0] * x0 + rotations[j, 2, 1] * x1 + rotations[j, 2, 2] * x2)
-        length = np.sqrt(y0 * y0 + y1 * y1 + y2 * y2)
-        if length > 0:
-            out[u, 0] = y0 / length
-            out[u, 1] = y1 / length
-            out[u, 2] = y2 / length
-        else:
-            out[u, 0] = 0.0
-            out[u, 1] = 0.0
-            out[u, 2] = 0.0
+        _write_unit(out, u, y0, y1, y2)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -147,12 +153,4 @@ def _cofactor_normals(matrices, normals, point_nodes, point_weights, out):
         y0 = _row_times(cof3, 0, 0, normals[u, 0], normals[u, 1], normals[u, 2], True)
         y1 = _row_times(cof3, 0, 1, normals[u, 0], normals[u, 1], normals[u, 2], True)
         y2 = _row_times(cof3, 0, 2, normals[u, 0], normals[u, 1], normals[u, 2], True)
-        length = np.sqrt(y0 * y0 + y1 * y1 + y2 * y2)
-        if length > 0:
-            out[u, 0] = y0 / length
-            out[u, 1] = y1 / length
-            out[u, 2] = y2 / length
-        else:
-            out[u, 0] = 0.0
-            out[u, 1] = 0.0
-            out[u, 2] = 0.0
+        _write_unit(out, u, y0, y1, y2)
