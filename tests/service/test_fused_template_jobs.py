@@ -156,14 +156,20 @@ def test_the_api_progress_names_the_stage(shared_server, frames):
     assert all(p["stage_name"].startswith(prefix[p["stage"]]) for p in seen + [job["progress"]]), seen
 
 
+def _write_inputs(folder, frames) -> list[str]:
+    """The frames as folder/frameK.ply and SEQ_FAST as folder/p.json; the frames' paths."""
+    paths = []
+    for k, f in enumerate(frames):
+        paths.append(str(folder / f"frame{k}.ply"))
+        (folder / f"frame{k}.ply").write_bytes(ply_bytes(f))
+    (folder / "p.json").write_text(json.dumps(SEQ_FAST))
+    return paths
+
+
 def test_register_sequence_writes_the_fused_template(tmp_path, frames, reference):
     """--fused-template OUT.ply / .json; the progress lines name the stages; without a fused template it says so."""
     result, _ = reference
-    paths = []
-    for k, f in enumerate(frames):
-        paths.append(str(tmp_path / f"frame{k}.ply"))
-        (tmp_path / f"frame{k}.ply").write_bytes(ply_bytes(f))
-    (tmp_path / "p.json").write_text(json.dumps(SEQ_FAST))
+    paths = _write_inputs(tmp_path, frames)
     base = [sys.executable, "-m", "service.cli", "register-sequence", *paths, "--params", "p.json",
             "-o", "seq.json", "--threads", "1"]
     done = subprocess.run([*base, "--fused-template", "fused.ply"], cwd=tmp_path, capture_output=True, text=True,
@@ -196,11 +202,7 @@ def test_register_sequence_writes_the_fused_template(tmp_path, frames, reference
 def test_submit_sequence_wait_downloads_the_fused_template(shared_server, tmp_path, frames, reference):
     """deformreg submit --sequence --wait --fused-template OUT.glb: the job's fused template, as served."""
     result, _ = reference
-    paths = []
-    for k, f in enumerate(frames):
-        paths.append(str(tmp_path / f"frame{k}.ply"))
-        (tmp_path / f"frame{k}.ply").write_bytes(ply_bytes(f))
-    (tmp_path / "p.json").write_text(json.dumps(SEQ_FAST))
+    paths = _write_inputs(tmp_path, frames)
     done = subprocess.run([sys.executable, "-m", "service.cli", "submit", "--sequence", *paths, "--params", "p.json",
                            "--server", shared_server.url, "--wait", "-o", "anim.glb", "--fused-template", "fused.glb",
                            "--delete"], cwd=tmp_path, capture_output=True, text=True, timeout=240)

@@ -191,3 +191,16 @@ def striding_body(swing: float = 0.0, step: float = 0.03) -> trimesh.Trimesh:
         v = np.where(side[ring_of][:, None], hip + np.stack(
             [rel[:, 0], c * rel[:, 1] - sn * rel[:, 2], sn * rel[:, 1] + c * rel[:, 2]], axis=1), v)
     return trimesh.Trimesh(v, mesh.faces, process=False)
+
+
+def sinusoid_field(points: np.ndarray, seed: int, wavelengths, low: float) -> np.ndarray:
+    """(N, 3) unnormalized texture of points (N, 3): per wavelength, 4 random-phase plane sinusoids in 3D position,
+    each with an RGB mix uniform in [low, 1)."""
+    rng = np.random.default_rng(seed)
+    out = np.zeros((len(points), 3))
+    for wavelength in wavelengths:
+        for _ in range(4):
+            k = rng.normal(size=3)
+            k *= 2 * np.pi / (wavelength * np.linalg.norm(k))
+            out += np.sin(points @ k + rng.uniform(0, 2 * np.pi))[:, None] * rng.uniform(low, 1.0, 3)
+    return out

@@ -9,17 +9,12 @@ from solver.deformation import NodeTransforms, rodrigues
 from solver.photometric import ColorField, color_gradients, color_residuals, color_term, gain_offset
 
 from .fd import check_term
+from .shapes import sinusoid_field
 
 
 def _texture(points, seed=3, wavelengths=(0.25, 0.5, 1.0)):
     """(N, 3) colors in [0, 1]: random-phase sinusoids in 3D position."""
-    rng = np.random.default_rng(seed)
-    out = np.zeros((len(points), 3))
-    for wavelength in wavelengths:
-        for _ in range(4):
-            k = rng.normal(size=3)
-            k *= 2 * np.pi / (wavelength * np.linalg.norm(k))
-            out += np.sin(points @ k + rng.uniform(0, 2 * np.pi))[:, None] * rng.uniform(0.3, 1.0, 3)
+    out = sinusoid_field(points, seed, wavelengths, 0.3)
     out -= out.min(axis=0)
     return out / out.max(axis=0)
 

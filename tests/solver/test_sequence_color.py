@@ -15,7 +15,7 @@ from solver.sequence.noise import residual_noise
 from solver.sequence.params import SequenceParams
 from solver.sequence.prepared import PreparedSequence
 
-from .shapes import bend, bumpy_bar
+from .shapes import bend, bumpy_bar, sinusoid_field
 
 FRAMES = 6
 SPIN = 0.08
@@ -27,14 +27,7 @@ AXES = np.array([1.0, 1.0, 2.0])
 
 def _texture(points, seed=3, wavelengths=(0.6, 1.2)):
     """(N, 3) colors in [0, 1]: random-phase sinusoids in 3D position (wavelengths 14 and 28 % of the diagonal)."""
-    rng = np.random.default_rng(seed)
-    out = np.zeros((len(points), 3))
-    for wavelength in wavelengths:
-        for _ in range(4):
-            k = rng.normal(size=3)
-            k *= 2 * np.pi / (wavelength * np.linalg.norm(k))
-            out += np.sin(points @ k + rng.uniform(0, 2 * np.pi))[:, None] * rng.uniform(0.2, 1.0, 3)
-    return np.clip(0.5 + out / 6.0, 0.0, 1.0)
+    return np.clip(0.5 + sinusoid_field(points, seed, wavelengths, 0.2) / 6.0, 0.0, 1.0)
 
 
 def _spin(angle):
