@@ -29,6 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .realdata import _load
+
 DEFAULT_DATA = Path(__file__).resolve().parent.parent.parent / "shared" / "data"
 FOLDER = "faust-registrations"
 PUBLISHED = "fast_rnrr_published_results.json"
@@ -41,11 +43,6 @@ FAIL = 0.03
 def pair_names() -> list[str]:
     """The 90 protocol pairs, "0i0-0ij"."""
     return [f"0{i}0-0{i}{j}" for i in range(10) for j in range(1, 10)]
-
-
-def _load(path: Path):
-    import trimesh
-    return trimesh.load(path, process=False, maintain_order=True, force="mesh")
 
 
 def random_rotation(rng: np.random.Generator) -> np.ndarray:
