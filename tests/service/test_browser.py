@@ -201,7 +201,8 @@ def test_viewer_waits_for_a_queued_job_then_shows_it(shared_server, browser):
 
 def test_viewer_plays_a_sequence_job(shared_server, browser):
     """/viewer/sequence-jobs/{id}: the slider shows each frame (the deformed template moves and the frame's
-    geometry comes in), play steps through the frames, pause stops, and nothing logs an error."""
+    geometry comes in), the fused template is a layer of its own, play steps through the frames, pause stops, and
+    nothing logs an error."""
     template = sphere(2)
     frame_ids = []
     with shared_server.client() as c:
@@ -212,7 +213,7 @@ def test_viewer_plays_a_sequence_job(shared_server, browser):
             r = upload(c, ply_bytes(trimesh.Trimesh(v, template.faces, process=False)), f"frame{k}.ply")
             frame_ids.append(r.json()["id"])
         r = c.post("/v1/sequence-jobs", json={"frames": frame_ids, "frame_rate": 8,
-                                              "params": {"registration": FAST}})
+                                              "params": {"registration": FAST, "fuse_template": "on"}})
         assert r.status_code == 202, r.text
         job_id = r.json()["id"]
         deadline = time.monotonic() + 90
@@ -220,6 +221,7 @@ def test_viewer_plays_a_sequence_job(shared_server, browser):
             assert time.monotonic() < deadline
             time.sleep(0.1)
         assert job["status"] == "succeeded", job
+        assert job["links"]["fused_template_glb"], job["links"]
     page = browser.page(allowed_origin=shared_server.url)
     page.goto(f"{shared_server.url}{job['links']['viewer']}")
     page.wait_for("document.body.dataset.state === 'ready'", timeout=30)
@@ -231,6 +233,13 @@ def test_viewer_plays_a_sequence_job(shared_server, browser):
     first = _set_layers(page, source=False, target=False, lines=False)
     assert first["fraction"] > 0.02, first  # geometry, not a blank frame
     page.screenshot(_artifact("viewer-sequence-0.png"))
+    assert page.evaluate("document.body.dataset.fusedTemplate") == "available"
+    assert not page.evaluate("document.getElementById('label-fused').hidden")
+    assert not page.evaluate("document.getElementById('show-fused').checked")  # off until asked for
+    assert _set_layers(page, result=False)["fraction"] < 0.005  # every layer off: a blank canvas
+    fused = _set_layers(page, fused=True)
+    assert fused["fraction"] > 0.02, fused  # the fused template, drawn on its own
+    _set_layers(page, result=True, fused=False)
 
     page.evaluate("const s = document.getElementById('frame-slider'); s.value = '3'; "
                   "s.dispatchEvent(new Event('input'))")
@@ -342,6 +351,8 @@ def test_viewer_panel_reads_at_every_width_for_finished_cancelled_and_failed_job
                 count = page.evaluate("document.querySelector('#plot .count').textContent")
                 assert count.startswith(f"{steps} refinement step"), count
                 assert page.evaluate("document.getElementById('frame-metrics').rows.length") >= 4
+                assert page.evaluate("document.getElementById('label-fused').hidden")  # this job fused none
+                assert page.evaluate("document.body.dataset.fusedTemplate") == "none"
             elif name == "succeeded":
                 m = job["metrics"]
                 assert len(m["energy_history"]) == m["iterations"]  # one energy per step, none before the first

@@ -4,6 +4,7 @@
 // A slider picks the frame; play/pause steps through them at the job's frame rate.
 //   GET /v1/sequence-jobs/{id}/result.glb, .json     morph targets; per-frame correspondences, metrics
 //   GET /v1/geometries/{frame id}/file.glb            each frame's geometry, fetched when first shown
+//   GET /v1/sequence-jobs/{id}/fused_template.glb       the template refitted to all frames, when the job has one
 
 import { BufferAttribute, Color, Group, MeshBasicMaterial } from 'three';
 
@@ -14,7 +15,9 @@ const $ = (id) => document.getElementById(id);
 
 // ui: the page's helpers (main.js), passed in rather than imported so the modules do not import each other.
 export async function showSequence(job, ui) {
-  const [buffer, doc] = await Promise.all([ui.api(job.links.result_glb, 'binary'), ui.api(job.links.result_json)]);
+  const fusedLink = job.links.fused_template_glb;
+  const [buffer, doc, fusedBuffer] = await Promise.all([ui.api(job.links.result_glb, 'binary'),
+    ui.api(job.links.result_json), fusedLink ? ui.optional(ui.api(fusedLink, 'binary')) : null]);
   const glb = parseGlb(buffer);
   const count = doc.frames.length;
   if (glb.targets.length !== count) {
@@ -38,6 +41,14 @@ export async function showSequence(job, ui) {
   ui.addLayer('target', targets, true);
   ui.addLayer('result', deformed, true);
   ui.addLayer('lines', lines, true);
+  const layers = [template, deformed];
+  if (fusedBuffer) {  // in the template's pose, beside the template it was refitted from
+    const fused = ui.surface(parseGlb(fusedBuffer), { color: new Color(0xd8833b), transparent: true, opacity: 0.85 });
+    ui.addLayer('fused', fused, false);
+    $('label-fused').hidden = false;
+    layers.push(fused);
+  }
+  document.body.dataset.fusedTemplate = fusedBuffer ? 'available' : 'none';
   $('label-source').textContent = 'template';
   $('label-target').textContent = 'frame geometry';
   $('diagonal-of').textContent = 'template';
@@ -110,7 +121,8 @@ export async function showSequence(job, ui) {
   stop();
 
   await setFrame(0);
-  ui.frameCamera([template, deformed]);
+  ui.frameCamera(layers);
   ui.showLegend(scale);
-  ui.setStatus(`${count} frames, ${glb.positions.length / 3} template vertices; drag the slider or press play`);
+  const fusedNote = fusedBuffer ? '; the fused template is a layer' : '';
+  ui.setStatus(`${count} frames, ${glb.positions.length / 3} template vertices${fusedNote}; drag the slider or press play`);
 }
