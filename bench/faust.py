@@ -94,6 +94,8 @@ def run_pair(data: Path, name: str, target: str, params: dict) -> dict:
     return {"pair": name, "target": target, "rmse_n": normalized_rmse(result.vertices, truth,
                                                                      np.asarray(src.vertices), tgt_points),
             "mean_pct": mean, "seconds": seconds, "global_kept": result.global_matching.get("kept"),
+            "guided_solve": bool(result.global_matching.get("guided_solve")),
+            "disagreement_bound": result.global_matching.get("disagreement_bound"),
             "rigid": result.rigid_transform[:3, :3].tolist()}
 
 

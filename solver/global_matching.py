@@ -19,10 +19,18 @@ from .target import PreparedTarget, closest_points_on_triangles, thin, vertex_fa
 
 DISAGREEMENT_DISTANCE = 0.1
 """A geodesic match this far (fraction of the source diagonal) from the registered position disagrees."""
+NEAR_DISAGREEMENT_DISTANCE = 0.03
+NEAR_DISAGREEMENT_SPREAD = 4.0
+"""A geodesic match also disagrees when it lies over NEAR_DISAGREEMENT_DISTANCE from the registered position and
+over NEAR_DISAGREEMENT_SPREAD x the median such gap of all the sampled points: most of a registration is right, so
+that median measures how precise the geodesic matches are on this pair (0.001-0.012 of the diagonal between FAUST
+meshes, 0.01-0.03 on point clouds and noisy or resampled targets), and a limb left 3-5 % off (FAUST 050-051, both
+forearms) stands out of it, where the 0.1 bound misses it. For gaps spread like a half-normal, 4 medians is 2.7 σ:
+0.7 % of right matches lie beyond, under DISAGREEMENT_SHARE."""
 DISAGREEMENT_SHARE = 0.02
 MIN_DISAGREEING = 5
 """A guided solve runs when more than DISAGREEMENT_SHARE of the sampled points, and at least MIN_DISAGREEING,
-disagree."""
+disagree (at DISAGREEMENT_DISTANCE, or else at the near bound)."""
 GUIDE_SAMPLES = 200
 """Source points matched by geodesic descriptors (farthest-point sample)."""
 GUIDE_WEIGHT = 0.1
@@ -63,10 +71,12 @@ def global_pass(src: PreparedSource, tgt: PreparedTarget, graphs: list[Deformati
 
     Returns the solve kept and a report: anchors, guides (sampled points that found a geodesic match),
     disagreement (the share of the sampled points whose geodesic match lies over DISAGREEMENT_DISTANCE
-    from where `first` put them), guided_solve, kept ("first" or "guided"), and, when the guided solve
-    ran, its steps, the two coverage scores (coverage_scores) and the noise scale they were measured with, and the
-    guided result's own disagreement with the same matches. The guided solve is kept when it covers the target
-    clearly better (GUIDED_MARGIN), or about as well while agreeing with the geodesic matches (TIE_MARGIN).
+    from where `first` put them), near_disagreement (the share over the near bound, when it was counted),
+    disagreement_bound (the distance the guided solve was decided at), guided_solve, kept ("first" or "guided"),
+    and, when the guided solve ran, its steps, the two coverage scores (coverage_scores) and the noise scale they
+    were measured with, and the guided result's own disagreement with the same matches (at the same bound). The
+    guided solve is kept when it covers the target clearly better (GUIDED_MARGIN), or about as well while agreeing
+    with the geodesic matches (TIE_MARGIN).
     """
     graph = graphs[-1]
     if progress is not None:
@@ -77,10 +87,14 @@ def global_pass(src: PreparedSource, tgt: PreparedTarget, graphs: list[Deformati
                     "guided_solve": False, "kept": "first"}
     if len(guides.source_index) == 0:
         return first, report
-    off = int(np.sum(np.linalg.norm(deformed[guides.source_index] - guides.points, axis=1) > DISAGREEMENT_DISTANCE))
-    report["disagreement"] = off / samples
-    if off < max(MIN_DISAGREEING, DISAGREEMENT_SHARE * samples):
+    gaps = np.linalg.norm(deformed[guides.source_index] - guides.points, axis=1)
+    report["disagreement"] = float(np.sum(gaps > DISAGREEMENT_DISTANCE)) / samples
+    off, bound = disagreeing(gaps, samples)
+    if bound != DISAGREEMENT_DISTANCE:
+        report["near_disagreement"] = off / samples
+    if off == 0:
         return first, report
+    report["disagreement_bound"] = bound
     polish = params.guided_polish_stages > 0
     second = solve_levels(src, tgt, graphs, landmarks, Guides(guides.source_index, guides.points, GUIDE_WEIGHT),
                           params, scaled(progress, 0.0, GUIDED_END if polish else 1.0, phase="guided"))
@@ -99,13 +113,27 @@ def global_pass(src: PreparedSource, tgt: PreparedTarget, graphs: list[Deformati
         timings["guided_" + key] = value
     guided_points = second.transforms.apply(src.points[guides.source_index], graph.point_nodes[guides.source_index],
                                             graph.point_weights[guides.source_index])
-    guided_off = int(np.sum(np.linalg.norm(guided_points - guides.points, axis=1) > DISAGREEMENT_DISTANCE))
+    guided_off = int(np.sum(np.linalg.norm(guided_points - guides.points, axis=1) > bound))
     report["guided_disagreement"] = guided_off / samples
     clearly = score_second < GUIDED_MARGIN * score_first
     alike = score_second < TIE_MARGIN * score_first and 2 * guided_off <= off
     kept = second if clearly or alike else first
     report["kept"] = "guided" if kept is second else "first"
     return Solve(kept.transforms, kept.history, kept.iterations, kept.converged, timings, kept.color), report
+
+
+def disagreeing(gaps: np.ndarray, samples: int) -> tuple[int, float]:
+    """(the number of disagreeing geodesic matches, the distance bound they were counted at) from the gaps (G,)
+    between the matches and the registered positions of the `samples` points sampled; (0, bound) when too few
+    disagree for a guided solve. The bound is DISAGREEMENT_DISTANCE, or, when too few lie beyond it, the near
+    bound: NEAR_DISAGREEMENT_DISTANCE or NEAR_DISAGREEMENT_SPREAD x the median gap, whichever is larger."""
+    enough = max(MIN_DISAGREEING, DISAGREEMENT_SHARE * samples)
+    bound = DISAGREEMENT_DISTANCE
+    off = int(np.sum(gaps > bound))
+    if off < enough and len(gaps):
+        bound = max(NEAR_DISAGREEMENT_DISTANCE, NEAR_DISAGREEMENT_SPREAD * float(np.median(gaps)))
+        off = int(np.sum(gaps > bound))
+    return (off if off >= enough else 0), bound
 
 
 def _polish(src: PreparedSource, tgt: PreparedTarget, graphs: list[DeformationGraph], landmarks,

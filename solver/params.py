@@ -243,7 +243,8 @@ class RegistrationParams(BaseModel):
         True,
         description="After the registration, compare it with pose-invariant matches (geodesic distances to "
                     "reliably matched anchor points); when a part locked onto the wrong target part (a limb "
-                    "that swung past another), register again guided by those matches and keep whichever "
+                    "that swung past another) or stayed a few percent off where the matches are precise, register "
+                    "again guided by those matches and keep whichever "
                     "covers the target clearly better. The check is cheap (a fraction of a second on 10k "
                     "vertices); a guided solve doubles the time. Sequences run it for the template-to-first-frame "
                     "registration.")

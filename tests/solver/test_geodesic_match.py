@@ -16,6 +16,7 @@ from solver.geodesic_match import (
     geodesic_matches,
     spread_sample,
 )
+from solver.global_matching import DISAGREEMENT_DISTANCE, NEAR_DISAGREEMENT_DISTANCE, disagreeing
 from solver.graph import surface_graph
 
 from .shapes import bend, bumpy_bar, error_percent, legged_body, legged_body_feet
@@ -156,3 +157,21 @@ def test_a_sequence_whose_template_is_in_another_pose_gets_the_global_step(swung
     assert report["guided_solve"] and report["kept"] == "guided", report
     assert max(foot_errors(result.frames[0])) < 8
     assert json.loads(json.dumps(result.metrics()))["first_frame_global_matching"] == report
+
+
+def test_the_near_bound_finds_a_part_a_few_percent_off_against_precise_matches_only():
+    """disagreeing(): 200 sampled points. Precise geodesic matches (gaps of a half-normal with median 0.002) with
+    12 of them 0.04 off (a forearm left 4 % off) disagree at the near bound; the same 12 among imprecise matches
+    (median 0.02, as on a resampled or noisy target) do not stand out and start no guided solve; matches over
+    DISAGREEMENT_DISTANCE are counted at that bound as before."""
+    rng = np.random.default_rng(3)
+    precise = np.abs(rng.normal(0.0, 0.002 / 0.6745, 188))
+    imprecise = np.abs(rng.normal(0.0, 0.02 / 0.6745, 188))
+    limb = np.full(12, 0.04)
+    off, bound = disagreeing(np.concatenate([precise, limb]), 200)
+    assert off == 12 and bound == pytest.approx(NEAR_DISAGREEMENT_DISTANCE)
+    assert disagreeing(np.concatenate([imprecise, limb]), 200)[0] == 0
+    assert disagreeing(imprecise, 200)[0] == 0
+    swapped = np.concatenate([precise, np.full(12, 0.3)])
+    assert disagreeing(swapped, 200) == (12, DISAGREEMENT_DISTANCE)
+    assert disagreeing(np.concatenate([precise, limb[:4]]), 200)[0] == 0  # too few to act on
