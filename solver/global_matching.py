@@ -88,9 +88,10 @@ def global_pass(src: PreparedSource, tgt: PreparedTarget, graphs: list[Deformati
     if len(guides.source_index) == 0:
         return first, report
     gaps = np.linalg.norm(deformed[guides.source_index] - guides.points, axis=1)
-    report["disagreement"] = float(np.sum(gaps > DISAGREEMENT_DISTANCE)) / samples
-    off, bound = disagreeing(gaps, samples)
-    if bound != DISAGREEMENT_DISTANCE:
+    wide = int(np.sum(gaps > DISAGREEMENT_DISTANCE))
+    report["disagreement"] = wide / samples
+    off, bound, near = disagreeing(gaps, samples, wide)
+    if near:
         report["near_disagreement"] = off / samples
     if off == 0:
         return first, report
@@ -122,18 +123,19 @@ def global_pass(src: PreparedSource, tgt: PreparedTarget, graphs: list[Deformati
     return Solve(kept.transforms, kept.history, kept.iterations, kept.converged, timings, kept.color), report
 
 
-def disagreeing(gaps: np.ndarray, samples: int) -> tuple[int, float]:
-    """(the number of disagreeing geodesic matches, the distance bound they were counted at) from the gaps (G,)
-    between the matches and the registered positions of the `samples` points sampled; (0, bound) when too few
+def disagreeing(gaps: np.ndarray, samples: int, wide: int | None = None) -> tuple[int, float, bool]:
+    """(the number of disagreeing geodesic matches, the distance bound they were counted at, whether that is the
+    near bound) from the gaps (G,) between the matches and the registered positions of the `samples` points
+    sampled (`wide`: the count over DISAGREEMENT_DISTANCE, when the caller has it); the count is 0 when too few
     disagree for a guided solve. The bound is DISAGREEMENT_DISTANCE, or, when too few lie beyond it, the near
     bound: NEAR_DISAGREEMENT_DISTANCE or NEAR_DISAGREEMENT_SPREAD x the median gap, whichever is larger."""
     enough = max(MIN_DISAGREEING, DISAGREEMENT_SHARE * samples)
-    bound = DISAGREEMENT_DISTANCE
+    off = int(np.sum(gaps > DISAGREEMENT_DISTANCE)) if wide is None else wide
+    if off >= enough or not len(gaps):
+        return (off if off >= enough else 0), DISAGREEMENT_DISTANCE, False
+    bound = max(NEAR_DISAGREEMENT_DISTANCE, NEAR_DISAGREEMENT_SPREAD * float(np.median(gaps)))
     off = int(np.sum(gaps > bound))
-    if off < enough and len(gaps):
-        bound = max(NEAR_DISAGREEMENT_DISTANCE, NEAR_DISAGREEMENT_SPREAD * float(np.median(gaps)))
-        off = int(np.sum(gaps > bound))
-    return (off if off >= enough else 0), bound
+    return (off if off >= enough else 0), bound, True
 
 
 def _polish(src: PreparedSource, tgt: PreparedTarget, graphs: list[DeformationGraph], landmarks,

@@ -168,10 +168,10 @@ def test_the_near_bound_finds_a_part_a_few_percent_off_against_precise_matches_o
     precise = np.abs(rng.normal(0.0, 0.002 / 0.6745, 188))
     imprecise = np.abs(rng.normal(0.0, 0.02 / 0.6745, 188))
     limb = np.full(12, 0.04)
-    off, bound = disagreeing(np.concatenate([precise, limb]), 200)
-    assert off == 12 and bound == pytest.approx(NEAR_DISAGREEMENT_DISTANCE)
+    off, bound, near = disagreeing(np.concatenate([precise, limb]), 200)
+    assert off == 12 and bound == pytest.approx(NEAR_DISAGREEMENT_DISTANCE) and near
     assert disagreeing(np.concatenate([imprecise, limb]), 200)[0] == 0
     assert disagreeing(imprecise, 200)[0] == 0
     swapped = np.concatenate([precise, np.full(12, 0.3)])
-    assert disagreeing(swapped, 200) == (12, DISAGREEMENT_DISTANCE)
+    assert disagreeing(swapped, 200) == (12, DISAGREEMENT_DISTANCE, False)
     assert disagreeing(np.concatenate([precise, limb[:4]]), 200)[0] == 0  # too few to act on
