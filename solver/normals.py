@@ -17,6 +17,7 @@ from scipy import sparse
 from scipy.sparse import csgraph
 from scipy.spatial import cKDTree
 
+from .kernels.planes import plane_fits
 from .spatial import query_workers
 
 BOUNDARY_ANGLE_GAP = np.radians(110.0)
@@ -73,28 +74,12 @@ def point_cloud_normals(points: np.ndarray, k: int, tree: cKDTree | None = None)
     tree = tree or cKDTree(points)
     # (N, k+1), the first column is the point itself
     dist, idx = tree.query(points, k=k + 1, workers=query_workers(len(points)))
-    nbr = points[idx]                                       # (N, k+1, 3)
-    centroid = nbr.mean(axis=1)                             # (N, 3)
-    centered = nbr - centroid[:, None, :]
-    cov = np.einsum("nki,nkj->nij", centered, centered)     # (N, 3, 3)
-    _, eigvec = np.linalg.eigh(cov)
+    _, eigvec, gap = plane_fits(points, idx)                # eigvec (N, 3, 3), columns by ascending eigenvalue
     normals = eigvec[:, :, 0]                               # smallest eigenvalue's vector
     knn_dist = dist[:, 1:].mean(axis=1)
-    boundary = _angular_gap(nbr[:, 1:] - points[:, None, :], eigvec[:, :, 2], eigvec[:, :, 1]) > BOUNDARY_ANGLE_GAP
+    boundary = gap > BOUNDARY_ANGLE_GAP
     normals = orient_normals(points, normals, idx[:, 1 : 1 + ORIENT_NEIGHBORS])
     return normals, boundary, knn_dist
-
-
-def _angular_gap(offsets: np.ndarray, axis_u: np.ndarray, axis_v: np.ndarray) -> np.ndarray:
-    """(N,) widest angle between consecutive neighbours around each point in its tangent plane.
-
-    offsets (N, k, 3) neighbour minus point; axis_u, axis_v (N, 3) span the tangent plane.
-    """
-    angles = np.arctan2(np.einsum("nki,ni->nk", offsets, axis_v), np.einsum("nki,ni->nk", offsets, axis_u))
-    angles.sort(axis=1)
-    gaps = np.diff(angles, axis=1)
-    wrap = angles[:, 0] + 2 * np.pi - angles[:, -1]
-    return np.maximum(gaps.max(axis=1, initial=0.0), wrap)
 
 
 def orient_normals(points: np.ndarray, normals: np.ndarray, neighbors: np.ndarray) -> np.ndarray:
@@ -109,15 +94,15 @@ def orient_normals(points: np.ndarray, normals: np.ndarray, neighbors: np.ndarra
     rows = np.repeat(np.arange(n), k)
     cols = neighbors.ravel()
     dots = np.einsum("ij,ij->i", normals[rows], normals[cols])
-    # MST on weights favouring parallel normals (Hoppe): 1 - |cos| (+eps so no weight is 0)
-    graph = sparse.coo_matrix((1.0 - np.abs(dots) + 1e-6, (rows, cols)), shape=(n, n)).tocsr()
-    graph = graph.maximum(graph.T)
+    # MST on weights favouring parallel normals (Hoppe): 1 - |cos| (+eps so no weight is 0). The k-NN graph is
+    # not symmetric; minimum_spanning_tree takes every stored entry as an undirected edge, and an edge stored both
+    # ways has one weight, so symmetrizing first would only cost time (0.4 s on 300k points).
+    graph = sparse.csr_matrix((1.0 - np.abs(dots) + 1e-6, (rows, cols)), shape=(n, n))
     tree = csgraph.minimum_spanning_tree(graph).tocoo()
     tree_dots = np.einsum("ij,ij->i", normals[tree.row], normals[tree.col])
     big = float(n + 1)
     cost = np.where(tree_dots < 0, 1.0 + big, 1.0)
-    tree_graph = sparse.coo_matrix((cost, (tree.row, tree.col)), shape=(n, n)).tocsr()
-    tree_graph = tree_graph.maximum(tree_graph.T)
+    tree_graph = sparse.csr_matrix((cost, (tree.row, tree.col)), shape=(n, n))   # each edge once; read undirected
     num_parts, labels = csgraph.connected_components(tree_graph, directed=False)
     roots = np.unique(labels, return_index=True)[1]
     dist = csgraph.dijkstra(tree_graph, directed=False, indices=roots, min_only=True)

@@ -12,7 +12,7 @@ from scipy.spatial import cKDTree
 
 from .geometry import Surface
 from .normals import mesh_boundary_vertices, mesh_vertex_normals, point_cloud_normals
-from .spatial import query_workers
+from .spatial import query_workers, spatial_order
 
 OUTLIER_KNN_RATIO = 3.0
 """A point-cloud target point is an outlier when its mean k-NN distance exceeds this x the median (at most; see
@@ -59,6 +59,8 @@ def prepare_target(surface: Surface, normal_neighbors: int, max_points: int) -> 
     A target with more than `max_points` points is thinned to a fixed random subset of that
     size (a mesh keeps the normals and boundary flags computed from all its faces, and is then
     matched as points): far denser than the source, the extra points only cost time.
+    A point cloud's points are kept in spatial order (solver.spatial.spatial_order), not the input's:
+    indices into the prepared target are its own.
     """
     pts = surface.vertices
     colors = surface.colors
@@ -85,11 +87,11 @@ def prepare_target(surface: Surface, normal_neighbors: int, max_points: int) -> 
             tree=cKDTree(pts), spacing=spacing, faces=faces,
             vertex_faces=vertex_face_table(len(pts), faces), colors=colors,
         )
-    if len(pts) > max_points:
-        keep = thin(len(pts), max_points)
-        pts = pts[keep]
-        colors = None if colors is None else colors[keep]
-    tree_all = cKDTree(pts)
+    keep = thin(len(pts), max_points)
+    order, tree_all = spatial_order(pts[keep])
+    keep = keep[order]
+    pts = pts[keep]
+    colors = None if colors is None else colors[keep]
     normals, boundary, knn_dist = point_cloud_normals(pts, normal_neighbors, tree=tree_all)
     median = float(np.median(knn_dist))
     usable = np.flatnonzero(knn_inliers(knn_dist, pts, tree_all, normal_neighbors))

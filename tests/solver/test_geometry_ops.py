@@ -161,6 +161,29 @@ def test_large_targets_are_thinned_keeping_face_normals():
     assert len(cloud.points) == 1500
 
 
+def test_point_cloud_targets_are_the_input_points_in_spatial_order():
+    """A cloud's prepared points are its (thinned) points reordered, with their colors and normals; the order does
+    not depend on the input's: a shuffled cloud prepares to the same target."""
+    rng = np.random.default_rng(3)
+    mesh = trimesh.creation.icosphere(4)
+    points = np.asarray(mesh.vertices) * (1 + 0.005 * rng.random((len(mesh.vertices), 1)))
+    colors = rng.random((len(points), 3))
+    prepared = prepare_target(Surface(points, None, colors), 10, 10**6)
+    order = np.lexsort(prepared.points.T)
+    np.testing.assert_array_equal(prepared.points[order], points[np.lexsort(points.T)])
+    np.testing.assert_array_equal(prepared.colors[order], colors[np.lexsort(points.T)])
+    outward = np.einsum("ij,ij->i", prepared.normals, prepared.points) > 0
+    assert outward.all()
+    shuffle = rng.permutation(len(points))
+    step = np.linalg.norm(np.diff(prepared.points, axis=0), axis=1).mean()
+    assert step < 0.2 * np.linalg.norm(np.diff(points[shuffle], axis=0), axis=1).mean()   # near in memory and space
+    again = prepare_target(Surface(points[shuffle], None, colors[shuffle]), 10, 10**6)
+    np.testing.assert_array_equal(again.points, prepared.points)
+    np.testing.assert_allclose(again.normals, prepared.normals, atol=1e-12)
+    _, j = prepared.tree.query(prepared.points[prepared.usable_index[:50]])
+    np.testing.assert_array_equal(prepared.usable_index[j], prepared.usable_index[:50])
+
+
 def test_backward_matches_reuse_the_forward_nearest_vertices():
     """backward_matches' many-to-one test with the forward query's nearest target vertices (nearest_target) gives
     the matches of its own query: on a mesh target (projected) and on a shuffled noisy cloud with outliers

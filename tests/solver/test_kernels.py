@@ -266,3 +266,55 @@ def test_farthest_points_choose_as_the_numpy_loop(n, lattice):
         chosen_ref, min_d_ref = _farthest_reference(points, first, limit, stop)
         np.testing.assert_array_equal(chosen, chosen_ref)
         np.testing.assert_array_equal(min_d, min_d_ref)
+
+
+# -- plane fits ----------------------------------------------------------------------------------------------------
+def _plane_reference(points, idx):
+    """numpy: the patch covariances' eigh and the tangent-plane angular gaps (the code the kernel replaced)."""
+    nbr = points[idx]
+    centered = nbr - nbr.mean(axis=1, keepdims=True)
+    vals, vecs = np.linalg.eigh(np.einsum("nki,nkj->nij", centered, centered))
+    offsets = nbr[:, 1:] - points[idx[:, 0]][:, None, :]
+    angles = np.sort(np.arctan2(np.einsum("nki,ni->nk", offsets, vecs[:, :, 1]),
+                                np.einsum("nki,ni->nk", offsets, vecs[:, :, 2])), axis=1)
+    gaps = np.maximum(np.diff(angles, axis=1).max(axis=1, initial=0.0), angles[:, 0] + 2 * np.pi - angles[:, -1])
+    return vals, vecs, gaps
+
+
+@pytest.mark.parametrize("shape", ["sphere", "plane", "line", "blob"])
+@pytest.mark.parametrize("k", [3, 7, 13])
+def test_plane_fits_match_eigh_and_the_angular_gaps(shape, k):
+    from scipy.spatial import cKDTree
+
+    from solver.kernels.planes import plane_fits
+    rng = np.random.default_rng(k)
+    n = 500
+    if shape == "sphere":
+        points = rng.normal(size=(n, 3))
+        points /= np.linalg.norm(points, axis=1, keepdims=True)
+    elif shape == "plane":                                # an exact plane: a zero eigenvalue
+        points = np.c_[rng.random((n, 2)), np.zeros(n)]
+    elif shape == "line":                                 # two zero eigenvalues: only the largest vector is defined
+        points = np.c_[rng.random(n), np.zeros((n, 2))]
+    else:
+        points = rng.normal(size=(n, 3))
+    _, idx = cKDTree(points).query(points, k=k + 1)
+    vals, vecs, gaps = plane_fits(points, idx)
+    ref_vals, ref_vecs, ref_gaps = _plane_reference(points, idx)
+    scale = ref_vals.max(axis=1, keepdims=True)
+    np.testing.assert_allclose(vals, ref_vals, atol=1e-12 * scale.max())
+    np.testing.assert_allclose(np.einsum("nij,nik->njk", vecs, vecs), np.broadcast_to(np.eye(3), (n, 3, 3)),
+                               atol=1e-12)                # orthonormal in every case
+    reconstructed = np.einsum("nij,nj,nkj->nik", vecs, vals, vecs)
+    centered = points[idx] - points[idx].mean(axis=1, keepdims=True)
+    np.testing.assert_allclose(reconstructed, np.einsum("nki,nkj->nij", centered, centered),
+                               atol=1e-12 * scale.max())
+    if shape == "line":
+        return
+    # where the eigenvalues are apart, each vector is eigh's up to sign, and the gaps agree
+    distinct = (np.diff(ref_vals, axis=1) > 1e-6 * scale).all(axis=1)
+    assert distinct.mean() > 0.9
+    for j in range(3):
+        cos = np.abs(np.einsum("ni,ni->n", vecs[distinct, :, j], ref_vecs[distinct, :, j]))
+        np.testing.assert_allclose(cos, 1.0, atol=1e-9)
+    np.testing.assert_allclose(gaps[distinct], ref_gaps[distinct], atol=1e-9)
