@@ -6,8 +6,10 @@ from scipy.spatial import cKDTree
 
 from .threads import current_budget
 
-PARALLEL_QUERY_MIN = 20000
-"""Below this many queries a KD-tree query runs on one thread: starting threads costs more than it saves."""
+PARALLEL_QUERY_MIN = 2000
+"""Below this many queries a KD-tree query runs on one thread: starting threads costs more than it saves. Measured
+(k = 1 into 20k points, 2 cores): 500 queries 0.47 ms on one thread, 0.48 on two; 1000: 0.68 / 0.83; 2000:
+2.1 / 1.2; 5000: 5.2 / 3.1; 20000: 25 / 11."""
 
 
 def query_workers(num_queries: int) -> int:
@@ -23,10 +25,11 @@ def spatial_order(points: np.ndarray) -> tuple[np.ndarray, cKDTree]:
     """A permutation (N,) of points (N, 3) that puts near points near in memory, and the KD-tree over points[order].
 
     The order is that of the points' Morton codes (Z-order: the bits of their coordinates on a 2^21 grid over the
-    bounding box, interleaved), ties broken by the coordinates, so it depends on the points and not on the order
-    they came in. A point cloud's points often come in random order (sampled, thinned, merged scans); every k-NN
-    query and every gather of per-point values then misses the cache. In Z-order, the plane fits of 300k points
-    take 1.3 s instead of 2.1 s, and a k = 13 query of all of them 0.24 s instead of 0.8 s."""
+    bounding box, interleaved), so it depends on the points and not on the order they came in (but for points
+    closer than 2^-21 of the bounding box, which keep theirs). A point cloud's points often come in random order
+    (sampled, thinned, merged scans); every k-NN query and every gather of per-point values then misses the cache.
+    In Z-order, the plane fits of 300k points take 1.3 s instead of 2.1 s, and a k = 13 query of all of them
+    0.24 s instead of 0.8 s."""
     points = np.asarray(points, dtype=np.float64)
     if len(points) == 0:
         return np.arange(0), cKDTree(points.reshape(0, 3))
@@ -35,7 +38,7 @@ def spatial_order(points: np.ndarray) -> tuple[np.ndarray, cKDTree]:
     grid = np.minimum((points - low) * ((1 << MORTON_BITS) / extent), (1 << MORTON_BITS) - 1).astype(np.uint64)
     code = _spread_bits(grid[:, 0]) | (_spread_bits(grid[:, 1]) << np.uint64(1)) | (
         _spread_bits(grid[:, 2]) << np.uint64(2))
-    order = np.lexsort((points[:, 2], points[:, 1], points[:, 0], code))
+    order = np.argsort(code, kind="stable")
     return order, cKDTree(points[order])
 
 
