@@ -17,10 +17,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from .params import RegistrationParams
-from .spatial import query_workers
+from .spatial import KDTree, query_workers
 from .target import PreparedTarget, closest_points_on_triangles
 
 DISTANCE_FLOOR_SPACINGS = 3.0
@@ -117,7 +116,7 @@ def normal_keep(n_query: np.ndarray, n_match: np.ndarray, max_angle_deg: float) 
 
 def forward_matches(target: PreparedTarget, source_index: np.ndarray, points: np.ndarray,
                     normals: np.ndarray, params: RegistrationParams, spacing: float,
-                    source_tree: cKDTree | None = None, closest=None) -> Matches:
+                    source_tree: KDTree | None = None, closest=None) -> Matches:
     """Match deformed source points (P, 3) with normals (P, 3) to the target.
 
     spacing     : typical sample spacing (max of source and target), in solver units
@@ -136,7 +135,7 @@ def forward_matches(target: PreparedTarget, source_index: np.ndarray, points: np
 
 
 def _reciprocal_keep(points: np.ndarray, matched: np.ndarray, dist: np.ndarray, spacing: float,
-                     source_tree: cKDTree, candidates: np.ndarray) -> np.ndarray:
+                     source_tree: KDTree, candidates: np.ndarray) -> np.ndarray:
     """(P,) bool: the forward many-to-one test, |b - p| ≤ RECIPROCAL_SPACINGS spacing + RECIPROCAL_SLACK d, with
     b the source point nearest the match c of p and d = |c - p| (`dist`). Only where `candidates` (the matches
     kept so far: the others' result is not used).
@@ -158,7 +157,7 @@ def _reciprocal_keep(points: np.ndarray, matched: np.ndarray, dist: np.ndarray, 
 
 def backward_matches(target: PreparedTarget, target_sample: np.ndarray, source_index: np.ndarray,
                      points: np.ndarray, normals: np.ndarray, source_boundary: np.ndarray,
-                     params: RegistrationParams, spacing: float, source_tree: cKDTree,
+                     params: RegistrationParams, spacing: float, source_tree: KDTree,
                      nearest_target: np.ndarray | None = None) -> Matches:
     """Match target points (indices target_sample (S,)) to the deformed source points (P, 3).
 

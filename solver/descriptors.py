@@ -16,7 +16,8 @@ the same area on a dense scan and on a coarse mesh of the same surface.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
+
+from .spatial import KDTree
 
 BINS = 8
 """Histogram bins per feature."""
@@ -50,7 +51,7 @@ def local_descriptors(points: np.ndarray) -> np.ndarray:
     k_max = min(max(SCALES), len(points) - 1)
     if k_max < 3:
         return np.zeros((len(points), 3 * BINS * len(SCALES)))
-    _, nearest = cKDTree(points).query(points, k=k_max + 1)
+    _, nearest = KDTree(points).query(points, k=k_max + 1)
     return np.hstack([_block(points, nearest[:, 1:min(k, k_max) + 1]) for k in SCALES])
 
 

@@ -28,7 +28,7 @@ from scipy.sparse import csgraph
 from scipy.spatial import cKDTree
 
 from .graph import sample_nodes, surface_graph
-from .spatial import query_workers
+from .spatial import KDTree, query_workers
 from .target import thin
 
 GEODESIC_MAX_MESH_VERTICES = 300_000
@@ -181,7 +181,7 @@ def knn_graph(points: np.ndarray) -> sparse.csr_matrix:
     k = min(KNN_NEIGHBORS, n - 1)
     if k < 1:
         return sparse.csr_matrix((n, n))
-    dist, idx = cKDTree(points).query(points, k=k + 1, workers=query_workers(n))
+    dist, idx = KDTree(points).query(points, k=k + 1, workers=query_workers(n))
     ok = dist[:, 1:] <= KNN_EDGE_FACTOR * np.median(dist[:, k])
     rows = np.repeat(np.arange(n), k).reshape(n, k)[ok]
     g = sparse.coo_matrix((dist[:, 1:][ok] + 1e-12, (rows, idx[:, 1:][ok])), shape=(n, n)).tocsr()
@@ -205,7 +205,7 @@ def bridge_pieces(points: np.ndarray, graph: sparse.csr_matrix) -> sparse.csr_ma
         for part in pieces:
             inside = np.flatnonzero(labels == part)
             outside = np.flatnonzero(member & (labels != part))
-            dist, idx = cKDTree(points[outside]).query(points[inside], k=1, workers=query_workers(len(inside)))
+            dist, idx = KDTree(points[outside]).query(points[inside], k=1, workers=query_workers(len(inside)))
             best = int(np.argmin(dist))
             rows.append(inside[best])
             cols.append(outside[idx[best]])

@@ -4,7 +4,6 @@ disagree, solved again guided by them, then polished; the guided result is kept 
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from .correspondence import forward_matches
 from .geodesic_match import ANCHOR_CANDIDATES, GeodesicMatches, geodesic_matches, geodesic_sides, spread_sample
@@ -14,7 +13,7 @@ from .pipeline import Guides, Solve, deform_level, level_schedule, solve_levels
 from .progress import GUIDED_END, scaled
 from .result import Progress
 from .source import PreparedSource
-from .spatial import query_workers
+from .spatial import KDTree, query_workers
 from .target import PreparedTarget, closest_points_on_triangles, thin, vertex_face_table
 
 DISAGREEMENT_DISTANCE = 0.1
@@ -169,7 +168,7 @@ def _geodesic_guides(src: PreparedSource, tgt: PreparedTarget, deformed: np.ndar
     if len(candidates) < ANCHOR_CANDIDATES:
         return GeodesicMatches(np.zeros(0, dtype=np.int64), np.zeros((0, 3)), 0), len(queries)
     anchor_src = candidates[spread_sample(src_side.points[candidates], ANCHOR_CANDIDATES)]
-    _, anchor_tgt = cKDTree(tgt_side.points).query(matches.points[src_side.index[anchor_src]], k=1)
+    _, anchor_tgt = KDTree(tgt_side.points).query(matches.points[src_side.index[anchor_src]], k=1)
     return geodesic_matches(src_side, tgt_side, anchor_src, anchor_tgt, queries), len(queries)
 
 
@@ -209,7 +208,7 @@ def surface_distances(points: np.ndarray, vertices: np.ndarray, faces: np.ndarra
     """(P,) distance from points (P, 3) to the surface of vertices (N, 3) on faces (F, 3): to the closest point on
     the triangles around the vertex nearest each point (the nearest vertex itself when it is in no face); to the
     nearest vertex when `faces` is None (a point cloud)."""
-    distance, nearest = cKDTree(vertices).query(points, k=1, workers=query_workers(len(points)))
+    distance, nearest = KDTree(vertices).query(points, k=1, workers=query_workers(len(points)))
     if faces is None or not len(faces):
         return distance
     table = vertex_face_table(len(vertices), faces)

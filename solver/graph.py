@@ -21,10 +21,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import sparse
 from scipy.sparse import csgraph
-from scipy.spatial import cKDTree
 
 from .kernels.sampling import farthest_points
-from .spatial import query_workers
+from .spatial import KDTree, query_workers
 
 FPS_CANDIDATES = 60000
 """Farthest-point sampling runs over at most this many source points (a fixed subsample)."""
@@ -88,7 +87,7 @@ def _mean_edge(points: np.ndarray, faces: np.ndarray) -> float:
 
 def _mean_knn_distance(points: np.ndarray) -> float:
     """A spacing for the k-NN surface graph of a point cloud: 2x the median nearest-neighbour distance."""
-    dist, _ = cKDTree(points).query(points, k=2, workers=query_workers(len(points)))
+    dist, _ = KDTree(points).query(points, k=2, workers=query_workers(len(points)))
     return 2.0 * float(np.median(dist[:, 1]))
 
 
@@ -121,7 +120,7 @@ def surface_graph(points: np.ndarray, faces: np.ndarray | None, spacing: float) 
         loose[faces.ravel()] = False
     if loose.any():
         k = min(POINT_GRAPH_NEIGHBORS, n - 1)
-        tree = cKDTree(points)
+        tree = KDTree(points)
         q = np.flatnonzero(loose)
         dist, idx = tree.query(points[q], k=k + 1, workers=query_workers(len(q)))
         ok = (dist[:, 1:] <= POINT_GRAPH_MAX_EDGE * spacing)
@@ -147,7 +146,7 @@ def geodesic_owner(points: np.ndarray, surface: sparse.csr_matrix, node_ids: np.
     node_of_vertex[node_ids] = np.arange(len(node_ids))
     owner = np.where(lost, -1, node_of_vertex[np.where(lost, 0, owner_vertex)])
     if lost.any():
-        _, nearest = cKDTree(points[node_ids]).query(points[lost], k=1, workers=query_workers(int(lost.sum())))
+        _, nearest = KDTree(points[node_ids]).query(points[lost], k=1, workers=query_workers(int(lost.sum())))
         owner[lost] = nearest
     return owner
 
@@ -182,7 +181,7 @@ def connect_components(nodes: np.ndarray, edges: np.ndarray) -> np.ndarray:
     for part in range(num):
         inside = np.flatnonzero(labels == part)
         outside = np.flatnonzero(labels != part)
-        tree = cKDTree(nodes[outside])
+        tree = KDTree(nodes[outside])
         dist, idx = tree.query(nodes[inside], k=1, workers=query_workers(len(inside)))
         order = np.argsort(dist)[:COMPONENT_LINKS]
         extra_r.append(inside[order])

@@ -3,12 +3,12 @@ landmarks)."""
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from .correspondence import Matches, backward_matches, closest_on_target, forward_matches
 from .energies import PointPairTerm
 from .graph import DeformationGraph
 from .source import PreparedSource
+from .spatial import KDTree
 
 
 def match(transforms, rest, rest_normals, nodes_of, weights_of, boundary, tgt, target_sample, params, spacing,
@@ -25,7 +25,7 @@ def match(transforms, rest, rest_normals, nodes_of, weights_of, boundary, tgt, t
         moved = transforms.apply(rest, nodes_of, weights_of)
     moved_normals = transforms.rotate_normals(rest_normals, nodes_of, weights_of)
     local = np.arange(len(rest))
-    tree = cKDTree(moved)
+    tree = KDTree(moved)
     closest = closest_on_target(tgt, moved, params.surface_projection)
     symmetric = params.symmetric_weight > 0
     backward_args = (tgt, target_sample, local, moved, moved_normals, boundary, params, spacing, tree, closest[2])
@@ -81,4 +81,4 @@ def final_matches(src: PreparedSource, tgt, graph: DeformationGraph, transforms,
     normals = transforms.rotate_normals(src.normals, graph.point_nodes, graph.point_weights)
     spacing = max(src.spacing, tgt.spacing)
     return deformed, forward_matches(tgt, np.arange(len(deformed)), deformed, normals, params, spacing,
-                                     cKDTree(deformed) if params.reject_many_to_one else None)
+                                     KDTree(deformed) if params.reject_many_to_one else None)

@@ -15,10 +15,9 @@ from __future__ import annotations
 import numpy as np
 from scipy import sparse
 from scipy.sparse import csgraph
-from scipy.spatial import cKDTree
 
 from .kernels.planes import plane_fits
-from .spatial import query_workers
+from .spatial import KDTree, query_workers
 
 BOUNDARY_ANGLE_GAP = np.radians(110.0)
 """A point-cloud point is on the boundary when its neighbours, seen in its tangent plane, leave an
@@ -62,7 +61,7 @@ def mesh_boundary_vertices(num_vertices: int, faces: np.ndarray) -> np.ndarray:
     return flag
 
 
-def point_cloud_normals(points: np.ndarray, k: int, tree: cKDTree | None = None):
+def point_cloud_normals(points: np.ndarray, k: int, tree: KDTree | None = None):
     """Normals and boundary flags of a point cloud from k-NN plane fits.
 
     points : (N, 3)
@@ -71,7 +70,7 @@ def point_cloud_normals(points: np.ndarray, k: int, tree: cKDTree | None = None)
     """
     n = len(points)
     k = int(min(k, n - 1))
-    tree = tree or cKDTree(points)
+    tree = tree or KDTree(points)
     # (N, k+1), the first column is the point itself
     dist, idx = tree.query(points, k=k + 1, workers=query_workers(len(points)))
     _, eigvec, gap = plane_fits(points, idx)                # eigvec (N, 3, 3), columns by ascending eigenvalue

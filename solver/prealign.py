@@ -17,11 +17,10 @@ aligned keep the given orientation's result.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from .orientation import orientation_cues, ransac_hypotheses, rotation_angle
 from .rigid import horn_rigid
-from .spatial import query_workers
+from .spatial import KDTree, query_workers
 from .target import PreparedTarget, thin
 
 RIGID_SAMPLE = 5000
@@ -66,7 +65,7 @@ def rigid_icp(points: np.ndarray, target: PreparedTarget, iterations: int,
     sample = points[thin(len(points), RIGID_SAMPLE)]
     usable = target.points[target.usable_index]
     target_points = usable[thin(len(usable), RIGID_TARGET_SAMPLE)]
-    target_tree = cKDTree(target_points)
+    target_tree = KDTree(target_points)
     if landmarks is not None and len(landmarks[0]) >= 3:
         lm_src, lm_tgt = points[landmarks[0]], landmarks[1]
         starts = [horn_rigid(lm_src, lm_tgt)]
@@ -99,7 +98,7 @@ def search_orientation(points: np.ndarray, target_points: np.ndarray,
     cues = orientation_cues(points, target_points)
     small = points[thin(len(points), COMPARE_SOURCE)]
     small_target = target_points[thin(len(target_points), COMPARE_TARGET)]
-    small_tree = cKDTree(small_target)
+    small_tree = KDTree(small_target)
     compared = [_icp_from(small, small_target, small_tree, *given, 0, None, None, 0.0)]
     for rot, trans in orientation_search(points, target_points) + ransac_hypotheses(cues):
         compared.append(_icp_from(small, small_target, small_tree, rot, trans, COMPARE_STEPS, None, None, 0.0))
@@ -129,7 +128,7 @@ def orientation_search(points: np.ndarray, target_points: np.ndarray) -> list[tu
     ORIENTATION_STARTS rotations about the centroids, points (N, 3) onto target_points (M, 3), best first."""
     source = points[thin(len(points), SCREEN_SOURCE)]
     target = target_points[thin(len(target_points), SCREEN_TARGET)]
-    tree = cKDTree(target)
+    tree = KDTree(target)
     centre_src, centre_tgt = source.mean(axis=0), target.mean(axis=0)
     screened = []
     for rot in uniform_rotations(ORIENTATION_STARTS):

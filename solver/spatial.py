@@ -1,5 +1,20 @@
-"""Small helpers for nearest-neighbour queries."""
+"""Nearest-neighbour queries: the KD-tree of 3D points, how many threads a query takes, a cache-friendly order.
+
+KDTree answers the solver's 3D queries with pykdtree (measured on a FAUST body, 6890 points, k = 1: 5000 queries in
+2.2 ms on one thread against scipy's cKDTree's 8.3 ms, 1.1 ms on two against 4.4 ms; the same neighbours and
+distances, but for exact ties, which pykdtree breaks towards the lower index). pykdtree's own OpenMP threads are
+kept at one per calling thread (its idle team would spin-wait, on the cores other work needs: measured +11 % CPU
+over the 18 real pairs); a large query is instead split over query_workers' count of threads of a small pool.
+Without pykdtree, or when its OpenMP runtime cannot be reached to set the count, KDTree is scipy's cKDTree with
+the same interface.
+"""
 from __future__ import annotations
+
+import ctypes
+import glob
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -21,7 +36,7 @@ def query_workers(num_queries: int) -> int:
     return -1 if budget is None else budget
 
 
-def spatial_order(points: np.ndarray) -> tuple[np.ndarray, cKDTree]:
+def spatial_order(points: np.ndarray) -> tuple[np.ndarray, KDTree]:
     """A permutation (N,) of points (N, 3) that puts near points near in memory, and the KD-tree over points[order].
 
     The order is that of the points' Morton codes (Z-order: the bits of their coordinates on a 2^21 grid over the
@@ -32,14 +47,14 @@ def spatial_order(points: np.ndarray) -> tuple[np.ndarray, cKDTree]:
     0.24 s instead of 0.8 s."""
     points = np.asarray(points, dtype=np.float64)
     if len(points) == 0:
-        return np.arange(0), cKDTree(points.reshape(0, 3))
+        return np.arange(0), KDTree(points.reshape(0, 3))
     low = points.min(axis=0)
     extent = max(float((points.max(axis=0) - low).max()), 1e-300)
     grid = np.minimum((points - low) * ((1 << MORTON_BITS) / extent), (1 << MORTON_BITS) - 1).astype(np.uint64)
     code = _spread_bits(grid[:, 0]) | (_spread_bits(grid[:, 1]) << np.uint64(1)) | (
         _spread_bits(grid[:, 2]) << np.uint64(2))
     order = np.argsort(code, kind="stable")
-    return order, cKDTree(points[order])
+    return order, KDTree(points[order])
 
 
 MORTON_BITS = 21
@@ -55,3 +70,92 @@ def _spread_bits(v: np.ndarray) -> np.ndarray:
     v = (v | (v << np.uint64(4))) & np.uint64(0x10C30C30C30C30C3)
     v = (v | (v << np.uint64(2))) & np.uint64(0x1249249249249249)
     return v
+
+
+def _openmp_threads_setter():
+    """omp_set_num_threads of the OpenMP runtime pykdtree was linked with (its wheel ships its own libgomp), or None
+    when pykdtree or that runtime is missing."""
+    try:
+        import pykdtree.kdtree as kdtree_module
+    except ImportError:
+        return None
+    package = os.path.dirname(os.path.dirname(kdtree_module.__file__))
+    candidates = sorted(glob.glob(os.path.join(package, "pykdtree.libs", "libgomp*.so*")))
+    candidates += ["libgomp.so.1"]               # built from source against the system's runtime
+    for path in candidates:
+        try:
+            setter = ctypes.CDLL(path).omp_set_num_threads
+        except (OSError, AttributeError):
+            continue
+        setter.argtypes = [ctypes.c_int]
+        setter.restype = None
+        return setter
+    return None
+
+
+_SET_THREADS = _openmp_threads_setter()
+_MISSING = np.iinfo(np.uint32).max
+
+
+class KDTree:
+    """A KD-tree over points (N, 3), queried as scipy's cKDTree: query(x, k, workers) -> distances and indices
+    ((M,) for k = 1, (M, k) otherwise; an index N and an infinite distance where fewer than k points exist).
+
+    On pykdtree where it can set the threads (module docstring), else on cKDTree. `data` holds the points."""
+
+    def __init__(self, points: np.ndarray):
+        self.data = np.ascontiguousarray(points, dtype=np.float64)
+        self.n = len(self.data)
+        self._fast = _SET_THREADS is not None and self.n > 0 and self.data.ndim == 2
+        if self._fast:
+            from pykdtree.kdtree import KDTree as FastTree
+            self._tree = FastTree(self.data)
+        else:
+            self._tree = cKDTree(self.data)
+
+    def query(self, x, k: int = 1, workers: int = 1):
+        if not self._fast:
+            return self._tree.query(x, k=k, workers=workers)
+        x = np.asarray(x, dtype=np.float64)
+        single = x.ndim == 1
+        queries = np.ascontiguousarray(x.reshape(-1, self.data.shape[1]))
+        threads = min(_thread_count(workers), max(1, len(queries) // (PARALLEL_QUERY_MIN // 2)))
+        if threads <= 1:
+            dist, idx = self._one_thread(queries, k)
+        else:
+            chunks = np.array_split(queries, threads)
+            parts = list(_query_pool(threads).map(self._one_thread, chunks, [k] * threads))
+            dist = np.concatenate([d for d, _ in parts])
+            idx = np.concatenate([i for _, i in parts])
+        idx = idx.astype(np.intp)
+        if k > self.n:
+            missing = idx == _MISSING
+            idx[missing] = self.n
+            dist[missing] = np.inf
+        if single:
+            return dist[0], idx[0]
+        return dist, idx
+
+    def _one_thread(self, queries: np.ndarray, k: int):
+        _SET_THREADS(1)                # OpenMP's count is the calling thread's: one, no team to spin-wait
+        return self._tree.query(queries, k=k)
+
+
+_POOL: ThreadPoolExecutor | None = None
+_POOL_LOCK = threading.Lock()
+
+
+def _query_pool(threads: int) -> ThreadPoolExecutor:
+    """The threads that run a large query's chunks (pykdtree releases the GIL), grown to `threads` on demand."""
+    global _POOL
+    with _POOL_LOCK:
+        if _POOL is None or _POOL._max_workers < threads:
+            _POOL = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="deformreg-kdtree")
+        return _POOL
+
+
+def _thread_count(workers: int) -> int:
+    """cKDTree's `workers` as a thread count: -1 is every core (os.cpu_count)."""
+    if workers is None or workers == 0:
+        return 1
+    return os.cpu_count() or 1 if workers < 0 else int(workers)

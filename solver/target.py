@@ -8,11 +8,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from .geometry import Surface
 from .normals import mesh_boundary_vertices, mesh_vertex_normals, point_cloud_normals
-from .spatial import query_workers, spatial_order
+from .spatial import KDTree, query_workers, spatial_order
 
 OUTLIER_KNN_RATIO = 3.0
 """A point-cloud target point is an outlier when its mean k-NN distance exceeds this x the median (at most; see
@@ -42,7 +41,7 @@ class PreparedTarget:
     normals: np.ndarray
     boundary: np.ndarray
     usable_index: np.ndarray
-    tree: cKDTree
+    tree: KDTree
     spacing: float
     faces: np.ndarray | None = None
     vertex_faces: np.ndarray | None = None
@@ -80,11 +79,11 @@ def prepare_target(surface: Surface, normal_neighbors: int, max_points: int) -> 
             keep = thin(len(pts), max_points)
             pts, normals, boundary = pts[keep], normals[keep], boundary[keep]
             return PreparedTarget(points=pts, normals=normals, boundary=boundary, usable_index=np.arange(len(pts)),
-                                  tree=cKDTree(pts), spacing=spacing * np.sqrt(len(used) / max_points),
+                                  tree=KDTree(pts), spacing=spacing * np.sqrt(len(used) / max_points),
                                   colors=None if colors is None else colors[keep])
         return PreparedTarget(
             points=pts, normals=normals, boundary=boundary, usable_index=np.arange(len(pts)),
-            tree=cKDTree(pts), spacing=spacing, faces=faces,
+            tree=KDTree(pts), spacing=spacing, faces=faces,
             vertex_faces=vertex_face_table(len(pts), faces), colors=colors,
         )
     keep = thin(len(pts), max_points)
@@ -95,7 +94,7 @@ def prepare_target(surface: Surface, normal_neighbors: int, max_points: int) -> 
     normals, boundary, knn_dist = point_cloud_normals(pts, normal_neighbors, tree=tree_all)
     median = float(np.median(knn_dist))
     usable = np.flatnonzero(knn_inliers(knn_dist, pts, tree_all, normal_neighbors))
-    tree = tree_all if len(usable) == len(pts) else cKDTree(pts[usable])
+    tree = tree_all if len(usable) == len(pts) else KDTree(pts[usable])
     return PreparedTarget(points=pts, normals=normals, boundary=boundary, usable_index=usable,
                           tree=tree, spacing=median, colors=colors)
 
@@ -104,7 +103,7 @@ MIN_INLIERS = 4
 """When fewer points pass the outlier test, it keeps them all."""
 
 
-def knn_inliers(knn_dist: np.ndarray, points: np.ndarray | None = None, tree: cKDTree | None = None,
+def knn_inliers(knn_dist: np.ndarray, points: np.ndarray | None = None, tree: KDTree | None = None,
                 k: int = 12) -> np.ndarray:
     """(N,) bool: not an outlier, by the mean distance to its k nearest neighbours (N,) against the median: at most
     OUTLIER_KNN_RATIO x; and, given the points (N, 3) (and their KD-tree), not both over OUTLIER_KNN_SPREAD robust
@@ -119,13 +118,13 @@ def knn_inliers(knn_dist: np.ndarray, points: np.ndarray | None = None, tree: cK
         spread = 1.4826 * float(np.median(np.abs(log)))
         doubt = np.flatnonzero(keep & (log > OUTLIER_KNN_SPREAD * spread))
         if len(doubt):
-            tree = tree if tree is not None else cKDTree(points)
+            tree = tree if tree is not None else KDTree(points)
             typical = float(np.median(surface_variation(points, tree, thin(len(points), VARIATION_SAMPLE), k)))
             keep[doubt] = surface_variation(points, tree, doubt, k) <= typical
     return keep if keep.sum() >= MIN_INLIERS else np.ones(len(knn_dist), dtype=bool)
 
 
-def surface_variation(points: np.ndarray, tree: cKDTree, index: np.ndarray, k: int) -> np.ndarray:
+def surface_variation(points: np.ndarray, tree: KDTree, index: np.ndarray, k: int) -> np.ndarray:
     """(len(index),) λ0 / (λ0 + λ1 + λ2) of the covariance of each indexed point's k + 1 nearest points: 0 on a
     plane, 1/3 for an isotropic blob (the smallest eigenvalue's share)."""
     k = int(min(k, len(points) - 1))
@@ -143,7 +142,7 @@ def point_cloud_inliers(surface: Surface, k: int) -> np.ndarray:
     pts = surface.vertices
     if surface.is_mesh or len(pts) <= k:
         return np.ones(len(pts), dtype=bool)
-    tree = cKDTree(pts)
+    tree = KDTree(pts)
     dist, _ = tree.query(pts, k=k + 1, workers=query_workers(len(pts)))
     return knn_inliers(dist[:, 1:].mean(axis=1), pts, tree, k)
 

@@ -31,13 +31,12 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from ..deformation import NodeTransforms
 from ..geometry import Surface
 from ..graph import DeformationGraph
 from ..source import PreparedSource, prepare_source
-from ..spatial import query_workers
+from ..spatial import KDTree, query_workers
 from ..target import PreparedTarget
 
 PULL_DISTANCE = 4.0
@@ -62,7 +61,7 @@ def pull_back(points: np.ndarray, graph: DeformationGraph, transforms: NodeTrans
     """The frame's points `data` (Q, 3) carried into the template's pose: (Q', 3), p = x_i + R̄_iᵀ (q - f(x_i)) for
     the template point x_i (of `points` (N, 3)) whose deformed position is nearest q, those within max_distance."""
     deformed = transforms.apply(points, graph.point_nodes, graph.point_weights)
-    dist, i = cKDTree(deformed).query(data, k=1, workers=query_workers(len(data)))
+    dist, i = KDTree(deformed).query(data, k=1, workers=query_workers(len(data)))
     keep = dist <= max_distance
     i, q = i[keep], data[keep]
     rot = local_rotations(transforms, graph)
@@ -81,7 +80,7 @@ def mls_project(points: np.ndarray, cloud: np.ndarray, neighbors: int, passes: i
     on the same neighbours, the later ones robust (Cauchy on the offsets from the previous pass's plane, scale
     2 x their robust σ)."""
     k = int(min(neighbors, len(cloud)))
-    _, idx = cKDTree(cloud).query(points, k=k, workers=query_workers(len(points)))
+    _, idx = KDTree(cloud).query(points, k=k, workers=query_workers(len(points)))
     near = cloud[idx]                                                       # (N, k, 3)
     out = points.copy()
     centre, normal = None, None
@@ -107,7 +106,7 @@ def smooth_normal(points: np.ndarray, normals: np.ndarray, neighbors: int, weigh
     (E_smooth; the k-NN graph and the normals (N, 3) fixed)."""
     if weight <= 0 or steps <= 0:
         return points
-    _, idx = cKDTree(points).query(points, k=neighbors + 1, workers=query_workers(len(points)))
+    _, idx = KDTree(points).query(points, k=neighbors + 1, workers=query_workers(len(points)))
     idx = idx[:, 1:]
     out = points.copy()
     for _ in range(steps):

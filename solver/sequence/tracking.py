@@ -28,6 +28,7 @@ from ..matching import data_term, landmark_term, match
 from ..photometric import color_agreement, color_pairs, color_residuals, color_values, gain_offset, target_color_field
 from ..pipeline import color_weight
 from ..source import PreparedSource
+from ..spatial import KDTree
 from ..target import PreparedTarget, prepare_target, thin
 from .arap_pattern import ArapPattern, PatternArapTerm, PatternPoseArapTerm, PatternSum
 from .params import SequenceParams
@@ -360,7 +361,6 @@ class TargetCache:
         return None
 
     def prepare(self, surface) -> PreparedTarget:
-        from scipy.spatial import cKDTree
 
         from ..normals import mesh_vertex_normals
         pts, faces = surface.vertices, surface.faces
@@ -381,5 +381,5 @@ class TargetCache:
         edge = pts[faces[:, [1, 2, 0]]] - pts[faces]
         spacing = float(np.linalg.norm(edge, axis=2).mean())
         return PreparedTarget(points=pts, normals=normals, boundary=boundary.copy(),
-                              usable_index=np.arange(len(pts)), tree=cKDTree(pts), spacing=spacing, faces=faces,
+                              usable_index=np.arange(len(pts)), tree=KDTree(pts), spacing=spacing, faces=faces,
                               vertex_faces=vertex_faces, colors=surface.colors)

@@ -14,10 +14,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from ..geometry import Surface
 from ..registration import register
+from ..spatial import KDTree
 from ..target import point_cloud_inliers, thin
 
 MERGE_SPACINGS = 2.0
@@ -32,7 +32,7 @@ class _Piece:
 
 def _spacing(points: np.ndarray) -> float:
     sample = points[thin(len(points), 2000)]
-    d, _ = cKDTree(points).query(sample, k=2)
+    d, _ = KDTree(points).query(sample, k=2)
     return float(np.median(d[:, 1]))
 
 
@@ -58,7 +58,7 @@ def build_urshape(surfaces: list[Surface], registration_params, max_points: int 
             step = None if progress is None else (lambda p, done=done: progress(done, merges, p))
             moved = register(b.surface, a.surface, registration_params, progress=step).vertices
             done += 1
-            dist, _ = cKDTree(a.surface.vertices).query(moved, k=1)
+            dist, _ = KDTree(a.surface.vertices).query(moved, k=1)
             new = dist > MERGE_SPACINGS * _spacing(a.surface.vertices)
             new &= inlier[offsets[b.origin[:, 0]] + b.origin[:, 1]]                      # not b's outliers
             room = max(limit - len(a.surface.vertices), 0)
@@ -88,7 +88,7 @@ def rigid_carry(queries: np.ndarray, start: np.ndarray, end: np.ndarray, k: int 
     if len(queries) == 0:
         return np.zeros((0, 3))
     k = int(min(k, len(start)))
-    _, idx = cKDTree(start).query(queries, k=k)
+    _, idx = KDTree(start).query(queries, k=k)
     idx = idx.reshape(len(queries), k)
     y, x = start[idx], end[idx]                                               # (Q, k, 3): from y to x
     cy, cx = y.mean(axis=1), x.mean(axis=1)
@@ -145,7 +145,7 @@ def grow_urshape(surfaces: list[Surface], registration_params, track, max_points
             frame_points = np.asarray(surfaces[t].vertices, dtype=np.float64)
             gap = gaps[t]
             need = max(GROW_MIN_POINTS, int(np.ceil(GROW_MIN_SHARE * len(frame_points))))
-            dist, _ = cKDTree(deformed[t]).query(frame_points, k=1)
+            dist, _ = KDTree(deformed[t]).query(frame_points, k=1)
             far = np.flatnonzero(dist > gap)
             if len(far) < need:
                 continue
@@ -158,7 +158,7 @@ def grow_urshape(surfaces: list[Surface], registration_params, track, max_points
             # part follows the deformation of the frame's whole shape, not only the rigid motion of its border)
             carried = Surface(rigid_carry(frame_points, deformed[t], points), surfaces[t].faces)
             moved = register(carried, Surface(points, faces), merge_params, progress=progress).vertices[far]
-            dist, _ = cKDTree(points).query(moved, k=1)
+            dist, _ = KDTree(points).query(moved, k=1)
             new = np.flatnonzero(dist > gap)
             new = new[thin(len(new), max(limit - len(points), 0))]
             exhausted.add(t)                    # its part is in now (or it had none): not looked at again
