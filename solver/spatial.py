@@ -28,8 +28,8 @@ PARALLEL_QUERY_MIN = 2000
 
 
 def query_workers(num_queries: int) -> int:
-    """The `workers` argument for cKDTree.query: all cores (or the thread budget in force, solver.threads) for
-    large batches, one thread otherwise."""
+    """The `workers` argument for KDTree.query (as cKDTree's): all cores (or the thread budget in force,
+    solver.threads) for large batches, one thread otherwise."""
     if num_queries < PARALLEL_QUERY_MIN:
         return 1
     budget = current_budget()
@@ -141,17 +141,18 @@ class KDTree:
         return self._tree.query(queries, k=k)
 
 
-_POOL: ThreadPoolExecutor | None = None
+_POOL: tuple[ThreadPoolExecutor, int] | None = None
 _POOL_LOCK = threading.Lock()
 
 
 def _query_pool(threads: int) -> ThreadPoolExecutor:
-    """The threads that run a large query's chunks (pykdtree releases the GIL), grown to `threads` on demand."""
+    """The threads that run a large query's chunks (pykdtree releases the GIL), grown to `threads` on demand (a
+    pool's threads wait on a queue when idle: they take no CPU)."""
     global _POOL
     with _POOL_LOCK:
-        if _POOL is None or _POOL._max_workers < threads:
-            _POOL = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="deformreg-kdtree")
-        return _POOL
+        if _POOL is None or _POOL[1] < threads:
+            _POOL = (ThreadPoolExecutor(max_workers=threads, thread_name_prefix="deformreg-kdtree"), threads)
+        return _POOL[0]
 
 
 def _thread_count(workers: int) -> int:

@@ -260,3 +260,36 @@ def test_forward_many_to_one_test_queries_only_matches_it_could_reject():
     assert reference[candidates].any() and not reference[candidates].all()
     sure = 2.0 * dist <= RECIPROCAL_SPACINGS * spacing + RECIPROCAL_SLACK * dist
     assert 0 < CountingTree.queried == np.count_nonzero(candidates & ~sure)
+
+
+def test_kdtree_answers_as_scipys_ckdtree():
+    """solver.spatial.KDTree (pykdtree where available) against cKDTree: the same neighbours and distances for
+    k = 1 and k > 1, split over threads or not, one point, fewer points than k (index N, infinite distance), and
+    the cKDTree fallback."""
+    from scipy.spatial import cKDTree
+
+    import solver.spatial as spatial
+    rng = np.random.default_rng(5)
+    data, queries = rng.normal(size=(3000, 3)), rng.normal(size=(4500, 3))
+    reference = cKDTree(data)
+    for fast in (spatial._SET_THREADS, None):
+        saved, spatial._SET_THREADS = spatial._SET_THREADS, fast
+        try:
+            tree = spatial.KDTree(data)
+            for k in (1, 6):
+                for workers in (1, 2, -1):
+                    dist, idx = tree.query(queries, k=k, workers=workers)
+                    want_dist, want_idx = reference.query(queries, k=k)
+                    np.testing.assert_array_equal(idx, want_idx)
+                    np.testing.assert_array_equal(dist, want_dist)
+                    assert idx.dtype == np.intp and dist.shape == want_dist.shape
+            dist, idx = tree.query(queries[0])
+            assert np.ndim(dist) == 0 and int(idx) == reference.query(queries[0])[1]
+            small = spatial.KDTree(data[:3])
+            dist, idx = small.query(queries[:4], k=5)
+            want_dist, want_idx = cKDTree(data[:3]).query(queries[:4], k=5)
+            np.testing.assert_array_equal(idx, want_idx)
+            np.testing.assert_array_equal(dist, want_dist)
+            assert tree.n == 3000 and tree.data.shape == (3000, 3)
+        finally:
+            spatial._SET_THREADS = saved
