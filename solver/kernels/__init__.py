@@ -4,7 +4,8 @@
 - pairs: the per-point metrics Q, Q (f - c) and r·r of the point-pair data terms;
 - blocks: Bᵀ Q B as 6x6 (or 12x12) blocks per node pair scattered into its sparse pattern, Bᵀ Q r, and the
   products with Bᵀ Q B kept factored;
-- sampling: farthest-point sampling (the graph's nodes, the global matching's samples).
+- sampling: farthest-point sampling (the graph's nodes, the global matching's samples);
+- planes: the k-NN plane fits of point-cloud normals (covariance, eigenvectors, the angular gap of boundaries).
 
 Every kernel is serial (`parallel=False`), releases the GIL (`nogil=True`) and is cached on disk (`cache=True`,
 so a second process loads it instead of compiling). Threads come from the callers, within the thread budget

@@ -1,6 +1,6 @@
 """Plane fits to k-nearest-neighbour patches (solver.normals.point_cloud_normals), compiled: each point's patch
 covariance, its eigenvectors and the widest angular gap between neighbours in the tangent plane, in one pass
-without the (N, k, 3) temporaries of the numpy version (300k points: 0.1 s against 1.9 s)."""
+without the (N, k, 3) temporaries of the numpy version (300k points, k = 12: 0.3 s against 1.9 s)."""
 from __future__ import annotations
 
 import numba
