@@ -119,7 +119,7 @@ class KDTree:
         x = np.asarray(x, dtype=np.float64)
         single = x.ndim == 1
         queries = np.ascontiguousarray(x.reshape(-1, self.data.shape[1]))
-        threads = min(_thread_count(workers), max(1, len(queries) // (PARALLEL_QUERY_MIN // 2)))
+        threads = min(_thread_count(workers), max(1, len(queries)))    # how many: query_workers' call
         if threads <= 1:
             dist, idx = self._one_thread(queries, k)
         else:

@@ -89,7 +89,7 @@ def prepare_target(surface: Surface, normal_neighbors: int, max_points: int) -> 
     keep = thin(len(pts), max_points)
     order, tree_all = spatial_order(pts[keep])
     keep = keep[order]
-    pts = pts[keep]
+    pts = tree_all.data                                  # the kept points in that order
     colors = None if colors is None else colors[keep]
     normals, boundary, knn_dist = point_cloud_normals(pts, normal_neighbors, tree=tree_all)
     median = float(np.median(knn_dist))
