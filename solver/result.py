@@ -77,7 +77,9 @@ class RegistrationResult:
                      strain in both results
     orientation    : the rigid pre-alignment's orientation search (empty when it did not run;
                      solver.prealign.rigid_icp): kept ("given" or "searched"), the descriptor consensus of the given
-                     and the kept orientation, the angle between them, the candidates compared
+                     and the kept orientation, the angle between them, the candidates compared, fit (the given
+                     orientation's rigid distance over the target's sampling floor) and settled (true when that fit
+                     left no orientation to search for, and the search was skipped)
     """
 
     vertices: np.ndarray

@@ -86,3 +86,24 @@ def test_a_target_given_aligned_keeps_the_given_orientation_bit_for_bit(bar):
     assert searched.orientation["kept"] == "given"
     np.testing.assert_array_equal(searched.vertices, plain.vertices)
     assert rotation_angle(searched.rigid_transform[:3, :3], plain.rigid_transform[:3, :3]) == 0.0
+
+
+def test_a_settled_fit_skips_the_search_and_changes_nothing(bar, monkeypatch):
+    """A target that the given orientation already fits as closely as the target's own points lie to each other
+    (the bar slightly bent and moved) needs no search: it is skipped, and the result is what the search would have
+    kept, bit for bit (measured fit: 0.11). The same bar turned end over end fits its outline nearly as closely as
+    the target's own points lie (measured: 1.17), but not within SETTLED_FIT: the search runs and turns it."""
+    import solver.prealign as prealign
+
+    target = trimesh.Trimesh(_turned(bend(bar.vertices, 0.05), [0.02, 0.0, 0.0]), bar.faces, process=False)
+    settled = solver.register(bar, target)
+    assert settled.orientation["settled"] and settled.orientation["fit"] <= prealign.SETTLED_FIT
+    assert "candidates" not in settled.orientation
+    monkeypatch.setattr(prealign, "SETTLED_FIT", 0.0)
+    searched = solver.register(bar, target)
+    assert searched.orientation["kept"] == "given" and not searched.orientation["settled"]
+    np.testing.assert_array_equal(searched.vertices, settled.vertices)
+
+    turned = trimesh.Trimesh(_turned(bend(bar.vertices, 0.8), [0.0, 0.0, np.pi]), bar.faces, process=False)
+    found = solver.register(bar, turned)
+    assert not found.orientation["settled"] and found.orientation["kept"] == "searched"
