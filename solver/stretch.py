@@ -36,6 +36,13 @@ and 2-8, the crane, the partial target, FAUST's two people, the smoothly warped 
 0.86 and above no better or worse (FAUST 0-7 with landmarks, the noisy synthetic clouds, the articulated shapes),
 but the cow 5-8 (0.95, 0.36 -> 0.33 %)."""
 
+GEOMETRIC_RETRY = True
+"""A refinement that carried the photometric term and was not kept is tried once more without it. Far from the
+truth (an ARAP result 4-5 % off on the stretching cow 2-8 as a colored point cloud) the color residuals point past
+their texture features and hold the surface where it is, so the colored refinement covers the target no better
+(1.11x ARAP's score) while the geometric one does (0.67x): measured on bench/color.py's textured pairs, cow 2-8
+points 4.45 -> 2.27 %, the bunny as points 0.402 -> 0.326 %, the other 18 variants the same (bench/COLOR.md)."""
+
 STRETCH_CG_TOLERANCE = 1e-3
 """The refinement's linear solves stop at ‖r‖ ≤ this x ‖b‖ (conjugate gradients on a reused factor; the other
 solves use REUSE_TOLERANCE, 1e-4): measured on the cow pairs, the crane, the partial target, FAUST 7-17 and
@@ -45,12 +52,14 @@ jumping d07, the same errors to 0.001 % and a third less time in the refinement'
 def stretch_pass(src: PreparedSource, tgt: PreparedTarget, graphs: list[DeformationGraph], landmarks,
                  params: RegistrationParams, arap: Solve, progress) -> tuple[Solve, dict]:
     """Refine the ARAP solve `arap` with the elastic model over its last params.stretch_stages stages (on the finest
-    graph); keep whichever covers the target better by STRETCH_MARGIN.
+    graph); keep whichever covers the target better by STRETCH_MARGIN. When the refinement carried the photometric
+    term and is not kept, it runs again without it (the geometry alone; see GEOMETRIC_RETRY), kept by the same test.
 
     Returns the solve kept and a report: kept ("arap" or "elastic"), iterations (the refinement's steps), the two
-    coverage scores (score_arap, score_elastic) and their noise scale, and the graph's edge strain (the 90th
-    percentile of |log(deformed length / rest length)| over its edges) of both results (strain_arap,
-    strain_elastic)."""
+    coverage scores (score_arap, score_elastic: the refinement kept, else the last one tried) and their noise scale,
+    the graph's edge strain (the 90th percentile of |log(deformed length / rest length)| over its edges) of both
+    results (strain_arap, strain_elastic), and colors (whether the refinement reported used the photometric term;
+    with the retry, colored_ratio: the colored refinement's score over ARAP's)."""
     level = len(graphs) - 1
     graph = graphs[level]
     schedule = level_schedule(params, level, len(graphs))
@@ -61,21 +70,35 @@ def stretch_pass(src: PreparedSource, tgt: PreparedTarget, graphs: list[Deformat
         "elastic_rigidity": params.stretch_rigidity,
         # the landmarks' weight as it would be at the first stage refined
         "landmark_weight": params.landmark_weight * (0.5**skipped if params.landmark_decay else 1.0)})
-    refined = deform_level(src, tgt, graph, AffineNodeTransforms.from_rigid(arap.transforms), landmarks, elastic,
-                           scaled(progress, 0.0, 1.0, phase="stretch"), level, len(graphs), schedule[skipped:],
-                           factors=StageFactors(shared=True, tolerance=STRETCH_CG_TOLERANCE))
-    surfaces = [t.apply(src.points, graph.point_nodes, graph.point_weights) for t in (arap.transforms,
-                                                                                      refined.transforms)]
-    (score_arap, score_elastic), noise = coverage_scores(tgt, src.faces, surfaces)
+    arap_surface = arap.transforms.apply(src.points, graph.point_nodes, graph.point_weights)
+
+    def refine(model: RegistrationParams, start: float, end: float):
+        refined = deform_level(src, tgt, graph, AffineNodeTransforms.from_rigid(arap.transforms), landmarks, model,
+                               scaled(progress, start, end, phase="stretch"), level, len(graphs), schedule[skipped:],
+                               factors=StageFactors(shared=True, tolerance=STRETCH_CG_TOLERANCE))
+        surface = refined.transforms.apply(src.points, graph.point_nodes, graph.point_weights)
+        (score_arap, score_elastic), noise = coverage_scores(tgt, src.faces, [arap_surface, surface])
+        return refined, score_arap, score_elastic, noise
+
+    colored = bool(arap.color.get("used"))
+    candidate, score_arap, score_elastic, noise = refine(elastic, 0.0, 0.5 if colored else 1.0)
     keep = score_elastic < STRETCH_MARGIN * score_arap
-    report = {"kept": "elastic" if keep else "arap", "iterations": refined.iterations, "score_arap": score_arap,
-              "score_elastic": score_elastic, "noise_scale": noise,
-              "strain_arap": edge_strain(graph, arap.transforms), "strain_elastic": edge_strain(graph,
-                                                                                               refined.transforms)}
-    if keep:
-        return arap.then(refined, prefix="stretch_"), report
-    timings = {**arap.timings, **{"stretch_" + key: value for key, value in refined.timings.items()}}
-    return replace(arap, timings=timings), report
+    timings = {**arap.timings, **{"stretch_" + key: value for key, value in candidate.timings.items()}}
+    report = {"colors": bool(candidate.color.get("used"))}
+    prefix = "stretch_"
+    if not keep and report["colors"] and GEOMETRIC_RETRY:
+        report["colored_ratio"] = score_elastic / max(score_arap, 1e-300)
+        candidate, score_arap, score_elastic, noise = refine(elastic.model_copy(update={"color_weight": 0.0}), 0.5,
+                                                             1.0)
+        prefix = "stretch_geometric_"
+        timings.update({prefix + key: value for key, value in candidate.timings.items()})
+        keep, report["colors"] = score_elastic < STRETCH_MARGIN * score_arap, False
+    report.update({"kept": "elastic" if keep else "arap", "iterations": candidate.iterations,
+                   "score_arap": score_arap, "score_elastic": score_elastic, "noise_scale": noise,
+                   "strain_arap": edge_strain(graph, arap.transforms),
+                   "strain_elastic": edge_strain(graph, candidate.transforms)})
+    kept = arap.then(candidate, prefix=prefix) if keep else arap
+    return replace(kept, timings=timings), report
 
 
 def edge_strain(graph: DeformationGraph, transforms) -> float:

@@ -9,7 +9,7 @@ import trimesh
 
 import solver
 
-from .shapes import bumpy_bar, elbow, error_percent, resample, smooth_warp
+from .shapes import bumpy_bar, elbow, error_percent, resample, sinusoid_field, smooth_warp
 
 
 @pytest.fixture(scope="module")
@@ -39,6 +39,30 @@ def test_the_defaults_fit_a_stretch_that_arap_resists(source, stretched):
     assert error < 0.1 and error < 0.25 * error_percent(arap.vertices, truth).mean()
     assert json.loads(json.dumps(result.metrics()))["stretch"] == report
     assert arap.stretch == {} and "stretch" not in arap.timings
+
+
+def _texture(points, seed):
+    out = sinusoid_field(points, seed, (0.25, 0.5, 1.0), 0.3)
+    out -= out.min(axis=0)
+    return out / out.max(axis=0)
+
+
+def test_a_colored_refinement_that_is_not_kept_runs_again_on_the_geometry(source, stretched):
+    """The same stretch, the target painted with another texture than the source: the colors hold the colored
+    refinement off the stretch (measured: 0.96x ARAP's score, not kept; the result without the retry 3.77 % mean),
+    the geometric retry fits it (0.013 %). With the right texture the colored refinement is kept and no retry
+    runs."""
+    truth, target = stretched
+    colored = solver.Surface(source.vertices, source.faces, _texture(source.vertices, 3))
+    wrong = solver.register(colored, solver.Surface(truth, source.faces, _texture(source.vertices, 9)))
+    assert wrong.stretch["kept"] == "elastic" and not wrong.stretch["colors"], wrong.stretch
+    assert wrong.stretch["colored_ratio"] >= solver.stretch.STRETCH_MARGIN
+    assert "stretch_geometric_assembly" in wrong.timings
+    assert error_percent(wrong.vertices, truth).mean() < 0.1
+    right = solver.register(colored, solver.Surface(truth, source.faces, _texture(source.vertices, 3)))
+    assert right.stretch["kept"] == "elastic" and right.stretch["colors"]
+    assert "colored_ratio" not in right.stretch and "stretch_geometric_assembly" not in right.timings
+    assert error_percent(right.vertices, truth).mean() < 0.1
 
 
 def test_a_stretch_against_a_point_cloud(source, stretched):
