@@ -43,14 +43,13 @@ REFINED_STARTS = 2
 COMPARE_SOURCE, COMPARE_TARGET, COMPARE_STEPS = 1500, 6000, 20
 """The candidates are refined and compared on these samples (the given result scored on them as it is); only the
 one kept is refined on the full samples."""
-SETTLED_FIT = 0.25
-"""The orientation search is left out when the given orientation's rigid fit is settled: its trimmed distance at
-most this x the target's own (sampling_floor: the trimmed mean distance from each of the target sample's points to
-its nearest other one), i.e. the same surface in the same place (a sequence's template onto its clean frame 0 fits
-at 0). A turned copy of a shape that is symmetric in outline lands between the target's points instead, about half
-a spacing off: the benchmark's bumpy bar turned end over end fits at 1.17x, where only the search finds it. Noisy
-or deformed targets fit at 0.3-9.5x in the given orientation (a template onto its noisy frame 0: 0.87-0.91x; crane
-0-5: 0.29x) and keep the search."""
+SETTLED_FIT = 1.0
+"""The orientation search is left out when the given orientation's rigid fit is settled: every sampled source point
+within this x the target's own spacing of it (the largest distance over sampling_floor), i.e. the same surface in
+the same place (a sequence's template onto its clean frame 0 fits at 0). The largest distance, not the trimmed
+score: a turned copy of a shape can fit most of its points as closely (a tessellation that maps onto itself under
+the turn, an outline symmetric but for features on a fifth of the surface), but not those features. Noisy or
+deformed targets keep the search (a template onto its noisy frame 0, crane 0-5, cow 1-3)."""
 SCORE_MARGIN = 1.3
 """Results whose trimmed distance is within this x the lowest compete on consensus."""
 CONSENSUS_MARGIN = 1.3
@@ -68,10 +67,10 @@ def rigid_icp(points: np.ndarray, target: PreparedTarget, iterations: int,
               landmarks: tuple[np.ndarray, np.ndarray] | None = None, landmark_weight: float = 10.0,
               search: bool = False):
     """Rigid transform (R (3, 3), t (3,)) taking points (N, 3) onto the target, the steps taken, and the
-    orientation search's report (search_orientation's, with settled False and fit, the given orientation's trimmed
-    distance over the target's sampling_floor; {"kept": "given", "settled": True, "fit", "turned_deg": 0} when that
-    fit is within SETTLED_FIT and the search is left out; {} when it did not run: `search` off, landmarks given or
-    no iterations)."""
+    orientation search's report (search_orientation's, with settled False and fit, the given orientation's largest
+    distance over the target's sampling_floor (settled_fit; absent when the floor is 0); {"kept": "given", "settled":
+    True, "fit", "turned_deg": 0} when that fit is within SETTLED_FIT and the search is left out; {} when it did not
+    run: `search` off, landmarks given or no iterations)."""
     sample = points[thin(len(points), RIGID_SAMPLE)]
     usable = target.points[target.usable_index]
     target_points = usable[thin(len(usable), RIGID_TARGET_SAMPLE)]
@@ -91,11 +90,13 @@ def rigid_icp(points: np.ndarray, target: PreparedTarget, iterations: int,
             best = (rot, trans, steps, score)
     if not search or lm_src is not None or iterations == 0:
         return best[0], best[1], best[2], {}
-    fit = best[3] / max(sampling_floor(target_points, target_tree), 1e-300)
-    if fit <= SETTLED_FIT:
+    fit = settled_fit(sample @ best[0].T + best[1], target_points, target_tree)
+    if fit is not None and fit <= SETTLED_FIT:
         return best[0], best[1], best[2], {"kept": "given", "settled": True, "fit": fit, "turned_deg": 0.0}
     searched, report = search_orientation(points, usable, best[:2])
-    report.update(settled=False, fit=fit)
+    report["settled"] = False
+    if fit is not None:
+        report["fit"] = fit
     if searched is not None:
         given_rotation = best[0]
         best = _icp_from(sample, target_points, target_tree, *searched, iterations, None, None, 0.0)
@@ -103,13 +104,27 @@ def rigid_icp(points: np.ndarray, target: PreparedTarget, iterations: int,
     return best[0], best[1], best[2], report
 
 
+def settled_fit(moved: np.ndarray, target_points: np.ndarray, tree: KDTree) -> float | None:
+    """The largest distance from the fitted sample points moved (S, 3) to target_points (M, 3) (tree: their KD-tree),
+    over the target's sampling_floor; None when the floor is 0 (fewer than 2 distinct target points)."""
+    floor = sampling_floor(target_points, tree)
+    if floor <= 0:
+        return None
+    dist, _ = tree.query(moved, k=1, workers=query_workers(len(moved)))
+    return float(np.max(dist)) / floor
+
+
 def sampling_floor(target_points: np.ndarray, tree: KDTree) -> float:
     """The trimmed mean (TRIM_QUANTILE) distance from each of target_points (M, 3) to its nearest other one (tree:
-    their KD-tree): the rigid score a perfect fit of a like-sampled surface approaches."""
+    their KD-tree), duplicates left out: the spacing of the target's sample (0 when it has no two distinct
+    points)."""
     if len(target_points) < 2:
         return 0.0
     dist, _ = tree.query(target_points, k=2, workers=query_workers(len(target_points)))
     nearest = np.sort(dist[:, 1])
+    nearest = nearest[nearest > 0]
+    if not len(nearest):
+        return 0.0
     return float(np.mean(nearest[: max(1, int(TRIM_QUANTILE * len(nearest)))]))
 
 

@@ -59,7 +59,8 @@ def stretch_pass(src: PreparedSource, tgt: PreparedTarget, graphs: list[Deformat
     coverage scores (score_arap, score_elastic: the refinement kept, else the last one tried) and their noise scale,
     the graph's edge strain (the 90th percentile of |log(deformed length / rest length)| over its edges) of both
     results (strain_arap, strain_elastic), and colors (whether the refinement reported used the photometric term;
-    with the retry, colored_ratio: the colored refinement's score over ARAP's)."""
+    with the retry, colored_ratio and colored_iterations: the colored refinement's score over ARAP's and its steps;
+    the registration's color report stays the ARAP solve's)."""
     level = len(graphs) - 1
     graph = graphs[level]
     schedule = level_schedule(params, level, len(graphs))
@@ -86,8 +87,8 @@ def stretch_pass(src: PreparedSource, tgt: PreparedTarget, graphs: list[Deformat
     timings = {**arap.timings, **{"stretch_" + key: value for key, value in candidate.timings.items()}}
     report = {"colors": bool(candidate.color.get("used"))}
     prefix = "stretch_"
-    if not keep and report["colors"] and GEOMETRIC_RETRY:
-        report["colored_ratio"] = score_elastic / max(score_arap, 1e-300)
+    if not keep and colored and report["colors"] and GEOMETRIC_RETRY:
+        report.update(colored_ratio=score_elastic / max(score_arap, 1e-300), colored_iterations=candidate.iterations)
         candidate, score_arap, score_elastic, noise = refine(elastic.model_copy(update={"color_weight": 0.0}), 0.5,
                                                              1.0)
         prefix = "stretch_geometric_"

@@ -91,8 +91,8 @@ def test_a_target_given_aligned_keeps_the_given_orientation_bit_for_bit(bar):
 def test_a_settled_fit_skips_the_search_and_changes_nothing(bar, monkeypatch):
     """A target that the given orientation already fits as closely as the target's own points lie to each other
     (the bar slightly bent and moved) needs no search: it is skipped, and the result is what the search would have
-    kept, bit for bit (measured fit: 0.11). The same bar turned end over end fits its outline nearly as closely as
-    the target's own points lie (measured: 1.17), but not within SETTLED_FIT: the search runs and turns it."""
+    kept, bit for bit (measured: the largest distance 0.78x the target's spacing). The same bar turned end over end
+    is not settled: the search runs and turns it."""
     import solver.prealign as prealign
 
     target = trimesh.Trimesh(_turned(bend(bar.vertices, 0.05), [0.02, 0.0, 0.0]), bar.faces, process=False)
@@ -107,3 +107,23 @@ def test_a_settled_fit_skips_the_search_and_changes_nothing(bar, monkeypatch):
     turned = trimesh.Trimesh(_turned(bend(bar.vertices, 0.8), [0.0, 0.0, np.pi]), bar.faces, process=False)
     found = solver.register(bar, turned)
     assert not found.orientation["settled"] and found.orientation["kept"] == "searched"
+
+
+def test_a_turn_that_fits_most_points_is_not_settled():
+    """An ellipsoid on an icosphere's tessellation (which maps onto itself under a half turn about z) with bumps on
+    one end only (16 % of the vertices), turned end over end: 80 % of the points fit exactly (the trimmed distance
+    0.02x the target's spacing), the bumps do not (the largest distance 6.8x). Not settled: the search runs and
+    turns it back (measured: exact to 1e-16; skipped, 1.5 units off)."""
+    sphere = trimesh.creation.icosphere(4)
+    rng = np.random.default_rng(7)
+    centres = sphere.vertices[rng.choice(np.flatnonzero(sphere.vertices[:, 0] > 0.55), 6, replace=False)]
+    height = rng.uniform(0.15, 0.25, 6) * rng.choice([-1, 1], 6)
+    bump = np.exp(-((sphere.vertices[:, None, :] - centres[None]) ** 2).sum(-1) / (2 * 0.12**2)) @ height
+    vertices = sphere.vertices * (1 + bump)[:, None] * [2.0, 0.5, 0.5]
+    source = trimesh.Trimesh(vertices, sphere.faces, process=False)
+    truth = _turned(vertices, [0.0, 0.0, np.pi])
+    result = solver.register(source, trimesh.Trimesh(truth, sphere.faces, process=False),
+                             {"stretch_refinement": False, "global_matching": False})
+    assert not result.orientation["settled"] and result.orientation["fit"] > 3.0
+    assert result.orientation["kept"] == "searched"
+    assert np.abs(result.vertices - truth).max() < 1e-6

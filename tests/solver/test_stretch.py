@@ -47,7 +47,7 @@ def _texture(points, seed):
     return out / out.max(axis=0)
 
 
-def test_a_colored_refinement_that_is_not_kept_runs_again_on_the_geometry(source, stretched):
+def test_a_colored_refinement_that_is_not_kept_runs_again_on_the_geometry(source, stretched, monkeypatch):
     """The same stretch, the target painted with another texture than the source: the colors hold the colored
     refinement off the stretch (measured: 0.96x ARAP's score, not kept; the result without the retry 3.77 % mean),
     the geometric retry fits it (0.013 %). With the right texture the colored refinement is kept and no retry
@@ -63,6 +63,11 @@ def test_a_colored_refinement_that_is_not_kept_runs_again_on_the_geometry(source
     assert right.stretch["kept"] == "elastic" and right.stretch["colors"]
     assert "colored_ratio" not in right.stretch and "stretch_geometric_assembly" not in right.timings
     assert error_percent(right.vertices, truth).mean() < 0.1
+    assert wrong.stretch["colored_iterations"] > 0 and wrong.stretch["iterations"] > 0
+    monkeypatch.setattr(solver.stretch, "GEOMETRIC_RETRY", False)
+    without = solver.register(colored, solver.Surface(truth, source.faces, _texture(source.vertices, 9)))
+    assert without.stretch["kept"] == "arap" and without.stretch["colors"]
+    assert error_percent(without.vertices, truth).mean() > 1.0
 
 
 def test_a_stretch_against_a_point_cloud(source, stretched):
