@@ -16,6 +16,7 @@ from fastapi import Depends, FastAPI
 
 from ..files.layout import DataLayout
 from ..files.parser_pool import ParserPool
+from ..files.uploads import discard_partial_uploads
 from ..jobs.runner import Runner
 from ..jobs.store import JobStore
 from ..processes import start_forkserver
@@ -74,6 +75,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         finally:
             await runner.stop(grace_s=settings.shutdown_grace_s)
             await asyncio.to_thread(parser.stop)
+            discarded = discard_partial_uploads(layout.tmp_dir)
+            if discarded:
+                log.info("discarded %d upload(s) cut off by the shutdown", discarded)
             store.close()
 
     app = FastAPI(title="deformreg", version=_version(), description=DESCRIPTION, lifespan=lifespan,
