@@ -159,4 +159,4 @@ def _thread_count(workers: int) -> int:
     """cKDTree's `workers` as a thread count: -1 is every core (os.cpu_count)."""
     if workers is None or workers == 0:
         return 1
-    return os.cpu_count() or 1 if workers < 0 else int(workers)
+    return (os.cpu_count() or 1) if workers < 0 else int(workers)

@@ -86,19 +86,17 @@ def stretch_pass(src: PreparedSource, tgt: PreparedTarget, graphs: list[Deformat
     keep = score_elastic < STRETCH_MARGIN * score_arap
     timings = {**arap.timings, **{"stretch_" + key: value for key, value in candidate.timings.items()}}
     report = {"colors": bool(candidate.color.get("used"))}
-    prefix = "stretch_"
     if not keep and colored and report["colors"] and GEOMETRIC_RETRY:
         report.update(colored_ratio=score_elastic / max(score_arap, 1e-300), colored_iterations=candidate.iterations)
         candidate, score_arap, score_elastic, noise = refine(elastic.model_copy(update={"color_weight": 0.0}), 0.5,
                                                              1.0)
-        prefix = "stretch_geometric_"
-        timings.update({prefix + key: value for key, value in candidate.timings.items()})
+        timings.update({"stretch_geometric_" + key: value for key, value in candidate.timings.items()})
         keep, report["colors"] = score_elastic < STRETCH_MARGIN * score_arap, False
     report.update({"kept": "elastic" if keep else "arap", "iterations": candidate.iterations,
                    "score_arap": score_arap, "score_elastic": score_elastic, "noise_scale": noise,
                    "strain_arap": edge_strain(graph, arap.transforms),
                    "strain_elastic": edge_strain(graph, candidate.transforms)})
-    kept = arap.then(candidate, prefix=prefix) if keep else arap
+    kept = arap.then(candidate) if keep else arap     # its timings are the ones gathered above
     return replace(kept, timings=timings), report
 
 

@@ -16,7 +16,6 @@ from fastapi import Depends, FastAPI
 
 from ..files.layout import DataLayout
 from ..files.parser_pool import ParserPool
-from ..files.uploads import discard_partial_uploads
 from ..jobs.runner import Runner
 from ..jobs.store import JobStore
 from ..processes import start_forkserver
@@ -75,9 +74,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         finally:
             await runner.stop(grace_s=settings.shutdown_grace_s)
             await asyncio.to_thread(parser.stop)
-            discarded = discard_partial_uploads(layout.tmp_dir)
-            if discarded:
-                log.info("discarded %d upload(s) cut off by the shutdown", discarded)
+            # nothing writes any more: the temp files left now are of uploads the shutdown cut off (uvicorn cancels
+            # a connection still open at the end of the grace, and the loop can end before its own cleanup runs)
+            try:
+                await runner.remove_orphans(0.0)
+            except Exception as exc:  # a failing disk or store: the next start's sweep takes them
+                log.warning("leftover files not deleted at shutdown: %s", exc)
             store.close()
 
     app = FastAPI(title="deformreg", version=_version(), description=DESCRIPTION, lifespan=lifespan,

@@ -84,17 +84,6 @@ def pending_bytes(tmp_dir: Path, tag: str, exclude: Path | None = None) -> int:
     return total
 
 
-def discard_partial_uploads(tmp_dir: Path) -> int:
-    """Delete the temp files of uploads still arriving (tmp_dir/upload-*.part); returns how many. For the app's
-    shutdown, when no request can write any more: a stalled upload cancelled at the end of the shutdown grace
-    removes its own file as it unwinds, but the event loop may end before that cleanup runs."""
-    count = 0
-    for path in tmp_dir.glob("upload-*.part"):
-        path.unlink(missing_ok=True)
-        count += 1
-    return count
-
-
 async def receive_file(content_type: str | None, content_length: str | None, body: AsyncIterator[bytes],
                        *, tmp_dir: Path, max_bytes: int, tag: str = "") -> ReceivedFile:
     """Stream the multipart body to a temp file (named after `tag`, see pending_bytes); raises UploadError

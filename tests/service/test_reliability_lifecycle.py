@@ -40,14 +40,20 @@ def test_sigterm_stops_dispatching_at_once_and_ends_within_the_grace(make_server
     assert list((server.data_dir / "tmp").glob("upload-*.part")) == []
 
 
+
 def test_the_shutdown_discards_the_uploads_it_cut_off(tmp_path):
     """The app's shutdown deletes tmp/upload-*.part (uploads a cancelled connection left; the loop can end before
-    their own cleanup runs) and nothing else in tmp/."""
-    from service.files.uploads import discard_partial_uploads
+    their own cleanup runs) and keeps the stored geometries."""
+    from .helpers import ply_bytes, run_app, sphere
 
-    (tmp_path / "upload-open-abc.part").write_bytes(b"--b\r\n")
-    (tmp_path / "upload-0123456789abcdef-x.part").write_bytes(b"partial")
-    (tmp_path / "parse-keep.npz").write_bytes(b"other")
-    assert discard_partial_uploads(tmp_path) == 2
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["parse-keep.npz"]
-    assert discard_partial_uploads(tmp_path) == 0
+    kept = {}
+
+    async def scenario(client):
+        response = await client.post("/v1/geometries", files={"file": ("s.ply", ply_bytes(sphere(2)))})
+        assert response.status_code == 201, response.text
+        kept["geometries"] = sorted(p.name for p in (tmp_path / "data" / "geometries").iterdir())
+        (tmp_path / "data" / "tmp" / "upload-open-abc.part").write_bytes(b"--b\r\n")
+
+    run_app(tmp_path, scenario)
+    assert list((tmp_path / "data" / "tmp").glob("upload-*.part")) == []
+    assert sorted(p.name for p in (tmp_path / "data" / "geometries").iterdir()) == kept["geometries"] != []
