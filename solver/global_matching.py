@@ -172,11 +172,11 @@ def _geodesic_guides(src: PreparedSource, tgt: PreparedTarget, deformed: np.ndar
     return geodesic_matches(src_side, tgt_side, anchor_src, anchor_tgt, queries), len(queries)
 
 
-def coverage_scores(tgt: PreparedTarget, faces: np.ndarray | None,
-                    surfaces: list[np.ndarray]) -> tuple[list[float], float]:
+def coverage_scores(tgt: PreparedTarget, faces: np.ndarray | None, surfaces: list[np.ndarray],
+                    points: int = COVERAGE_TARGET_POINTS) -> tuple[list[float], float]:
     """How well each deformed source (vertices (N, 3) of `surfaces`, on the source's faces (F, 3) or a point
     cloud's points when `faces` is None) explains the target, comparably: the mean over the usable target points
-    (COVERAGE_TARGET_POINTS of them at most) of the distance to the surface beyond the noise floor,
+    (`points` of them at most, a fixed subset) of the distance to the surface beyond the noise floor,
     max(0, d - NOISE_FLOOR_SCALES x the noise scale), capped at COVERAGE_CAP; the points no surface explains
     (farther than EXPLAINED_SCALES noise scales and EXPLAINED_SPACINGS sample spacings from all of them) left out.
     A part left on the wrong target part leaves target points unexplained and raises the score; the noise, the
@@ -184,7 +184,7 @@ def coverage_scores(tgt: PreparedTarget, faces: np.ndarray | None,
 
     The other direction (source to target) is not counted: on a partial target the source has parts with no
     counterpart."""
-    usable = tgt.usable_index[thin(len(tgt.usable_index), COVERAGE_TARGET_POINTS)]
+    usable = tgt.usable_index[thin(len(tgt.usable_index), points)]
     points = tgt.points[usable]
     distances = np.stack([surface_distances(points, vertices, faces) for vertices in surfaces])
     nearest = distances.min(axis=0)

@@ -2,11 +2,13 @@
 
 The stages, in turn: the inputs checked (inputs.py), the template chosen (template.py: given, frame 0, or an
 urshape), frame 0 registered (first_frame.py), frames 1 .. T-1 tracked (tracker.py), all frames refined jointly
-(refine.py), the template refitted to all frames (fuse.py, without a template given), and the result assembled
-(assemble.py); the photometric term runs in the fits when the template and all frames carry colors (color.py).
+(refine.py), then again with the elastic model where the shape stretches (elastic.py), the template refitted to all
+frames (fuse.py, without a template given), and the result assembled (assemble.py); the photometric term runs in
+the fits when the template and all frames carry colors (color.py).
 The timings report each stage's wall time under its name
-(validate, urshape, first_frame, tracking, refine, fuse when fused, finalize) and process time as cpu_first_frame
-(everything up to frame 0's registration), cpu_tracking, cpu_refine, cpu_fuse when fused, and cpu_total.
+(validate, urshape, first_frame, tracking, refine, stretch when the stretch refinement ran, fuse when fused, finalize)
+and process time as cpu_first_frame (everything up to frame 0's registration), cpu_tracking, cpu_refine, cpu_stretch,
+cpu_fuse when fused, and cpu_total.
 """
 from __future__ import annotations
 
@@ -22,6 +24,7 @@ from ..source import PreparedSource
 from ..timings import Timings
 from .assemble import frame_results, sequence_result
 from .color import with_sequence_colors
+from .elastic import AffineSequenceTransforms, stretch_sequence
 from .first_frame import FirstFrame, register_first_frame
 from .fuse import refit_source
 from .inputs import check_request, frame_surfaces
@@ -29,7 +32,7 @@ from .noise import NOISE_CLEAN
 from .parallel import thread_budget
 from .params import SequenceParams
 from .prepared import PreparedSequence
-from .progress import as_urshape, finalized, fusing, refine_passes
+from .progress import as_urshape, finalized, fusing, refine_passes, stretch_passes
 from .refine import Refinement, refine
 from .result import SequenceResult
 from .template import choose_template
@@ -84,6 +87,11 @@ def _register_sequence(template, frames, params, landmarks, progress, template_i
         with timings.cpu("cpu_refine"), timings.stage("refine"):
             refinement = _refine_jointly(prepared, first, tracker, progress)
             timings.update(refinement.timings)
+        stretch = None
+        if _stretches(params, refinement, prepared.num_frames):
+            with timings.cpu("cpu_stretch"), timings.stage("stretch"):
+                refinement, stretch = _stretch_jointly(prepared, first, tracker, refinement, progress)
+                timings.update(refinement.timings)
         fused = None
         if _fuses(params, template, prepared.num_frames, tracker.noise):
             report(progress, fusing(prepared.num_frames, _last_energy(refinement)))
@@ -92,7 +100,7 @@ def _register_sequence(template, frames, params, landmarks, progress, template_i
         with timings.stage("finalize"):
             results = frame_results(prepared, first, tracker, refinement, fused)
     report(progress, finalized(prepared.num_frames, _last_energy(refinement)))
-    return sequence_result(chosen, prepared, first, tracker, refinement, results, dict(timings), fused)
+    return sequence_result(chosen, prepared, first, tracker, refinement, results, dict(timings), fused, stretch)
 
 
 def _last_energy(refinement: Refinement) -> float:
@@ -108,14 +116,41 @@ def _refine_jointly(prepared: PreparedSequence, first: FirstFrame, tracker: Trac
     tracked = SequenceTransforms(tracker.transforms) if start is None else start
     if params.refine_iterations <= 0 or count <= 1:
         return Refinement(tracked, [], {}, tracker.terms)
-    sample = tracker.sample
-    if source is not None:
-        sample = DataSample(source, first.graph, params.refine_data_points or params.tracking_data_points)
-    elif params.refine_data_points is not None and params.refine_data_points != params.tracking_data_points:
-        sample = DataSample(first.source, first.graph, params.refine_data_points)
+    if isinstance(tracked, AffineSequenceTransforms):          # fuse_rounds after a kept stretch refinement
+        return _stretch_jointly(prepared, first, tracker, Refinement(tracked, [], {}, tracker.terms), progress,
+                                source, always=True)[0]
     landmarks = [prepared.landmarks(i) for i in range(count)]
-    return refine(tracked, sample, source or first.source, tracker.targets, first.graph, params, landmarks,
-                  refine_passes(progress, count, params.refine_iterations), tracker.last_factor())
+    return refine(tracked, _refinement_sample(first, tracker, source), source or first.source, tracker.targets,
+                  first.graph, params, landmarks, refine_passes(progress, count, params.refine_iterations),
+                  tracker.last_factor())
+
+
+def _refinement_sample(first: FirstFrame, tracker: Tracker, source: PreparedSource | None = None) -> DataSample:
+    """The template points of the refinement's data terms: the tracking's, or refine_data_points of them, or of
+    another template (`source`, the fused one, on the same graph)."""
+    params = tracker.params
+    if source is not None:
+        return DataSample(source, first.graph, params.refine_data_points or params.tracking_data_points)
+    if params.refine_data_points is not None and params.refine_data_points != params.tracking_data_points:
+        return DataSample(first.source, first.graph, params.refine_data_points)
+    return tracker.sample
+
+
+def _stretches(params: SequenceParams, refinement: Refinement, count: int) -> bool:
+    """Whether the stretch refinement runs (SequenceParams.refine_stretch): after a joint refinement that ran."""
+    return params.refine_stretch != "off" and count > 1 and bool(refinement.history)
+
+
+def _stretch_jointly(prepared: PreparedSequence, first: FirstFrame, tracker: Tracker, refinement: Refinement,
+                     progress, source: PreparedSource | None = None, always: bool = False) -> tuple[Refinement, dict]:
+    """The stretch refinement (elastic.stretch_sequence) after the joint one; always: kept whatever it scores."""
+    params = tracker.params
+    if always:
+        params = params.model_copy(update={"refine_stretch": "on"})
+    landmarks = [prepared.landmarks(i) for i in range(prepared.num_frames)]
+    return stretch_sequence(refinement, _refinement_sample(first, tracker, source), source or first.source,
+                            tracker.targets, first.graph, params, landmarks,
+                            stretch_passes(progress, prepared.num_frames, params.stretch_passes))
 
 
 def _fuses(params: SequenceParams, template, count: int, noise: float) -> bool:

@@ -45,7 +45,7 @@ def frame_results(prepared: PreparedSequence, first: FirstFrame, tracker: Tracke
 
 def sequence_result(template: Template, prepared: PreparedSequence, first: FirstFrame, tracker: Tracker,
                     refinement: Refinement, frames: list[FrameResult], timings: dict[str, float],
-                    fused: PreparedSource | None = None) -> SequenceResult:
+                    fused: PreparedSource | None = None, stretch: dict | None = None) -> SequenceResult:
     """The SequenceResult of the stages' outputs (caller units; `frames` from frame_results; fused: the fused
     template in solver units with frame 0's rigid pre-alignment applied, returned in the template's own pose)."""
     frame = prepared.frame
@@ -68,4 +68,5 @@ def sequence_result(template: Template, prepared: PreparedSequence, first: First
         threads=frame_threads(),
         fused_template=fused_template,
         color=color_report(refinement.terms, tracker.terms, bool(refinement.history)),
+        stretch=dict(stretch) if stretch is not None else {"kept": "arap", "passes": 0},
     )

@@ -83,15 +83,22 @@ class JointPreconditioner:
     needed them (BlockJacobi). Each is kept while CG on it converges within SHARED_MAX_ITERATIONS, and
     replaced by BlockJacobi of the current matrix when it does not."""
 
-    def __init__(self, block: int, shared=None, tolerance: float = REFINE_TOLERANCE):
+    def __init__(self, block: int, shared=None, tolerance: float = REFINE_TOLERANCE, share_first: bool = False):
         self.block = block
         self.tolerance = tolerance
         self.current = None if shared is None else SharedBlock(shared, block)
+        self.share_first = share_first and shared is None
         self.counts = {"refactors": 0}
 
     def solve(self, matrix, rhs: np.ndarray):
         """x and the CG iterations taken."""
         taken = 0
+        if self.share_first:            # the middle frame's block of the first matrix, for every block
+            self.share_first = False
+            middle = (matrix.shape[0] // self.block) // 2
+            sl = slice(middle * self.block, (middle + 1) * self.block)
+            self.current = SharedBlock(factor_spd(matrix[sl, sl]), self.block)
+            self.counts["refactors"] += 1
         if self.current is not None:
             x, taken, ok = pcg_with(matrix, rhs, self.current.solve, self.tolerance, SHARED_MAX_ITERATIONS)
             if ok:

@@ -19,7 +19,7 @@ SEQUENCE_SECTIONS = (
     Section("trajectories", "Trajectories", ("acceleration_weight", "velocity_weight", "causal_prior")),
     Section("refinement", "Joint refinement over all frames",
             ("refine_iterations", "refine_tolerance", "refine_rms_motion", "refine_robust_arap", "refine_solver",
-             "refine_data_points", "refine_color")),
+             "refine_data_points", "refine_color", "refine_stretch", "stretch_passes")),
     Section("template", "Template and output",
             ("urshape", "urshape_method", "fuse_template", "fuse_rounds", "keep_tracking")),
 )
@@ -121,6 +121,19 @@ class SequenceParams(BaseModel):
         description="The refinement's data terms hold the photometric pairs too, as the tracking's do (when the "
                     "template and every frame carry colors and registration.color_weight is not 0; "
                     "bench/COLOR.md); false: the refinement matches geometry alone.")
+    refine_stretch: Literal["auto", "on", "off"] = Field(
+        "off",
+        description="After the joint refinement, all frames again with the elastic model (affine nodes whose "
+                    "matrices and translations follow smooth trajectories; stretch costs registration."
+                    "stretch_rigidity x what ARAP charges; solver.sequence.elastic), for shapes that stretch: 'auto' "
+                    "keeps it when it covers the frames clearly better than the ARAP motion (the pair registration's "
+                    "stretch test, summed over the frames) and stops it after one pass when that pass covers them "
+                    "no better; 'on' always keeps it; 'off' (the default: the check costs one pass, 15-20 % of the "
+                    "gallop's time, where nothing stretches; bench/SEQUENCES.md) does not run it.")
+    stretch_passes: int = Field(
+        5, ge=1, le=100,
+        description="Passes of the elastic refinement (refine_stretch), at most: each re-matches every frame and "
+                    "takes one joint Gauss-Newton step; it stops sooner by the refinement's tolerances.")
 
     # --- template and output ---------------------------------------------------------
     urshape: bool = Field(

@@ -5,6 +5,7 @@ and callbacks of its stages (solver.progress does the same for a pair solve).
     first frame   [0, FIRST_END]                            the pair registration's own fraction, scaled
     tracking      (FIRST_END, FIRST_END + TRACK_SPAN]       evenly per frame 1 .. T-1
     refinement    (TRACK_END, TRACK_END + REFINE_SPAN]      evenly per pass of refine_iterations
+    stretch       FUSE_FRACTION                             after each pass of the stretch refinement (when it runs)
     fuse          FUSE_FRACTION                             as the template fit starts (when it runs)
     finalize      FINALIZE_FRACTION
 """
@@ -57,6 +58,17 @@ def refine_passes(progress, num_frames: int, passes: int):
         progress(SequenceProgress("refine", index, num_frames, index + 1, energy,
                                   TRACK_END + REFINE_SPAN * (index + 1) / passes, num_passes=passes))
     return refined
+
+
+def stretch_passes(progress, num_frames: int, passes: int):
+    """A callback(pass index, energy) for the stretch refinement's passes (at most `passes`), as stage "stretch"
+    (None without `progress`)."""
+    if progress is None:
+        return None
+
+    def stretched(index: int, energy: float) -> None:
+        progress(SequenceProgress("stretch", index, num_frames, index + 1, energy, FUSE_FRACTION, num_passes=passes))
+    return stretched
 
 
 def fusing(num_frames: int, energy: float) -> SequenceProgress:

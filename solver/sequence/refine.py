@@ -75,7 +75,7 @@ def refine(seq: SequenceTransforms, samples, src, targets, graph, params, landma
             history.append(energy)
             if report is not None:
                 report(it, energy)
-            if _levelled_off(start, seq, before, energy, params):
+            if levelled_off(start, seq, before, energy, params):
                 break
     finally:
         samples.keep_deformations(DEFORMATIONS_KEPT)
@@ -101,7 +101,7 @@ def robust_edge_weights(transforms, graph, params) -> np.ndarray | None:
     return arap_edge_weights(arap_edge_mismatch(graph.edges, transforms), strain, graph.spacing)
 
 
-def _levelled_off(start: SequenceTransforms, end: SequenceTransforms, before: float, after: float, params) -> bool:
+def levelled_off(start: SequenceTransforms, end: SequenceTransforms, before: float, after: float, params) -> bool:
     """A pass ends the refinement when its step lowered the energy by less than params.refine_tolerance
     (relative), or moved no node by more than registration.motion_tolerance (the pair registration's tests), or
     moved the nodes of all frames by at most params.refine_rms_motion in root-mean-square (a few poorly constrained

@@ -11,7 +11,8 @@ class SequenceProgress:
     """One step of a sequence solve.
 
     stage      : "urshape" (building one: the steps of its tracking runs and pair registrations; fraction 0),
-                 "first" (the full registration of frame 0), "track", "refine", "fuse" (the template refitted to
+                 "first" (the full registration of frame 0), "track", "refine", "stretch" (the elastic refinement,
+                 SequenceParams.refine_stretch), "fuse" (the template refitted to
                  all frames, as it starts) or "finalize"
     frame      : 0-based frame just finished (for "refine": the pass index; for "urshape": the frame its tracking
                  run finished, 0 in a registration, or for urshape_method "hierarchical" the frame pairs merged)
@@ -42,6 +43,8 @@ class SequenceProgress:
             return f"tracking frame {self.frame + 1}/{self.num_frames}"
         if self.stage == "refine":
             return f"refinement pass {self.frame + 1}" + (f"/{self.num_passes}" if self.num_passes else "")
+        if self.stage == "stretch":
+            return f"stretch refinement pass {self.frame + 1}" + (f"/{self.num_passes}" if self.num_passes else "")
         if self.stage == "fuse":
             return "fusing the template"
         if self.stage == "urshape":
@@ -56,9 +59,10 @@ class FrameResult:
     vertices      : (N, 3) deformed template vertices, in template order
     target_points : (N, 3) matched frame point per template vertex
     weights       : (N,) in [0, 1]; 0 where the match was rejected (no data there, e.g. a cropped part)
-    energies      : final energies of this frame: "data", "arap", "trajectory" (its share of the
-                    acceleration and velocity terms), "total"; after a robust refinement
-                    (SequenceParams.refine_robust_arap) "arap" is the reweighted ARAP of its last pass
+    energies      : final energies of this frame: "data", "arap" ("elastic" instead when the stretch refinement
+                    was kept), "trajectory" (its share of the acceleration and velocity terms on the node
+                    positions), "total"; after a robust refinement (SequenceParams.refine_robust_arap) "arap" is
+                    the reweighted ARAP of its last pass
     iterations    : Gauss-Newton steps of this frame's tracking fit
     tracked_vertices : (N, 3) before the global refinement, when SequenceParams.keep_tracking
     """
@@ -120,6 +124,12 @@ class SequenceResult:
     """The photometric term's report (solver.sequence.color.color_report): used; when used, refine (whether the
     refinement ran it) and per frame its pairs, gain and offset in the final terms."""
 
+    stretch: dict = field(default_factory=lambda: {"kept": "arap", "passes": 0})
+    """The stretch refinement's report (SequenceParams.refine_stretch; solver.sequence.elastic.stretch_sequence):
+    kept ("elastic": the frames are the elastic motion's, or "arap"), passes, score_arap and score_elastic (the
+    coverage scores summed over the frames; None when not measured) and first_pass_ratio; passes 0 when it did not
+    run."""
+
     @property
     def num_frames(self) -> int:
         return len(self.frames)
@@ -137,4 +147,5 @@ class SequenceResult:
             "threads": int(self.threads),
             "fused_template": self.fused_template is not None,
             "color": dict(self.color),
+            "stretch": dict(self.stretch),
         }

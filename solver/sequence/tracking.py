@@ -21,7 +21,14 @@ from itertools import pairwise
 import numpy as np
 
 from ..deformation import NodeTransforms
-from ..energies import ArapTerm, PointPairTerm, normal_equations_all, normal_operator_all
+from ..energies import (
+    AffineConsistencyTerm,
+    ArapTerm,
+    OrthogonalityTerm,
+    PointPairTerm,
+    normal_equations_all,
+    normal_operator_all,
+)
 from ..gauss_newton import LMState, lm_step
 from ..graph import DeformationGraph
 from ..matching import data_term, landmark_term, match
@@ -226,12 +233,14 @@ class TwoThreadTerms:
 
 
 def term_energies(terms: list, transforms: NodeTransforms) -> dict[str, float]:
-    """r·r of one frame's terms by kind: "data" (the first), "arap" (template and pose ARAP), "landmarks",
+    """r·r of one frame's terms by kind: "data" (the first), "arap" (template and pose ARAP), "elastic" (the stretch
+    refinement's consistency and orthogonality), "landmarks",
     "prior" (the causal trajectory terms)."""
     out: dict[str, float] = {}
     for i, term in enumerate(terms):
         r = term.residuals(transforms)
         kind = ("data" if i == 0 else "arap" if isinstance(term, ArapTerm)
+                else "elastic" if isinstance(term, (AffineConsistencyTerm, OrthogonalityTerm))
                 else "prior" if isinstance(term, TranslationPriorTerm) else "landmarks")
         out[kind] = out.get(kind, 0.0) + float(r @ r)
     return out

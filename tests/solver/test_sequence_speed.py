@@ -101,7 +101,7 @@ def test_settled_stages_take_fewer_steps_on_noisy_frames_at_little_loss(bar, fir
 
 def test_refinement_stops_when_the_nodes_stop_moving_as_a_whole():
     from solver.deformation import NodeTransforms
-    from solver.sequence.refine import _levelled_off
+    from solver.sequence.refine import levelled_off
     from solver.sequence.trajectory import SequenceTransforms
 
     rng = np.random.default_rng(0)
@@ -121,10 +121,10 @@ def test_refinement_stops_when_the_nodes_stop_moving_as_a_whole():
     params = solver.SequenceParams()
     assert params.refine_rms_motion == 3e-4
     # a 5 % energy drop, one node moving 2e-3 (above motion_tolerance 1e-3): only the RMS motion can stop it
-    assert _levelled_off(start, moved(1e-4, 2e-3), 1.0, 0.95, params)
-    assert not _levelled_off(start, moved(1e-3, 2e-3), 1.0, 0.95, params)
-    assert not _levelled_off(start, moved(1e-4, 2e-3), 1.0, 0.95, params.model_copy(update={"refine_rms_motion": None}))
-    assert not _levelled_off(start, moved(1e-4, 2e-3), 1.0, 0.95, params.model_copy(update={"refine_tolerance": 0.0}))
+    assert levelled_off(start, moved(1e-4, 2e-3), 1.0, 0.95, params)
+    assert not levelled_off(start, moved(1e-3, 2e-3), 1.0, 0.95, params)
+    assert not levelled_off(start, moved(1e-4, 2e-3), 1.0, 0.95, params.model_copy(update={"refine_rms_motion": None}))
+    assert not levelled_off(start, moved(1e-4, 2e-3), 1.0, 0.95, params.model_copy(update={"refine_tolerance": 0.0}))
 
 
 def test_reused_factor_with_two_slots_goes_back_to_the_older_factor():

@@ -1,0 +1,137 @@
+"""The stretch refinement of sequences (solver.sequence.elastic): all frames again with affine nodes, kept when the
+elastic motion covers the frames clearly better.
+
+A bumpy bar that thickens unevenly along its length while it bends, its cross-section up to 1.5x at one end by the
+last frame (the ARAP motion cannot follow it), against the bar moved rigidly, as noisy point clouds (the elastic
+motion covers them no better). Ground truth: template vertex i is vertex i of every frame. Bounds from measured
+values with a margin (in the comments).
+"""
+import numpy as np
+import pytest
+import trimesh
+
+import solver
+from solver.affine import AffineNodeTransforms
+from solver.deformation import rodrigues
+from solver.graph import build_graph
+from solver.sequence.elastic import AffineSequenceTransforms, AffineTrajectoryTerm
+from solver.sequence.fuse import pull_back
+from solver.sequence.result import SequenceProgress
+
+from .shapes import add_noise, bend, bumpy_bar, error_percent
+
+FRAMES = 6
+
+
+def inflate(v: np.ndarray, amount: float) -> np.ndarray:
+    """The cross-section (y, z) scaled by 1 + amount x_n, x_n in [0, 1] from the bar's left end to its right."""
+    x = v[:, 0]
+    xn = (x - x.min()) / (x.max() - x.min())
+    out = v.copy()
+    out[:, 1:] *= (1 + amount * xn)[:, None]
+    return out
+
+
+@pytest.fixture(scope="module")
+def bar():
+    return bumpy_bar(3)
+
+
+@pytest.fixture(scope="module")
+def stretching(bar):
+    return [bend(inflate(bar.vertices, 0.5 * a), 0.3 * a) if a > 0 else bar.vertices.copy()
+            for a in np.linspace(0.0, 1.0, FRAMES)]
+
+
+@pytest.fixture(scope="module")
+def moving(bar):
+    def rigid(v, a):
+        return v @ rodrigues(np.array([[0.1 * a, 0.2 * a, 0.6 * a]]))[0].T + np.array([0.3, -0.2, 0.1]) * a
+    return [rigid(bar.vertices, a) for a in np.linspace(0.0, 1.0, FRAMES)]
+
+
+def _run(bar, truth, mode, noise=None):
+    if noise is None:
+        frames = [trimesh.Trimesh(v, bar.faces, process=False) for v in truth]
+    else:
+        frames = [trimesh.PointCloud(add_noise(v, noise, seed=10 + t)) for t, v in enumerate(truth)]
+    return solver.register_sequence(bar, frames, {"refine_stretch": mode})
+
+
+def _mean_error(result, truth) -> float:
+    return float(np.mean([error_percent(f.vertices, g).mean() for f, g in zip(result.frames, truth)]))
+
+
+def test_a_stretching_sequence_keeps_the_elastic_motion_and_its_error_drops(bar, stretching):
+    auto, off = _run(bar, stretching, "auto"), _run(bar, stretching, "off")
+    report = auto.metrics()["stretch"]
+    assert report["kept"] == "elastic" and report["passes"] >= 2
+    assert report["first_pass_ratio"] < 0.95
+    assert report["score_elastic"] < 0.8 * report["score_arap"]
+    assert off.metrics()["stretch"] == {"kept": "arap", "passes": 0}
+    assert "stretch" in auto.timings and "cpu_stretch" in auto.timings and "stretch" not in off.timings
+    assert "elastic" in auto.frames[-1].energies and "arap" not in auto.frames[-1].energies
+    # measured: 0.132 -> 0.072 % mean, the last frame 0.159 -> 0.027 %
+    assert _mean_error(auto, stretching) < 0.7 * _mean_error(off, stretching)
+    assert error_percent(auto.frames[-1].vertices, stretching[-1]).mean() < 0.7 * error_percent(
+        off.frames[-1].vertices, stretching[-1]).mean()
+
+
+def test_a_sequence_that_does_not_stretch_stops_after_one_pass_with_the_same_result(bar, moving):
+    auto, off = _run(bar, moving, "auto", noise=0.005), _run(bar, moving, "off", noise=0.005)
+    report = auto.metrics()["stretch"]
+    # measured: the first pass's ratio 1.05
+    assert report["kept"] == "arap" and report["passes"] == 1 and report["first_pass_ratio"] >= 0.95
+    for a, b in zip(auto.frames, off.frames):
+        np.testing.assert_array_equal(a.vertices, b.vertices)
+    assert auto.energy_history == off.energy_history
+
+
+def test_on_keeps_the_elastic_motion_unmeasured(bar, moving):
+    on, off = _run(bar, moving, "on"), _run(bar, moving, "off")
+    report = on.metrics()["stretch"]
+    assert report["kept"] == "elastic" and report["score_arap"] is None and report["first_pass_ratio"] is None
+    # a rigid motion stays as well fitted (measured: 0.012 % mean both)
+    assert _mean_error(on, moving) < 1.5 * _mean_error(off, moving) + 0.01
+
+
+def test_the_affine_trajectory_term_is_linear_with_its_jacobian():
+    """r(x + δ) - r(x) = J δ exactly (the term is linear); the residuals are the second and first differences in time
+    of the translations and of the matrices times the spacing."""
+    rng = np.random.default_rng(3)
+    frames, nodes, spacing = 4, 5, 0.2
+    positions = rng.normal(size=(nodes, 3))
+    seq = AffineSequenceTransforms([AffineNodeTransforms(positions, np.eye(3) + 0.1 * rng.normal(size=(nodes, 3, 3)),
+                                                         rng.normal(size=(nodes, 3))) for _ in range(frames)])
+    term = AffineTrajectoryTerm(frames, nodes, acceleration_weight=0.5, velocity_weight=0.1, spacing=spacing)
+    step = 1e-3 * rng.normal(size=12 * nodes * frames)
+    np.testing.assert_allclose(term.residuals(seq.updated(step)) - term.residuals(seq), term.jacobian @ step,
+                               atol=1e-12)
+    r = term.residuals(seq)
+    t = np.stack([f.translations for f in seq.frames])
+    a = np.stack([f.matrices.reshape(nodes, 9) for f in seq.frames])
+    acc = np.concatenate([a[2:] - 2 * a[1:-1] + a[:-2]], axis=0) * spacing, t[2:] - 2 * t[1:-1] + t[:-2]
+    first = np.concatenate([acc[0], acc[1]], axis=2).reshape(-1) * np.sqrt(0.5 / nodes)
+    np.testing.assert_allclose(r[:len(first)], first, atol=1e-12)
+    hess, grad, energy = term.normal_equations(seq)
+    np.testing.assert_allclose(energy, r @ r)
+    np.testing.assert_allclose(grad, term.jacobian.T @ r, atol=1e-12)
+
+
+def test_pull_back_inverts_an_affine_motion():
+    """With affine nodes the fused template's pull-back uses the inverse matrix: p = x + A⁻¹ (q - f(x))."""
+    rng = np.random.default_rng(0)
+    points = rng.normal(size=(400, 3))
+    graph = build_graph(points, None, 0.5, None, 4)
+    a = np.array([[1.3, 0.2, 0.0], [-0.1, 0.8, 0.3], [0.0, 0.1, 1.1]])
+    b = np.array([0.4, -1.0, 2.0])            # x -> A x + b at every node: t_j = A g_j + b - g_j
+    transforms = AffineNodeTransforms(graph.nodes, np.tile(a, (graph.num_nodes, 1, 1)),
+                                      graph.nodes @ a.T + b - graph.nodes)
+    offsets = rng.normal(scale=0.01, size=points.shape)
+    data = (points + offsets) @ a.T + b
+    back = pull_back(points, graph, transforms, data, max_distance=1.0)
+    np.testing.assert_allclose(back, points + offsets, atol=1e-10)
+
+
+def test_the_stretch_passes_are_named_in_the_progress():
+    assert SequenceProgress("stretch", 1, 5, 2, 1.0, 0.95, num_passes=5).stage_name == "stretch refinement pass 2/5"
