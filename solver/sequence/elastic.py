@@ -159,14 +159,14 @@ def refine_elastic(seq: SequenceTransforms, samples, src, targets, graph, params
             history.append(energy)
             if report is not None:
                 report(it, energy)
-            if levelled_off(start, affine, before, energy, params):
+            if levelled_off(start, affine, before, energy, params, matrix_scale=graph.spacing):
                 break
             if stop is not None and stop(Refinement(affine, history, {}, per_frame)):
                 break
     finally:
         samples.keep_deformations(DEFORMATIONS_KEPT)
     timings = {"stretch_match": match_seconds, **{"stretch_" + k: v for k, v in state.timings.items()},
-               "stretch_passes": len(history)}
+               "stretch_passes": len(history), "stretch_block_factorizations": preconditioner.counts["refactors"]}
     return Refinement(affine, history, timings, per_frame)
 
 
@@ -183,20 +183,30 @@ def frames_coverage(src, graph, targets, motions: list[SequenceTransforms]) -> n
     return np.sum(map_frames(frame_scores, range(motions[0].num_frames), targets), axis=0)
 
 
+def score_ratio(score_arap: float, score_elastic: float) -> float:
+    """score_elastic / score_arap; 1 when both are 0 (both motions explain every frame within its noise)."""
+    if score_arap <= 0:
+        return 1.0 if score_elastic <= 0 else float("inf")
+    return float(score_elastic / score_arap)
+
+
 def stretch_sequence(refinement: Refinement, samples, src, targets, graph, params, landmarks_per_frame,
                      report=None) -> tuple[Refinement, dict]:
     """The elastic refinement of `refinement` (the ARAP one) as params.refine_stretch says ('off' is the caller's
     to skip): the refinement kept and a report {kept ("elastic" or "arap"), passes, score_arap, score_elastic (the
-    coverage scores summed over the frames; 'on' does not measure them: None), first_pass_ratio ('auto')}; the kept
-    refinement's history has the elastic passes' energies appended and its timings the stretch_* ones."""
+    coverage scores summed over the frames; 'on' does not measure them: None), first_pass_ratio ('auto'; None when
+    the first pass already levelled off, the scores then decide)}; the kept refinement's history has the elastic
+    passes' energies appended and its timings the stretch_* ones. The passes match geometry alone: a kept elastic
+    motion's terms carry no photometric pairs (the sequence's color report then says the refinement did not run
+    them)."""
     mode = params.refine_stretch
     first: dict = {}
 
     def after_first_pass(partial: Refinement) -> bool:
         if mode != "auto" or first:
             return False
-        scores = frames_coverage(src, graph, targets, [refinement.transforms, partial.transforms])
-        first["ratio"] = float(scores[1] / max(scores[0], 1e-300))
+        score_arap, score_elastic = frames_coverage(src, graph, targets, [refinement.transforms, partial.transforms])
+        first["ratio"] = score_ratio(score_arap, score_elastic)
         return first["ratio"] >= FIRST_PASS_RATIO
 
     elastic = refine_elastic(refinement.transforms, samples, src, targets, graph, params, landmarks_per_frame,

@@ -60,14 +60,15 @@ def pull_back(points: np.ndarray, graph: DeformationGraph, transforms: NodeTrans
               max_distance: float) -> np.ndarray:
     """The frame's points `data` (Q, 3) carried into the template's pose: (Q', 3), p = x_i + R̄_iᵀ (q - f(x_i)) for
     the template point x_i (of `points` (N, 3)) whose deformed position is nearest q, those within max_distance
-    (with affine nodes, A̅_i⁻¹ instead of R̄_iᵀ: the matrix of x_i's heaviest blend node)."""
+    (with affine nodes, A̅_i⁻¹ instead of R̄_iᵀ: the matrix of x_i's heaviest blend node; its pseudo-inverse)."""
     deformed = transforms.apply(points, graph.point_nodes, graph.point_weights)
     dist, i = KDTree(deformed).query(data, k=1, workers=query_workers(len(data)))
     keep = dist <= max_distance
     i, q = i[keep], data[keep]
-    if hasattr(transforms, "matrices"):         # affine nodes (the stretch refinement): A̅⁻¹ (q - f(x))
+    if hasattr(transforms, "matrices"):         # affine nodes (the stretch refinement): A̅⁺ (q - f(x))
         heaviest = graph.point_nodes[i, np.argmax(graph.point_weights[i], axis=1)]
-        return points[i] + np.linalg.solve(transforms.matrices[heaviest], (q - deformed[i])[:, :, None])[:, :, 0]
+        inverse = np.linalg.pinv(transforms.matrices)[heaviest]         # a degenerate node matrix: least squares
+        return points[i] + np.einsum("nij,nj->ni", inverse, q - deformed[i])
     rot = local_rotations(transforms, graph)
     return points[i] + np.einsum("nji,nj->ni", rot[i], q - deformed[i])      # R̄ᵀ (q - f(x))
 

@@ -125,7 +125,8 @@ class SequenceParams(BaseModel):
         "off",
         description="After the joint refinement, all frames again with the elastic model (affine nodes whose "
                     "matrices and translations follow smooth trajectories; stretch costs registration."
-                    "stretch_rigidity x what ARAP charges; solver.sequence.elastic), for shapes that stretch: 'auto' "
+                    "stretch_rigidity x what ARAP charges; geometry alone; solver.sequence.elastic), for shapes that "
+                    "stretch: 'auto' "
                     "keeps it when it covers the frames clearly better than the ARAP motion (the pair registration's "
                     "stretch test, summed over the frames) and stops it after one pass when that pass covers them "
                     "no better; 'on' always keeps it; 'off' (the default: the check costs one pass, 15-20 % of the "

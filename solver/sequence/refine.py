@@ -101,16 +101,21 @@ def robust_edge_weights(transforms, graph, params) -> np.ndarray | None:
     return arap_edge_weights(arap_edge_mismatch(graph.edges, transforms), strain, graph.spacing)
 
 
-def levelled_off(start: SequenceTransforms, end: SequenceTransforms, before: float, after: float, params) -> bool:
+def levelled_off(start: SequenceTransforms, end: SequenceTransforms, before: float, after: float, params,
+                 matrix_scale: float | None = None) -> bool:
     """A pass ends the refinement when its step lowered the energy by less than params.refine_tolerance
     (relative), or moved no node by more than registration.motion_tolerance (the pair registration's tests), or
     moved the nodes of all frames by at most params.refine_rms_motion in root-mean-square (a few poorly constrained
     nodes, e.g. where a frame is cropped, keep the largest motion above motion_tolerance). Pooled over all frames,
     like the relative energy test: a long sequence with one frame still moving can stop (the per-frame maximum
-    instead kept the cropped crane at 2 passes, 5.2 -> 4.8 frames/s, errors the same to 0.001 %)."""
+    instead kept the cropped crane at 2 passes, 5.2 -> 4.8 frames/s, errors the same to 0.001 %). matrix_scale h:
+    affine nodes, whose motion also counts their matrices' change times h (a point h from its node)."""
     if params.refine_tolerance <= 0:
         return False
     moved = np.concatenate([b.translations - a.translations for a, b in zip(start.frames, end.frames)])
+    if matrix_scale is not None:
+        turned = np.concatenate([(b.matrices - a.matrices).reshape(-1, 9) for a, b in zip(start.frames, end.frames)])
+        moved = np.concatenate([moved, matrix_scale * turned], axis=1)
     motion = float(np.abs(moved).max(initial=0.0))
     rms = float(np.sqrt(np.einsum("mi,mi->", moved, moved) / max(len(moved), 1)))
     return (motion <= params.registration.motion_tolerance

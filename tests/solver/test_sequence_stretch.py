@@ -14,9 +14,8 @@ import solver
 from solver.affine import AffineNodeTransforms
 from solver.deformation import rodrigues
 from solver.graph import build_graph
-from solver.sequence.elastic import AffineSequenceTransforms, AffineTrajectoryTerm
+from solver.sequence.elastic import AffineSequenceTransforms, AffineTrajectoryTerm, score_ratio
 from solver.sequence.fuse import pull_back
-from solver.sequence.result import SequenceProgress
 
 from .shapes import add_noise, bend, bumpy_bar, error_percent
 
@@ -91,8 +90,20 @@ def test_on_keeps_the_elastic_motion_unmeasured(bar, moving):
     on, off = _run(bar, moving, "on"), _run(bar, moving, "off")
     report = on.metrics()["stretch"]
     assert report["kept"] == "elastic" and report["score_arap"] is None and report["first_pass_ratio"] is None
-    # a rigid motion stays as well fitted (measured: 0.012 % mean both)
-    assert _mean_error(on, moving) < 1.5 * _mean_error(off, moving) + 0.01
+    # a rigid motion stays as well fitted (measured: 0.0131 % against ARAP's 0.0120 %)
+    assert _mean_error(on, moving) < 1.25 * _mean_error(off, moving)
+
+
+def test_fuse_rounds_after_a_kept_elastic_motion_refine_it_elastically(bar, moving):
+    """Without a template on noisy frames, fuse_rounds 2 refines the kept elastic motion again on the fused template
+    (its own passes, kept as they are) before the second fit."""
+    noisy = [trimesh.PointCloud(add_noise(v, 0.005, seed=20 + t)) for t, v in enumerate(moving)]
+    once = solver.register_sequence(None, noisy, {"refine_stretch": "on", "fuse_template": "on"})
+    twice = solver.register_sequence(None, noisy, {"refine_stretch": "on", "fuse_template": "on", "fuse_rounds": 2})
+    assert once.fused_template is not None and twice.fused_template is not None
+    assert twice.metrics()["stretch"]["kept"] == "elastic"
+    assert len(twice.energy_history) > len(once.energy_history)
+    assert not np.allclose(twice.fused_template, once.fused_template)
 
 
 def test_the_affine_trajectory_term_is_linear_with_its_jacobian():
@@ -110,9 +121,11 @@ def test_the_affine_trajectory_term_is_linear_with_its_jacobian():
     r = term.residuals(seq)
     t = np.stack([f.translations for f in seq.frames])
     a = np.stack([f.matrices.reshape(nodes, 9) for f in seq.frames])
-    acc = np.concatenate([a[2:] - 2 * a[1:-1] + a[:-2]], axis=0) * spacing, t[2:] - 2 * t[1:-1] + t[:-2]
-    first = np.concatenate([acc[0], acc[1]], axis=2).reshape(-1) * np.sqrt(0.5 / nodes)
-    np.testing.assert_allclose(r[:len(first)], first, atol=1e-12)
+    acceleration = np.concatenate([(a[2:] - 2 * a[1:-1] + a[:-2]) * spacing, t[2:] - 2 * t[1:-1] + t[:-2]], axis=2)
+    velocity = np.concatenate([(a[1:] - a[:-1]) * spacing, t[1:] - t[:-1]], axis=2)
+    expected = np.concatenate([np.sqrt(0.5 / nodes) * acceleration.reshape(-1),
+                               np.sqrt(0.1 / nodes) * velocity.reshape(-1)])
+    np.testing.assert_allclose(r, expected, atol=1e-12)
     hess, grad, energy = term.normal_equations(seq)
     np.testing.assert_allclose(energy, r @ r)
     np.testing.assert_allclose(grad, term.jacobian.T @ r, atol=1e-12)
@@ -133,5 +146,18 @@ def test_pull_back_inverts_an_affine_motion():
     np.testing.assert_allclose(back, points + offsets, atol=1e-10)
 
 
-def test_the_stretch_passes_are_named_in_the_progress():
-    assert SequenceProgress("stretch", 1, 5, 2, 1.0, 0.95, num_passes=5).stage_name == "stretch refinement pass 2/5"
+def test_the_stretch_passes_are_reported_as_progress(bar, stretching):
+    records = []
+    frames = [trimesh.Trimesh(v, bar.faces, process=False) for v in stretching]
+    result = solver.register_sequence(bar, frames, {"refine_stretch": "auto"}, progress=records.append)
+    stretch = [r for r in records if r.stage == "stretch"]
+    assert len(stretch) == result.metrics()["stretch"]["passes"] >= 2
+    assert [r.stage_name for r in stretch[:2]] == ["stretch refinement pass 1/5", "stretch refinement pass 2/5"]
+    stages = [r.stage for r in records]
+    assert stages.index("stretch") > max(i for i, s in enumerate(stages) if s == "refine")
+    assert stages[-1] == "finalize"
+
+
+def test_zero_scores_count_as_no_gain():
+    assert score_ratio(0.0, 0.0) == 1.0 and score_ratio(0.0, 1e-9) == float("inf")
+    assert score_ratio(2.0, 1.0) == 0.5
