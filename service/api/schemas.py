@@ -181,12 +181,14 @@ class SequenceProgressOut(BaseModel):
 
     stage: str = Field(description='"urshape" (building one from the frames), "first" (the full registration '
                                    'of the first frame), "track", "refine", "stretch" (the elastic refinement, '
-                                   'refine_stretch; only when it runs), "fuse" (the template refitted to all '
+                                   'refine_stretch; only when it runs), "retrack" (a stretching shape tracked '
+                                   'again; only when it runs), "fuse" (the template refitted to all '
                                    'frames, as it starts; only when it runs) or "finalize"')
     stage_name: str | None = Field(None, description=(
         'In words: "building the urshape", "first frame, level 1/2, stiffness stage 3/5" (the first frame\'s '
         'registration\'s own stage), "tracking frame 4/10", "refinement pass 2/10" (of at most refine_iterations), '
-        '"stretch refinement pass 1/5" (of at most stretch_passes), "fusing the template", "finalize".'))
+        '"stretch refinement pass 1/5" (of at most stretch_passes), "tracking again for the stretch, tracking frame '
+        '4/10", "fusing the template", "finalize".'))
     frames_done: int = Field(description="Frames tracked so far (0 while the first frame registers; all of them "
                                          "once the refinement runs).")
     num_frames: int
@@ -229,8 +231,8 @@ class SequenceJobOut(BaseModel):
         "template was refitted to all frames: links.fused_template_glb), color (the photometric "
         "term: used, and when used whether the refinement ran it and per frame its pairs, gain and offset; it runs "
         "when the template and every frame carry colors), stretch (the elastic refinement of stretching shapes: "
-        "kept, passes, score_arap, score_elastic, first_pass_ratio), and per frame: residuals, matched fraction, "
-        "energies."))
+        "kept, passes, score_arap, score_elastic, first_pass_ratio, retrack), and per frame: residuals, matched "
+        "fraction, energies."))
     results_expired: bool
     links: SequenceJobLinks
 

@@ -165,7 +165,7 @@ class SequenceProgressReporter(ProgressReporter):
     def __call__(self, p: solver.SequenceProgress) -> None:
         self._check_stop()
         # "urshape" and "first" report before any frame is tracked, "track" after frame p.frame's fit; "refine",
-        # "stretch", "fuse" and "finalize" once all are
+        # "stretch", "retrack", "fuse" and "finalize" once all are
         done = (0 if p.stage in ("urshape", "first") else int(p.frame) + 1 if p.stage == "track"
                 else int(p.num_frames))
         self._latest = {

@@ -24,7 +24,7 @@ from ..source import PreparedSource
 from ..timings import Timings
 from .assemble import frame_results, sequence_result
 from .color import with_sequence_colors
-from .elastic import AffineSequenceTransforms, stretch_sequence
+from .elastic import RETRACK_POSE_SHARE, AffineSequenceTransforms, frames_coverage, stretch_sequence
 from .first_frame import FirstFrame, register_first_frame
 from .fuse import refit_source
 from .inputs import check_request, frame_surfaces
@@ -32,7 +32,7 @@ from .noise import NOISE_CLEAN
 from .parallel import thread_budget
 from .params import SequenceParams
 from .prepared import PreparedSequence
-from .progress import as_urshape, finalized, fusing, refine_passes, stretch_passes
+from .progress import as_retrack, as_urshape, finalized, fusing, refine_passes, stretch_passes
 from .refine import Refinement, refine
 from .result import SequenceResult
 from .template import choose_template
@@ -92,6 +92,10 @@ def _register_sequence(template, frames, params, landmarks, progress, template_i
             with timings.cpu("cpu_stretch"), timings.stage("stretch"):
                 refinement, stretch = _stretch_jointly(prepared, first, tracker, refinement, progress)
                 timings.update(refinement.timings)
+            if _retracks(params, stretch):
+                with timings.cpu("cpu_retrack"), timings.stage("retrack"):
+                    tracker, refinement, stretch = _retrack(prepared, first, params, chosen.holds_frame0, tracker,
+                                                            refinement, stretch, progress)
         fused = None
         if _fuses(params, template, prepared.num_frames, tracker.noise):
             report(progress, fusing(prepared.num_frames, _last_energy(refinement)))
@@ -139,6 +143,36 @@ def _refinement_sample(first: FirstFrame, tracker: Tracker, source: PreparedSour
 def _stretches(params: SequenceParams, refinement: Refinement, count: int) -> bool:
     """Whether the stretch refinement runs (SequenceParams.refine_stretch): after a joint refinement that ran."""
     return params.refine_stretch != "off" and count > 1 and bool(refinement.history)
+
+
+def _retracks(params: SequenceParams, stretch: dict | None) -> bool:
+    """Whether a stretching shape is tracked again (elastic.RETRACK_POSE_SHARE): after an elastic motion kept by
+    refine_stretch 'auto', from a pose_stiffness_share below that."""
+    return (params.refine_stretch == "auto" and stretch is not None and stretch.get("kept") == "elastic"
+            and params.pose_stiffness_share < RETRACK_POSE_SHARE)
+
+
+def _retrack(prepared: PreparedSequence, first: FirstFrame, params: SequenceParams, holds_frame0: bool,
+             tracker: Tracker, refinement: Refinement, stretch: dict, progress) -> tuple[Tracker, Refinement, dict]:
+    """Frames 1 .. T-1 tracked again from frame 0's fit with `params` but pose_stiffness_share RETRACK_POSE_SHARE (on
+    the targets already prepared; the frame stiffness chosen from the noise again), refined and stretched again;
+    the tracker, refinement and stretch report of whichever final motion covers the frames better
+    (elastic.frames_coverage), the report's retrack entry saying which."""
+    again_params = params.model_copy(update={"pose_stiffness_share": RETRACK_POSE_SHARE})
+    inner = as_retrack(progress)
+    again = Tracker(first.source, first.graph, again_params, prepared.landmarks, first.target, first.transforms,
+                    first.iterations, prepared.num_frames, measure_on_frame1=holds_frame0)
+    track_frames(again, lambda i: tracker.targets[i], prepared.num_frames, inner)
+    refined = _refine_jointly(prepared, first, again, inner)
+    stretched, again_report = _stretch_jointly(prepared, first, again, refined, inner)
+    score_first, score_again = frames_coverage(first.source, first.graph, tracker.targets,
+                                               [refinement.transforms, stretched.transforms])
+    keep = bool(score_again < score_first)
+    retrack = {"kept": keep, "pose_stiffness_share": RETRACK_POSE_SHARE, "score_first": float(score_first),
+               "score_again": float(score_again), "stretch": again_report}
+    if keep:
+        return again, stretched, {**stretch, "retrack": retrack}
+    return tracker, refinement, {**stretch, "retrack": retrack}
 
 
 def _stretch_jointly(prepared: PreparedSequence, first: FirstFrame, tracker: Tracker, refinement: Refinement,

@@ -105,6 +105,14 @@ class AffineTrajectoryTerm:
         return self.hessian, self.hessian @ x, float(r @ r)
 
 
+RETRACK_POSE_SHARE = 0.8
+"""In refine_stretch 'auto', a sequence whose elastic motion was kept is tracked again with this share of the frame
+stiffness on ARAP against the previous pose (SequenceParams.pose_stiffness_share, when that is lower), refined and
+stretched again, and the motion that covers the frames better kept: against the template, tracking's ARAP holds a
+stretch back frame after frame and the refinements cannot bring the drift back (measured, bench/SEQUENCES.md: the
+cropped cow 0.693 -> 0.381 %, the clean cow 0.282 -> 0.258; on an articulated shape, which the test leaves alone, a
+share of 0.8 lets the fast legs drift, the clean gallop 0.409 -> 0.838 %)."""
+
 COVERAGE_POINTS = 20000
 MIN_FRAME_COVERAGE_POINTS = 2000
 """The stretch test measures the frames' coverage on COVERAGE_POINTS target points in all (the pair registration's

@@ -6,6 +6,7 @@ and callbacks of its stages (solver.progress does the same for a pair solve).
     tracking      (FIRST_END, FIRST_END + TRACK_SPAN]       evenly per frame 1 .. T-1
     refinement    (TRACK_END, TRACK_END + REFINE_SPAN]      evenly per pass of refine_iterations
     stretch       FUSE_FRACTION                             after each pass of the stretch refinement (when it runs)
+    retrack       FUSE_FRACTION                             tracking a stretching shape again (when it runs)
     fuse          FUSE_FRACTION                             as the template fit starts (when it runs)
     finalize      FINALIZE_FRACTION
 """
@@ -69,6 +70,18 @@ def stretch_passes(progress, num_frames: int, passes: int):
     def stretched(index: int, energy: float) -> None:
         progress(SequenceProgress("stretch", index, num_frames, index + 1, energy, FUSE_FRACTION, num_passes=passes))
     return stretched
+
+
+def as_retrack(progress):
+    """A callback(SequenceProgress) for tracking a stretching shape again (its tracking, refinement and stretch
+    records), as stage "retrack" with the inner stage's name (None without `progress`)."""
+    if progress is None:
+        return None
+
+    def again(p: SequenceProgress) -> None:
+        progress(SequenceProgress("retrack", p.frame, p.num_frames, p.iteration, p.energy, FUSE_FRACTION,
+                                  pair_stage=p.stage_name))
+    return again
 
 
 def fusing(num_frames: int, energy: float) -> SequenceProgress:

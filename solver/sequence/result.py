@@ -12,7 +12,8 @@ class SequenceProgress:
 
     stage      : "urshape" (building one: the steps of its tracking runs and pair registrations; fraction 0),
                  "first" (the full registration of frame 0), "track", "refine", "stretch" (the elastic refinement,
-                 SequenceParams.refine_stretch), "fuse" (the template refitted to
+                 SequenceParams.refine_stretch), "retrack" (a stretching shape tracked again, its inner stage in
+                 pair_stage), "fuse" (the template refitted to
                  all frames, as it starts) or "finalize"
     frame      : 0-based frame just finished (for "refine": the pass index; for "urshape": the frame its tracking
                  run finished, 0 in a registration, or for urshape_method "hierarchical" the frame pairs merged)
@@ -21,7 +22,8 @@ class SequenceProgress:
     energy     : energy after the step
     fraction   : rough overall completion in [0, 1]
     num_passes : the refinement's pass budget (SequenceParams.refine_iterations; it may stop sooner), for "refine"
-    pair_stage : the pair registration's own stage name (solver.Progress.stage_name), for "first"
+    pair_stage : the pair registration's own stage name (solver.Progress.stage_name), for "first"; the inner
+                 stage's name (SequenceProgress.stage_name), for "retrack"
     stage_name : all of it in words, counted from 1: "building the urshape", "first frame, level 1/2, stiffness
                  stage 3/5", "tracking frame 4/10", "refinement pass 2/10", "fusing the template", "finalize"
     """
@@ -45,6 +47,8 @@ class SequenceProgress:
             return f"refinement pass {self.frame + 1}" + (f"/{self.num_passes}" if self.num_passes else "")
         if self.stage == "stretch":
             return f"stretch refinement pass {self.frame + 1}" + (f"/{self.num_passes}" if self.num_passes else "")
+        if self.stage == "retrack":
+            return ", ".join(p for p in ("tracking again for the stretch", self.pair_stage) if p)
         if self.stage == "fuse":
             return "fusing the template"
         if self.stage == "urshape":
@@ -128,7 +132,9 @@ class SequenceResult:
     """The stretch refinement's report (SequenceParams.refine_stretch; solver.sequence.elastic.stretch_sequence):
     kept ("elastic": the frames are the elastic motion's, or "arap"), passes, score_arap and score_elastic (the
     coverage scores summed over the frames; None when not measured) and first_pass_ratio; passes 0 when it did not
-    run."""
+    run. After an elastic motion kept in 'auto', retrack: whether the sequence tracked again with a higher
+    pose_stiffness_share won (kept), that share, the two motions' coverage scores (score_first, score_again) and the
+    second run's own stretch report (stretch)."""
 
     @property
     def num_frames(self) -> int:

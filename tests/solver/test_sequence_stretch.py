@@ -67,6 +67,9 @@ def test_a_stretching_sequence_keeps_the_elastic_motion_and_its_error_drops(bar,
     assert report["kept"] == "elastic" and report["passes"] >= 2
     assert report["first_pass_ratio"] < 0.95
     assert report["score_elastic"] < 0.8 * report["score_arap"]
+    retrack = report["retrack"]          # tracked again with more ARAP against the previous pose, the better kept
+    assert retrack["pose_stiffness_share"] == 0.8 and retrack["stretch"]["kept"] == "elastic"
+    assert isinstance(retrack["kept"], bool) and "retrack" in auto.timings
     assert off.metrics()["stretch"] == {"kept": "arap", "passes": 0}
     assert "stretch" in auto.timings and "cpu_stretch" in auto.timings and "stretch" not in off.timings
     assert "elastic" in auto.frames[-1].energies and "arap" not in auto.frames[-1].energies
@@ -81,6 +84,7 @@ def test_a_sequence_that_does_not_stretch_stops_after_one_pass_with_the_same_res
     report = auto.metrics()["stretch"]
     # measured: the first pass's ratio 1.05
     assert report["kept"] == "arap" and report["passes"] == 1 and report["first_pass_ratio"] >= 0.95
+    assert "retrack" not in report and "retrack" not in auto.timings
     for a, b in zip(auto.frames, off.frames):
         np.testing.assert_array_equal(a.vertices, b.vertices)
     assert auto.energy_history == off.energy_history
@@ -90,6 +94,7 @@ def test_on_keeps_the_elastic_motion_unmeasured(bar, moving):
     on, off = _run(bar, moving, "on"), _run(bar, moving, "off")
     report = on.metrics()["stretch"]
     assert report["kept"] == "elastic" and report["score_arap"] is None and report["first_pass_ratio"] is None
+    assert "retrack" not in report                  # 'on' keeps the elastic motion of the first tracking
     # a rigid motion stays as well fitted (measured: 0.0131 % against ARAP's 0.0120 %)
     assert _mean_error(on, moving) < 1.25 * _mean_error(off, moving)
 
@@ -155,7 +160,10 @@ def test_the_stretch_passes_are_reported_as_progress(bar, stretching):
     assert [r.stage_name for r in stretch[:2]] == ["stretch refinement pass 1/5", "stretch refinement pass 2/5"]
     stages = [r.stage for r in records]
     assert stages.index("stretch") > max(i for i, s in enumerate(stages) if s == "refine")
-    assert stages[-1] == "finalize"
+    again = [r.stage_name for r in records if r.stage == "retrack"]
+    assert "tracking again for the stretch, tracking frame 2/6" in again
+    assert any(name.startswith("tracking again for the stretch, stretch refinement pass 1/") for name in again)
+    assert stages.index("retrack") > stages.index("stretch") and stages[-1] == "finalize"
 
 
 def test_zero_scores_count_as_no_gain():
