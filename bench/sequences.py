@@ -196,6 +196,7 @@ def run_case(root, name, variant, frames, pairwise, params, noise: float = NOISE
     row = {
         "sequence": name, "variant": variant + (f"/{texture}" if texture else ""), "frames": len(truth),
         "vertices": len(truth[0]), "cpu_seconds": cpu, "color": res.metrics()["color"],
+        "stretch": res.metrics()["stretch"],
         "nodes": int(res.node_trajectories.shape[1]),
         "noise": noise if variant in ("noise", "noise_self") else 0.0,
         "frame_noise": res.frame_noise / diags[0],
