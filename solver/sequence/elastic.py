@@ -35,7 +35,7 @@ from ..target import thin
 from .joint import JointPreconditioner, joint_lm_step
 from .parallel import map_frames
 from .refine import Refinement, levelled_off
-from .tracking import DEFORMATIONS_KEPT
+from .tracking import DEFORMATIONS_KEPT, frame_color_pairs
 from .trajectory import FramesTerm, SequenceTransforms, difference_matrix
 
 FIRST_PASS_RATIO = 0.95
@@ -121,19 +121,27 @@ MIN_FRAME_COVERAGE_POINTS of each frame."""
 
 
 def elastic_frame_terms(transforms: AffineNodeTransforms, sample, src, tgt, graph, params, landmarks=None) -> list:
-    """Data (fresh correspondences at `transforms`, geometry only), elastic (consistency and orthogonality at the
-    frame stiffness and registration.stretch_rigidity) and landmark terms of one frame."""
+    """Data (fresh correspondences at `transforms`), elastic (consistency and orthogonality at the frame stiffness and
+    registration.stretch_rigidity) and landmark terms of one frame. The data term holds the photometric pairs as the
+    ARAP refinement's does (params.refine_color, colors on the template and the frame, a frame stiffness of at most
+    registration.color_max_stiffness; tracking.frame_color_pairs): where the geometry lets the surface slide, the
+    colors hold it there as well."""
     reg = params.registration
     target_sample = tgt.usable_index[thin(len(tgt.usable_index), params.tracking_data_points)]
     spacing = max(src.spacing, tgt.spacing)
     moved = sample.deformation(transforms)[1]
     matches, pair_weight = match(transforms, sample.rest, sample.normals, sample.nodes_of, sample.weights_of,
                                  sample.boundary, tgt, target_sample, reg, spacing, moved=moved)
-    data = data_term(matches, pair_weight, sample.rest, sample.nodes_of, sample.weights_of, graph.num_nodes,
-                     reg.point_to_plane_weight, reg.point_to_point_weight)
-    data.shared_deformation = sample.deformation
-    data.color = None
     stiffness = params.frame_stiffness()
+    extra, report = None, None
+    if params.refine_color and stiffness <= reg.color_max_stiffness * (1 + 1e-9):
+        photo = frame_color_pairs(sample, src, tgt, matches, pair_weight, moved, reg)
+        if photo is not None:
+            extra, pair_weight, report = photo
+    data = data_term(matches, pair_weight, sample.rest, sample.nodes_of, sample.weights_of, graph.num_nodes,
+                     reg.point_to_plane_weight, reg.point_to_point_weight, extra)
+    data.shared_deformation = sample.deformation
+    data.color = report
     terms = [data, AffineConsistencyTerm(graph.edges, stiffness, graph.spacing, graph.num_nodes),
              OrthogonalityTerm(stiffness, reg.stretch_rigidity, graph.num_nodes)]
     if landmarks is not None and reg.landmark_weight > 0:
@@ -204,9 +212,7 @@ def stretch_sequence(refinement: Refinement, samples, src, targets, graph, param
     to skip): the refinement kept and a report {kept ("elastic" or "arap"), passes, score_arap, score_elastic (the
     coverage scores summed over the frames; 'on' does not measure them: None), first_pass_ratio ('auto'; None when
     the first pass already levelled off, the scores then decide)}; the kept refinement's history has the elastic
-    passes' energies appended and its timings the stretch_* ones. The passes match geometry alone: a kept elastic
-    motion's terms carry no photometric pairs (the sequence's color report then says the refinement did not run
-    them)."""
+    passes' energies appended and its timings the stretch_* ones."""
     mode = params.refine_stretch
     first: dict = {}
 
