@@ -255,13 +255,17 @@ class ParserPool:
 
 UNKNOWN_EXIT = 255
 """What multiprocessing's forkserver reports when it could not learn how a process ended."""
+EXIT_STATUS_WAIT_S = 10.0
+"""How long to wait for a dead parser process's exit status (only on that path: a live one is not waited for). The
+forkserver reports it through a pipe, and on a loaded machine that took over the 2 s once allowed: an os.abort()
+was logged as 'ended, how is unknown' instead of 'killed by SIGABRT'."""
 
 
 def _how_it_ended(processes: list) -> tuple[str, bool]:
     """How the dead process ended ('killed by SIGSEGV', 'exit code 1'), and whether that was from outside
     (SIGKILL: the OOM killer, an operator) or is unknown: no evidence against the file."""
     for p in processes:
-        p.join(2.0)
+        p.join(EXIT_STATUS_WAIT_S)
         code = p.exitcode
         if code is None or code == 0:
             continue
