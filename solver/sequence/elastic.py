@@ -29,13 +29,12 @@ from ..affine import AFFINE_DOF, AffineNodeTransforms
 from ..energies import AffineConsistencyTerm, OrthogonalityTerm
 from ..gauss_newton import LMState
 from ..global_matching import coverage_scores
-from ..matching import data_term, landmark_term, match
+from ..matching import landmark_term
 from ..stretch import STRETCH_CG_TOLERANCE, STRETCH_MARGIN
-from ..target import thin
 from .joint import JointPreconditioner, joint_lm_step
 from .parallel import map_frames
 from .refine import Refinement, levelled_off
-from .tracking import DEFORMATIONS_KEPT, frame_color_pairs
+from .tracking import DEFORMATIONS_KEPT, frame_data_term
 from .trajectory import FramesTerm, SequenceTransforms, difference_matrix
 
 FIRST_PASS_RATIO = 0.95
@@ -127,21 +126,9 @@ def elastic_frame_terms(transforms: AffineNodeTransforms, sample, src, tgt, grap
     registration.color_max_stiffness; tracking.frame_color_pairs): where the geometry lets the surface slide, the
     colors hold it there as well."""
     reg = params.registration
-    target_sample = tgt.usable_index[thin(len(tgt.usable_index), params.tracking_data_points)]
-    spacing = max(src.spacing, tgt.spacing)
-    moved = sample.deformation(transforms)[1]
-    matches, pair_weight = match(transforms, sample.rest, sample.normals, sample.nodes_of, sample.weights_of,
-                                 sample.boundary, tgt, target_sample, reg, spacing, moved=moved)
     stiffness = params.frame_stiffness()
-    extra, report = None, None
-    if params.refine_color and stiffness <= reg.color_max_stiffness * (1 + 1e-9):
-        photo = frame_color_pairs(sample, src, tgt, matches, pair_weight, moved, reg)
-        if photo is not None:
-            extra, pair_weight, report = photo
-    data = data_term(matches, pair_weight, sample.rest, sample.nodes_of, sample.weights_of, graph.num_nodes,
-                     reg.point_to_plane_weight, reg.point_to_point_weight, extra)
-    data.shared_deformation = sample.deformation
-    data.color = report
+    data = frame_data_term(transforms, sample, src, tgt, graph, params,
+                           params.refine_color and stiffness <= reg.color_max_stiffness * (1 + 1e-9))
     terms = [data, AffineConsistencyTerm(graph.edges, stiffness, graph.spacing, graph.num_nodes),
              OrthogonalityTerm(stiffness, reg.stretch_rigidity, graph.num_nodes)]
     if landmarks is not None and reg.landmark_weight > 0:

@@ -138,23 +138,10 @@ def frame_terms(transforms: NodeTransforms, sample: DataSample, src: PreparedSou
     the data term also holds the photometric pairs of its matches (frame_color_pairs); its `color` attribute then
     reports them (pairs, gain, offset), else it is None."""
     reg = params.registration
-    target_sample = tgt.usable_index[thin(len(tgt.usable_index), params.tracking_data_points)]
-    spacing = max(src.spacing, tgt.spacing)
-    moved = sample.deformation(transforms)[1]
-    matches, pair_weight = match(transforms, sample.rest, sample.normals, sample.nodes_of, sample.weights_of,
-                                 sample.boundary, tgt, target_sample, reg, spacing, moved=moved, helper=helper)
     weight = params.frame_stiffness() if stiffness is None else stiffness
     share = params.pose_stiffness_share if reference is not None else 0.0
-    extra, report = None, None
-    if color and weight <= reg.color_max_stiffness * (1 + 1e-9):
-        photo = frame_color_pairs(sample, src, tgt, matches, pair_weight, moved, reg)
-        if photo is not None:
-            extra, pair_weight, report = photo
-    data = data_term(matches, pair_weight, sample.rest, sample.nodes_of, sample.weights_of, graph.num_nodes,
-                     reg.point_to_plane_weight, reg.point_to_point_weight, extra)
-    data.shared_deformation = sample.deformation
-    data.color = report
-    terms = [data]
+    photometric = color and weight <= reg.color_max_stiffness * (1 + 1e-9)
+    terms = [frame_data_term(transforms, sample, src, tgt, graph, params, photometric, helper)]
     if share < 1.0:
         terms.append(PatternArapTerm(graph.edges, (1.0 - share) * weight, graph.spacing, graph.num_nodes, sample.arap,
                                      edge_weights))
@@ -164,6 +151,30 @@ def frame_terms(transforms: NodeTransforms, sample: DataSample, src: PreparedSou
         terms.append(PatternPoseArapTerm(graph.edges, share * weight, graph.spacing, graph.num_nodes, reference,
                                          sample.arap))
     return terms
+
+
+def frame_data_term(transforms, sample: DataSample, src: PreparedSource, tgt: PreparedTarget, graph: DeformationGraph,
+                    params: SequenceParams, color: bool, helper=None) -> PointPairTerm:
+    """One frame's data term at `transforms`, node kind either: fresh matches of the sample onto
+    params.tracking_data_points of the target's points, with the photometric pairs when `color` (frame_color_pairs;
+    the term's `color` attribute then reports them, else it is None). With a `helper` (parallel.Helper), the backward
+    matches are found on its thread (same matches)."""
+    reg = params.registration
+    target_sample = tgt.usable_index[thin(len(tgt.usable_index), params.tracking_data_points)]
+    spacing = max(src.spacing, tgt.spacing)
+    moved = sample.deformation(transforms)[1]
+    matches, pair_weight = match(transforms, sample.rest, sample.normals, sample.nodes_of, sample.weights_of,
+                                 sample.boundary, tgt, target_sample, reg, spacing, moved=moved, helper=helper)
+    extra, report = None, None
+    if color:
+        photo = frame_color_pairs(sample, src, tgt, matches, pair_weight, moved, reg)
+        if photo is not None:
+            extra, pair_weight, report = photo
+    data = data_term(matches, pair_weight, sample.rest, sample.nodes_of, sample.weights_of, graph.num_nodes,
+                     reg.point_to_plane_weight, reg.point_to_point_weight, extra)
+    data.shared_deformation = sample.deformation
+    data.color = report
+    return data
 
 
 def frame_color_pairs(sample: DataSample, src: PreparedSource, tgt: PreparedTarget, matches, pair_weight: np.ndarray,
