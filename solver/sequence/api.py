@@ -2,13 +2,13 @@
 
 The stages, in turn: the inputs checked (inputs.py), the template chosen (template.py: given, frame 0, or an
 urshape), frame 0 registered (first_frame.py), frames 1 .. T-1 tracked (tracker.py), all frames refined jointly
-(refine.py), then again with the elastic model where the shape stretches (elastic.py), the template refitted to all
-frames (fuse.py, without a template given), and the result assembled (assemble.py); the photometric term runs in
-the fits when the template and all frames carry colors (color.py).
+(refine.py), then again with the elastic model where the shape stretches (elastic.py; a stretching shape is then
+tracked again), the template refitted to all frames (fuse.py, without a template given), and the result assembled
+(assemble.py); the photometric term runs in the fits when the template and all frames carry colors (color.py).
 The timings report each stage's wall time under its name
-(validate, urshape, first_frame, tracking, refine, stretch when the stretch refinement ran, fuse when fused, finalize)
-and process time as cpu_first_frame (everything up to frame 0's registration), cpu_tracking, cpu_refine, cpu_stretch,
-cpu_fuse when fused, and cpu_total.
+(validate, urshape, first_frame, tracking, refine, stretch and retrack when they ran, fuse when fused, finalize) and
+process time as cpu_first_frame (everything up to frame 0's registration), cpu_tracking, cpu_refine, cpu_stretch and
+cpu_retrack when they ran, cpu_fuse when fused, and cpu_total.
 """
 from __future__ import annotations
 
