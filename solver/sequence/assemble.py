@@ -4,6 +4,7 @@ from __future__ import annotations
 from ..matching import final_matches
 from ..source import PreparedSource
 from .color import color_report
+from .elastic import AffineSequenceTransforms, AffineTrajectoryTerm
 from .first_frame import FirstFrame
 from .parallel import frame_threads, map_frames
 from .prepared import PreparedSequence
@@ -20,12 +21,18 @@ def frame_results(prepared: PreparedSequence, first: FirstFrame, tracker: Tracke
     """One FrameResult per frame at the refined transforms (the tracked ones without a refinement), on
     parallel.map_frames: the template (the fused one when given, solver units) deformed and matched once more
     (solver.matching.final_matches), and its energies with each frame's last terms (of the refinement, or of the
-    tracking) plus its share of the trajectory terms. tracked_vertices are the template's as tracked (not fused)."""
+    tracking) plus its share of the trajectory terms (the affine ones after a kept stretch refinement).
+    tracked_vertices are the template's as tracked (not fused)."""
     params = tracker.params
     graph, frame = first.graph, prepared.frame
     src = first.source if fused is None else fused
     seq = refinement.transforms
-    trajectory = TrajectoryTerm(seq.num_frames, graph.num_nodes, params.acceleration_weight, params.velocity_weight)
+    if isinstance(seq, AffineSequenceTransforms):      # the stretch refinement's: the matrices' trajectories too
+        trajectory = AffineTrajectoryTerm(seq.num_frames, graph.num_nodes, params.acceleration_weight,
+                                          params.velocity_weight, graph.spacing)
+    else:
+        trajectory = TrajectoryTerm(seq.num_frames, graph.num_nodes, params.acceleration_weight,
+                                    params.velocity_weight)
     trajectory_share = trajectory.per_frame_energy(seq)
 
     def frame_result(i, transforms, target) -> FrameResult:

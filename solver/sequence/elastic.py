@@ -35,7 +35,7 @@ from .joint import JointPreconditioner, joint_lm_step
 from .parallel import map_frames
 from .refine import Refinement, levelled_off
 from .tracking import DEFORMATIONS_KEPT, frame_data_term
-from .trajectory import FramesTerm, SequenceTransforms, difference_matrix
+from .trajectory import FramesTerm, SequenceTransforms, difference_matrix, frame_shares
 
 FIRST_PASS_RATIO = 0.95
 """In refine_stretch 'auto', the elastic refinement goes on after its first pass only when that pass covers the frames
@@ -76,12 +76,15 @@ class AffineTrajectoryTerm:
         scale[MATRIX_COLUMNS] = spacing
         select = sparse.diags(np.tile(scale, num_nodes), format="csr")
         blocks = []
+        self._orders: list[int] = []
         if acceleration_weight > 0 and num_frames >= 3:
             blocks.append(np.sqrt(acceleration_weight / num_nodes) * sparse.kron(difference_matrix(num_frames, 2),
                                                                                  select))
+            self._orders.append(2)
         if velocity_weight > 0 and num_frames >= 2:
             blocks.append(np.sqrt(velocity_weight / num_nodes) * sparse.kron(difference_matrix(num_frames, 1),
                                                                              select))
+            self._orders.append(1)
         n = AFFINE_DOF * num_nodes * num_frames
         self.jacobian = sparse.vstack(blocks).tocsr() if blocks else sparse.csr_matrix((0, n))
         self.hessian = (self.jacobian.T @ self.jacobian).tocsr()
@@ -102,6 +105,10 @@ class AffineTrajectoryTerm:
         x = self.stacked(transforms)
         r = self.jacobian @ x
         return self.hessian, self.hessian @ x, float(r @ r)
+
+    def per_frame_energy(self, transforms: AffineSequenceTransforms) -> np.ndarray:
+        """(T,) each frame's share: every residual split evenly over the frames its stencil touches."""
+        return frame_shares(self.residuals(transforms), self._orders, self.num_frames, AFFINE_DOF * self.num_nodes)
 
 
 RETRACK_POSE_SHARE = 0.8

@@ -65,8 +65,9 @@ class FrameResult:
     weights       : (N,) in [0, 1]; 0 where the match was rejected (no data there, e.g. a cropped part)
     energies      : final energies of this frame: "data", "arap" ("elastic" instead when the stretch refinement
                     was kept), "trajectory" (its share of the acceleration and velocity terms on the node
-                    positions), "total"; after a robust refinement (SequenceParams.refine_robust_arap) "arap" is
-                    the reweighted ARAP of its last pass
+                    positions, and on the node matrices after a kept stretch refinement), "total"; after a
+                    robust refinement (SequenceParams.refine_robust_arap) "arap" is the reweighted ARAP of its
+                    last pass
     iterations    : Gauss-Newton steps of this frame's tracking fit
     tracked_vertices : (N, 3) before the global refinement, when SequenceParams.keep_tracking
     """

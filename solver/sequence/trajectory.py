@@ -113,17 +113,22 @@ class TrajectoryTerm:
 
     def per_frame_energy(self, transforms: SequenceTransforms) -> np.ndarray:
         """(T,) each frame's share: every residual split evenly over the frames its stencil touches."""
-        share = np.zeros(self.num_frames)
-        r = self.residuals(transforms)
-        m3 = 3 * self.num_nodes
-        offset = 0
-        for order in self._orders:
-            rows = self.num_frames - order
-            e = (r[offset:offset + rows * m3].reshape(rows, m3) ** 2).sum(axis=1)
-            for k in range(order + 1):
-                share[k:k + rows] += e / (order + 1)
-            offset += rows * m3
-        return share
+        return frame_shares(self.residuals(transforms), self._orders, self.num_frames, 3 * self.num_nodes)
+
+
+def frame_shares(residuals: np.ndarray, orders: list[int], num_frames: int, width: int) -> np.ndarray:
+    """(T,) each frame's share of the trajectory terms' r·r: residuals stacked per term of difference order
+    `orders[i]` (T - order rows of `width` values each), every row split evenly over the frames its stencil
+    touches."""
+    share = np.zeros(num_frames)
+    offset = 0
+    for order in orders:
+        rows = num_frames - order
+        e = (residuals[offset:offset + rows * width].reshape(rows, width) ** 2).sum(axis=1)
+        for k in range(order + 1):
+            share[k:k + rows] += e / (order + 1)
+        offset += rows * width
+    return share
 
 
 class TranslationPriorTerm:

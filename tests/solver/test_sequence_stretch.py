@@ -73,6 +73,8 @@ def test_a_stretching_sequence_keeps_the_elastic_motion_and_its_error_drops(bar,
     assert off.metrics()["stretch"] == {"kept": "arap", "passes": 0}
     assert "stretch" in auto.timings and "cpu_stretch" in auto.timings and "stretch" not in off.timings
     assert "elastic" in auto.frames[-1].energies and "arap" not in auto.frames[-1].energies
+    trajectory = sum(f.energies["trajectory"] for f in auto.frames)      # the affine trajectory terms' energy
+    assert trajectory > 0 and np.isfinite(trajectory)
     # measured: 0.132 -> 0.072 % mean, the last frame 0.159 -> 0.027 %
     assert _mean_error(auto, stretching) < 0.7 * _mean_error(off, stretching)
     assert error_percent(auto.frames[-1].vertices, stretching[-1]).mean() < 0.7 * error_percent(
@@ -134,6 +136,12 @@ def test_the_affine_trajectory_term_is_linear_with_its_jacobian():
     hess, grad, energy = term.normal_equations(seq)
     np.testing.assert_allclose(energy, r @ r)
     np.testing.assert_allclose(grad, term.jacobian.T @ r, atol=1e-12)
+    # each frame's share: every row split evenly over the frames its stencil touches; the shares sum to r·r
+    share = term.per_frame_energy(seq)
+    np.testing.assert_allclose(share.sum(), r @ r)
+    rows = acceleration.reshape(frames - 2, -1) ** 2 * 0.5 / nodes
+    expected_first = rows[0].sum() / 3 + (velocity.reshape(frames - 1, -1)[0] ** 2).sum() * 0.1 / nodes / 2
+    np.testing.assert_allclose(share[0], expected_first)
 
 
 def test_pull_back_inverts_an_affine_motion():
