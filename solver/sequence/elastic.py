@@ -35,7 +35,7 @@ from .joint import JointPreconditioner, joint_lm_step
 from .parallel import map_frames
 from .refine import Refinement, levelled_off
 from .tracking import DEFORMATIONS_KEPT, frame_data_term
-from .trajectory import FramesTerm, SequenceTransforms, difference_matrix, frame_shares
+from .trajectory import FramesTerm, SequenceTransforms, TrajectoryTerm
 
 FIRST_PASS_RATIO = 0.95
 """In refine_stretch 'auto', the elastic refinement goes on after its first pass only when that pass covers the frames
@@ -61,54 +61,24 @@ class AffineSequenceTransforms(SequenceTransforms):
         return cls([AffineNodeTransforms.from_rigid(f) for f in seq.frames])
 
 
-class AffineTrajectoryTerm:
+class AffineTrajectoryTerm(TrajectoryTerm):
     """Acceleration (α) and velocity (β) on x_j(t) = (t_j(t), h vec A_j(t)) of all frames: linear, constant J.
 
-    r_acc = √(α/M) D₂ ⊗ S x,  r_vel = √(β/M) D₁ ⊗ S x, S (12M, 12M) the diagonal scaling of a frame's unknowns
-    (1 on the translations, h on the matrix entries); x laid out like the unknowns (frame-major, node-major)."""
+    The trajectory.TrajectoryTerm with S (12M, 12M) the diagonal scaling of a frame's unknowns (1 on the translations,
+    h on the matrix entries), x laid out like the unknowns (frame-major, node-major)."""
 
     def __init__(self, num_frames: int, num_nodes: int, acceleration_weight: float, velocity_weight: float,
                  spacing: float):
-        self.num_frames = num_frames
-        self.num_nodes = num_nodes
         scale = np.zeros(AFFINE_DOF)
         scale[TRANSLATION_COLUMNS] = 1.0
         scale[MATRIX_COLUMNS] = spacing
-        select = sparse.diags(np.tile(scale, num_nodes), format="csr")
-        blocks = []
-        self._orders: list[int] = []
-        if acceleration_weight > 0 and num_frames >= 3:
-            blocks.append(np.sqrt(acceleration_weight / num_nodes) * sparse.kron(difference_matrix(num_frames, 2),
-                                                                                 select))
-            self._orders.append(2)
-        if velocity_weight > 0 and num_frames >= 2:
-            blocks.append(np.sqrt(velocity_weight / num_nodes) * sparse.kron(difference_matrix(num_frames, 1),
-                                                                             select))
-            self._orders.append(1)
-        n = AFFINE_DOF * num_nodes * num_frames
-        self.jacobian = sparse.vstack(blocks).tocsr() if blocks else sparse.csr_matrix((0, n))
-        self.hessian = (self.jacobian.T @ self.jacobian).tocsr()
+        super().__init__(num_frames, num_nodes, acceleration_weight, velocity_weight,
+                         sparse.diags(np.tile(scale, num_nodes), format="csr"))
 
-    @staticmethod
-    def stacked(transforms: AffineSequenceTransforms) -> np.ndarray:
+    def _stacked(self, transforms: AffineSequenceTransforms) -> np.ndarray:
         """(T * 12M,) every frame's (vec A_j, t_j), laid out like the unknowns."""
         return np.concatenate([np.concatenate([f.matrices.reshape(-1, 9), f.translations], axis=1).ravel()
                                for f in transforms.frames])
-
-    def residuals(self, transforms: AffineSequenceTransforms) -> np.ndarray:
-        return self.jacobian @ self.stacked(transforms)
-
-    def linearize(self, transforms: AffineSequenceTransforms):
-        return self.residuals(transforms), self.jacobian
-
-    def normal_equations(self, transforms: AffineSequenceTransforms):
-        x = self.stacked(transforms)
-        r = self.jacobian @ x
-        return self.hessian, self.hessian @ x, float(r @ r)
-
-    def per_frame_energy(self, transforms: AffineSequenceTransforms) -> np.ndarray:
-        """(T,) each frame's share: every residual split evenly over the frames its stencil touches."""
-        return frame_shares(self.residuals(transforms), self._orders, self.num_frames, AFFINE_DOF * self.num_nodes)
 
 
 RETRACK_POSE_SHARE = 0.8

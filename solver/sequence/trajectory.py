@@ -75,12 +75,18 @@ def difference_matrix(num_frames: int, order: int) -> sparse.csr_matrix:
 
 
 class TrajectoryTerm:
-    """Acceleration (weight α) and velocity (weight β) on the node trajectories of all frames."""
+    """Acceleration (weight α) and velocity (weight β) on the node trajectories of all frames.
 
-    def __init__(self, num_frames: int, num_nodes: int, acceleration_weight: float, velocity_weight: float):
+    selection S (W, D): the rows of one frame's D unknowns the terms act on, scaled (default: the translations of
+    rotation nodes, translation_selection); J_acc = √(α/M) (D₂ ⊗ S), J_vel = √(β/M) (D₁ ⊗ S), applied to the frames'
+    transforms laid out like the unknowns (_stacked)."""
+
+    def __init__(self, num_frames: int, num_nodes: int, acceleration_weight: float, velocity_weight: float,
+                 selection: sparse.csr_matrix | None = None):
         self.num_frames = num_frames
         self.num_nodes = num_nodes
-        sel = translation_selection(num_nodes)
+        sel = translation_selection(num_nodes) if selection is None else selection
+        self._width = sel.shape[0]
         blocks = []
         self._orders = []
         if acceleration_weight > 0 and num_frames >= 3:
@@ -89,7 +95,7 @@ class TrajectoryTerm:
         if velocity_weight > 0 and num_frames >= 2:
             blocks.append(np.sqrt(velocity_weight / num_nodes) * sparse.kron(difference_matrix(num_frames, 1), sel))
             self._orders.append(1)
-        n = DOF * num_nodes * num_frames
+        n = sel.shape[1] * num_frames
         self.jacobian = sparse.vstack(blocks).tocsr() if blocks else sparse.csr_matrix((0, n))
         self.hessian = (self.jacobian.T @ self.jacobian).tocsr()
         # the residual is J applied to the stacked translations laid out like the unknowns
@@ -113,7 +119,7 @@ class TrajectoryTerm:
 
     def per_frame_energy(self, transforms: SequenceTransforms) -> np.ndarray:
         """(T,) each frame's share: every residual split evenly over the frames its stencil touches."""
-        return frame_shares(self.residuals(transforms), self._orders, self.num_frames, 3 * self.num_nodes)
+        return frame_shares(self.residuals(transforms), self._orders, self.num_frames, self._width)
 
 
 def frame_shares(residuals: np.ndarray, orders: list[int], num_frames: int, width: int) -> np.ndarray:
