@@ -5,11 +5,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from .color_guides import color_consistent_guides
 from .correspondence import forward_matches
 from .geodesic_match import ANCHOR_CANDIDATES, GeodesicMatches, geodesic_matches, geodesic_sides, spread_sample
 from .graph import DeformationGraph
 from .params import RegistrationParams
-from .pipeline import Guides, Solve, deform_level, level_schedule, solve_levels
+from .pipeline import Guides, Solve, color_weight, deform_level, level_schedule, solve_levels
 from .progress import GUIDED_END, scaled
 from .result import Progress
 from .source import PreparedSource
@@ -68,14 +69,17 @@ def global_pass(src: PreparedSource, tgt: PreparedTarget, graphs: list[Deformati
                 params: RegistrationParams, first: Solve, progress) -> tuple[Solve, dict]:
     """Check `first` against geodesic matches; where they disagree, solve again guided by them.
 
+    When colors are used (pipeline.color_weight) and params.color_guides, the geodesic matches are first made
+    color-consistent (solver.color_guides).
+
     Returns the solve kept and a report: anchors, guides (sampled points that found a geodesic match),
-    disagreement (the share of the sampled points whose geodesic match lies over DISAGREEMENT_DISTANCE
-    from where `first` put them), near_disagreement (the share over the near bound, when it was counted),
-    disagreement_bound (the distance the guided solve was decided at), guided_solve, kept ("first" or "guided"),
-    and, when the guided solve ran, its steps, the two coverage scores (coverage_scores) and the noise scale they
-    were measured with, and the guided result's own disagreement with the same matches (at the same bound). The
-    guided solve is kept when it covers the target clearly better (GUIDED_MARGIN), or about as well while agreeing
-    with the geodesic matches (TIE_MARGIN).
+    color_guides_moved (with colors: the share of them the colors moved), disagreement (the share of the sampled
+    points whose geodesic match lies over DISAGREEMENT_DISTANCE from where `first` put them), near_disagreement
+    (the share over the near bound, when it was counted), disagreement_bound (the distance the guided solve was
+    decided at), guided_solve, kept ("first" or "guided"), and, when the guided solve ran, its steps, the two
+    coverage scores (coverage_scores) and the noise scale they were measured with, and the guided result's own
+    disagreement with the same matches (at the same bound). The guided solve is kept when it covers the target
+    clearly better (GUIDED_MARGIN), or about as well while agreeing with the geodesic matches (TIE_MARGIN).
     """
     graph = graphs[-1]
     if progress is not None:
@@ -84,6 +88,11 @@ def global_pass(src: PreparedSource, tgt: PreparedTarget, graphs: list[Deformati
     guides, samples = _geodesic_guides(src, tgt, deformed, params)
     report: dict = {"anchors": guides.anchors, "guides": len(guides.source_index), "disagreement": 0.0,
                     "guided_solve": False, "kept": "first"}
+    if params.color_guides and color_weight(params, src, tgt) > 0:
+        usable = tgt.usable_index
+        guides, moved = color_consistent_guides(src.points, src.colors, tgt.points[usable], tgt.colors[usable],
+                                                guides)
+        report["color_guides_moved"] = moved
     if len(guides.source_index) == 0:
         return first, report
     gaps = np.linalg.norm(deformed[guides.source_index] - guides.points, axis=1)

@@ -58,7 +58,7 @@ REGISTRATION_SECTIONS = (
     Section("color", "Colors (photometric term)",
             ("color_weight", "color_mode", "color_max_stiffness", "color_normalize", "color_kernel_scale",
              "color_match_scale")),
-    Section("global_matching", "Global matching", ("global_matching", "guided_polish_stages")),
+    Section("global_matching", "Global matching", ("global_matching", "guided_polish_stages", "color_guides")),
     Section("optimizer", "Optimizer", ("max_iterations", "tolerance", "motion_tolerance")),
 )
 """RegistrationParams' fields by group; tests check that every field is in exactly one, in declaration order."""
@@ -255,6 +255,13 @@ class RegistrationParams(BaseModel):
                     "from its result without the guides (0 to 20; 0 keeps the guided result as it is): the "
                     "geodesic guides fix which target part a limb belongs to but are each about 2 % of the "
                     "diagonal off, and pull the end result.")
+    color_guides: bool = Field(
+        True,
+        description="When colors are used (color_weight), move each of the global matching's geodesic matches, "
+                    "within 5 % of the diagonal, onto the target point whose colors around it look most like its "
+                    "source point's (a rotation-invariant descriptor of the luminance at four scales; a flat "
+                    "color moves nothing). The geodesic matches are 1-2 % of the diagonal off; on textured "
+                    "inputs the moved ones are mostly exact. No effect without colors.")
 
     # --- optimizer -------------------------------------------------------------
     max_iterations: int = Field(15, ge=1, le=1000, description="Gauss-Newton steps per stage, at most.")
