@@ -18,7 +18,8 @@ descriptors are compared by the squared differences over the dimensions, each in
 guides' source points.
 
 A guide moves only where the colors say something: its new point must be closer in descriptor than the geodesic
-match by MIN_GAIN. On a flat color every candidate looks alike and the geodesic match stays.
+match by MIN_GAIN. On a flat color every candidate looks alike and the geodesic match stays; when either input's
+luminance is flat altogether (FLAT_LUMINANCE), or its descriptors do not vary over the guides, no guide moves.
 """
 from __future__ import annotations
 
@@ -44,16 +45,27 @@ DESCRIPTOR_POINTS = 20000
 """Each side's descriptors are measured on at most this many of its points (solver.target.thin)."""
 WINDOW_SAMPLES = 600
 """A wide window sums over a thinned subset of the samples, about this many in each window."""
+FLAT_SPREAD = 1e-3
+"""A descriptor dimension whose spread over the guides' source points is below this (in standardized luminance)
+is left out of the comparison."""
+FLAT_LUMINANCE = 1e-3
+"""A luminance spread below this (colors run from 0 to 1) is a flat color."""
 CENTER_CHUNK = 1024
 """Descriptor centres per batch of window sums (bounds the memory of the neighbour pairs)."""
 
 
-def standardized_luminance(colors: np.ndarray) -> np.ndarray:
-    """(N,) luminance of sRGB colors (N, 3), minus its median, over its MAD scaled to a standard deviation."""
+def standardized_luminance(colors: np.ndarray) -> np.ndarray | None:
+    """(N,) luminance of sRGB colors (N, 3), minus its median, over its spread: the MAD scaled to a standard
+    deviation, or the standard deviation itself where over half the values are one (a white background); None
+    when the luminance is flat (spread under FLAT_LUMINANCE): it says nothing about where a point lies."""
     luminance = color_values(colors, "luminance")[:, 0]
-    median = float(np.median(luminance))
-    spread = MAD_SIGMA * float(np.median(np.abs(luminance - median)))
-    return (luminance - median) / max(spread, 1e-6)
+    median = float(np.median(luminance)) if len(luminance) else 0.0
+    spread = MAD_SIGMA * float(np.median(np.abs(luminance - median))) if len(luminance) else 0.0
+    if spread < FLAT_LUMINANCE:
+        spread = float(np.std(luminance)) if len(luminance) else 0.0
+    if spread < FLAT_LUMINANCE:
+        return None
+    return (luminance - median) / spread
 
 
 class ColorSupport:
@@ -61,15 +73,16 @@ class ColorSupport:
     a KD-tree over the points, and per scale the samples its windows sum over: all of them, or for a wide window
     a thinned subset of about WINDOW_SAMPLES per window (the window's mean does not need every sample)."""
 
-    def __init__(self, points: np.ndarray, colors: np.ndarray):
+    def __init__(self, points: np.ndarray, luminance: np.ndarray):
+        """points (S', 3) and their standardized luminance (S',), thinned here to DESCRIPTOR_POINTS."""
         keep = thin(len(points), DESCRIPTOR_POINTS)
         self.points = points[keep]
-        self.luminance = standardized_luminance(colors[keep])
+        self.luminance = luminance[keep]
         self.tree = tree = cKDTree(self.points)
         k = min(AREA_NEIGHBOR + 1, len(self.points))
         distance = tree.query(self.points, k=[k])[0][:, 0]
         self.areas = np.maximum(distance ** 2, 1e-12)
-        area = np.pi * float(self.areas.sum()) / AREA_NEIGHBOR  # the surface's area: k samples within r_k
+        area = np.pi * float(self.areas.sum()) / AREA_NEIGHBOR  # the area: about k others within r_k
         self.windows = []
         for sigma in DESCRIPTOR_SCALES:
             per_window = len(self.points) * np.pi * (WINDOW_SIGMAS * sigma) ** 2 / max(area, 1e-12)
@@ -110,9 +123,10 @@ def color_consistent_guides(src_points: np.ndarray, src_colors: np.ndarray, tgt_
 
     src_points (N, 3), src_colors (N, 3): the source (guides.source_index indexes it); tgt_points (T, 3),
     tgt_colors (T, 3): the target's usable points; all in solver units, colors sRGB in [0, 1]."""
-    if len(guides.source_index) == 0:
+    src_luminance, tgt_luminance = standardized_luminance(src_colors), standardized_luminance(tgt_colors)
+    if len(guides.source_index) == 0 or src_luminance is None or tgt_luminance is None:
         return guides, 0.0
-    source, target = ColorSupport(src_points, src_colors), ColorSupport(tgt_points, tgt_colors)
+    source, target = ColorSupport(src_points, src_luminance), ColorSupport(tgt_points, tgt_luminance)
     pairs = cKDTree(guides.points).sparse_distance_matrix(target.tree, SEARCH_RADIUS, output_type="ndarray")
     guide, candidate = pairs["i"].astype(np.int64), pairs["j"].astype(np.int64)
     nearby, candidate = np.unique(candidate, return_inverse=True)        # the target points within reach
@@ -120,7 +134,10 @@ def color_consistent_guides(src_points: np.ndarray, src_colors: np.ndarray, tgt_
     at_match, around = wanted[:len(guides.points)], wanted[len(guides.points):]
     own = source.descriptors(src_points[guides.source_index])                                   # (G, D)
     spread = own.std(axis=0)
-    spread = np.where(spread > 0, spread, 1.0)
+    used = spread > FLAT_SPREAD                      # a dimension that does not vary over the guides says nothing
+    if not used.any():
+        return guides, 0.0
+    own, around, at_match, spread = own[:, used], around[:, used], at_match[:, used], spread[used]
     cost = np.sum(((around[candidate] - own[guide]) / spread) ** 2, axis=1)
     order = np.lexsort((cost, guide))
     first = order[np.r_[True, guide[order][1:] != guide[order][:-1]]] if len(order) else order

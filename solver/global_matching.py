@@ -69,17 +69,20 @@ def global_pass(src: PreparedSource, tgt: PreparedTarget, graphs: list[Deformati
                 params: RegistrationParams, first: Solve, progress) -> tuple[Solve, dict]:
     """Check `first` against geodesic matches; where they disagree, solve again guided by them.
 
-    When colors are used (pipeline.color_weight) and params.color_guides, the geodesic matches are first made
-    color-consistent (solver.color_guides).
+    When colors are used (pipeline.color_weight) and params.color_guides, the matches a guided solve runs with are
+    made color-consistent first (solver.color_guides); the check itself runs on the geodesic matches, so it decides
+    as it does without colors, and a registration the check passes costs nothing more.
 
     Returns the solve kept and a report: anchors, guides (sampled points that found a geodesic match),
-    color_guides_moved (with colors: the share of them the colors moved), disagreement (the share of the sampled
-    points whose geodesic match lies over DISAGREEMENT_DISTANCE from where `first` put them), near_disagreement
-    (the share over the near bound, when it was counted), disagreement_bound (the distance the guided solve was
-    decided at), guided_solve, kept ("first" or "guided"), and, when the guided solve ran, its steps, the two
-    coverage scores (coverage_scores) and the noise scale they were measured with, and the guided result's own
-    disagreement with the same matches (at the same bound). The guided solve is kept when it covers the target
-    clearly better (GUIDED_MARGIN), or about as well while agreeing with the geodesic matches (TIE_MARGIN).
+    disagreement (the share of the sampled points whose geodesic match lies over DISAGREEMENT_DISTANCE from where
+    `first` put them), near_disagreement (the share over the near bound, when it was counted), disagreement_bound
+    (the distance the guided solve was decided at), guided_solve, kept ("first" or "guided"), and, when the guided
+    solve ran, its steps, the two coverage scores (coverage_scores) and the noise scale they were measured with,
+    the guided result's own disagreement with the matches it was guided by (at the same bound), and with colors
+    color_guides_moved (the share of the guides the colors moved) and color_disagreement (the share of the sampled
+    points whose moved match lies over the bound from `first`; what the guided result's disagreement is compared
+    with). The guided solve is kept when it covers the target clearly better (GUIDED_MARGIN), or about as well
+    while agreeing with its matches (TIE_MARGIN).
     """
     graph = graphs[-1]
     if progress is not None:
@@ -88,11 +91,6 @@ def global_pass(src: PreparedSource, tgt: PreparedTarget, graphs: list[Deformati
     guides, samples = _geodesic_guides(src, tgt, deformed, params)
     report: dict = {"anchors": guides.anchors, "guides": len(guides.source_index), "disagreement": 0.0,
                     "guided_solve": False, "kept": "first"}
-    if params.color_guides and color_weight(params, src, tgt) > 0:
-        usable = tgt.usable_index
-        guides, moved = color_consistent_guides(src.points, src.colors, tgt.points[usable], tgt.colors[usable],
-                                                guides)
-        report["color_guides_moved"] = moved
     if len(guides.source_index) == 0:
         return first, report
     gaps = np.linalg.norm(deformed[guides.source_index] - guides.points, axis=1)
@@ -104,6 +102,12 @@ def global_pass(src: PreparedSource, tgt: PreparedTarget, graphs: list[Deformati
     if off == 0:
         return first, report
     report["disagreement_bound"] = bound
+    if params.color_guides and color_weight(params, src, tgt) > 0:
+        usable = tgt.usable_index
+        guides, moved = color_consistent_guides(src.points, src.colors, tgt.points[usable], tgt.colors[usable],
+                                                guides)
+        off = int(np.sum(np.linalg.norm(deformed[guides.source_index] - guides.points, axis=1) > bound))
+        report.update(color_guides_moved=moved, color_disagreement=off / samples)
     polish = params.guided_polish_stages > 0
     second = solve_levels(src, tgt, graphs, landmarks, Guides(guides.source_index, guides.points, GUIDE_WEIGHT),
                           params, scaled(progress, 0.0, GUIDED_END if polish else 1.0, phase="guided"))

@@ -257,11 +257,11 @@ class RegistrationParams(BaseModel):
                     "diagonal off, and pull the end result.")
     color_guides: bool = Field(
         True,
-        description="When colors are used (color_weight), move each of the global matching's geodesic matches, "
-                    "within 5 % of the diagonal, onto the target point whose colors around it look most like its "
-                    "source point's (a rotation-invariant descriptor of the luminance at four scales; a flat "
-                    "color moves nothing). The geodesic matches are 1-2 % of the diagonal off; on textured "
-                    "inputs the moved ones are mostly exact. No effect without colors.")
+        description="When colors are used (color_weight) and the global matching runs a guided solve, first move "
+                    "each of its geodesic matches, within 5 % of the diagonal, onto the target point whose colors "
+                    "around it look most like its source point's (a rotation-invariant descriptor of the luminance "
+                    "at four scales; a flat color moves nothing). The geodesic matches are 1-2 % of the diagonal "
+                    "off; on textured inputs the moved ones are mostly exact. No effect without colors.")
 
     # --- optimizer -------------------------------------------------------------
     max_iterations: int = Field(15, ge=1, le=1000, description="Gauss-Newton steps per stage, at most.")

@@ -3,7 +3,7 @@ it match, and left where they are on a flat color."""
 import numpy as np
 import trimesh
 
-from solver.color_guides import ColorSupport, color_consistent_guides
+from solver.color_guides import ColorSupport, color_consistent_guides, standardized_luminance
 from solver.geodesic_match import GeodesicMatches
 
 from .shapes import sinusoid_field
@@ -86,15 +86,16 @@ def test_on_a_flat_color_no_guide_moves():
     np.testing.assert_array_equal(fixed.points, guides.points)
 
 
-def test_descriptors_of_a_constant_color_are_its_standardized_value_with_no_gradient():
+def test_descriptors_of_a_constant_color_are_its_value_with_no_gradient_and_a_flat_input_has_no_luminance():
     points, colors = _textured_sphere(4)
-    support = ColorSupport(points, colors)
+    support = ColorSupport(points, standardized_luminance(colors))
     out = support.descriptors(points[:10])
     assert out.shape == (10, 8)
     support.luminance[:] = 1.5
     flat = support.descriptors(points[:10])
     np.testing.assert_allclose(flat[:, 0::2], 1.5)
     np.testing.assert_allclose(flat[:, 1::2], 0.0, atol=1e-12)
+    assert standardized_luminance(np.full((50, 3), 0.7)) is None
 
 
 def test_the_defaults_find_a_textured_spheres_spin_by_the_color_guides():
@@ -116,3 +117,27 @@ def test_the_defaults_find_a_textured_spheres_spin_by_the_color_guides():
     assert "color_guides_moved" not in off.metrics()["global_matching"]
     one_side = register(Surface(v, f, tex), Surface(spun, f))
     assert "color_guides_moved" not in one_side.metrics()["global_matching"]
+
+
+def test_a_flat_source_against_a_textured_target_moves_nothing():
+    points, colors = _textured_sphere()
+    guides, _ = _guides_off_by(points, 0.02)
+    flat = np.full((len(points), 3), 0.4)
+    for src_colors, tgt_colors in [(flat, colors), (colors, flat)]:
+        fixed, moved = color_consistent_guides(points, src_colors, points, tgt_colors, guides)
+        assert moved == 0.0
+        np.testing.assert_array_equal(fixed.points, guides.points)
+
+
+def test_a_mostly_white_texture_is_still_compared():
+    """Over half the vertices one exact color (a white background): the MAD is 0, the spread falls back to the
+    standard deviation, and the textured rest still moves its guides onto their true points."""
+    points, colors = _textured_sphere()
+    white = points[:, 2] > -0.05
+    assert white.mean() > 0.5
+    colors = np.where(white[:, None], 1.0, colors)
+    guides, truth = _guides_off_by(points, 0.02, count=200)
+    textured = ~white[guides.source_index] & (points[guides.source_index, 2] < -0.12)
+    fixed, moved = color_consistent_guides(points, colors, points, colors, guides)
+    assert moved > 0.1
+    assert np.median(_errors(fixed, truth)[textured]) < 1e-9
