@@ -13,7 +13,7 @@ Variants:
     noise   Gaussian noise of COLOR_NOISE on every target color channel
     points  a point-cloud target (as many points as the source has vertices, sampled on the ground truth)
 
-    python -m bench.color [--cases NAME ...] [--variants tex gain ...] [--weights 1.0 ...] [--markdown FILE]
+    python -m bench.color [--cases NAME ...] [--variants tex gain ...] [--weights 1.0 ...] [--seeds 7 11 ...]
 
 runs each case with the colors at each weight and once without (color_weight 0) in this process, one run at a
 time, and prints mean %, % of vertices under 1 % and CPU seconds (process_time of the register call).
@@ -117,25 +117,29 @@ def main(argv=None) -> None:
                    help="color_weight values to run (default: the automatic weight); 0 (no color) always runs")
     p.add_argument("--params", default=None, help="JSON object of further RegistrationParams fields for every run")
     p.add_argument("--no-baseline", action="store_true", help="skip the color_weight 0 run")
+    p.add_argument("--seeds", nargs="*", type=int, default=[SEED],
+                   help="texture seeds (procedural_texture); each case runs once per seed")
     p.add_argument("--json", type=Path, default=None, help="append one JSON line per run here")
     args = p.parse_args(argv)
     extra = json.loads(args.params) if args.params else {}
-    print("| case | variant | color_weight | mean % | <1% share | cpu s | iters | color pairs |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| case | variant | seed | color_weight | mean % | <1% share | cpu s | iters | color pairs |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for name in args.cases:
         base = base_case(name, args.data)
         for variant in args.variants:
-            case = textured(base, variant)
-            weights = ([] if args.no_baseline else [0.0]) + list(args.weights)
-            for weight in weights:
-                params = {**extra, "color_weight": weight}
-                out = run(case, params)
-                shown = "auto" if weight is None else f"{weight:g}"
-                print(f"| {name} | {variant} | {shown} | {out['mean']:.3f} | {out['under_1']:.1f} | {out['cpu']:.1f} "
-                      f"| {out['iterations']} | {out['color'].get('pairs', '-')} |", flush=True)
-                if args.json is not None:
-                    with open(args.json, "a") as fh:
-                        fh.write(json.dumps({"case": name, "variant": variant, "params": params, **out}) + "\n")
+            for seed in args.seeds:
+                case = textured(base, variant, seed)
+                weights = ([] if args.no_baseline else [0.0]) + list(args.weights)
+                for weight in weights:
+                    params = {**extra, "color_weight": weight}
+                    out = run(case, params)
+                    shown = "auto" if weight is None else f"{weight:g}"
+                    print(f"| {name} | {variant} | {seed} | {shown} | {out['mean']:.3f} | {out['under_1']:.1f} "
+                          f"| {out['cpu']:.1f} | {out['iterations']} | {out['color'].get('pairs', '-')} |", flush=True)
+                    if args.json is not None:
+                        with open(args.json, "a") as fh:
+                            fh.write(json.dumps({"case": name, "variant": variant, "seed": seed, "params": params,
+                                                 **out}) + "\n")
 
 
 if __name__ == "__main__":
