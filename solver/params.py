@@ -301,6 +301,11 @@ class RegistrationParams(BaseModel):
         """Elastic rigidity κ per stage, geometric from elastic_rigidity_start to elastic_rigidity."""
         return geometric(self.elastic_rigidity_start, self.elastic_rigidity, self.stiffness_stages)
 
+    def colors_at(self, stiffness: float) -> bool:
+        """Whether the photometric term joins a fit at this regularizer stiffness (color_max_stiffness, with a
+        relative slack for a schedule's rounding)."""
+        return stiffness <= self.color_max_stiffness * (1 + 1e-9)
+
 
 def geometric(start: float, end: float, n: int) -> list[float]:
     """n values from start to end in a geometric progression (just end when n is 1)."""

@@ -191,7 +191,7 @@ def deform_level(src: PreparedSource, tgt: PreparedTarget, graph: DeformationGra
                     params.robust_kernel, pair_distances(transforms, rest, nodes_of, weights_of, matches),
                     scales[stage])
             photo = None
-            if field_t is not None and stiffness <= params.color_max_stiffness * (1 + 1e-9):
+            if field_t is not None and params.colors_at(stiffness):
                 photo, gain, offset = _color_pairs(field_t, tgt, matches, pair_weight, src_values, transforms, rest,
                                                    nodes_of, weights_of, params, gain, offset)
                 if params.color_match_scale is not None:

@@ -4,7 +4,6 @@ from __future__ import annotations
 from ..matching import final_matches
 from ..source import PreparedSource
 from .color import color_report
-from .elastic import AffineSequenceTransforms, AffineTrajectoryTerm
 from .first_frame import FirstFrame
 from .parallel import frame_threads, map_frames
 from .prepared import PreparedSequence
@@ -13,7 +12,6 @@ from .result import FrameResult, SequenceResult
 from .template import Template
 from .tracker import Tracker
 from .tracking import term_energies
-from .trajectory import TrajectoryTerm
 
 
 def frame_results(prepared: PreparedSequence, first: FirstFrame, tracker: Tracker,
@@ -27,12 +25,7 @@ def frame_results(prepared: PreparedSequence, first: FirstFrame, tracker: Tracke
     graph, frame = first.graph, prepared.frame
     src = first.source if fused is None else fused
     seq = refinement.transforms
-    if isinstance(seq, AffineSequenceTransforms):      # the stretch refinement's: the matrices' trajectories too
-        trajectory = AffineTrajectoryTerm(seq.num_frames, graph.num_nodes, params.acceleration_weight,
-                                          params.velocity_weight, graph.spacing)
-    else:
-        trajectory = TrajectoryTerm(seq.num_frames, graph.num_nodes, params.acceleration_weight,
-                                    params.velocity_weight)
+    trajectory = seq.trajectory_term(params.acceleration_weight, params.velocity_weight, graph.spacing)
     trajectory_share = trajectory.per_frame_energy(seq)
 
     def frame_result(i, transforms, target) -> FrameResult:

@@ -60,6 +60,11 @@ class AffineSequenceTransforms(SequenceTransforms):
     def from_rigid(cls, seq: SequenceTransforms) -> AffineSequenceTransforms:
         return cls([AffineNodeTransforms.from_rigid(f) for f in seq.frames])
 
+    def trajectory_term(self, acceleration_weight: float, velocity_weight: float,
+                        spacing: float) -> AffineTrajectoryTerm:
+        """The acceleration and velocity terms on the translations and on the matrices times `spacing`."""
+        return AffineTrajectoryTerm(self.num_frames, self.num_nodes, acceleration_weight, velocity_weight, spacing)
+
 
 class AffineTrajectoryTerm(TrajectoryTerm):
     """Acceleration (α) and velocity (β) on x_j(t) = (t_j(t), h vec A_j(t)) of all frames: linear, constant J.
@@ -105,7 +110,7 @@ def elastic_frame_terms(transforms: AffineNodeTransforms, sample, src, tgt, grap
     reg = params.registration
     stiffness = params.frame_stiffness()
     data = frame_data_term(transforms, sample, src, tgt, graph, params,
-                           params.refine_color and stiffness <= reg.color_max_stiffness * (1 + 1e-9))
+                           params.refine_color and reg.colors_at(stiffness))
     terms = [data, AffineConsistencyTerm(graph.edges, stiffness, graph.spacing, graph.num_nodes),
              OrthogonalityTerm(stiffness, reg.stretch_rigidity, graph.num_nodes)]
     if landmarks is not None and reg.landmark_weight > 0:
@@ -118,8 +123,7 @@ def refine_elastic(seq: SequenceTransforms, samples, src, targets, graph, params
     """Up to `passes` joint elastic passes from `seq` (rigid or affine nodes); each re-matches every frame. report:
     callable(pass index, energy) after each; stop: callable(Refinement so far) -> bool after each, True ends it."""
     affine = seq if isinstance(seq, AffineSequenceTransforms) else AffineSequenceTransforms.from_rigid(seq)
-    trajectory = AffineTrajectoryTerm(seq.num_frames, seq.num_nodes, params.acceleration_weight,
-                                      params.velocity_weight, graph.spacing)
+    trajectory = affine.trajectory_term(params.acceleration_weight, params.velocity_weight, graph.spacing)
     state = LMState()
     preconditioner = JointPreconditioner(AFFINE_DOF * seq.num_nodes, tolerance=STRETCH_CG_TOLERANCE, share_first=True)
     history: list[float] = []

@@ -30,7 +30,7 @@ from ..robust import arap_edge_weights
 from .joint import JointPreconditioner, joint_lm_step
 from .parallel import map_frames
 from .tracking import DEFORMATIONS_KEPT, frame_terms
-from .trajectory import FramesTerm, SequenceTransforms, TrajectoryTerm
+from .trajectory import FramesTerm, SequenceTransforms
 
 
 @dataclass(frozen=True)
@@ -49,7 +49,7 @@ def refine(seq: SequenceTransforms, samples, src, targets, graph, params, landma
            shared=None) -> Refinement:
     """`params.refine_iterations` joint passes from `seq` (report: callable(pass index, energy) after each; shared:
     a factor to precondition every frame block with first, see joint.JointPreconditioner)."""
-    trajectory = TrajectoryTerm(seq.num_frames, seq.num_nodes, params.acceleration_weight, params.velocity_weight)
+    trajectory = seq.trajectory_term(params.acceleration_weight, params.velocity_weight, graph.spacing)
     state = LMState()
     preconditioner = JointPreconditioner(DOF * seq.num_nodes, shared)
     history: list[float] = []

@@ -140,8 +140,7 @@ def frame_terms(transforms: NodeTransforms, sample: DataSample, src: PreparedSou
     reg = params.registration
     weight = params.frame_stiffness() if stiffness is None else stiffness
     share = params.pose_stiffness_share if reference is not None else 0.0
-    photometric = color and weight <= reg.color_max_stiffness * (1 + 1e-9)
-    terms = [frame_data_term(transforms, sample, src, tgt, graph, params, photometric, helper)]
+    terms = [frame_data_term(transforms, sample, src, tgt, graph, params, color and reg.colors_at(weight), helper)]
     if share < 1.0:
         terms.append(PatternArapTerm(graph.edges, (1.0 - share) * weight, graph.spacing, graph.num_nodes, sample.arap,
                                      edge_weights))

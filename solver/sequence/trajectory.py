@@ -53,6 +53,11 @@ class SequenceTransforms:
         """(T, M, 3) node positions g_j + t_j(t)."""
         return np.stack([f.nodes + f.translations for f in self.frames])
 
+    def trajectory_term(self, acceleration_weight: float, velocity_weight: float, spacing: float) -> TrajectoryTerm:
+        """The acceleration and velocity terms on these transforms' unknowns (the translations; `spacing`, the
+        graph's, scales what an affine subclass's matrices count)."""
+        return TrajectoryTerm(self.num_frames, self.num_nodes, acceleration_weight, velocity_weight)
+
     def updated(self, step: np.ndarray) -> SequenceTransforms:
         """Apply a frame-major step (T * 6M,)."""
         size = DOF * self.num_nodes
@@ -119,22 +124,16 @@ class TrajectoryTerm:
 
     def per_frame_energy(self, transforms: SequenceTransforms) -> np.ndarray:
         """(T,) each frame's share: every residual split evenly over the frames its stencil touches."""
-        return frame_shares(self.residuals(transforms), self._orders, self.num_frames, self._width)
-
-
-def frame_shares(residuals: np.ndarray, orders: list[int], num_frames: int, width: int) -> np.ndarray:
-    """(T,) each frame's share of the trajectory terms' r·r: residuals stacked per term of difference order
-    `orders[i]` (T - order rows of `width` values each), every row split evenly over the frames its stencil
-    touches."""
-    share = np.zeros(num_frames)
-    offset = 0
-    for order in orders:
-        rows = num_frames - order
-        e = (residuals[offset:offset + rows * width].reshape(rows, width) ** 2).sum(axis=1)
-        for k in range(order + 1):
-            share[k:k + rows] += e / (order + 1)
-        offset += rows * width
-    return share
+        share = np.zeros(self.num_frames)
+        r = self.residuals(transforms)
+        offset = 0
+        for order in self._orders:                  # T - order rows of `_width` residuals per term
+            rows = self.num_frames - order
+            e = (r[offset:offset + rows * self._width].reshape(rows, self._width) ** 2).sum(axis=1)
+            for k in range(order + 1):
+                share[k:k + rows] += e / (order + 1)
+            offset += rows * self._width
+        return share
 
 
 class TranslationPriorTerm:
