@@ -14,6 +14,7 @@ Variants:
     points  a point-cloud target (as many points as the source has vertices, sampled on the ground truth)
 
     python -m bench.color [--cases NAME ...] [--variants tex gain ...] [--weights 1.0 ...] [--seeds 7 11 ...]
+                          [--scales 0.04 0.08 0.16] [--model-check]
 
 runs each case with the colors at each weight and once without (color_weight 0) in this process, one run at a
 time, and prints mean %, % of vertices under 1 % and CPU seconds (process_time of the register call).
@@ -44,11 +45,13 @@ DEFAULT_CASES = ("real/gallop/0001-0004", "real/gallop/0006-0009", "real/cow/005
 DEFAULT_DATA = Path(__file__).resolve().parent.parent.parent / "shared" / "data"
 
 
-def procedural_texture(points: np.ndarray, diagonal: float, seed: int = SEED) -> np.ndarray:
-    """(N, 3) sRGB colors in [0, 1] of points (N, 3): band-limited random-phase sinusoids in 3D position."""
+def procedural_texture(points: np.ndarray, diagonal: float, seed: int = SEED,
+                       scales: tuple[float, ...] = TEXTURE_SCALES) -> np.ndarray:
+    """(N, 3) sRGB colors in [0, 1] of points (N, 3): band-limited random-phase sinusoids in 3D position, at the
+    wavelengths `scales` (fractions of the diagonal)."""
     rng = np.random.default_rng(seed)
     out = np.zeros((len(points), 3))
-    for scale in TEXTURE_SCALES:
+    for scale in scales:
         for _ in range(WAVES_PER_SCALE):
             k = rng.normal(size=3)
             k *= 2 * np.pi / (scale * diagonal * np.linalg.norm(k))
@@ -57,9 +60,10 @@ def procedural_texture(points: np.ndarray, diagonal: float, seed: int = SEED) ->
     return np.clip((out - lo) / (hi - lo), 0.0, 1.0)
 
 
-def textured(case: Case, variant: str, seed: int = SEED) -> Case:
-    """`case` with source colors painted on its rest shape and the target's carried through the ground truth."""
-    colors = procedural_texture(case.source_vertices, case.diagonal, seed)
+def textured(case: Case, variant: str, seed: int = SEED, scales: tuple[float, ...] = TEXTURE_SCALES) -> Case:
+    """`case` with source colors painted on its rest shape (procedural_texture at `scales`) and the target's carried
+    through the ground truth."""
+    colors = procedural_texture(case.source_vertices, case.diagonal, seed, scales)
     rng = np.random.default_rng(seed + 1)
     tgt_vertices, tgt_faces = case.target_vertices, case.target_faces
     notes = list(case.notes)
@@ -108,6 +112,35 @@ def run(case: Case, params: dict) -> dict:
             "color": res.metrics()["color"]}
 
 
+def model_check(case: Case) -> dict:
+    """How well the photometric term's color model fits at the ground truth: for each source vertex at its true
+    position p (solver units), the luminance residual c_s - (c_t + d_t · (p - v_t)) against its nearest target point
+    t (the term's model: solver.photometric), and c_s - c_t without the gradient. Returns their RMS, the luminance's
+    standard deviation over the source and the median distance from p to v_t (a fraction of the diagonal). Where
+    the texture is finer than the points resolve it, the gradient fitted from the neighbours explains nothing and
+    the model's residual at the truth stays near the no-gradient one."""
+    import solver
+    from solver.geometry import as_surface
+    from solver.photometric import color_values, target_color_field
+    from solver.source import solver_frame
+    from solver.target import prepare_target
+
+    src = solver.validate_surface(case.source_vertices, case.source_faces, case.source_colors, name="source")
+    tgt = solver.validate_surface(case.target_vertices, case.target_faces, case.target_colors, name="target")
+    params = solver.RegistrationParams()
+    frame = solver_frame(as_surface(src), params.normal_neighbors)
+    target = prepare_target(frame.surface(as_surface(tgt)), params.normal_neighbors, params.max_target_points)
+    truth = frame.to(case.gt_vertices)
+    field = target_color_field(target, "luminance")
+    source = color_values(case.source_colors, "luminance")[:, 0]
+    offset, nearest = target.tree.query(truth, k=1)
+    nearest = np.asarray(nearest)
+    plain = source - field.values[nearest, 0]
+    model = plain - np.einsum("pi,pi->p", field.gradients[nearest, 0], truth - target.points[nearest])
+    return {"model_rms": float(np.sqrt(np.mean(model ** 2))), "plain_rms": float(np.sqrt(np.mean(plain ** 2))),
+            "luminance_std": float(np.std(source)), "offset_median": float(np.median(offset))}
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(prog="python -m bench.color", description=__doc__.split("\n")[0])
     p.add_argument("--data", type=Path, default=DEFAULT_DATA)
@@ -120,15 +153,31 @@ def main(argv=None) -> None:
     p.add_argument("--seeds", nargs="*", type=int, default=[SEED],
                    help="texture seeds (procedural_texture); each case runs once per seed")
     p.add_argument("--json", type=Path, default=None, help="append one JSON line per run here")
+    p.add_argument("--scales", nargs="*", type=float, default=list(TEXTURE_SCALES),
+                   help="the texture's wavelengths, fractions of the diagonal (default %(default)s)")
+    p.add_argument("--model-check", action="store_true",
+                   help="only the color model's residual at the ground truth, per case, variant and seed (model_check)")
     args = p.parse_args(argv)
     extra = json.loads(args.params) if args.params else {}
+    if args.model_check:
+        print("| case | variant | seed | source vertices | luminance std | residual rms: model / no gradient "
+              "| median distance to the nearest target point |")
+        print("|---|---|---|---|---|---|---|")
+        for name in args.cases:
+            base = base_case(name, args.data)
+            for variant in args.variants:
+                for seed in args.seeds:
+                    r = model_check(textured(base, variant, seed, tuple(args.scales)))
+                    print(f"| {name} | {variant} | {seed} | {len(base.source_vertices)} | {r['luminance_std']:.3f} "
+                          f"| {r['model_rms']:.4f} / {r['plain_rms']:.4f} | {r['offset_median']:.4f} |", flush=True)
+        return
     print("| case | variant | seed | color_weight | mean % | <1% share | cpu s | iters | color pairs |")
     print("|---|---|---|---|---|---|---|---|---|")
     for name in args.cases:
         base = base_case(name, args.data)
         for variant in args.variants:
             for seed in args.seeds:
-                case = textured(base, variant, seed)
+                case = textured(base, variant, seed, tuple(args.scales))
                 weights = ([] if args.no_baseline else [0.0]) + list(args.weights)
                 for weight in weights:
                     params = {**extra, "color_weight": weight}
@@ -138,8 +187,8 @@ def main(argv=None) -> None:
                           f"| {out['cpu']:.1f} | {out['iterations']} | {out['color'].get('pairs', '-')} |", flush=True)
                     if args.json is not None:
                         with open(args.json, "a") as fh:
-                            fh.write(json.dumps({"case": name, "variant": variant, "seed": seed, "params": params,
-                                                 **out}) + "\n")
+                            fh.write(json.dumps({"case": name, "variant": variant, "seed": seed,
+                                                 "scales": args.scales, "params": params, **out}) + "\n")
 
 
 if __name__ == "__main__":

@@ -312,26 +312,36 @@ def run_urshape(root, name, frames, params):
 ORACLE_REPEATS = 4
 
 
-def run_oracle(root, name, params, noise: float = NOISE) -> dict:
+def run_oracle(root, name, params, noise: float = NOISE, draws: int = 1) -> dict:
     """Where a noisy frame's energy has its minimum, started from the truth: the clean frames pinned to their ground
     truth by landmarks at every template vertex, then the noisy last frame ORACLE_REPEATS times without landmarks
     (tracking only, no causal priors, no extrapolation: each fit starts where the one before ended). The tracked
-    error of the repeats settles at the noisy frame's minimum near the truth."""
+    error of the repeats settles at the noisy frame's minimum near the truth.
+
+    With draws > 1 the last frame is drawn again with other samples and noise (seeds 1000 d), each fit alike; the
+    error of the draws' mean position (averaged_error) against the mean of their errors (draw_errors) splits the
+    minimum's offset into a part that averages out (variance) and one that does not (bias)."""
     truth, faces = load_sequence(root, name, None)
     clean = make_frames(truth, faces, "clean")
-    noisy = make_frames(truth, faces, "noise", noise=noise)
     template = trimesh.Trimesh(truth[0], faces, process=False)
     count, last = len(truth), len(truth) - 1
     points = np.full((count + ORACLE_REPEATS, len(truth[0]), 3), np.nan)
     points[:count] = np.stack(truth)
     oracle = params.model_copy(update={"keep_tracking": True, "refine_iterations": 0, "causal_prior": False,
                                        "extrapolate": False})
-    res = solver.register_sequence(template, clean + [noisy[last]] * ORACLE_REPEATS, oracle,
-                                   landmarks=(np.arange(len(truth[0])), points))
     diag = float(np.linalg.norm(np.ptp(truth[last], axis=0)))
-    errs = [errors(f.tracked_vertices, truth[min(t, last)], diag) for t, f in enumerate(res.frames)]
-    return {"sequence": name, "pinned_last": errs[last], "repeats": errs[count:],
-            "stiffness": oracle.frame_stiffness()}
+    finals, draw_errors, repeats, pinned = [], [], [], None
+    for d in range(max(int(draws), 1)):
+        noisy = make_frames(truth, faces, "noise", seed=1000 * d, noise=noise)[last]
+        res = solver.register_sequence(template, clean + [noisy] * ORACLE_REPEATS, oracle,
+                                       landmarks=(np.arange(len(truth[0])), points))
+        errs = [errors(f.tracked_vertices, truth[min(t, last)], diag) for t, f in enumerate(res.frames)]
+        if d == 0:
+            pinned, repeats = errs[last], errs[count:]
+        finals.append(res.frames[-1].tracked_vertices)
+        draw_errors.append(errs[-1])
+    return {"sequence": name, "pinned_last": pinned, "repeats": repeats, "stiffness": oracle.frame_stiffness(),
+            "draw_errors": draw_errors, "averaged_error": errors(np.mean(finals, axis=0), truth[last], diag)}
 
 
 def markdown(rows) -> str:
@@ -381,6 +391,9 @@ def main(argv=None):
                     help="only the urshape study: first frame cropped; first-frame template against the urshape")
     ap.add_argument("--oracle", action="store_true",
                     help="only the noise floor: a noisy last frame fit again and again from its pinned ground truth")
+    ap.add_argument("--oracle-draws", type=int, default=1,
+                    help="with --oracle: fit this many draws of the noisy last frame and report the error of their "
+                         "mean position (the part of the offset that averaging over noise does not remove)")
     args = ap.parse_args(argv)
     if args.scaling:
         rows = scaling([int(c) for c in args.scaling_frames.split(",")], ["pcg", "direct"])
@@ -394,12 +407,13 @@ def main(argv=None):
     params = solver.SequenceParams(**json.loads(args.params)) if args.params else solver.SequenceParams()
     params = params.model_copy(update={"keep_tracking": True})
     if args.oracle:
-        print("| sequence | frame stiffness | pinned last frame % | noisy repeats % |")
-        print("|---|---|---|---|")
+        print("| sequence | frame stiffness | pinned last frame % | noisy repeats % | each draw % | their mean % |")
+        print("|---|---|---|---|---|---|")
         for name in args.sequences.split(","):
-            r = run_oracle(root, name, params, args.noise)
+            r = run_oracle(root, name, params, args.noise, args.oracle_draws)
             print(f"| {name} | {r['stiffness']:.2f} | {r['pinned_last']:.3f} | "
-                  + " ".join(f"{e:.3f}" for e in r["repeats"]) + " |", flush=True)
+                  + " ".join(f"{e:.3f}" for e in r["repeats"]) + " | "
+                  + " ".join(f"{e:.3f}" for e in r["draw_errors"]) + f" | {r['averaged_error']:.3f} |", flush=True)
         return
     if args.urshape:
         rows = [r for name in args.sequences.split(",") for r in run_urshape(root, name, args.frames, params)]
