@@ -23,7 +23,7 @@ from . import metrics, realdata, synthetic
 from .machine import describe
 from .methods import METHODS, MODEL_VARIANTS, Options
 from .report import markdown, ratios, to_json
-from .runner import run_isolated
+from .runner import run_isolated, warm_up
 
 CHECKOUT = Path(__file__).resolve().parent.parent
 DEFAULT_DATA = CHECKOUT.parent / "shared" / "data"
@@ -150,6 +150,7 @@ def main(argv=None) -> int:
                                          capture_output=True, text=True, check=True).stdout.strip()
     uses_solver = any(m.startswith("ours") for m in methods) or args.scaling or args.scaling_only
     snapshot = snapshot_solver(args.solver_rev) if uses_solver else None
+    warm_s = warm_up() if uses_solver else None
     t_run = time.perf_counter()
     run = {
         "machine": describe(), "command": "python -m bench " + " ".join(sys.argv[1:] if argv is None else argv),
@@ -161,6 +162,7 @@ def main(argv=None) -> int:
                     "rigid_iterations": options.rigid_iterations, "quick": args.quick, "data": str(args.data),
                     "ours_params": dict(ours_params)},
         "skipped": skipped, "cases": [], "_records": [], "ratios": {}, "elapsed_s": 0.0,
+        "warm_up_s": warm_s,
     }
     run["method_descriptions"]["cpd"] = (
         f"pycpd DeformableRegistration, library defaults (alpha=2, beta=2, w=0, max 100 iterations), on a random "

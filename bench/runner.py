@@ -78,6 +78,35 @@ def _worker(conn, method_name: str, case: Case, options: Options) -> None:
         conn.close()
 
 
+def _warm_worker() -> None:
+    """Register a small sphere onto a mesh and onto a point cloud, so every compiled kernel (solver.kernels,
+    cached on disk next to the solver copy the workers import) is built before any run is timed."""
+    import numpy as np
+    import trimesh
+
+    import solver
+    sphere = trimesh.creation.icosphere(subdivisions=3)
+    moved = sphere.vertices * [1.05, 0.97, 1.0] + [0.02, 0.0, 0.01]
+    solver.register(sphere, trimesh.Trimesh(moved, sphere.faces, process=False))
+    points = moved + np.random.default_rng(0).normal(scale=0.002, size=moved.shape)
+    solver.register(sphere, trimesh.PointCloud(points))
+
+
+def warm_up(timeout_s: float = 600.0) -> float:
+    """Compile the solver's kernels once in a spawned process before the timed runs (otherwise the first run of
+    a fresh solver copy pays the compilation: 14 s of the first case's 16 s, measured). Returns the seconds taken."""
+    import time
+    ctx = mp.get_context("spawn")
+    proc = ctx.Process(target=_warm_worker, daemon=True)
+    t0 = time.perf_counter()
+    proc.start()
+    proc.join(timeout_s)
+    if proc.is_alive():
+        proc.kill()
+        proc.join(5)
+    return time.perf_counter() - t0
+
+
 def run_isolated(case: Case, method_name: str, options: Options, timeout_s: float):
     """Returns (record, vertices or None)."""
     ctx = mp.get_context("spawn")

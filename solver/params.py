@@ -288,9 +288,12 @@ class RegistrationParams(BaseModel):
     def fast(cls, **overrides) -> RegistrationParams:
         """A quicker setting: three stages of at most five steps on 2000 data points, a coarser
         graph, no symmetric term, no orientation search (inputs given roughly aligned, or with
-        landmarks: the search costs about 0.5 s, as much as the rest of a fast solve). On the
-        benchmark's pairs it runs 5-8x faster than the defaults at roughly twice their error (see
-        bench/RESULTS.md, method `ours-fast`)."""
+        landmarks: the search costs about 0.5 s, as much as the rest of a fast solve), no stretch
+        refinement (it cost as much as the rest of a fast solve: on shapes that stretch the error is
+        then 2-3x the defaults', cow 5->8 0.96 % against 0.36) and 15 rigid ICP steps. The global
+        matching stays: without it the gallop's limbs stay on the wrong legs (4.4 %, worse than
+        trimesh's nricp_amberg). On the benchmark's 18 real pairs it runs about 8x faster than the
+        defaults (README's results, method `ours-fast`)."""
         return cls(**{**FAST_SETTINGS, **overrides})
 
     def stiffness_schedule(self) -> list[float]:
@@ -323,5 +326,7 @@ FAST_SETTINGS = {
     "node_spacing": 0.04,
     "guided_polish_stages": 1,
     "rigid_orientation_search": False,
+    "stretch_refinement": False,
+    "rigid_iterations": 15,
 }
 """The fields RegistrationParams.fast() changes from the defaults."""
