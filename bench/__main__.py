@@ -150,7 +150,9 @@ def main(argv=None) -> int:
                                          capture_output=True, text=True, check=True).stdout.strip()
     uses_solver = any(m.startswith("ours") for m in methods) or args.scaling or args.scaling_only
     snapshot = snapshot_solver(args.solver_rev) if uses_solver else None
-    warm_s = warm_up() if uses_solver else None
+    warm = warm_up() if uses_solver else None
+    if warm is not None and warm[1] != "ok":
+        print(f"warm-up {warm[1]}: the first run compiles the solver's kernels", file=sys.stderr)
     t_run = time.perf_counter()
     run = {
         "machine": describe(), "command": "python -m bench " + " ".join(sys.argv[1:] if argv is None else argv),
@@ -162,7 +164,7 @@ def main(argv=None) -> int:
                     "rigid_iterations": options.rigid_iterations, "quick": args.quick, "data": str(args.data),
                     "ours_params": dict(ours_params)},
         "skipped": skipped, "cases": [], "_records": [], "ratios": {}, "elapsed_s": 0.0,
-        "warm_up_s": warm_s,
+        "warm_up_s": None if warm is None else warm[0], "warm_up": None if warm is None else warm[1],
     }
     run["method_descriptions"]["cpd"] = (
         f"pycpd DeformableRegistration, library defaults (alpha=2, beta=2, w=0, max 100 iterations), on a random "

@@ -116,9 +116,11 @@ def model_check(case: Case) -> dict:
     """How well the photometric term's color model fits at the ground truth: for each source vertex at its true
     position p (solver units), the luminance residual c_s - (c_t + d_t · (p - v_t)) against its nearest target point
     t (the term's model: solver.photometric), and c_s - c_t without the gradient. Returns their RMS, the luminance's
-    standard deviation over the source and the median distance from p to v_t (a fraction of the diagonal). Where
-    the texture is finer than the points resolve it, the gradient fitted from the neighbours explains nothing and
-    the model's residual at the truth stays near the no-gradient one."""
+    standard deviation over the source and the median distance from p to v_t (solver units: fractions of the
+    source's diagonal). No gain and offset is fitted (color_normalize), so the gain variant measures its 0.8 x +
+    0.12 mismatch too: use it on the tex, noise and points variants. Where the texture is finer than the points
+    resolve it, the gradient fitted from the neighbours explains nothing and the model's residual at the truth
+    stays near the no-gradient one."""
     import solver
     from solver.geometry import as_surface
     from solver.photometric import color_values, target_color_field
@@ -134,7 +136,7 @@ def model_check(case: Case) -> dict:
     field = target_color_field(target, "luminance")
     source = color_values(case.source_colors, "luminance")[:, 0]
     offset, nearest = target.tree.query(truth, k=1)
-    nearest = np.asarray(nearest)
+    nearest = target.usable_index[np.asarray(nearest)]          # the tree holds the usable points only
     plain = source - field.values[nearest, 0]
     model = plain - np.einsum("pi,pi->p", field.gradients[nearest, 0], truth - target.points[nearest])
     return {"model_rms": float(np.sqrt(np.mean(model ** 2))), "plain_rms": float(np.sqrt(np.mean(plain ** 2))),
@@ -153,10 +155,11 @@ def main(argv=None) -> None:
     p.add_argument("--seeds", nargs="*", type=int, default=[SEED],
                    help="texture seeds (procedural_texture); each case runs once per seed")
     p.add_argument("--json", type=Path, default=None, help="append one JSON line per run here")
-    p.add_argument("--scales", nargs="*", type=float, default=list(TEXTURE_SCALES),
+    p.add_argument("--scales", nargs="+", type=float, default=list(TEXTURE_SCALES),
                    help="the texture's wavelengths, fractions of the diagonal (default %(default)s)")
     p.add_argument("--model-check", action="store_true",
-                   help="only the color model's residual at the ground truth, per case, variant and seed (model_check)")
+                   help="only the color model's residual at the ground truth, per case, variant and seed (model_check; "
+                        "--weights, --params and --json do not apply)")
     args = p.parse_args(argv)
     extra = json.loads(args.params) if args.params else {}
     if args.model_check:

@@ -162,8 +162,8 @@ def markdown(run: dict) -> str:
         f"- **Command**: `{run['command']}`",
         f"- **Code**: {run['code']}",
         f"- **Run time**: {run['elapsed_s']:.0f} s for {len(run['cases'])} cases x {len(run['methods'])} methods"
-        + (f", after {run['warm_up_s']:.0f} s compiling the solver's kernels (untimed)"
-           if run.get("warm_up_s") else ""),
+        + (f", after a {run['warm_up_s']:.0f} s warm-up that compiles the solver's kernels (untimed)"
+           if run.get("warm_up") == "ok" else ""),
         "- Errors are in % of the target's bbox diagonal (the full, clean target's for cropped and partial "
         "targets): per source vertex, the distance from its registered position to its true one. "
         "`<1% share` is the % of vertices with an error under 1% of the diagonal. Chamfer: symmetric mean "

@@ -1,6 +1,7 @@
 """Run one (case, method) in a fresh spawned process, with a time cap.
 
-Time: perf_counter around the method call only (imports and case loading excluded).
+Time: perf_counter around the method call only (imports and case loading excluded; the solver's compiled
+kernels are built by warm_up before the first timed run).
 Memory: the worker's ru_maxrss (peak resident set of that fresh process, which includes the
 interpreter and the imported libraries, about the same for every method: every worker imports all
 of them before the clock starts), and the RSS just before the call, so the growth can be read too.
@@ -92,19 +93,23 @@ def _warm_worker() -> None:
     solver.register(sphere, trimesh.PointCloud(points))
 
 
-def warm_up(timeout_s: float = 600.0) -> float:
+def warm_up(timeout_s: float = 600.0) -> tuple[float, str]:
     """Compile the solver's kernels once in a spawned process before the timed runs (otherwise the first run of
-    a fresh solver copy pays the compilation: 14 s of the first case's 16 s, measured). Returns the seconds taken."""
+    a fresh solver copy pays the compilation: about 12 s of the first case's 16 s, measured). Returns the seconds
+    the warm-up took (spawn, imports and two small solves included) and "ok", "failed (exit code N)" or "timed
+    out"; a failed warm-up leaves the compilation to the first run, as before."""
     import time
     ctx = mp.get_context("spawn")
     proc = ctx.Process(target=_warm_worker, daemon=True)
     t0 = time.perf_counter()
     proc.start()
     proc.join(timeout_s)
+    status = "ok" if proc.exitcode == 0 else f"failed (exit code {proc.exitcode})"
     if proc.is_alive():
         proc.kill()
         proc.join(5)
-    return time.perf_counter() - t0
+        status = "timed out"
+    return time.perf_counter() - t0, status
 
 
 def run_isolated(case: Case, method_name: str, options: Options, timeout_s: float):

@@ -318,9 +318,10 @@ def run_oracle(root, name, params, noise: float = NOISE, draws: int = 1) -> dict
     (tracking only, no causal priors, no extrapolation: each fit starts where the one before ended). The tracked
     error of the repeats settles at the noisy frame's minimum near the truth.
 
-    With draws > 1 the last frame is drawn again with other samples and noise (seeds 1000 d), each fit alike; the
-    error of the draws' mean position (averaged_error) against the mean of their errors (draw_errors) splits the
-    minimum's offset into a part that averages out (variance) and one that does not (bias)."""
+    With draws > 1 the last frame is drawn again with other samples and noise (seed 1000·d for draw d), each fit
+    alike. The error of the draws' mean position (averaged_error), beside the draws' own errors (draw_errors),
+    shows how much of the minimum's offset averaging over noise removes: it is an upper bound on the part that
+    does not average out (it still holds the variance over the number of draws)."""
     truth, faces = load_sequence(root, name, None)
     clean = make_frames(truth, faces, "clean")
     template = trimesh.Trimesh(truth[0], faces, process=False)
@@ -331,7 +332,7 @@ def run_oracle(root, name, params, noise: float = NOISE, draws: int = 1) -> dict
                                        "extrapolate": False})
     diag = float(np.linalg.norm(np.ptp(truth[last], axis=0)))
     finals, draw_errors, repeats, pinned = [], [], [], None
-    for d in range(max(int(draws), 1)):
+    for d in range(draws):
         noisy = make_frames(truth, faces, "noise", seed=1000 * d, noise=noise)[last]
         res = solver.register_sequence(template, clean + [noisy] * ORACLE_REPEATS, oracle,
                                        landmarks=(np.arange(len(truth[0])), points))
@@ -369,6 +370,13 @@ def markdown(rows) -> str:
     return "\n".join(out)
 
 
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", default=str(Path(__file__).resolve().parents[1].parent / "shared" / "data"))
@@ -391,7 +399,7 @@ def main(argv=None):
                     help="only the urshape study: first frame cropped; first-frame template against the urshape")
     ap.add_argument("--oracle", action="store_true",
                     help="only the noise floor: a noisy last frame fit again and again from its pinned ground truth")
-    ap.add_argument("--oracle-draws", type=int, default=1,
+    ap.add_argument("--oracle-draws", type=_positive, default=1,
                     help="with --oracle: fit this many draws of the noisy last frame and report the error of their "
                          "mean position (the part of the offset that averaging over noise does not remove)")
     args = ap.parse_args(argv)
@@ -407,13 +415,16 @@ def main(argv=None):
     params = solver.SequenceParams(**json.loads(args.params)) if args.params else solver.SequenceParams()
     params = params.model_copy(update={"keep_tracking": True})
     if args.oracle:
-        print("| sequence | frame stiffness | pinned last frame % | noisy repeats % | each draw % | their mean % |")
-        print("|---|---|---|---|---|---|")
+        draws = args.oracle_draws > 1
+        print("| sequence | frame stiffness | pinned last frame % | noisy repeats % |"
+              + (" each draw % | their mean position % |" if draws else ""))
+        print("|---|---|---|---|" + ("---|---|" if draws else ""))
         for name in args.sequences.split(","):
             r = run_oracle(root, name, params, args.noise, args.oracle_draws)
             print(f"| {name} | {r['stiffness']:.2f} | {r['pinned_last']:.3f} | "
-                  + " ".join(f"{e:.3f}" for e in r["repeats"]) + " | "
-                  + " ".join(f"{e:.3f}" for e in r["draw_errors"]) + f" | {r['averaged_error']:.3f} |", flush=True)
+                  + " ".join(f"{e:.3f}" for e in r["repeats"]) + " |"
+                  + (" " + " ".join(f"{e:.3f}" for e in r["draw_errors"]) + f" | {r['averaged_error']:.3f} |"
+                     if draws else ""), flush=True)
         return
     if args.urshape:
         rows = [r for name in args.sequences.split(",") for r in run_urshape(root, name, args.frames, params)]

@@ -62,7 +62,9 @@ def eigenbasis(vertices: np.ndarray, faces: np.ndarray, count: int) -> tuple[np.
 
 def zoomout(phi_s: np.ndarray, mass_s: np.ndarray, phi_t: np.ndarray, vertex_map: np.ndarray, start: int,
             stop: int, step: int) -> np.ndarray:
-    """The source-to-target vertex map (N_S,) after ZoomOut from `vertex_map` (N_S,), k = start, ..., stop."""
+    """The source-to-target vertex map (N_S,) after ZoomOut from `vertex_map` (N_S,), at k = start, start + step,
+    ... up to stop (stop itself only when step divides stop - start); phi_s (N_S, K), phi_t (N_T, K) the bases,
+    mass_s (N_S,) the source's vertex areas."""
     for k in range(start, stop + 1, step):
         pullback = phi_s[:, :k].T @ (mass_s[:, None] * phi_t[vertex_map, :k])          # (k, k)
         vertex_map = cKDTree(phi_t[:, :k]).query(phi_s[:, :k] @ pullback, k=1)[1]
@@ -75,6 +77,8 @@ def map_errors(vertex_map: np.ndarray, target: np.ndarray) -> np.ndarray:
 
 
 def run_pair(data: Path, name: str, eigen: int, start: int, step: int) -> list[dict]:
+    """The rows of one FAUST pair: per vertex map (module docstring), the median error, the shares over 0.01,
+    0.03 and 0.1, the ZoomOut CPU seconds (None for the registration's own maps) and the two bases' CPU seconds."""
     import solver
     from solver.threads import thread_budget
     src, tgt, _ = faust.make_inputs(data, name, "mesh")
@@ -85,6 +89,7 @@ def run_pair(data: Path, name: str, eigen: int, start: int, step: int) -> list[d
         first = solver.register(src, tgt, {"global_matching": False, "stretch_refinement": False})
         defaults = solver.register(src, tgt)
     maps = {"first": tree.query(first.vertices)[1], "defaults": tree.query(defaults.vertices)[1]}
+    seconds: dict[str, float] = {}
     t0 = time.process_time()
     phi_s, mass_s = eigenbasis(vs, fs, eigen)
     phi_t, _ = eigenbasis(vt, ft, eigen)
@@ -93,25 +98,23 @@ def run_pair(data: Path, name: str, eigen: int, start: int, step: int) -> list[d
                              ("truth", np.arange(len(vt)))]:
         t0 = time.process_time()
         maps[f"zoomout({label})"] = zoomout(phi_s, mass_s, phi_t, start_map, start, eigen, step)
-        maps[f"zoomout({label}) s"] = time.process_time() - t0
+        seconds[f"zoomout({label})"] = time.process_time() - t0
     rows = []
     for label, vertex_map in maps.items():
-        if label.endswith(" s"):
-            continue
         e = map_errors(vertex_map, vt)
         rows.append({"pair": name, "map": label, "median": float(np.median(e)), "over_1": float(np.mean(e > 0.01)),
                      "over_3": float(np.mean(e > 0.03)), "over_10": float(np.mean(e > 0.1)),
-                     "cpu": maps.get(f"{label} s"), "basis_cpu": basis_seconds})
+                     "cpu": seconds.get(label), "basis_cpu": basis_seconds})
     return rows
 
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(prog="python -m bench.spectral", description=__doc__.split("\n")[0])
     p.add_argument("--data", type=Path, default=faust.DEFAULT_DATA)
-    p.add_argument("--pairs", nargs="*", default=list(DEFAULT_PAIRS))
+    p.add_argument("--pairs", nargs="+", default=list(DEFAULT_PAIRS), help="pair names like 000-007")
     p.add_argument("--eigen", type=int, default=60, help="eigenvectors per shape (ZoomOut's last k)")
     p.add_argument("--start", type=int, default=4, help="ZoomOut's first k")
-    p.add_argument("--step", type=int, default=2)
+    p.add_argument("--step", type=int, default=2, help="ZoomOut's increment of k")
     args = p.parse_args(argv)
     print(f"eigenvectors {args.eigen}, ZoomOut k = {args.start}..{args.eigen} step {args.step}")
     print("| pair | map | median | share over 0.01 | over 0.03 | over 0.1 | cpu s (ZoomOut; the two bases) |")

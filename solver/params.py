@@ -288,12 +288,13 @@ class RegistrationParams(BaseModel):
     def fast(cls, **overrides) -> RegistrationParams:
         """A quicker setting: three stages of at most five steps on 2000 data points, a coarser
         graph, no symmetric term, no orientation search (inputs given roughly aligned, or with
-        landmarks: the search costs about 0.5 s, as much as the rest of a fast solve), no stretch
-        refinement (it cost as much as the rest of a fast solve: on shapes that stretch the error is
-        then 2-3x the defaults', cow 5->8 0.96 % against 0.36) and 15 rigid ICP steps. The global
-        matching stays: without it the gallop's limbs stay on the wrong legs (4.4 %, worse than
-        trimesh's nricp_amberg). On the benchmark's 18 real pairs it runs about 8x faster than the
-        defaults (README's results, method `ours-fast`)."""
+        landmarks: the search costs about 0.5 s, as much as the rest of a fast solve), 15 rigid ICP
+        steps and no stretch refinement (it refined fast()'s whole three-stage schedule again with
+        affine nodes, 38 % of its time; shapes that stretch then end 3-6x the defaults' error, cow
+        5->8 0.96 % against 0.36, cow 1->3 0.31 against 0.07). The global matching stays: without it
+        (and without the stretch refinement) the gallop's limbs stay on the wrong legs, 4.4 %, worse
+        than trimesh's nricp_amberg. On the benchmark's 18 real pairs it runs about 5x faster than
+        the defaults and 28x faster than amberg (bench/PROFILE.md, method `ours-fast`)."""
         return cls(**{**FAST_SETTINGS, **overrides})
 
     def stiffness_schedule(self) -> list[float]:
