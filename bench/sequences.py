@@ -82,19 +82,10 @@ def make_frames(truth, faces, variant: str, seed: int = 0, noise: float = NOISE,
     then solver.Surface objects with colors; see the module's --texture)."""
     out = []
     for t, v in enumerate(truth):
-        diag = float(np.linalg.norm(v.max(0) - v.min(0)))
         if variant == "clean":
             out.append(_frame(v, faces, colors))
         elif variant in ("noise", "noise_self"):
-            pts, face_index = sample_frame(v, faces, seed + t)
-            rng = np.random.default_rng(seed + 100 + t)
-            noisy = pts + rng.normal(scale=noise * diag, size=pts.shape)
-            if colors is None:
-                out.append(trimesh.PointCloud(noisy))
-            else:
-                bary = trimesh.triangles.points_to_barycentric(v[faces[face_index]], pts)
-                carried = np.clip(np.einsum("pk,pkc->pc", bary, colors[faces[face_index]]), 0.0, 1.0)
-                out.append(solver.validate_surface(noisy, None, carried, name=f"frame {t}"))
+            out.append(noisy_frame(v, faces, seed, t, noise, colors))
         elif variant == "crop":
             if t % CROP_EVERY == CROP_EVERY - 1:
                 cv, cf, index = _crop_with_index(v, faces, CROP)
@@ -125,6 +116,21 @@ def _frame(vertices, faces, colors):
     if colors is None:
         return trimesh.Trimesh(vertices, faces, process=False)
     return solver.validate_surface(vertices, faces, colors, name="frame")
+
+
+def noisy_frame(vertices, faces, seed: int, t: int, noise: float = NOISE, colors: np.ndarray | None = None):
+    """Frame t of the 'noise' variant (make_frames): points resampled on the mesh vertices (N, 3) / faces with
+    Gaussian noise of `noise` x its diagonal per coordinate (seeds seed + t and seed + 100 + t); a PointCloud, or a
+    solver.Surface with the colors (N, 3) carried barycentrically."""
+    diag = float(np.linalg.norm(vertices.max(0) - vertices.min(0)))
+    pts, face_index = sample_frame(vertices, faces, seed + t)
+    rng = np.random.default_rng(seed + 100 + t)
+    noisy = pts + rng.normal(scale=noise * diag, size=pts.shape)
+    if colors is None:
+        return trimesh.PointCloud(noisy)
+    bary = trimesh.triangles.points_to_barycentric(vertices[faces[face_index]], pts)
+    carried = np.clip(np.einsum("pk,pkc->pc", bary, colors[faces[face_index]]), 0.0, 1.0)
+    return solver.validate_surface(noisy, None, carried, name=f"frame {t}")
 
 
 def sample_frame(vertices, faces, seed: int):
@@ -333,7 +339,7 @@ def run_oracle(root, name, params, noise: float = NOISE, draws: int = 1) -> dict
     diag = float(np.linalg.norm(np.ptp(truth[last], axis=0)))
     finals, draw_errors, repeats, pinned = [], [], [], None
     for d in range(draws):
-        noisy = make_frames(truth, faces, "noise", seed=1000 * d, noise=noise)[last]
+        noisy = noisy_frame(truth[last], faces, 1000 * d, last, noise)
         res = solver.register_sequence(template, clean + [noisy] * ORACLE_REPEATS, oracle,
                                        landmarks=(np.arange(len(truth[0])), points))
         errs = [errors(f.tracked_vertices, truth[min(t, last)], diag) for t, f in enumerate(res.frames)]
