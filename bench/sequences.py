@@ -167,6 +167,53 @@ def template_surface_error(mesh0: trimesh.Trimesh, template: np.ndarray, faces):
     return float(dist.mean()), tri, bary
 
 
+def mesh_errors(true_mesh: trimesh.Trimesh, vertices: np.ndarray, faces: np.ndarray, diag: float) -> dict:
+    """The template's mesh (SequenceResult.template_mesh_*, in frame 0's pose) against frame 0's true surface, in %
+    of `diag`: mesh_distance, the mean distance of the mesh's vertices to the true surface (its accuracy);
+    mesh_coverage and mesh_coverage_p99, the mean and 99th percentile of the true vertices' distance to the mesh's
+    surface (a hole or a missing part shows there); its vertex and face counts."""
+    _, accuracy, _ = trimesh.proximity.closest_point(true_mesh, vertices)
+    _, reach, _ = trimesh.proximity.closest_point(trimesh.Trimesh(vertices, faces, process=False), true_mesh.vertices)
+    return {"mesh_vertices": int(len(vertices)), "mesh_faces": int(len(faces)),
+            "mesh_distance": float(100.0 * accuracy.mean() / diag),
+            "mesh_coverage": float(100.0 * reach.mean() / diag),
+            "mesh_coverage_p99": float(100.0 * np.percentile(reach, 99) / diag)}
+
+
+SEAM_BAND = 3.0
+"""seam_errors looks at the true surface within this many edge lengths of frame 0's crop plane."""
+
+
+def seam_errors(true0: np.ndarray, faces: np.ndarray, template: np.ndarray, mesh_vertices=None,
+                mesh_faces=None) -> dict:
+    """Where frame 0's crop ends and the parts other frames added begin (run_urshape's cropped frame 0), in units
+    of the true mesh's mean edge length (its spacing): the true vertices (of true0 (N, 3), frame 0's whole true
+    mesh) within SEAM_BAND spacings of the crop plane, and their distance to the nearest template point
+    (seam_point_gap_max / _p95: a gap in the urshape shows there) and, with a mesh, to its surface
+    (seam_mesh_gap_max / _p95), and the mesh's vertices in the band's distance to the true surface
+    (seam_mesh_offset_max / _p95: a step or a double layer between the pieces)."""
+    from scipy.spatial import cKDTree
+    d = np.array([1.0, 0.35, 0.2]) / np.linalg.norm([1.0, 0.35, 0.2])      # crop_mesh's default direction
+    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    spacing = float(np.linalg.norm(true0[edges[:, 0]] - true0[edges[:, 1]], axis=1).mean())
+    plane = np.quantile(true0 @ d, 1.0 - CROP)
+    band = np.abs(true0 @ d - plane) <= SEAM_BAND * spacing
+    gap, _ = cKDTree(template).query(true0[band])
+    out = {"seam_spacing": spacing, "seam_vertices": int(band.sum()), "seam_point_gap_max": float(gap.max() / spacing),
+           "seam_point_gap_p95": float(np.percentile(gap, 95) / spacing)}
+    if mesh_faces is not None:
+        true_mesh = trimesh.Trimesh(true0, faces, process=False)
+        _, reach, _ = trimesh.proximity.closest_point(trimesh.Trimesh(mesh_vertices, mesh_faces, process=False),
+                                                      true0[band])
+        near = np.abs(mesh_vertices @ d - plane) <= SEAM_BAND * spacing
+        _, offset, _ = trimesh.proximity.closest_point(true_mesh, mesh_vertices[near])
+        out.update({"seam_mesh_gap_max": float(reach.max() / spacing),
+                    "seam_mesh_gap_p95": float(np.percentile(reach, 95) / spacing),
+                    "seam_mesh_offset_max": float(offset.max() / spacing),
+                    "seam_mesh_offset_p95": float(np.percentile(offset, 95) / spacing)})
+    return out
+
+
 def drift(errs) -> float:
     t = np.arange(len(errs))
     return float(np.polyfit(t, errs, 1)[0]) if len(errs) > 1 else 0.0
@@ -222,6 +269,8 @@ def run_case(root, name, variant, frames, pairwise, params, noise: float = NOISE
         "per_frame": refined, "per_frame_tracked": tracked, "timings": res.timings,
         "load": os.getloadavg()[0],
     }
+    if res.template_mesh_faces is not None:
+        row.update(mesh_errors(mesh0, res.template_mesh_vertices, res.template_mesh_faces, diags[0]))
     if variant == "crop":
         cropped = [t for t in range(len(truth)) if t % CROP_EVERY == CROP_EVERY - 1]
         row["cropped_frames_refined"] = float(np.mean([refined[t] for t in cropped])) if cropped else None
@@ -310,6 +359,12 @@ def run_urshape(root, name, frames, params):
                      "error_mean": float(np.mean(errs)), "drift": drift(errs), "coverage_mean": float(np.mean(cover)),
                      "seconds": seconds, "urshape_seconds": res.timings.get("urshape", 0.0),
                      "per_frame": errs, "per_frame_coverage": cover})
+        rows[-1].update(seam_errors(truth[0], faces, res.template_vertices, res.template_mesh_vertices,
+                                    res.template_mesh_faces))
+        if res.template_mesh_faces is not None:      # the urshape meshed, against frame 0's whole true surface
+            mesh0 = trimesh.Trimesh(truth[0], faces, process=False)
+            rows[-1].update(mesh_errors(mesh0, res.template_mesh_vertices, res.template_mesh_faces,
+                                        float(np.linalg.norm(np.ptp(truth[0], axis=0)))))
         print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in rows[-1].items()
                           if not k.startswith("per_frame")}), flush=True)
     return rows

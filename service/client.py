@@ -429,6 +429,11 @@ class Client:
         (its metrics' fused_template is false)."""
         return self._stream(f"/v1/sequence-jobs/{job_id}/fused_template.glb", Path(out))
 
+    def download_template_mesh(self, job_id: str, out: str | Path) -> Path:
+        """A sequence job's point-cloud template meshed, as GLB (SequenceParams.mesh_template); NotFound when it has
+        none (its metrics' template_mesh is null)."""
+        return self._stream(f"/v1/sequence-jobs/{job_id}/template_mesh.glb", Path(out))
+
     # ------------------------------------------------------------------ downloads
     def download(self, job_id: str, kind: ResultKind, out: str | Path) -> Path:
         """Stream result.<kind> ("glb" or "json") to `out` (written to a temp name, then renamed)."""

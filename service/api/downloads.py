@@ -48,7 +48,8 @@ async def result_response(job, kind: str, request: Request, services, absent: st
 
 
 def download_name(job_id: str, kind: str) -> str:
-    """The file name a download suggests: deformreg-<id>.glb / .json, deformreg-<id>-fused_template.glb."""
+    """The file name a download suggests: deformreg-<id>.glb / .json, deformreg-<id>-fused_template.glb,
+    deformreg-<id>-template_mesh.glb."""
     name = RESULT_FILES[kind]
     return f"deformreg-{job_id}{name.removeprefix('result')}" if name.startswith("result.") else \
         f"deformreg-{job_id}-{name}"

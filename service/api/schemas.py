@@ -207,6 +207,9 @@ class SequenceJobLinks(BaseModel):
     fused_template_glb: str | None = Field(None, description=(
         "The fused template (the template refitted to all frames) as GLB, once the job succeeded with one "
         "(metrics.fused_template); null otherwise."))
+    template_mesh_glb: str | None = Field(None, description=(
+        "The point-cloud template meshed (params.mesh_template: through the fused template's points when fused), "
+        "in the template's pose, as GLB, once the job succeeded with one (metrics.template_mesh); null otherwise."))
 
 
 class SequenceJobOut(BaseModel):
@@ -228,7 +231,8 @@ class SequenceJobOut(BaseModel):
         "num_frames, num_nodes, timings, energy_history, first_frame_global_matching, frame_noise (the frames' "
         "noise, null when not measurable: a single frame without a template, or under 3 points per graph node), "
         "frame_stiffness, threads (the threads per-frame work ran on, SEQUENCE_THREADS), fused_template (whether the "
-        "template was refitted to all frames: links.fused_template_glb), color (the photometric "
+        "template was refitted to all frames: links.fused_template_glb), template_mesh (null, or the vertex and face "
+        "counts of the point-cloud template meshed: links.template_mesh_glb), color (the photometric "
         "term: used, and when used whether the refinement ran it and per frame its pairs, gain and offset; it runs "
         "when the template and every frame carry colors), stretch (the elastic refinement of stretching shapes: "
         "kept, passes, score_arap, score_elastic, first_pass_ratio, retrack), and per frame: residuals, matched "
@@ -247,7 +251,9 @@ class SequenceJobOut(BaseModel):
             links=SequenceJobLinks(self=base, result_glb=f"{base}/result.glb", result_json=f"{base}/result.json",
                                    viewer=f"/viewer/sequence-jobs/{rec.id}",
                                    fused_template_glb=f"{base}/fused_template.glb"
-                                   if "fused_template" in (rec.result_etags or {}) else None),
+                                   if "fused_template" in (rec.result_etags or {}) else None,
+                                   template_mesh_glb=f"{base}/template_mesh.glb"
+                                   if "template_mesh" in (rec.result_etags or {}) else None),
         )
 
 

@@ -74,6 +74,8 @@ def _parser() -> argparse.ArgumentParser:
     sbm.add_argument("--json", dest="json_out", help="result JSON to download to (with --wait)")
     sbm.add_argument("--fused-template", help="with --sequence --wait: download the fused template (.glb) here, "
                                               "when the job has one")
+    sbm.add_argument("--template-mesh", help="with --sequence --wait: download the point-cloud template meshed "
+                                             "(.glb) here, when the job has one")
     sbm.add_argument("--delete", action="store_true",
                      help="with --wait: delete the job and its results on the server once they are downloaded")
     sbm.set_defaults(run=_cmd_submit)
@@ -279,9 +281,9 @@ def _cmd_submit(args: argparse.Namespace) -> int:
     if args.sequence:
         from . import sequence_cli
         return sequence_cli.submit(args)
-    if len(args.inputs) != 2 or args.template or args.urshape or args.fused_template:
-        return _fail("submit takes SOURCE and TARGET (--template, --urshape and --fused-template need --sequence)",
-                     EXIT_USAGE)
+    if len(args.inputs) != 2 or args.template or args.urshape or args.fused_template or args.template_mesh:
+        return _fail("submit takes SOURCE and TARGET (--template, --urshape, --fused-template and --template-mesh "
+                     "need --sequence)", EXIT_USAGE)
     if args.delete and not args.wait:
         return _fail("--delete deletes the job once its results are downloaded: it needs --wait", EXIT_USAGE)
     args.source, args.target = args.inputs

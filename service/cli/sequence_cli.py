@@ -4,6 +4,7 @@
     deformreg register-sequence FRAME [FRAME ...] [--template T] [--urshape] [--params P.json]
                                 [-o OUT.json] [--glb OUT.glb] [--frame-rate F] [--npz OUT.npz] [--threads N]
                                 [--fused-template OUT.glb|.gltf|.ply|.obj|.json]
+                                [--template-mesh OUT.glb|.gltf|.ply|.obj|.json]
 
 Frames are registered in the order given (sort your file names). Without --template the first frame is
 the template (or, with --urshape, an urshape built from all frames). OUT.json is the service's result.json
@@ -13,7 +14,8 @@ plus the node trajectories; --glb writes the animated GLB (a morph target per fr
 compactly, --fused-template the fused template (the template refitted to all frames, in its own pose and vertex
 order; made without --template on noisy frames, SequenceParams.fuse_template) as its extension says; a .json holds
 {"vertices", "faces" (null for points)}. Without one (metrics.fused_template false) that file is not written and
-stderr says so.
+stderr says so. --template-mesh writes the point-cloud template meshed (SequenceParams.mesh_template: without
+--template, through the fused template's points when fused), in the template's pose, the same way.
 """
 from __future__ import annotations
 
@@ -39,6 +41,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--fused-template", help="also write the fused template (the template refitted to all frames, "
                                             "when it was: no --template, noisy frames) here, as its extension "
                                             "says: .glb, .gltf, .ply, .obj or .json")
+    p.add_argument("--template-mesh", help="also write the point-cloud template meshed (without --template: frame "
+                                           "0's points or the urshape, fused when the frames are noisy) here, as "
+                                           "its extension says: .glb, .gltf, .ply, .obj or .json")
     p.add_argument("--threads", type=int, help="threads the solve starts, KD-tree queries included (default: up "
                                                "to 4, by the machine's cores; the results are the same for any "
                                                "value); numpy's BLAS threads are set apart, by OPENBLAS_NUM_THREADS")
@@ -82,7 +87,9 @@ def run(args: argparse.Namespace) -> int:
             output_type(args.npz, "--npz", (".npz",))
         if args.fused_template:
             output_type(args.fused_template, "--fused-template", FUSED_TEMPLATE_TYPES)
-        check_writable([args.output, args.glb, args.npz, args.fused_template])
+        if args.template_mesh:
+            output_type(args.template_mesh, "--template-mesh", FUSED_TEMPLATE_TYPES)
+        check_writable([args.output, args.glb, args.npz, args.fused_template, args.template_mesh])
         params = read_params(args.params, solver.SequenceParams)
         if args.urshape:
             params = params.model_copy(update={"urshape": True})
@@ -135,9 +142,22 @@ def run(args: argparse.Namespace) -> int:
                 print(f"deformreg: no fused template (metrics.fused_template is false: a template was given, or "
                       f"the frames are clean); {args.fused_template} not written", file=sys.stderr)
             else:
-                note = write_fused_template(Path(args.fused_template), result,
-                                            template_colors(result, template, frames))
+                note = write_template_geometry(Path(args.fused_template), result.fused_template,
+                                               result.template_faces, template_colors(result, template, frames))
                 written.append(args.fused_template + note)
+        if args.template_mesh:
+            if result.template_mesh_faces is None:
+                print(f"deformreg: no template mesh (metrics.template_mesh is null: the template is a mesh, or "
+                      f"mesh_template is 'off'); {args.template_mesh} not written", file=sys.stderr)
+            else:
+                colors = template_colors(result, template, frames)
+                if colors is not None:         # each mesh vertex takes its nearest template point's color
+                    from scipy.spatial import cKDTree
+                    points = result.template_vertices if result.fused_template is None else result.fused_template
+                    colors = colors[cKDTree(points).query(result.template_mesh_vertices)[1]]
+                note = write_template_geometry(Path(args.template_mesh), result.template_mesh_vertices,
+                                               result.template_mesh_faces, colors)
+                written.append(args.template_mesh + note)
     except OSError as exc:
         print(f"deformreg: error: could not write the result: {exc}", file=sys.stderr)
         return EXIT_ERROR
@@ -150,10 +170,11 @@ def run(args: argparse.Namespace) -> int:
 FUSED_TEMPLATE_TYPES = (".glb", ".gltf", ".ply", ".obj", ".json")
 
 
-def write_fused_template(path: Path, result, colors=None) -> str:
-    """Write a sequence result's fused template as `path`'s extension says (FUSED_TEMPLATE_TYPES): a geometry
-    (inputs.write_geometry: the template's faces, else points; `colors` the template's), or a .json of
-    {"vertices", "faces" (null for points)}. Returns write_geometry's note ('' for JSON)."""
+def write_template_geometry(path: Path, vertices, faces, colors=None) -> str:
+    """Write a sequence result's fused template or template mesh, vertices (V, 3) and faces (F, 3) or None, as
+    `path`'s extension says (FUSED_TEMPLATE_TYPES): a geometry (inputs.write_geometry: a mesh, or points without
+    faces; `colors` (V, 3) or None), or a .json of {"vertices", "faces" (null for points)}. Returns write_geometry's
+    note ('' for JSON)."""
     import json
 
     import numpy as np
@@ -161,10 +182,9 @@ def write_fused_template(path: Path, result, colors=None) -> str:
     from ..files.atomic import atomic_write_bytes
     from .inputs import write_geometry
 
-    faces = result.template_faces
     if path.suffix.lower() != ".json":
-        return write_geometry(path, result.fused_template, faces, colors)
-    doc = {"vertices": np.asarray(result.fused_template, dtype=np.float64).tolist(),
+        return write_geometry(path, vertices, faces, colors)
+    doc = {"vertices": np.asarray(vertices, dtype=np.float64).tolist(),
            "faces": None if faces is None or not len(faces) else np.asarray(faces, dtype=np.int64).tolist()}
     atomic_write_bytes(path, json.dumps(doc, allow_nan=False, separators=(",", ":")).encode("utf-8"))
     return ""
@@ -233,12 +253,16 @@ def submit(args: argparse.Namespace) -> int:
                          f"--params {args.params}")
         if args.fused_template and not args.wait:
             raise CliError("--fused-template downloads the fused template once the job is done: it needs --wait")
+        if args.template_mesh and not args.wait:
+            raise CliError("--template-mesh downloads the template mesh once the job is done: it needs --wait")
         if args.wait:                                           # checked before the uploads and the solve
             output_type(glb, "-o", (".glb",))
             output_type(doc, "--json", (".json",))
             if args.fused_template:
                 output_type(args.fused_template, "--fused-template", (".glb",))
-            check_writable([glb, doc, args.fused_template])
+            if args.template_mesh:
+                output_type(args.template_mesh, "--template-mesh", (".glb",))
+            check_writable([glb, doc, args.fused_template, args.template_mesh])
     except CliError as exc:
         for text in exc.lines:
             print(f"deformreg: error: {text}", file=sys.stderr)
@@ -292,6 +316,13 @@ def submit(args: argparse.Namespace) -> int:
                 else:
                     print(f"deformreg: no fused template (metrics.fused_template is false: a template was given, "
                           f"or the frames are clean); {args.fused_template} not written", file=sys.stderr)
+            mesh = None
+            if args.template_mesh:
+                if (job.metrics or {}).get("template_mesh"):
+                    mesh = client.download_template_mesh(job_id, args.template_mesh)
+                else:
+                    print(f"deformreg: no template mesh (metrics.template_mesh is null: the template is a mesh, "
+                          f"or mesh_template is 'off'); {args.template_mesh} not written", file=sys.stderr)
             if args.delete:
                 client.delete_sequence_job(job_id)
         except ServiceError as exc:
@@ -310,7 +341,9 @@ def submit(args: argparse.Namespace) -> int:
     seconds = (job.finished_at - job.started_at).total_seconds() if job.finished_at and job.started_at else None
     bounds = frames[0].bounds
     diagonal = sum((hi - lo) ** 2 for lo, hi in zip(*bounds)) ** 0.5 if len(bounds) == 2 else 0.0
-    written = f"{glb} (animated), {doc} and {fused} (the fused template)" if fused else f"{glb} (animated) and {doc}"
+    extra = [f"{fused} (the fused template)"] * bool(fused) + [f"{mesh} (the template mesh)"] * bool(mesh)
+    parts = [f"{glb} (animated)", str(doc)] + extra
+    written = ", ".join(parts[:-1]) + f" and {parts[-1]}"
     print(f"sequence job {job_id} succeeded; wrote {written}")
     print(sequence_summary((job.metrics or {}).get("frames") or [], seconds, diagonal))
     if args.delete:

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 import trimesh
+from scipy.spatial import cKDTree
 
 from ..files.atomic import atomic_write_bytes
 from .gltf_animation import add_vertex_colors, animated_glb_bytes
@@ -85,7 +86,8 @@ def json_safe(value: Any) -> Any:
 
 def sequence_json_bytes(result, metrics: dict[str, Any]) -> bytes:
     """A solver.SequenceResult as the sequence job's result.json, compact: {"template": {"vertices", "origin" (an
-    urshape's: [frame, vertex] per point)}, "frames": [{"vertices", "correspondences": {"target_points",
+    urshape's: [frame, vertex] per point), "mesh" ({"vertices", "faces"}: a point-cloud template meshed, in its
+    pose)}, "frames": [{"vertices", "correspondences": {"target_points",
     "weights"}, "metrics"}], "node_trajectories", "node_rest", "metrics"}. Built a frame at a time, so only one
     frame's Python lists exist at once (the same bytes as json.dumps of the whole document; measured on a
     2562-vertex template x 3 frames, 147 bytes per template vertex x frame: peak memory 939 -> 520 bytes per
@@ -96,6 +98,10 @@ def sequence_json_bytes(result, metrics: dict[str, Any]) -> bytes:
     template: dict[str, Any] = {"vertices": np.asarray(result.template_vertices, dtype=np.float64).tolist()}
     if result.template_origin is not None:  # an urshape: where each template point came from
         template["origin"] = np.asarray(result.template_origin, dtype=np.int64).tolist()
+    mesh_faces = result.template_mesh_faces
+    if mesh_faces is not None:              # a point-cloud template meshed (SequenceParams.mesh_template)
+        template["mesh"] = {"vertices": np.asarray(result.template_mesh_vertices, dtype=np.float64).tolist(),
+                            "faces": np.asarray(mesh_faces, dtype=np.int64).tolist()}
     parts = [b'{"template":', dumps(template), b',"frames":[']
     for i, (f, m) in enumerate(zip(result.frames, metrics["frames"])):
         parts.append((b"," if i else b"") + dumps({
@@ -136,14 +142,32 @@ def fused_template_glb_bytes(result, colors: np.ndarray | None = None) -> bytes 
     return glb_bytes(result.fused_template, result.template_faces, colors, name="fused_template")
 
 
+def template_mesh_glb_bytes(result, colors: np.ndarray | None = None) -> bytes | None:
+    """A sequence result's template mesh (solver.SequenceResult.template_mesh_vertices / _faces: a point-cloud
+    template meshed, in its own pose) as a GLB; COLOR_0 from `colors` (N, 3), the template points' sRGB, carried to
+    each mesh vertex from its nearest template point (the fused template's when fused). None when it has none."""
+    if result.template_mesh_faces is None:
+        return None
+    vertices = result.template_mesh_vertices
+    if colors is not None:
+        points = result.template_vertices if result.fused_template is None else result.fused_template
+        _, nearest = cKDTree(points).query(vertices)
+        colors = np.asarray(colors)[nearest]
+    return glb_bytes(vertices, result.template_mesh_faces, colors, name="template_mesh")
+
+
 def sequence_result_files(result, metrics: dict[str, Any], frame_rate: float,
                           colors: np.ndarray | None = None) -> dict[str, bytes]:
     """A sequence job's result files as bytes: the animated GLB (a morph target per frame; COLOR_0 from `colors`,
-    the template's (N, 3) sRGB, when given), result.json, and the fused template's GLB when it has one."""
+    the template's (N, 3) sRGB, when given), result.json, and the fused template's and the template mesh's GLBs
+    when it has them."""
     frames = np.stack([f.vertices for f in result.frames])
     glb = animated_glb_bytes(result.template_vertices, result.template_faces, frames, frame_rate, colors=colors)
     files = {"glb": glb, "json": sequence_json_bytes(result, metrics)}
     fused = fused_template_glb_bytes(result, colors)
     if fused is not None:
         files["fused_template"] = fused
+    mesh = template_mesh_glb_bytes(result, colors)
+    if mesh is not None:
+        files["template_mesh"] = mesh
     return files

@@ -2,8 +2,8 @@
 
     DATA_DIR/jobs.sqlite3                 the store
     DATA_DIR/geometries/<id>.npz          validated vertices (V, 3) and faces (F, 3) of an upload
-    DATA_DIR/jobs/<id>/result.glb|json    a finished job's results (a sequence job's also fused_template.glb,
-                                          when it has one)
+    DATA_DIR/jobs/<id>/result.glb|json    a finished job's results (a sequence job's also fused_template.glb
+                                          and template_mesh.glb, when it has them)
     DATA_DIR/tmp/                         uploads being received, files being written
 """
 from __future__ import annotations
@@ -16,9 +16,11 @@ from pathlib import Path
 ID_PATTERN = r"^[0-9a-f]{32}$"
 _ID_RE = re.compile(ID_PATTERN)
 
-RESULT_FILES = {"glb": "result.glb", "json": "result.json", "fused_template": "fused_template.glb"}
+RESULT_FILES = {"glb": "result.glb", "json": "result.json", "fused_template": "fused_template.glb",
+                "template_mesh": "template_mesh.glb"}
 """A finished job's result files by kind; every job has "glb" and "json", a sequence job "fused_template" when
-its template was fused (solver.SequenceResult.fused_template)."""
+its template was fused (solver.SequenceResult.fused_template) and "template_mesh" when its point-cloud template was
+meshed (solver.SequenceResult.template_mesh_vertices / _faces)."""
 
 
 def new_id() -> str:

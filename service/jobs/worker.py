@@ -54,7 +54,7 @@ class SequenceJobSpec:
 @dataclass(frozen=True)
 class JobOutput:
     """What a job returns: its metrics, and its result files by kind ("glb", "json", and for a sequence job
-    "fused_template" when it has one; service.files.layout.RESULT_FILES) as bytes."""
+    "fused_template" and "template_mesh" when it has them; service.files.layout.RESULT_FILES) as bytes."""
 
     metrics: dict[str, Any]
     files: dict[str, bytes]

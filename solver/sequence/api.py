@@ -3,12 +3,13 @@
 The stages, in turn: the inputs checked (inputs.py), the template chosen (template.py: given, frame 0, or an
 urshape), frame 0 registered (first_frame.py), frames 1 .. T-1 tracked (tracker.py), all frames refined jointly
 (refine.py), then again with the elastic model where the shape stretches (elastic.py; a stretching shape is then
-tracked again), the template refitted to all frames (fuse.py, without a template given), and the result assembled
+tracked again), the template refitted to all frames (fuse.py, without a template given), a point-cloud template
+meshed (solver.meshing), and the result assembled
 (assemble.py); the photometric term runs in the fits when the template and all frames carry colors (color.py).
 The timings report each stage's wall time under its name
-(validate, urshape, first_frame, tracking, refine, stretch and retrack when they ran, fuse when fused, finalize) and
-process time as cpu_first_frame (everything up to frame 0's registration), cpu_tracking, cpu_refine, cpu_stretch and
-cpu_retrack when they ran, cpu_fuse when fused, and cpu_total.
+(validate, urshape, first_frame, tracking, refine, stretch and retrack when they ran, fuse when fused, mesh when
+meshed, finalize) and process time as cpu_first_frame (everything up to frame 0's registration), cpu_tracking,
+cpu_refine, cpu_stretch and cpu_retrack when they ran, cpu_fuse when fused, cpu_mesh when meshed, and cpu_total.
 """
 from __future__ import annotations
 
@@ -18,6 +19,7 @@ from functools import partial
 import numpy as np
 
 from ..geometry import Surface
+from ..meshing import MeshingError, mesh_from_points
 from ..params import coerce_params
 from ..progress import report
 from ..source import PreparedSource
@@ -101,10 +103,15 @@ def _register_sequence(template, frames, params, landmarks, progress, template_i
             report(progress, fusing(prepared.num_frames, _last_energy(refinement)))
             with timings.cpu("cpu_fuse"), timings.stage("fuse"):
                 fused, refinement = _fuse_template(prepared, first, tracker, refinement, progress)
+        mesh = None
+        if _meshes(params, template, chosen.surface):
+            with timings.cpu("cpu_mesh"), timings.stage("mesh"):
+                mesh = _template_mesh(first.source if fused is None else fused)
         with timings.stage("finalize"):
             results = frame_results(prepared, first, tracker, refinement, fused)
     report(progress, finalized(prepared.num_frames, _last_energy(refinement)))
-    return sequence_result(chosen, prepared, first, tracker, refinement, results, dict(timings), fused, stretch)
+    return sequence_result(chosen, prepared, first, tracker, refinement, results, dict(timings), fused, stretch,
+                           mesh)
 
 
 def _last_energy(refinement: Refinement) -> float:
@@ -194,6 +201,23 @@ def _fuses(params: SequenceParams, template, count: int, noise: float) -> bool:
     if count < 2 or params.fuse_template == "off":
         return False
     return params.fuse_template == "on" or (template is None and bool(noise > NOISE_CLEAN))
+
+
+def _meshes(params: SequenceParams, template, used: Surface) -> bool:
+    """Whether the template used is meshed (SequenceParams.mesh_template; 'auto': none given, and the one used, frame
+    0 or an urshape, has no faces)."""
+    if used.faces is not None or params.mesh_template == "off":
+        return False
+    return params.mesh_template == "on" or template is None
+
+
+def _template_mesh(source: PreparedSource) -> tuple[np.ndarray, np.ndarray] | None:
+    """(vertices (V, 3) in solver units, faces (F, 3)) through the template's points and normals (solver.meshing),
+    or None when its points give no surface (too few or too sparse)."""
+    try:
+        return mesh_from_points(source.points, source.normals)
+    except MeshingError:
+        return None
 
 
 def _fuse_template(prepared: PreparedSequence, first: FirstFrame, tracker: Tracker, refinement: Refinement,

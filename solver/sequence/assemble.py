@@ -1,6 +1,8 @@
 """The sequence's result from its stages: every frame's final matches and energies, in the caller's units."""
 from __future__ import annotations
 
+import numpy as np
+
 from ..matching import final_matches
 from ..source import PreparedSource
 from .color import color_report
@@ -45,13 +47,18 @@ def frame_results(prepared: PreparedSequence, first: FirstFrame, tracker: Tracke
 
 def sequence_result(template: Template, prepared: PreparedSequence, first: FirstFrame, tracker: Tracker,
                     refinement: Refinement, frames: list[FrameResult], timings: dict[str, float],
-                    fused: PreparedSource | None = None, stretch: dict | None = None) -> SequenceResult:
+                    fused: PreparedSource | None = None, stretch: dict | None = None,
+                    mesh: tuple[np.ndarray, np.ndarray] | None = None) -> SequenceResult:
     """The SequenceResult of the stages' outputs (caller units; `frames` from frame_results; fused: the fused
-    template in solver units with frame 0's rigid pre-alignment applied, returned in the template's own pose)."""
+    template in solver units with frame 0's rigid pre-alignment applied, returned in the template's own pose; mesh:
+    the template's mesh (vertices, faces), its vertices in the same units and pose as fused's)."""
     frame = prepared.frame
-    fused_template = None
-    if fused is not None:       # undo x' = R x + t: x = Rᵀ (x' - t), rows: (x' - t) R
-        fused_template = frame.back((fused.points - first.translation) @ first.rotation)
+
+    def template_pose(points):          # undo x' = R x + t: x = Rᵀ (x' - t), rows: (x' - t) R
+        return frame.back((points - first.translation) @ first.rotation)
+
+    fused_template = None if fused is None else template_pose(fused.points)
+    mesh_vertices = None if mesh is None else template_pose(mesh[0])
     return SequenceResult(
         frames=frames,
         node_trajectories=frame.back(refinement.transforms.positions()),
@@ -67,6 +74,8 @@ def sequence_result(template: Template, prepared: PreparedSequence, first: First
         frame_stiffness=tracker.params.frame_stiffness(),
         threads=frame_threads(),
         fused_template=fused_template,
+        template_mesh_vertices=mesh_vertices,
+        template_mesh_faces=None if mesh is None else mesh[1],
         color=color_report(refinement.terms, tracker.terms, bool(refinement.history)),
         stretch=dict(stretch) if stretch is not None else {"kept": "arap", "passes": 0},
     )

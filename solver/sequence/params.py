@@ -21,7 +21,7 @@ SEQUENCE_SECTIONS = (
             ("refine_iterations", "refine_tolerance", "refine_rms_motion", "refine_robust_arap", "refine_solver",
              "refine_data_points", "refine_color", "refine_stretch", "stretch_passes")),
     Section("template", "Template and output",
-            ("urshape", "urshape_method", "fuse_template", "fuse_rounds", "keep_tracking")),
+            ("urshape", "urshape_method", "fuse_template", "fuse_rounds", "mesh_template", "keep_tracking")),
 )
 """SequenceParams' fields by group, in declaration order (tests check the cover)."""
 
@@ -164,6 +164,14 @@ class SequenceParams(BaseModel):
         description="Rounds of the template fit (1 to 5), with fuse_template on: each round after the first runs "
                     "the joint refinement again on the fused template, then refits it to the refined motion; each "
                     "costs a refinement (bench/SEQUENCES.md).")
+    mesh_template: Literal["auto", "on", "off"] = Field(
+        "auto",
+        description="Mesh a template that has no faces (solver.meshing: surface nets on the signed distance to its "
+                    "points' oriented tangent planes): the fused template when fused, else the template used; the "
+                    "result's template_mesh_vertices / template_mesh_faces, in the template's pose (where the data "
+                    "stops, the mesh stops within 2 of its cells; a cell is 2 sample spacings). 'auto': when no "
+                    "template is given and the one used is a point cloud (frame 0's points or an urshape); 'on': also "
+                    "for a given point-cloud template; 'off': never. A mesh template is not meshed again.")
     keep_tracking: bool = Field(
         False, description="Also return each frame's vertices before the refinement (for comparisons).")
 

@@ -123,6 +123,12 @@ class SequenceResult:
     fused_template: np.ndarray | None = field(default=None, repr=False)
     """(N, 3) the template's vertices refitted to all frames' data (SequenceParams.fuse_template), in the template's
     own pose and order (its faces, template_faces, kept); None when not fused. The frames' vertices are it deformed."""
+    template_mesh_vertices: np.ndarray | None = field(default=None, repr=False)
+    """(V, 3) the template meshed when it is a point cloud (SequenceParams.mesh_template; solver.meshing): a surface
+    through the fused template's points when fused, else the template's, in the template's own pose (V is not the
+    template's point count); None when not meshed."""
+    template_mesh_faces: np.ndarray | None = field(default=None, repr=False)
+    """(F, 3) the faces of template_mesh_vertices; None when not meshed."""
     threads: int = 1
     """The threads per-frame work ran on (register_sequence's `threads`, or the default by the machine's cores)."""
     color: dict = field(default_factory=lambda: {"used": False})
@@ -153,6 +159,8 @@ class SequenceResult:
             "frame_stiffness": float(self.frame_stiffness),
             "threads": int(self.threads),
             "fused_template": self.fused_template is not None,
+            "template_mesh": None if self.template_mesh_faces is None else {
+                "vertices": int(len(self.template_mesh_vertices)), "faces": int(len(self.template_mesh_faces))},
             "color": dict(self.color),
             "stretch": dict(self.stretch),
         }

@@ -199,6 +199,36 @@ def test_viewer_waits_for_a_queued_job_then_shows_it(shared_server, browser):
     assert page.errors == [] and page.blocked == []
 
 
+def test_viewer_shows_the_template_mesh_of_a_point_cloud_sequence(shared_server, browser):
+    """Point-cloud frames and no template: the job meshes frame 0's points (mesh_template 'auto') and the viewer
+    draws that mesh as a layer of its own, off until asked for."""
+    rng = np.random.default_rng(3)
+    points = rng.normal(size=(1500, 3))
+    points /= np.linalg.norm(points, axis=1, keepdims=True)
+    with shared_server.client() as c:
+        frame_ids = [upload(c, ply_bytes(trimesh.PointCloud(points * [1.0 + 0.05 * k, 1.0, 1.0])),
+                            f"cloud{k}.ply").json()["id"] for k in range(3)]
+        r = c.post("/v1/sequence-jobs", json={"frames": frame_ids, "params": {"registration": FAST}})
+        assert r.status_code == 202, r.text
+        deadline = time.monotonic() + 90
+        while (job := c.get(f"/v1/sequence-jobs/{r.json()['id']}").json())["status"] not in ("succeeded", "failed"):
+            assert time.monotonic() < deadline
+            time.sleep(0.1)
+        assert job["status"] == "succeeded", job
+        assert job["links"]["template_mesh_glb"], job["links"]
+    page = browser.page(allowed_origin=shared_server.url)
+    page.goto(f"{shared_server.url}{job['links']['viewer']}")
+    page.wait_for("document.body.dataset.state === 'ready'", timeout=30)
+    assert page.evaluate("document.body.dataset.templateMesh") == "available"
+    assert not page.evaluate("document.getElementById('label-mesh').hidden")
+    assert not page.evaluate("document.getElementById('show-mesh').checked")    # off until asked for
+    assert _set_layers(page, source=False, target=False, lines=False, result=False)["fraction"] < 0.005
+    mesh = _set_layers(page, mesh=True)
+    page.screenshot(_artifact("viewer-sequence-mesh.png"))
+    assert mesh["fraction"] > 0.02, mesh  # the mesh, drawn on its own
+    assert page.errors == []
+
+
 def test_viewer_plays_a_sequence_job(shared_server, browser):
     """/viewer/sequence-jobs/{id}: the slider shows each frame (the deformed template moves and the frame's
     geometry comes in), the fused template is a layer of its own, play steps through the frames, pause stops, and
@@ -353,6 +383,8 @@ def test_viewer_panel_reads_at_every_width_for_finished_cancelled_and_failed_job
                 assert page.evaluate("document.getElementById('frame-metrics').rows.length") >= 4
                 assert page.evaluate("document.getElementById('label-fused').hidden")  # this job fused none
                 assert page.evaluate("document.body.dataset.fusedTemplate") == "none"
+                assert page.evaluate("document.getElementById('label-mesh').hidden")   # nor meshed (mesh frames)
+                assert page.evaluate("document.body.dataset.templateMesh") == "none"
             elif name == "succeeded":
                 m = job["metrics"]
                 assert len(m["energy_history"]) == m["iterations"]  # one energy per step, none before the first

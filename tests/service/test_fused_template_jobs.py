@@ -78,7 +78,20 @@ def test_a_noisy_sequence_job_serves_its_fused_template(shared_server, frames, r
         assert job["metrics"]["fused_template"] is True
         link = job["links"]["fused_template_glb"]
         assert link == f"/v1/sequence-jobs/{job['id']}/fused_template.glb"
-        assert c.get(job["links"]["result_json"]).json()["metrics"]["fused_template"] is True
+        doc = c.get(job["links"]["result_json"]).json()
+        assert doc["metrics"]["fused_template"] is True
+        # the point-cloud template meshed through the fused points (SequenceParams.mesh_template 'auto')
+        assert doc["metrics"]["template_mesh"]["faces"] == len(doc["template"]["mesh"]["faces"]) > 0
+        assert job["links"]["template_mesh_glb"] == f"/v1/sequence-jobs/{job['id']}/template_mesh.glb"
+        r = c.get(job["links"]["template_mesh_glb"])
+        assert r.status_code == 200 and r.headers["content-type"] == "model/gltf-binary", r.text
+        gltf, blob = read_glb(r.content)
+        prim = gltf["meshes"][0]["primitives"][0]
+        np.testing.assert_allclose(accessor_array(gltf, blob, prim["attributes"]["POSITION"]),
+                                   result.template_mesh_vertices, rtol=0, atol=2e-7)
+        np.testing.assert_array_equal(doc["template"]["mesh"]["faces"], result.template_mesh_faces)
+        np.testing.assert_allclose(doc["template"]["mesh"]["vertices"], result.template_mesh_vertices, rtol=0,
+                                   atol=1e-12)
 
         r = c.get(link)
         assert r.status_code == 200 and r.headers["content-type"] == "model/gltf-binary", r.text
@@ -119,6 +132,11 @@ def test_a_mesh_template_fuses_to_a_mesh_and_a_job_without_one_is_404(shared_ser
         assert r.status_code == 404 and r.headers["content-type"] == PROBLEM_JSON, r.text
         assert "no fused template" in r.json()["detail"]
         assert c.get(f"/v1/sequence-jobs/{'0' * 32}/fused_template.glb").status_code == 404   # no such job
+        # a mesh template is not meshed again
+        assert off["metrics"]["template_mesh"] is None and off["links"]["template_mesh_glb"] is None
+        r = c.get(f"/v1/sequence-jobs/{off['id']}/template_mesh.glb")
+        assert r.status_code == 404 and r.headers["content-type"] == PROBLEM_JSON, r.text
+        assert "no template mesh" in r.json()["detail"]
 
 
 def test_the_progress_names_every_stage(reference):
@@ -181,18 +199,22 @@ def test_register_sequence_writes_the_fused_template(tmp_path, frames, reference
     fused = trimesh.load(tmp_path / "fused.ply", process=False)
     np.testing.assert_allclose(np.asarray(fused.vertices), result.fused_template, rtol=0, atol=2e-7)  # float32
 
-    done = subprocess.run([*base, "--fused-template", "fused.json"], cwd=tmp_path, capture_output=True, text=True,
-                          timeout=240)
+    done = subprocess.run([*base, "--fused-template", "fused.json", "--template-mesh", "mesh.json"], cwd=tmp_path,
+                          capture_output=True, text=True, timeout=240)
     assert done.returncode == 0, done.stderr
     doc = json.loads((tmp_path / "fused.json").read_text())
     assert doc["faces"] is None
     np.testing.assert_array_equal(doc["vertices"], result.fused_template)
+    mesh = json.loads((tmp_path / "mesh.json").read_text())         # the point-cloud template meshed
+    np.testing.assert_array_equal(mesh["faces"], result.template_mesh_faces)
+    np.testing.assert_array_equal(mesh["vertices"], result.template_mesh_vertices)
 
-    (tmp_path / "p.json").write_text(json.dumps({**SEQ_FAST, "fuse_template": "off"}))
-    done = subprocess.run([*base, "--fused-template", "none.json"], cwd=tmp_path, capture_output=True, text=True,
-                          timeout=240)
+    (tmp_path / "p.json").write_text(json.dumps({**SEQ_FAST, "fuse_template": "off", "mesh_template": "off"}))
+    done = subprocess.run([*base, "--fused-template", "none.json", "--template-mesh", "nomesh.ply"], cwd=tmp_path,
+                          capture_output=True, text=True, timeout=240)
     assert done.returncode == 0, done.stderr
     assert "no fused template" in done.stderr and not (tmp_path / "none.json").exists()
+    assert "no template mesh" in done.stderr and not (tmp_path / "nomesh.ply").exists()
 
     bad = subprocess.run([*base, "--fused-template", "fused.stl"], cwd=tmp_path, capture_output=True, text=True,
                          timeout=60)
@@ -205,9 +227,14 @@ def test_submit_sequence_wait_downloads_the_fused_template(shared_server, tmp_pa
     paths = _write_inputs(tmp_path, frames)
     done = subprocess.run([sys.executable, "-m", "service.cli", "submit", "--sequence", *paths, "--params", "p.json",
                            "--server", shared_server.url, "--wait", "-o", "anim.glb", "--fused-template", "fused.glb",
-                           "--delete"], cwd=tmp_path, capture_output=True, text=True, timeout=240)
+                           "--template-mesh", "mesh.glb", "--delete"], cwd=tmp_path, capture_output=True, text=True,
+                          timeout=240)
     assert done.returncode == 0, done.stderr
-    assert "fused.glb (the fused template)" in done.stdout, done.stdout
+    assert "fused.glb (the fused template) and mesh.glb (the template mesh)" in done.stdout, done.stdout
+    gltf, blob = read_glb((tmp_path / "mesh.glb").read_bytes())
+    prim = gltf["meshes"][0]["primitives"][0]
+    np.testing.assert_array_equal(accessor_array(gltf, blob, prim["indices"]).reshape(-1, 3),
+                                  result.template_mesh_faces)
     gltf, blob = read_glb((tmp_path / "fused.glb").read_bytes())
     fused = accessor_array(gltf, blob, gltf["meshes"][0]["primitives"][0]["attributes"]["POSITION"])
     np.testing.assert_allclose(fused, result.fused_template, rtol=0, atol=2e-7)

@@ -122,3 +122,33 @@ def test_clean_frames_and_a_given_template_are_not_fused(bar, truth):
     given = solver.register_sequence(bar, [trimesh.PointCloud(add_noise(v, NOISE, seed=t))
                                            for t, v in enumerate(truth[:3])], params)
     assert given.fused_template is None
+
+
+def test_a_point_cloud_template_is_meshed_through_the_fused_points(bar, noisy, runs):
+    """mesh_template 'auto' meshes the template used when it is a point cloud and none was given: the fused one
+    (solver.meshing), in frame 0's pose. Measured: the mesh 0.129 % of the diagonal from the true surface (the
+    fused points 0.143 %, frame 0's noisy points 0.390 %), the true vertices 0.137 % from the mesh; without fusing,
+    the mesh through frame 0's points 0.258 %."""
+    fused, plain = runs["auto"], runs["off"]
+    for run in (fused, plain):
+        assert run.template_mesh_faces is not None and run.template_mesh_faces.shape[1] == 3
+        assert run.metrics()["template_mesh"] == {"vertices": len(run.template_mesh_vertices),
+                                                  "faces": len(run.template_mesh_faces)}
+        assert "mesh" in run.timings and "cpu_mesh" in run.timings
+    through_fused = _surface_distance(bar, fused.template_mesh_vertices)
+    through_frame0 = _surface_distance(bar, plain.template_mesh_vertices)
+    assert through_fused < 0.75 * _surface_distance(bar, noisy[0].vertices), through_fused
+    assert through_fused < through_frame0, (through_fused, through_frame0)
+    # it covers the bar: every true vertex lies near the mesh
+    mesh = trimesh.Trimesh(fused.template_mesh_vertices, fused.template_mesh_faces, process=False)
+    assert _surface_distance(mesh, bar.vertices) < 1.0
+
+
+def test_a_mesh_template_or_off_is_not_meshed(bar, truth, noisy):
+    params = {"refine_iterations": 1}
+    given = solver.register_sequence(bar, noisy[:3], params)
+    assert given.template_mesh_faces is None and given.metrics()["template_mesh"] is None
+    off = solver.register_sequence(None, noisy[:3], {**params, "mesh_template": "off"})
+    assert off.template_mesh_vertices is None and "mesh" not in off.timings
+    on = solver.register_sequence(trimesh.PointCloud(truth[0]), noisy[:3], {**params, "mesh_template": "on"})
+    assert on.template_mesh_faces is not None

@@ -5,6 +5,7 @@
 //   GET /v1/sequence-jobs/{id}/result.glb, .json     morph targets; per-frame correspondences, metrics
 //   GET /v1/geometries/{frame id}/file.glb            each frame's geometry, fetched when first shown
 //   GET /v1/sequence-jobs/{id}/fused_template.glb       the template refitted to all frames, when the job has one
+//   GET /v1/sequence-jobs/{id}/template_mesh.glb        the point-cloud template meshed, when the job has one
 
 import { BufferAttribute, Color, Group, MeshBasicMaterial } from 'three';
 
@@ -16,8 +17,10 @@ const $ = (id) => document.getElementById(id);
 // ui: the page's helpers (main.js), passed in rather than imported so the modules do not import each other.
 export async function showSequence(job, ui) {
   const fusedLink = job.links.fused_template_glb;
-  const [buffer, doc, fusedBuffer] = await Promise.all([ui.api(job.links.result_glb, 'binary'),
-    ui.api(job.links.result_json), fusedLink ? ui.optional(ui.api(fusedLink, 'binary')) : null]);
+  const meshLink = job.links.template_mesh_glb;
+  const [buffer, doc, fusedBuffer, meshBuffer] = await Promise.all([ui.api(job.links.result_glb, 'binary'),
+    ui.api(job.links.result_json), fusedLink ? ui.optional(ui.api(fusedLink, 'binary')) : null,
+    meshLink ? ui.optional(ui.api(meshLink, 'binary')) : null]);
   const glb = parseGlb(buffer);
   const count = doc.frames.length;
   if (glb.targets.length !== count) {
@@ -49,6 +52,13 @@ export async function showSequence(job, ui) {
     layers.push(fused);
   }
   document.body.dataset.fusedTemplate = fusedBuffer ? 'available' : 'none';
+  if (meshBuffer) {  // in the template's pose, a surface through its points
+    const mesh = ui.surface(parseGlb(meshBuffer), { color: new Color(0x4aa36b) });
+    ui.addLayer('mesh', mesh, false);
+    $('label-mesh').hidden = false;
+    layers.push(mesh);
+  }
+  document.body.dataset.templateMesh = meshBuffer ? 'available' : 'none';
   $('label-source').textContent = 'template';
   $('label-target').textContent = 'frame geometry';
   $('diagonal-of').textContent = 'template';

@@ -129,7 +129,8 @@ async def sequence_result_glb(job: SequenceJobDep, request: Request, services: S
 
 @router.get("/{job_id}/result.json", response_class=Response, responses={
     **_PROBLEMS, 200: {"content": {"application/json": {}}, "description": (
-        '{"template": {"vertices", "origin" (an urshape\'s: [frame, vertex] of each point)}, "frames": '
+        '{"template": {"vertices", "origin" (an urshape\'s: [frame, vertex] of each point), "mesh" '
+        '({"vertices", "faces"}: a point-cloud template meshed, params.mesh_template)}, "frames": '
         '[{"vertices", "correspondences": {"target_points", "weights"}, "metrics"}], "node_trajectories" (T, M, 3), '
         '"node_rest" (M, 3), "metrics"}')},
     304: {"description": "Not modified (If-None-Match)"}}, summary="Per-frame results and node trajectories")
@@ -149,3 +150,18 @@ NO_FUSED_TEMPLATE = ("this sequence job has no fused template (metrics.fused_tem
     304: {"description": "Not modified (If-None-Match)"}}, summary="The fused template as GLB")
 async def sequence_fused_template_glb(job: SequenceJobDep, request: Request, services: ServicesDep) -> Response:
     return await result_response(job, "fused_template", request, services, absent=NO_FUSED_TEMPLATE)
+
+
+NO_TEMPLATE_MESH = ("this sequence job has no template mesh (metrics.template_mesh is null): a point-cloud template "
+                    "is meshed when none is given (frame 0's points or an urshape), or with params.mesh_template "
+                    "'on'; a mesh template is not meshed again")
+
+
+@router.get("/{job_id}/template_mesh.glb", response_class=Response, responses={
+    **_PROBLEMS, 200: {"content": {"model/gltf-binary": {}}, "description": (
+        "The point-cloud template meshed (params.mesh_template; through the fused template's points when fused), "
+        "in the template's pose, with the template points' colors when they have them. 404 when the job has none "
+        "(metrics.template_mesh null; links.template_mesh_glb null).")},
+    304: {"description": "Not modified (If-None-Match)"}}, summary="The template meshed, as GLB")
+async def sequence_template_mesh_glb(job: SequenceJobDep, request: Request, services: ServicesDep) -> Response:
+    return await result_response(job, "template_mesh", request, services, absent=NO_TEMPLATE_MESH)
