@@ -209,7 +209,8 @@ class SequenceJobLinks(BaseModel):
         "(metrics.fused_template); null otherwise."))
     template_mesh_glb: str | None = Field(None, description=(
         "The point-cloud template meshed (params.mesh_template: through the fused template's points when fused), "
-        "in the template's pose, as GLB, once the job succeeded with one (metrics.template_mesh); null otherwise."))
+        "animated over the frames like result_glb, once the job succeeded with one (metrics.template_mesh); null "
+        "otherwise."))
 
 
 class SequenceJobOut(BaseModel):

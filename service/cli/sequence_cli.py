@@ -15,7 +15,8 @@ compactly, --fused-template the fused template (the template refitted to all fra
 order; made without --template on noisy frames, SequenceParams.fuse_template) as its extension says; a .json holds
 {"vertices", "faces" (null for points)}. Without one (metrics.fused_template false) that file is not written and
 stderr says so. --template-mesh writes the point-cloud template meshed (SequenceParams.mesh_template: without
---template, through the fused template's points when fused), in the template's pose, the same way.
+--template, through the fused template's points when fused) the same way, in the template's pose; a .glb is
+animated like --glb's (a morph target per frame).
 """
 from __future__ import annotations
 
@@ -66,7 +67,13 @@ def run(args: argparse.Namespace) -> int:
     import solver
     from solver import DeformregError
 
-    from ..exports.export import json_safe, sequence_json_bytes, template_colors
+    from ..exports.export import (
+        json_safe,
+        sequence_json_bytes,
+        template_colors,
+        template_mesh_colors,
+        template_mesh_glb_bytes,
+    )
     from ..exports.gltf_animation import animated_glb_bytes
 
     if args.urshape and args.template:
@@ -149,14 +156,14 @@ def run(args: argparse.Namespace) -> int:
             if result.template_mesh_faces is None:
                 print(f"deformreg: no template mesh (metrics.template_mesh is null: the template is a mesh, or "
                       f"mesh_template is 'off'); {args.template_mesh} not written", file=sys.stderr)
+            elif Path(args.template_mesh).suffix.lower() == ".glb":       # animated, as the service serves it
+                Path(args.template_mesh).write_bytes(template_mesh_glb_bytes(
+                    result, args.frame_rate, template_colors(result, template, frames)))
+                written.append(args.template_mesh + " (animated)")
             else:
-                colors = template_colors(result, template, frames)
-                if colors is not None:         # each mesh vertex takes its nearest template point's color
-                    from scipy.spatial import cKDTree
-                    points = result.template_vertices if result.fused_template is None else result.fused_template
-                    colors = colors[cKDTree(points).query(result.template_mesh_vertices)[1]]
                 note = write_template_geometry(Path(args.template_mesh), result.template_mesh_vertices,
-                                               result.template_mesh_faces, colors)
+                                               result.template_mesh_faces,
+                                               template_mesh_colors(result, template_colors(result, template, frames)))
                 written.append(args.template_mesh + note)
     except OSError as exc:
         print(f"deformreg: error: could not write the result: {exc}", file=sys.stderr)

@@ -142,18 +142,26 @@ def fused_template_glb_bytes(result, colors: np.ndarray | None = None) -> bytes 
     return glb_bytes(result.fused_template, result.template_faces, colors, name="fused_template")
 
 
-def template_mesh_glb_bytes(result, colors: np.ndarray | None = None) -> bytes | None:
-    """A sequence result's template mesh (solver.SequenceResult.template_mesh_vertices / _faces: a point-cloud
-    template meshed, in its own pose) as a GLB; COLOR_0 from `colors` (N, 3), the template points' sRGB, carried to
-    each mesh vertex from its nearest template point (the fused template's when fused). None when it has none."""
+def template_mesh_colors(result, colors: np.ndarray | None) -> np.ndarray | None:
+    """(V, 3) the template mesh's vertex colors: each vertex's nearest template point's (`colors` (N, 3), the
+    template's; the fused template's points when fused); None without colors or a mesh."""
+    if colors is None or result.template_mesh_faces is None:
+        return None
+    points = result.template_vertices if result.fused_template is None else result.fused_template
+    _, nearest = cKDTree(points).query(result.template_mesh_vertices)
+    return np.asarray(colors)[nearest]
+
+
+def template_mesh_glb_bytes(result, frame_rate: float, colors: np.ndarray | None = None) -> bytes | None:
+    """A sequence result's template mesh (solver.SequenceResult.template_mesh_*: a point-cloud template meshed) as
+    an animated GLB like result.glb: the mesh in the template's pose with a morph target per frame
+    (template_mesh_frames); COLOR_0 from `colors` (N, 3), the template points' (template_mesh_colors). None when
+    it has none."""
     if result.template_mesh_faces is None:
         return None
-    vertices = result.template_mesh_vertices
-    if colors is not None:
-        points = result.template_vertices if result.fused_template is None else result.fused_template
-        _, nearest = cKDTree(points).query(vertices)
-        colors = np.asarray(colors)[nearest]
-    return glb_bytes(vertices, result.template_mesh_faces, colors, name="template_mesh")
+    return animated_glb_bytes(result.template_mesh_vertices, result.template_mesh_faces,
+                              result.template_mesh_frames, frame_rate, name="template_mesh",
+                              colors=template_mesh_colors(result, colors))
 
 
 def sequence_result_files(result, metrics: dict[str, Any], frame_rate: float,
@@ -167,7 +175,7 @@ def sequence_result_files(result, metrics: dict[str, Any], frame_rate: float,
     fused = fused_template_glb_bytes(result, colors)
     if fused is not None:
         files["fused_template"] = fused
-    mesh = template_mesh_glb_bytes(result, colors)
+    mesh = template_mesh_glb_bytes(result, frame_rate, colors)
     if mesh is not None:
         files["template_mesh"] = mesh
     return files

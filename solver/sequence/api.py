@@ -19,10 +19,12 @@ from functools import partial
 import numpy as np
 
 from ..geometry import Surface
+from ..graph import DeformationGraph
 from ..meshing import MeshingError, mesh_from_points
 from ..params import coerce_params
 from ..progress import report
 from ..source import PreparedSource
+from ..spatial import KDTree, query_workers
 from ..timings import Timings
 from .assemble import frame_results, sequence_result
 from .color import with_sequence_colors
@@ -106,7 +108,8 @@ def _register_sequence(template, frames, params, landmarks, progress, template_i
         mesh = None
         if _meshes(params, template, chosen.surface):
             with timings.cpu("cpu_mesh"), timings.stage("mesh"):
-                mesh = _template_mesh(first.source if fused is None else fused)
+                mesh = _template_mesh(first.source if fused is None else fused, first.graph,
+                                      refinement.transforms.frames)
         with timings.stage("finalize"):
             results = frame_results(prepared, first, tracker, refinement, fused)
     report(progress, finalized(prepared.num_frames, _last_energy(refinement)))
@@ -211,13 +214,18 @@ def _meshes(params: SequenceParams, template, used: Surface) -> bool:
     return params.mesh_template == "on" or template is None
 
 
-def _template_mesh(source: PreparedSource) -> tuple[np.ndarray, np.ndarray] | None:
-    """(vertices (V, 3) in solver units, faces (F, 3)) through the template's points and normals (solver.meshing),
-    or None when its points give no surface (too few or too sparse)."""
+def _template_mesh(source: PreparedSource, graph: DeformationGraph, frames: list) -> tuple | None:
+    """(vertices (V, 3), faces (F, 3), the vertices in every frame (T, V, 3)), solver units: a mesh through the
+    template's points and normals (solver.meshing), deformed by each frame's node transforms `frames` with the
+    blend nodes and weights of each vertex's nearest template point; None when its points give no surface (too few
+    or too sparse)."""
     try:
-        return mesh_from_points(source.points, source.normals)
+        vertices, faces = mesh_from_points(source.points, source.normals)
     except MeshingError:
         return None
+    _, nearest = KDTree(source.points).query(vertices, k=1, workers=query_workers(len(vertices)))
+    nodes, weights = graph.point_nodes[nearest], graph.point_weights[nearest]
+    return vertices, faces, np.stack([t.apply(vertices, nodes, weights) for t in frames])
 
 
 def _fuse_template(prepared: PreparedSequence, first: FirstFrame, tracker: Tracker, refinement: Refinement,

@@ -1,8 +1,6 @@
 """The sequence's result from its stages: every frame's final matches and energies, in the caller's units."""
 from __future__ import annotations
 
-import numpy as np
-
 from ..matching import final_matches
 from ..source import PreparedSource
 from .color import color_report
@@ -48,10 +46,11 @@ def frame_results(prepared: PreparedSequence, first: FirstFrame, tracker: Tracke
 def sequence_result(template: Template, prepared: PreparedSequence, first: FirstFrame, tracker: Tracker,
                     refinement: Refinement, frames: list[FrameResult], timings: dict[str, float],
                     fused: PreparedSource | None = None, stretch: dict | None = None,
-                    mesh: tuple[np.ndarray, np.ndarray] | None = None) -> SequenceResult:
+                    mesh: tuple | None = None) -> SequenceResult:
     """The SequenceResult of the stages' outputs (caller units; `frames` from frame_results; fused: the fused
     template in solver units with frame 0's rigid pre-alignment applied, returned in the template's own pose; mesh:
-    the template's mesh (vertices, faces), its vertices in the same units and pose as fused's)."""
+    the template's mesh (vertices, faces, the vertices in every frame), in solver units, its vertices in fused's
+    pose)."""
     frame = prepared.frame
 
     def template_pose(points):          # undo x' = R x + t: x = Rᵀ (x' - t), rows: (x' - t) R
@@ -76,6 +75,7 @@ def sequence_result(template: Template, prepared: PreparedSequence, first: First
         fused_template=fused_template,
         template_mesh_vertices=mesh_vertices,
         template_mesh_faces=None if mesh is None else mesh[1],
+        template_mesh_frames=None if mesh is None else frame.back(mesh[2]),
         color=color_report(refinement.terms, tracker.terms, bool(refinement.history)),
         stretch=dict(stretch) if stretch is not None else {"kept": "arap", "passes": 0},
     )

@@ -129,6 +129,9 @@ class SequenceResult:
     template's point count); None when not meshed."""
     template_mesh_faces: np.ndarray | None = field(default=None, repr=False)
     """(F, 3) the faces of template_mesh_vertices; None when not meshed."""
+    template_mesh_frames: np.ndarray | None = field(default=None, repr=False)
+    """(T, V, 3) the template mesh in every frame (caller units): each vertex moved by the frame's deformation as its
+    nearest template point's blend nodes and weights say; None when not meshed."""
     threads: int = 1
     """The threads per-frame work ran on (register_sequence's `threads`, or the default by the machine's cores)."""
     color: dict = field(default_factory=lambda: {"used": False})

@@ -201,12 +201,12 @@ def test_viewer_waits_for_a_queued_job_then_shows_it(shared_server, browser):
 
 def test_viewer_shows_the_template_mesh_of_a_point_cloud_sequence(shared_server, browser):
     """Point-cloud frames and no template: the job meshes frame 0's points (mesh_template 'auto') and the viewer
-    draws that mesh as a layer of its own, off until asked for."""
+    draws that mesh as a layer of its own, off until asked for, in the frame the slider shows."""
     rng = np.random.default_rng(3)
     points = rng.normal(size=(1500, 3))
     points /= np.linalg.norm(points, axis=1, keepdims=True)
     with shared_server.client() as c:
-        frame_ids = [upload(c, ply_bytes(trimesh.PointCloud(points * [1.0 + 0.05 * k, 1.0, 1.0])),
+        frame_ids = [upload(c, ply_bytes(trimesh.PointCloud(points + [0.3 * k, 0.0, 0.0])),
                             f"cloud{k}.ply").json()["id"] for k in range(3)]
         r = c.post("/v1/sequence-jobs", json={"frames": frame_ids, "params": {"registration": FAST}})
         assert r.status_code == 202, r.text
@@ -226,6 +226,11 @@ def test_viewer_shows_the_template_mesh_of_a_point_cloud_sequence(shared_server,
     mesh = _set_layers(page, mesh=True)
     page.screenshot(_artifact("viewer-sequence-mesh.png"))
     assert mesh["fraction"] > 0.02, mesh  # the mesh, drawn on its own
+    page.evaluate("const s = document.getElementById('frame-slider'); s.value = '2'; "
+                  "s.dispatchEvent(new Event('input'))")
+    page.wait_for("document.body.dataset.targetFrame === '2'")
+    last = _canvas(page, "viewer-sequence-mesh-2.png")
+    assert abs(last["centroid"][0] - mesh["centroid"][0]) > 5, (mesh, last)  # the mesh moved with the frame
     assert page.errors == []
 
 

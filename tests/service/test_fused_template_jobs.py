@@ -89,6 +89,11 @@ def test_a_noisy_sequence_job_serves_its_fused_template(shared_server, frames, r
         prim = gltf["meshes"][0]["primitives"][0]
         np.testing.assert_allclose(accessor_array(gltf, blob, prim["attributes"]["POSITION"]),
                                    result.template_mesh_vertices, rtol=0, atol=2e-7)
+        # animated like result.glb: a morph target per frame, the mesh as the solve deformed it there
+        assert len(prim["targets"]) == len(frames)
+        last = accessor_array(gltf, blob, prim["targets"][-1]["POSITION"])
+        np.testing.assert_allclose(result.template_mesh_vertices + last, result.template_mesh_frames[-1], rtol=0,
+                                   atol=2e-6)
         np.testing.assert_array_equal(doc["template"]["mesh"]["faces"], result.template_mesh_faces)
         np.testing.assert_allclose(doc["template"]["mesh"]["vertices"], result.template_mesh_vertices, rtol=0,
                                    atol=1e-12)

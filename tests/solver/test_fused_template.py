@@ -144,6 +144,17 @@ def test_a_point_cloud_template_is_meshed_through_the_fused_points(bar, noisy, r
     assert _surface_distance(mesh, bar.vertices) < 1.0
 
 
+def test_the_template_mesh_follows_every_frame(bar, truth, runs):
+    """template_mesh_frames: the mesh deformed into each frame lies on that frame's true surface as closely as the
+    frame's vertices do (measured: 0.128-0.162 % of the diagonal, the frames' vertices 0.143-0.173)."""
+    result = runs["auto"]
+    assert result.template_mesh_frames.shape == (len(truth), *result.template_mesh_vertices.shape)
+    for t, v in enumerate(truth):
+        true = trimesh.Trimesh(v, bar.faces, process=False)
+        mesh_off = _surface_distance(true, result.template_mesh_frames[t])
+        assert mesh_off < 0.25 and mesh_off < 1.2 * _surface_distance(true, result.frames[t].vertices), (t, mesh_off)
+
+
 def test_a_mesh_template_or_off_is_not_meshed(bar, truth, noisy):
     params = {"refine_iterations": 1}
     given = solver.register_sequence(bar, noisy[:3], params)

@@ -5,7 +5,7 @@
 //   GET /v1/sequence-jobs/{id}/result.glb, .json     morph targets; per-frame correspondences, metrics
 //   GET /v1/geometries/{frame id}/file.glb            each frame's geometry, fetched when first shown
 //   GET /v1/sequence-jobs/{id}/fused_template.glb       the template refitted to all frames, when the job has one
-//   GET /v1/sequence-jobs/{id}/template_mesh.glb        the point-cloud template meshed, when the job has one
+//   GET /v1/sequence-jobs/{id}/template_mesh.glb        the point-cloud template meshed, animated, when the job has one
 
 import { BufferAttribute, Color, Group, MeshBasicMaterial } from 'three';
 
@@ -52,13 +52,16 @@ export async function showSequence(job, ui) {
     layers.push(fused);
   }
   document.body.dataset.fusedTemplate = fusedBuffer ? 'available' : 'none';
-  if (meshBuffer) {  // in the template's pose, a surface through its points
-    const mesh = ui.surface(parseGlb(meshBuffer), { color: new Color(0x4aa36b) });
-    ui.addLayer('mesh', mesh, false);
+  // the template meshed, animated like result.glb (a morph target per frame): it follows the slider
+  const meshGlb = meshBuffer ? parseGlb(meshBuffer) : null;
+  const templateMesh = meshGlb && meshGlb.targets.length === count
+    ? ui.surface({ ...meshGlb, positions: morphed(meshGlb, 0) }, { color: new Color(0x4aa36b) }) : null;
+  if (templateMesh) {
+    ui.addLayer('mesh', templateMesh, false);
     $('label-mesh').hidden = false;
-    layers.push(mesh);
+    layers.push(templateMesh);
   }
-  document.body.dataset.templateMesh = meshBuffer ? 'available' : 'none';
+  document.body.dataset.templateMesh = templateMesh ? 'available' : 'none';
   $('label-source').textContent = 'template';
   $('label-target').textContent = 'frame geometry';
   $('diagonal-of').textContent = 'template';
@@ -82,6 +85,13 @@ export async function showSequence(job, ui) {
     position.needsUpdate = true;
     if (deformed.isMesh) deformed.geometry.computeVertexNormals();
     deformed.geometry.computeBoundingSphere();
+    if (templateMesh) {
+      const meshPosition = templateMesh.geometry.getAttribute('position');
+      meshPosition.array.set(morphed(meshGlb, index));
+      meshPosition.needsUpdate = true;
+      templateMesh.geometry.computeVertexNormals();
+      templateMesh.geometry.computeBoundingSphere();
+    }
     const frame = doc.frames[index];
     const colours = deformed.geometry.getAttribute('color');
     colours.array.set(showingColours() ? glb.colors : residuals());

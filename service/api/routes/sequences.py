@@ -160,8 +160,9 @@ NO_TEMPLATE_MESH = ("this sequence job has no template mesh (metrics.template_me
 @router.get("/{job_id}/template_mesh.glb", response_class=Response, responses={
     **_PROBLEMS, 200: {"content": {"model/gltf-binary": {}}, "description": (
         "The point-cloud template meshed (params.mesh_template; through the fused template's points when fused), "
-        "in the template's pose, with the template points' colors when they have them. 404 when the job has none "
-        "(metrics.template_mesh null; links.template_mesh_glb null).")},
+        "in the template's pose, with a morph target per frame and an animation over them like result.glb's (the "
+        "mesh moved by each frame's deformation), and the template points' colors when they have them. 404 when "
+        "the job has none (metrics.template_mesh null; links.template_mesh_glb null).")},
     304: {"description": "Not modified (If-None-Match)"}}, summary="The template meshed, as GLB")
 async def sequence_template_mesh_glb(job: SequenceJobDep, request: Request, services: ServicesDep) -> Response:
     return await result_response(job, "template_mesh", request, services, absent=NO_TEMPLATE_MESH)
