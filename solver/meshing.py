@@ -31,6 +31,7 @@ from __future__ import annotations
 import numpy as np
 
 from .spatial import KDTree, query_workers
+from .target import thin
 
 NEIGHBORS = 8
 """Points in each signed-distance estimate."""
@@ -47,6 +48,13 @@ side of it (one-sidedness, _support, over ONE_SIDED): beyond a thin part's tip o
 the sampling."""
 CELL_SPACINGS = 2.0
 """The default cell size in sample spacings (sample_spacing)."""
+MAX_POINTS = 100_000
+"""Points beyond this many are thinned to it (an even random subset) before meshing: the band has about 30 grid
+nodes per point, so time and memory stay bounded on dense inputs (measured on random samplings of a sphere, under
+load: 20 000 points 1.25 s, 263 MB peak for the process; 200 000 and 1 000 000 points, meshed at 100 000, 6-7 s and
+0.7-0.9 GB)."""
+CHUNK = 100_000
+"""Signed distances are evaluated this many query points at a time."""
 
 
 class MeshingError(ValueError):
@@ -62,7 +70,12 @@ def sample_spacing(points: np.ndarray, sample: int = 2000) -> float:
 
 def signed_distance(x: np.ndarray, points: np.ndarray, normals: np.ndarray, tree: KDTree, h: float,
                     neighbors: int = NEIGHBORS):
-    """(f (Q,), mean normal (Q, 3), nearest distance (Q,)) at the query points x (Q, 3); see the module's f."""
+    """(f (Q,), mean normal (Q, 3), nearest distance (Q,)) at the query points x (Q, 3); see the module's f.
+    Evaluated CHUNK queries at a time (the neighbours' arrays are Q x NEIGHBORS x 3)."""
+    if len(x) > CHUNK:
+        parts = [signed_distance(x[i:i + CHUNK], points, normals, tree, h, neighbors)
+                 for i in range(0, len(x), CHUNK)]
+        return tuple(np.concatenate(p) for p in zip(*parts))
     k = int(min(neighbors, len(points)))
     dist, idx = tree.query(x, k=k, workers=query_workers(len(x)))
     dist, idx = dist.reshape(len(x), k), idx.reshape(len(x), k)
@@ -95,6 +108,12 @@ def _keys(ijk: np.ndarray, dims: np.ndarray) -> np.ndarray:
     return (ijk[..., 0] * dims[1] + ijk[..., 1]) * dims[2] + ijk[..., 2]
 
 
+def _sorted_unique(keys: np.ndarray) -> np.ndarray:
+    """The distinct values of `keys`, sorted (a sort and a mask: faster than np.unique's hashing here)."""
+    keys = np.sort(keys)
+    return keys[np.concatenate([[True], keys[1:] != keys[:-1]])] if len(keys) else keys
+
+
 def _lookup(sorted_keys: np.ndarray, keys: np.ndarray) -> np.ndarray:
     """Index of each of `keys` in `sorted_keys`, -1 where absent."""
     pos = np.searchsorted(sorted_keys, keys)
@@ -111,13 +130,16 @@ _AROUND = {a: np.array([[0, 0], [1, 0], [1, 1], [0, 1]]) for a in range(3)}
 _PLANE_AXES = {0: (1, 2), 1: (2, 0), 2: (0, 1)}
 
 
-def mesh_from_points(points: np.ndarray, normals: np.ndarray, cell: float | None = None):
+def mesh_from_points(points: np.ndarray, normals: np.ndarray, cell: float | None = None,
+                     max_points: int = MAX_POINTS):
     """(vertices (V, 3), faces (F, 3) int64) of a mesh through the points (N, 3) with outward unit normals (N, 3).
 
     cell: the grid's cell size (default: CELL_SPACINGS x the points' sample_spacing). The mesh has about as many
-    vertices as the surface has cells of that size. Raises MeshingError when no surface is found."""
-    points = np.asarray(points, dtype=np.float64)
-    normals = np.asarray(normals, dtype=np.float64)
+    vertices as the surface has cells of that size. Over max_points points, an even random subset of that many is
+    meshed (solver.target.thin). Raises MeshingError when no surface is found."""
+    keep = thin(len(points), max_points)
+    points = np.asarray(points, dtype=np.float64)[keep]
+    normals = np.asarray(normals, dtype=np.float64)[keep]
     if len(points) < 4:
         raise MeshingError(f"a mesh needs at least 4 points, got {len(points)}")
     h = float(cell) if cell is not None else CELL_SPACINGS * sample_spacing(points)
@@ -128,9 +150,10 @@ def mesh_from_points(points: np.ndarray, normals: np.ndarray, cell: float | None
     dims = (np.ceil((points.max(axis=0) - origin) / h).astype(np.int64) + BAND + 2)
 
     # the band: grid nodes around every point's cell
-    cell = np.floor((points - origin) / h).astype(np.int64)
+    cells = _sorted_unique(_keys(np.floor((points - origin) / h).astype(np.int64), dims))
+    cell = np.stack(np.unravel_index(cells, tuple(dims)), axis=1)
     offsets = np.stack(np.meshgrid(*[np.arange(-BAND + 1, BAND + 1)] * 3, indexing="ij"), -1).reshape(-1, 3)
-    band = np.unique(_keys(cell[:, None, :] + offsets[None], dims).ravel())
+    band = _sorted_unique(_keys(cell[:, None, :] + offsets[None], dims).ravel())
     ijk = np.stack(np.unravel_index(band, tuple(dims)), axis=1)
     value, _, _ = signed_distance(origin + ijk * h, points, normals, tree, h)
 
