@@ -316,20 +316,12 @@ def submit(args: argparse.Namespace) -> int:
                 return EXIT_ERROR
             client.download_sequence(job_id, "glb", glb)
             client.download_sequence(job_id, "json", doc)
-            fused = None
-            if args.fused_template:
-                if (job.metrics or {}).get("fused_template"):
-                    fused = client.download_fused_template(job_id, args.fused_template)
-                else:
-                    print(f"deformreg: no fused template (metrics.fused_template is false: a template was given, "
-                          f"or the frames are clean); {args.fused_template} not written", file=sys.stderr)
-            mesh = None
-            if args.template_mesh:
-                if (job.metrics or {}).get("template_mesh"):
-                    mesh = client.download_template_mesh(job_id, args.template_mesh)
-                else:
-                    print(f"deformreg: no template mesh (metrics.template_mesh is null: the template is a mesh, "
-                          f"or mesh_template is 'off'); {args.template_mesh} not written", file=sys.stderr)
+            fused = _download_if(job, "fused_template", args.fused_template, client.download_fused_template,
+                                 "no fused template (metrics.fused_template is false: a template was given, or the "
+                                 "frames are clean)")
+            mesh = _download_if(job, "template_mesh", args.template_mesh, client.download_template_mesh,
+                                "no template mesh (metrics.template_mesh is null: the template is a mesh, or "
+                                "mesh_template is 'off')")
             if args.delete:
                 client.delete_sequence_job(job_id)
         except ServiceError as exc:
@@ -358,6 +350,17 @@ def submit(args: argparse.Namespace) -> int:
     else:
         print(f"view it at {args.server.rstrip('/')}{job.links.get('viewer', '')}", file=sys.stderr)
     return 0
+
+
+def _download_if(job, metric: str, out: str | None, download, missing: str):
+    """download(job id, out) when `out` is asked for and the job's metrics[metric] says the file exists (its path);
+    else None, saying `missing` on stderr when it was asked for."""
+    if not out:
+        return None
+    if (job.metrics or {}).get(metric):
+        return download(job.id, out)
+    print(f"deformreg: {missing}; {out} not written", file=sys.stderr)
+    return None
 
 
 def main(argv=None) -> int:

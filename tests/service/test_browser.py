@@ -199,6 +199,18 @@ def test_viewer_waits_for_a_queued_job_then_shows_it(shared_server, browser):
     assert page.errors == [] and page.blocked == []
 
 
+def _finished_sequence(c, body: dict, timeout: float = 90.0) -> dict:
+    """POST /v1/sequence-jobs with `body`, poll until it ends; the job, which must have succeeded."""
+    r = c.post("/v1/sequence-jobs", json=body)
+    assert r.status_code == 202, r.text
+    deadline = time.monotonic() + timeout
+    while (job := c.get(f"/v1/sequence-jobs/{r.json()['id']}").json())["status"] not in ("succeeded", "failed"):
+        assert time.monotonic() < deadline
+        time.sleep(0.1)
+    assert job["status"] == "succeeded", job
+    return job
+
+
 def test_viewer_shows_the_template_mesh_of_a_point_cloud_sequence(shared_server, browser):
     """Point-cloud frames and no template: the job meshes frame 0's points (mesh_template 'auto') and the viewer
     draws that mesh as a layer of its own, off until asked for, in the frame the slider shows."""
@@ -208,13 +220,7 @@ def test_viewer_shows_the_template_mesh_of_a_point_cloud_sequence(shared_server,
     with shared_server.client() as c:
         frame_ids = [upload(c, ply_bytes(trimesh.PointCloud(points + [0.3 * k, 0.0, 0.0])),
                             f"cloud{k}.ply").json()["id"] for k in range(3)]
-        r = c.post("/v1/sequence-jobs", json={"frames": frame_ids, "params": {"registration": FAST}})
-        assert r.status_code == 202, r.text
-        deadline = time.monotonic() + 90
-        while (job := c.get(f"/v1/sequence-jobs/{r.json()['id']}").json())["status"] not in ("succeeded", "failed"):
-            assert time.monotonic() < deadline
-            time.sleep(0.1)
-        assert job["status"] == "succeeded", job
+        job = _finished_sequence(c, {"frames": frame_ids, "params": {"registration": FAST}})
         assert job["links"]["template_mesh_glb"], job["links"]
     page = browser.page(allowed_origin=shared_server.url)
     page.goto(f"{shared_server.url}{job['links']['viewer']}")
@@ -247,15 +253,8 @@ def test_viewer_plays_a_sequence_job(shared_server, browser):
             v[:, 2] *= 1.0 + 0.1 * k
             r = upload(c, ply_bytes(trimesh.Trimesh(v, template.faces, process=False)), f"frame{k}.ply")
             frame_ids.append(r.json()["id"])
-        r = c.post("/v1/sequence-jobs", json={"frames": frame_ids, "frame_rate": 8,
-                                              "params": {"registration": FAST, "fuse_template": "on"}})
-        assert r.status_code == 202, r.text
-        job_id = r.json()["id"]
-        deadline = time.monotonic() + 90
-        while (job := c.get(f"/v1/sequence-jobs/{job_id}").json())["status"] not in ("succeeded", "failed"):
-            assert time.monotonic() < deadline
-            time.sleep(0.1)
-        assert job["status"] == "succeeded", job
+        job = _finished_sequence(c, {"frames": frame_ids, "frame_rate": 8,
+                                     "params": {"registration": FAST, "fuse_template": "on"}})
         assert job["links"]["fused_template_glb"], job["links"]
     page = browser.page(allowed_origin=shared_server.url)
     page.goto(f"{shared_server.url}{job['links']['viewer']}")

@@ -143,6 +143,30 @@ def test_template_colors_of_an_urshape_come_from_the_frames():
     assert export.template_colors(Result, None, [frames[0], solver.Surface(frames[1].vertices)]) is None
 
 
+def test_the_template_mesh_takes_its_nearest_template_points_colors():
+    """template_mesh.glb: each mesh vertex gets the color of its nearest template point (the fused template's
+    points when fused), as COLOR_0 beside a morph target per frame."""
+    points = RNG.random((40, 3))
+    colors = RNG.random((40, 3))
+    mesh = trimesh.creation.icosphere(subdivisions=1)
+    pick = RNG.integers(0, 40, len(mesh.vertices))
+    vertices = points[pick] + 1e-6                  # each mesh vertex right next to one template point
+
+    class Result:
+        template_vertices = RNG.random((40, 3)) + 5.0   # far away: the fused points are the ones meshed
+        fused_template = points
+        template_mesh_vertices = vertices
+        template_mesh_faces = np.asarray(mesh.faces)
+        template_mesh_frames = np.stack([vertices + [0.1 * t, 0.0, 0.0] for t in range(3)])
+
+    np.testing.assert_array_equal(export.template_mesh_colors(Result, colors), colors[pick])
+    glb = export.template_mesh_glb_bytes(Result, 10.0, colors)
+    np.testing.assert_allclose(_color_0(glb), srgb_to_linear(colors[pick]), atol=1e-6)
+    document, _ = read_glb(glb)
+    assert len(document["meshes"][0]["primitives"][0]["targets"]) == 3
+    assert export.template_mesh_colors(Result, None) is None
+
+
 def test_khronos_validator_accepts_colored_glbs(tmp_path):
     work = tmp_path / "validator"
     node = node_project(REPO / "tests" / "gltf_validator", work, "the GLB cannot be validated")
