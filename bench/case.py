@@ -60,8 +60,12 @@ def bbox_diagonal(points: np.ndarray) -> float:
     return float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
 
 
+CROP_DIRECTION = (1.0, 0.35, 0.2)
+"""crop_mesh's default cut direction."""
+
+
 def crop_mesh(vertices: np.ndarray, faces: np.ndarray | None, fraction: float,
-              direction=(1.0, 0.35, 0.2)) -> tuple[np.ndarray, np.ndarray | None]:
+              direction=CROP_DIRECTION) -> tuple[np.ndarray, np.ndarray | None]:
     """Cut away the `fraction` of vertices lying farthest along `direction` (a plane cut).
 
     Faces touching a removed vertex are dropped, and so are vertices no face uses any more.

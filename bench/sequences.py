@@ -46,7 +46,7 @@ import trimesh
 
 import solver
 
-from .case import crop_mesh
+from .case import CROP_DIRECTION, crop_mesh
 
 NOISE = 0.005
 CROP = 0.30
@@ -191,9 +191,10 @@ def seam_errors(true0: np.ndarray, faces: np.ndarray, template: np.ndarray, mesh
     mesh) within SEAM_BAND spacings of the crop plane, and their distance to the nearest template point
     (seam_point_gap_max / _p95: a gap in the urshape shows there) and, with a mesh, to its surface
     (seam_mesh_gap_max / _p95), and the mesh's vertices in the band's distance to the true surface
-    (seam_mesh_offset_max / _p95: a step or a double layer between the pieces)."""
+    (seam_mesh_offset_max / _p95: the offset near the seam, where a piece carried from another frame meets frame 0's
+    points; it holds that piece's registration error near the seam, a jump between the pieces included)."""
     from scipy.spatial import cKDTree
-    d = np.array([1.0, 0.35, 0.2]) / np.linalg.norm([1.0, 0.35, 0.2])      # crop_mesh's default direction
+    d = np.asarray(CROP_DIRECTION) / np.linalg.norm(CROP_DIRECTION)
     edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
     spacing = float(np.linalg.norm(true0[edges[:, 0]] - true0[edges[:, 1]], axis=1).mean())
     plane = np.quantile(true0 @ d, 1.0 - CROP)
@@ -315,7 +316,7 @@ def scaling(counts, methods):
 def _crop_with_index(v, faces, fraction):
     """crop_mesh, plus the original index of each kept vertex."""
     cv, cf = crop_mesh(v, faces, fraction)
-    d = np.array([1.0, 0.35, 0.2]) / np.linalg.norm([1.0, 0.35, 0.2])
+    d = np.asarray(CROP_DIRECTION) / np.linalg.norm(CROP_DIRECTION)
     keep = (v @ d) <= np.quantile(v @ d, 1.0 - fraction)
     used = np.zeros(len(v), dtype=bool)
     used[faces[keep[faces].all(axis=1)].ravel()] = True

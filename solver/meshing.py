@@ -20,11 +20,12 @@ PROJECTIONS times, and faces with a corner farther than TRIM_CELLS cells from ev
 data stops (a cropped or occluded part) the mesh stops within that distance instead of closing the hole with a
 surface nothing saw.
 
-Measured on random samplings of a unit sphere (8000 points, 0 or 0.5 % noise, 4 seeds): closed and manifold, the
-vertices 0.0007 (clean) / 0.0024 (noisy) from the sphere on average, the volume within 0.2 %; with a cap cut off
-(about 10 400 points), the mesh ends 3.8 nearest-point distances beyond the data's edge (2 cells), and a trim at
-1.5 cells instead opens holes in the sampled part (94-227 boundary vertices there against 0-11). With BAND 2 the
-closed sphere had holes of a few cells (6-18 boundary edges).
+Measured on random samplings of a unit sphere (8000 points, 0 or 0.5 % noise, 4 seeds): nearly closed (0-20
+boundary edges of about 40 000, none on more than two faces), the vertices 0.0007 (clean) / 0.0024 (noisy) from
+the sphere on average, the volume within 0.2 %; with a cap cut off (about 10 400 points), the mesh ends 3.8
+nearest-point distances beyond the data's edge (2 cells), and a trim at 1.5 cells instead opens holes in the
+sampled part (94-227 boundary vertices there against 0-11). With BAND 2 the closed sphere had holes of a few cells
+(6-18 boundary edges). The one-sided trim (ONE_SIDED) takes off what the grid adds beyond a thin part's tip.
 """
 from __future__ import annotations
 
@@ -49,12 +50,14 @@ the sampling."""
 CELL_SPACINGS = 2.0
 """The default cell size in sample spacings (sample_spacing)."""
 MAX_POINTS = 100_000
-"""Points beyond this many are thinned to it (an even random subset) before meshing: the band has about 30 grid
+"""Points beyond this many are thinned to it (an even random subset) before meshing: the band has about 9 grid
 nodes per point, so time and memory stay bounded on dense inputs (measured on random samplings of a sphere, under
 load: 20 000 points 1.25 s, 263 MB peak for the process; 200 000 and 1 000 000 points, meshed at 100 000, 6-7 s and
 0.7-0.9 GB)."""
 CHUNK = 100_000
 """Signed distances are evaluated this many query points at a time."""
+MAX_CELLS = 2**20
+"""The grid spans at most this many cells along an axis (its node keys are int64: 2^60 nodes in all)."""
 
 
 class MeshingError(ValueError):
@@ -132,19 +135,36 @@ _PLANE_AXES = {0: (1, 2), 1: (2, 0), 2: (0, 1)}
 
 def mesh_from_points(points: np.ndarray, normals: np.ndarray, cell: float | None = None,
                      max_points: int = MAX_POINTS):
-    """(vertices (V, 3), faces (F, 3) int64) of a mesh through the points (N, 3) with outward unit normals (N, 3).
+    """(vertices (V, 3), faces (F, 3) int64) of a mesh through the points (N, 3) with outward normals (N, 3).
 
     cell: the grid's cell size (default: CELL_SPACINGS x the points' sample_spacing). The mesh has about as many
-    vertices as the surface has cells of that size. Over max_points points, an even random subset of that many is
-    meshed (solver.target.thin). Raises MeshingError when no surface is found."""
+    vertices as the surface has cells of that size. Normals are scaled to unit length; points with a zero normal
+    and repeated points are left out. Over max_points points, an even random subset of that many is meshed
+    (solver.target.thin). Raises MeshingError on points or normals that are not (N, 3) and finite, a cell that is
+    not a positive number, a grid too large to index (cell x 2^20 smaller than the points' extent), and when no
+    surface is found."""
+    points = np.asarray(points, dtype=np.float64)
+    normals = np.asarray(normals, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3 or normals.shape != points.shape:
+        raise MeshingError(f"points and normals must both be (N, 3); got {points.shape} and {normals.shape}")
+    if not (np.isfinite(points).all() and np.isfinite(normals).all()):
+        raise MeshingError("points and normals must be finite")
+    length = np.linalg.norm(normals, axis=1)
+    usable = length > 0.0
+    points, normals = points[usable], normals[usable] / length[usable, None]
+    first = np.sort(np.unique(points, axis=0, return_index=True)[1])     # repeated points: the first of each
+    points, normals = points[first], normals[first]
     keep = thin(len(points), max_points)
-    points = np.asarray(points, dtype=np.float64)[keep]
-    normals = np.asarray(normals, dtype=np.float64)[keep]
+    points, normals = points[keep], normals[keep]
     if len(points) < 4:
-        raise MeshingError(f"a mesh needs at least 4 points, got {len(points)}")
+        raise MeshingError(f"a mesh needs at least 4 distinct points with a normal, got {len(points)}")
     h = float(cell) if cell is not None else CELL_SPACINGS * sample_spacing(points)
     if not np.isfinite(h) or h <= 0.0:
-        raise MeshingError("the points have no spacing (all at one place?)")
+        raise MeshingError(f"the cell size must be a positive number, got {h!r}")
+    extent = float(np.ptp(points, axis=0).max())
+    if extent / h > MAX_CELLS:
+        raise MeshingError(f"the points span {extent / h:.3g} cells of {h:.3g}, over {MAX_CELLS} along an axis: "
+                           "a far outlier, or a cell too small for the extent")
     tree = KDTree(points)
     origin = points.min(axis=0) - (BAND + 1) * h
     dims = (np.ceil((points.max(axis=0) - origin) / h).astype(np.int64) + BAND + 2)

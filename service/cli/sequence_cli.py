@@ -154,8 +154,8 @@ def run(args: argparse.Namespace) -> int:
                 written.append(args.fused_template + note)
         if args.template_mesh:
             if result.template_mesh_faces is None:
-                print(f"deformreg: no template mesh (metrics.template_mesh is null: the template is a mesh, or "
-                      f"mesh_template is 'off'); {args.template_mesh} not written", file=sys.stderr)
+                print(f"deformreg: {no_template_mesh(result.metrics()['template_mesh'])}; {args.template_mesh} not "
+                      f"written", file=sys.stderr)
             elif Path(args.template_mesh).suffix.lower() == ".glb":       # animated, as the service serves it
                 Path(args.template_mesh).write_bytes(template_mesh_glb_bytes(
                     result, args.frame_rate, template_colors(result, template, frames)))
@@ -316,12 +316,12 @@ def submit(args: argparse.Namespace) -> int:
                 return EXIT_ERROR
             client.download_sequence(job_id, "glb", glb)
             client.download_sequence(job_id, "json", doc)
-            fused = _download_if(job, "fused_template", args.fused_template, client.download_fused_template,
-                                 "no fused template (metrics.fused_template is false: a template was given, or the "
-                                 "frames are clean)")
-            mesh = _download_if(job, "template_mesh", args.template_mesh, client.download_template_mesh,
-                                "no template mesh (metrics.template_mesh is null: the template is a mesh, or "
-                                "mesh_template is 'off')")
+            metrics = job.metrics or {}
+            fused = _download_if(job.id, bool(metrics.get("fused_template")), args.fused_template,
+                                 client.download_fused_template, "no fused template (metrics.fused_template is false: "
+                                 "a template was given, or the frames are clean)")
+            mesh = _download_if(job.id, bool((metrics.get("template_mesh") or {}).get("faces")), args.template_mesh,
+                                client.download_template_mesh, no_template_mesh(metrics.get("template_mesh")))
             if args.delete:
                 client.delete_sequence_job(job_id)
         except ServiceError as exc:
@@ -352,15 +352,23 @@ def submit(args: argparse.Namespace) -> int:
     return 0
 
 
-def _download_if(job, metric: str, out: str | None, download, missing: str):
-    """download(job id, out) when `out` is asked for and the job's metrics[metric] says the file exists (its path);
-    else None, saying `missing` on stderr when it was asked for."""
+def _download_if(job_id: str, available: bool, out: str | None, download, missing: str):
+    """download(job_id, out) when `out` is asked for and the job has the file (`available`): its path; else None,
+    saying `missing` on stderr when it was asked for."""
     if not out:
         return None
-    if (job.metrics or {}).get(metric):
-        return download(job.id, out)
+    if available:
+        return download(job_id, out)
     print(f"deformreg: {missing}; {out} not written", file=sys.stderr)
     return None
+
+
+def no_template_mesh(report: dict | None) -> str:
+    """Why a sequence result has no template mesh, from its metrics.template_mesh (None, or {"error"})."""
+    if report and report.get("error"):
+        return f"no template mesh (the template's points gave none: {report['error']})"
+    return ("no template mesh (metrics.template_mesh is null: mesh_template 'auto' meshes a point-cloud template "
+            "made from the frames, 'on' also a given one; a mesh template is not meshed again)")
 
 
 def main(argv=None) -> int:

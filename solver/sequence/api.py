@@ -214,15 +214,15 @@ def _meshes(params: SequenceParams, template, used: Surface) -> bool:
     return params.mesh_template == "on" or template is None
 
 
-def _template_mesh(source: PreparedSource, graph: DeformationGraph, frames: list) -> tuple | None:
+def _template_mesh(source: PreparedSource, graph: DeformationGraph, frames: list) -> tuple | str:
     """(vertices (V, 3), faces (F, 3), the vertices in every frame (T, V, 3)), solver units: a mesh through the
     template's points and normals (solver.meshing), deformed by each frame's node transforms `frames` with the
-    blend nodes and weights of each vertex's nearest template point; None when its points give no surface (too few
-    or too sparse)."""
+    blend nodes and weights of each vertex's nearest template point; the MeshingError's message when its points
+    give no surface (too few, too sparse, a far outlier)."""
     try:
         vertices, faces = mesh_from_points(source.points, source.normals)
-    except MeshingError:
-        return None
+    except MeshingError as exc:
+        return str(exc)
     _, nearest = KDTree(source.points).query(vertices, k=1, workers=query_workers(len(vertices)))
     nodes, weights = graph.point_nodes[nearest], graph.point_weights[nearest]
     return vertices, faces, np.stack([t.apply(vertices, nodes, weights) for t in frames])
@@ -248,7 +248,8 @@ def _track_template(template: Surface, surfaces: list[Surface], params: Sequence
     """The template's vertices deformed into every frame (caller units): register_sequence, tracking only (no
     refinement), for growing an urshape (urshape.grow_urshape); its progress reported as stage "urshape" (frame: the
     frame tracked)."""
-    tracking = params.model_copy(update={"urshape": False, "refine_iterations": 0, "keep_tracking": False})
+    tracking = params.model_copy(update={"urshape": False, "refine_iterations": 0, "keep_tracking": False,
+                                         "mesh_template": "off"})
     # the template holds frame 0's points: the noise is measured on frame 1's fit, as without a template
     result = register_sequence(template, surfaces, tracking, progress=as_urshape(progress),
                                _template_is_frame0=True)

@@ -46,17 +46,19 @@ def frame_results(prepared: PreparedSequence, first: FirstFrame, tracker: Tracke
 def sequence_result(template: Template, prepared: PreparedSequence, first: FirstFrame, tracker: Tracker,
                     refinement: Refinement, frames: list[FrameResult], timings: dict[str, float],
                     fused: PreparedSource | None = None, stretch: dict | None = None,
-                    mesh: tuple | None = None) -> SequenceResult:
+                    mesh: tuple | str | None = None) -> SequenceResult:
     """The SequenceResult of the stages' outputs (caller units; `frames` from frame_results; fused: the fused
     template in solver units with frame 0's rigid pre-alignment applied, returned in the template's own pose; mesh:
     the template's mesh (vertices, faces, the vertices in every frame), in solver units, its vertices in fused's
-    pose)."""
+    pose; or why meshing failed)."""
     frame = prepared.frame
 
     def template_pose(points):          # undo x' = R x + t: x = Rᵀ (x' - t), rows: (x' - t) R
         return frame.back((points - first.translation) @ first.rotation)
 
     fused_template = None if fused is None else template_pose(fused.points)
+    error = mesh if isinstance(mesh, str) else None
+    mesh = None if error is not None else mesh
     mesh_vertices = None if mesh is None else template_pose(mesh[0])
     return SequenceResult(
         frames=frames,
@@ -76,6 +78,7 @@ def sequence_result(template: Template, prepared: PreparedSequence, first: First
         template_mesh_vertices=mesh_vertices,
         template_mesh_faces=None if mesh is None else mesh[1],
         template_mesh_frames=None if mesh is None else frame.back(mesh[2]),
+        template_mesh_error=error,
         color=color_report(refinement.terms, tracker.terms, bool(refinement.history)),
         stretch=dict(stretch) if stretch is not None else {"kept": "arap", "passes": 0},
     )

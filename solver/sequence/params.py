@@ -168,10 +168,13 @@ class SequenceParams(BaseModel):
         "auto",
         description="Mesh a template that has no faces (solver.meshing: surface nets on the signed distance to its "
                     "points' oriented tangent planes): the fused template when fused, else the template used; the "
-                    "result's template_mesh_vertices / template_mesh_faces, in the template's pose (where the data "
-                    "stops, the mesh stops within 2 of its cells; a cell is 2 sample spacings). 'auto': when no "
-                    "template is given and the one used is a point cloud (frame 0's points or an urshape); 'on': also "
-                    "for a given point-cloud template; 'off': never. A mesh template is not meshed again.")
+                    "result's template_mesh_vertices / template_mesh_faces in the template's pose and "
+                    "template_mesh_frames, the mesh in every frame (where the data stops, the mesh stops within 2 of "
+                    "its cells; a cell is 2 sample spacings). 'auto': when no template is given and the one used is a "
+                    "point cloud (frame 0's points or an urshape); 'on': also for a given point-cloud template; "
+                    "'off': never. A mesh template is not meshed again. Points that give no surface (too few, too "
+                    "sparse, a far outlier) leave the mesh out and say why (the result's template_mesh_error, "
+                    "metrics.template_mesh.error).")
     keep_tracking: bool = Field(
         False, description="Also return each frame's vertices before the refinement (for comparisons).")
 

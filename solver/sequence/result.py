@@ -129,6 +129,9 @@ class SequenceResult:
     template's point count); None when not meshed."""
     template_mesh_faces: np.ndarray | None = field(default=None, repr=False)
     """(F, 3) the faces of template_mesh_vertices; None when not meshed."""
+    template_mesh_error: str | None = None
+    """Why the template's points gave no mesh (solver.meshing.MeshingError's message), when meshing was asked for and
+    failed; None otherwise."""
     template_mesh_frames: np.ndarray | None = field(default=None, repr=False)
     """(T, V, 3) the template mesh in every frame (caller units): each vertex moved by the frame's deformation as its
     nearest template point's blend nodes and weights say; None when not meshed."""
@@ -150,6 +153,12 @@ class SequenceResult:
     def num_frames(self) -> int:
         return len(self.frames)
 
+    def _mesh_metrics(self) -> dict | None:
+        """{"vertices", "faces"} counts of the template mesh, {"error"} when meshing it failed, None when not asked."""
+        if self.template_mesh_faces is not None:
+            return {"vertices": int(len(self.template_mesh_vertices)), "faces": int(len(self.template_mesh_faces))}
+        return None if self.template_mesh_error is None else {"error": self.template_mesh_error}
+
     def metrics(self) -> dict:
         return {
             "num_frames": self.num_frames,
@@ -162,8 +171,7 @@ class SequenceResult:
             "frame_stiffness": float(self.frame_stiffness),
             "threads": int(self.threads),
             "fused_template": self.fused_template is not None,
-            "template_mesh": None if self.template_mesh_faces is None else {
-                "vertices": int(len(self.template_mesh_vertices)), "faces": int(len(self.template_mesh_faces))},
+            "template_mesh": self._mesh_metrics(),
             "color": dict(self.color),
             "stretch": dict(self.stretch),
         }

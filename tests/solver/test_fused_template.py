@@ -163,3 +163,13 @@ def test_a_mesh_template_or_off_is_not_meshed(bar, truth, noisy):
     assert off.template_mesh_vertices is None and "mesh" not in off.timings
     on = solver.register_sequence(trimesh.PointCloud(truth[0]), noisy[:3], {**params, "mesh_template": "on"})
     assert on.template_mesh_faces is not None
+
+
+def test_points_that_give_no_mesh_say_why(truth, noisy):
+    """A point-cloud template with a far outlier (mesh_template 'on'): the sequence runs, the mesh is left out and
+    the result says why."""
+    cloud = np.vstack([truth[0], [[1e7, 1e7, 1e7]]])
+    result = solver.register_sequence(trimesh.PointCloud(cloud), noisy[:2],
+                                      {"refine_iterations": 1, "mesh_template": "on"})
+    assert result.template_mesh_faces is None and "far outlier" in result.template_mesh_error
+    assert result.metrics()["template_mesh"] == {"error": result.template_mesh_error}

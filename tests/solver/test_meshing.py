@@ -66,5 +66,24 @@ def test_the_mesh_stops_where_the_data_stops():
 def test_too_few_points_or_no_extent_is_a_typed_error():
     with pytest.raises(MeshingError, match="at least 4"):
         mesh_from_points(np.zeros((3, 3)), np.tile([0.0, 0.0, 1.0], (3, 1)))
-    with pytest.raises(MeshingError, match="spacing"):
+    with pytest.raises(MeshingError, match="at least 4 distinct"):                  # all at one place
         mesh_from_points(np.zeros((10, 3)), np.tile([0.0, 0.0, 1.0], (10, 1)))
+
+
+def test_bad_points_or_normals_are_a_typed_error_and_zero_normals_or_repeats_are_left_out():
+    points = _sphere(3000, seed=5)
+    normals = points.copy()
+    with pytest.raises(MeshingError, match="finite"):
+        mesh_from_points(np.vstack([points[:-1], [[np.nan, 0.0, 0.0]]]), normals)
+    with pytest.raises(MeshingError, match=r"\(N, 3\)"):
+        mesh_from_points(points, normals[:-3])
+    with pytest.raises(MeshingError, match="far outlier"):
+        mesh_from_points(np.vstack([points[:-1], [[1e7, 1e7, 1e7]]]), normals)
+    with pytest.raises(MeshingError, match="positive"):
+        mesh_from_points(points, normals, cell=-1.0)
+    reference, faces = mesh_from_points(points, normals)
+    # normals of any length, repeated points and points without a normal give the same mesh
+    zeroed = np.vstack([normals * 7.0, np.zeros((5, 3))])
+    again, again_faces = mesh_from_points(np.vstack([points, points[:5]]), zeroed)
+    np.testing.assert_allclose(again, reference, atol=1e-12)
+    np.testing.assert_array_equal(again_faces, faces)

@@ -152,9 +152,9 @@ async def sequence_fused_template_glb(job: SequenceJobDep, request: Request, ser
     return await result_response(job, "fused_template", request, services, absent=NO_FUSED_TEMPLATE)
 
 
-NO_TEMPLATE_MESH = ("this sequence job has no template mesh (metrics.template_mesh is null): a point-cloud template "
-                    "is meshed when none is given (frame 0's points or an urshape), or with params.mesh_template "
-                    "'on'; a mesh template is not meshed again")
+NO_TEMPLATE_MESH = ("this sequence job has no template mesh (metrics.template_mesh is null, or says why its points "
+                    "gave none): a point-cloud template is meshed when none is given (frame 0's points or an "
+                    "urshape), or with params.mesh_template 'on'; a mesh template is not meshed again")
 
 
 @router.get("/{job_id}/template_mesh.glb", response_class=Response, responses={
