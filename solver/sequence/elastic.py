@@ -44,6 +44,15 @@ first pass's ratio is 0.47-0.87 where the elastic motion is kept in the end (cle
 0.47-0.78 after 5 passes), 1.01-1.13 where it is not (noisy cow and crane, the gallop's variants), so on shapes that
 do not stretch the check costs one pass."""
 
+WINDOW_FRAMES = 3
+"""In refine_stretch 'auto', before the joint elastic passes, one elastic pass on the last this many frames alone
+(their own joint solve, from the ARAP motion) is scored against the ARAP motion on those frames; at FIRST_PASS_RATIO
+or more nothing stretches there, and the joint passes do not run. A stretch grows with the distance from the
+template's pose, so the last frames show it most. Measured (bench/SEQUENCES.md): the window's ratio 0.42-0.92 where
+the elastic motion was kept in the end (clean and cropped cow and crane), 0.997-1.32 where it was not (the noisy cow
+and crane, the gallop's three variants), at 0.3-0.7 s against the first joint pass's 1.0-2.0 s; the sequences it
+lets through end the same, bit for bit."""
+
 MATRIX_COLUMNS = np.arange(9)
 TRANSLATION_COLUMNS = np.arange(9, 12)
 
@@ -174,15 +183,43 @@ def score_ratio(score_arap: float, score_elastic: float) -> float:
     return float(score_elastic / score_arap)
 
 
+def window_scores(refinement: Refinement, samples, src, targets, graph, params, landmarks_per_frame):
+    """(ARAP, elastic) coverage scores, summed over the last WINDOW_FRAMES frames, of the ARAP motion `refinement` and
+    of one elastic pass from it on those frames, solved jointly on their own; None when the sequence has no more
+    frames than the window."""
+    count = refinement.transforms.num_frames
+    if count <= WINDOW_FRAMES:
+        return None
+    last = range(count - WINDOW_FRAMES, count)
+    window = type(refinement.transforms)([refinement.transforms.frames[t] for t in last])
+    window_targets = [targets[t] for t in last]
+    elastic = refine_elastic(window, samples, src, window_targets, graph, params,
+                             [landmarks_per_frame[t] for t in last], 1)
+    score_arap, score_elastic = frames_coverage(src, graph, window_targets, [window, elastic.transforms])
+    return float(score_arap), float(score_elastic)
+
+
 def stretch_sequence(refinement: Refinement, samples, src, targets, graph, params, landmarks_per_frame,
                      report=None) -> tuple[Refinement, dict]:
     """The elastic refinement of `refinement` (the ARAP one) as params.refine_stretch says ('off' is the caller's
     to skip): the refinement kept and a report {kept ("elastic" or "arap"), passes, score_arap, score_elastic (the
     coverage scores summed over the frames; 'on' does not measure them: None), first_pass_ratio ('auto'; None when
-    the first pass already levelled off, the scores then decide)}; the kept refinement's history has the elastic
-    passes' energies appended and its timings the stretch_* ones."""
+    the first pass already levelled off, the scores then decide), window_ratio and window_scores ('auto': the
+    window's ratio and its (ARAP, elastic) scores, window_scores; at FIRST_PASS_RATIO or more the joint passes do
+    not run, passes 0; None for a sequence no longer than the window)}; the kept refinement's history has the
+    elastic passes' energies appended and its timings the stretch_* ones."""
     mode = params.refine_stretch
     first: dict = {}
+    window, scores = None, None
+    if mode == "auto":
+        t0 = time.perf_counter()
+        scores = window_scores(refinement, samples, src, targets, graph, params, landmarks_per_frame)
+        window = None if scores is None else score_ratio(*scores)
+        if window is not None and window >= FIRST_PASS_RATIO:
+            return (Refinement(refinement.transforms, refinement.history,
+                               {**refinement.timings, "stretch_window": time.perf_counter() - t0}, refinement.terms),
+                    {"kept": "arap", "passes": 0, "score_arap": None, "score_elastic": None,
+                     "first_pass_ratio": None, "window_ratio": window, "window_scores": scores})
 
     def after_first_pass(partial: Refinement) -> bool:
         if mode != "auto" or first:
@@ -194,7 +231,8 @@ def stretch_sequence(refinement: Refinement, samples, src, targets, graph, param
     elastic = refine_elastic(refinement.transforms, samples, src, targets, graph, params, landmarks_per_frame,
                              params.stretch_passes, report, after_first_pass)
     out = {"passes": len(elastic.history), "score_arap": None, "score_elastic": None,
-           "first_pass_ratio": first.get("ratio")}
+           "first_pass_ratio": first.get("ratio"),
+           **({} if mode != "auto" else {"window_ratio": window, "window_scores": scores})}
     if mode == "on":
         keep = True
     elif first.get("ratio", 0.0) >= FIRST_PASS_RATIO:

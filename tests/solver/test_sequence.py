@@ -55,7 +55,10 @@ def truth(bar):
 def clean_result(bar, truth):
     frames = [trimesh.Trimesh(v, bar.faces, process=False) for v in truth]
     records = []
-    result = solver.register_sequence(bar, frames, solver.SequenceParams(keep_tracking=True), progress=records.append)
+    # the stretch refinement off: the bent bar's outer side stretches, and 'auto' keeps the elastic motion and
+    # tracks again (tests/solver/test_sequence_stretch.py); these tests are about the ARAP stages
+    result = solver.register_sequence(bar, frames, solver.SequenceParams(keep_tracking=True, refine_stretch="off"),
+                                      progress=records.append)
     return result, records
 
 
@@ -438,7 +441,8 @@ def test_pose_arap_follows_a_growing_stretch_without_drift(bar):
     frames = [trimesh.Trimesh(v, bar.faces, process=False) for v in truth]
     errs = {}
     for share in (0.0, 0.5):
-        result = solver.register_sequence(bar, frames, {"pose_stiffness_share": share, "refine_iterations": 1})
+        result = solver.register_sequence(bar, frames, {"pose_stiffness_share": share, "refine_iterations": 1,
+                                                        "refine_stretch": "off"})     # the tracking's share alone
         errs[share] = _errors(result, truth)
     # measured: template ARAP only 0.56 % mean, growing to 1.89 % in the last frame; half on the pose
     # (tracking; the refinement pass keeps the template ARAP) 0.32 % mean, 0.37 % in frame 1, 0.43 % in the last

@@ -65,7 +65,7 @@ def test_a_stretching_sequence_keeps_the_elastic_motion_and_its_error_drops(bar,
     auto, off = _run(bar, stretching, "auto"), _run(bar, stretching, "off")
     report = auto.metrics()["stretch"]
     assert report["kept"] == "elastic" and report["passes"] >= 2
-    assert report["first_pass_ratio"] < 0.95
+    assert report["window_ratio"] < 0.95 and report["first_pass_ratio"] < 0.95
     assert report["score_elastic"] < 0.8 * report["score_arap"]
     retrack = report["retrack"]          # tracked again with more ARAP against the previous pose, the better kept
     assert retrack["pose_stiffness_share"] == 0.8 and retrack["stretch"]["kept"] == "elastic"
@@ -81,15 +81,25 @@ def test_a_stretching_sequence_keeps_the_elastic_motion_and_its_error_drops(bar,
         off.frames[-1].vertices, stretching[-1]).mean()
 
 
-def test_a_sequence_that_does_not_stretch_stops_after_one_pass_with_the_same_result(bar, moving):
+def test_a_sequence_that_does_not_stretch_stops_at_the_window_with_the_same_result(bar, moving):
+    """The elastic pass on the last frames alone covers them no better: no joint pass runs, the ARAP motion stays."""
     auto, off = _run(bar, moving, "auto", noise=0.005), _run(bar, moving, "off", noise=0.005)
     report = auto.metrics()["stretch"]
-    # measured: the first pass's ratio 1.05
-    assert report["kept"] == "arap" and report["passes"] == 1 and report["first_pass_ratio"] >= 0.95
-    assert "retrack" not in report and "retrack" not in auto.timings
+    assert report["kept"] == "arap" and report["passes"] == 0 and report["window_ratio"] >= 0.95, report
+    assert report["first_pass_ratio"] is None
+    assert "retrack" not in report and "retrack" not in auto.timings and "stretch_window" in auto.timings
     for a, b in zip(auto.frames, off.frames):
         np.testing.assert_array_equal(a.vertices, b.vertices)
     assert auto.energy_history == off.energy_history
+
+
+def test_a_short_sequence_that_does_not_stretch_stops_after_one_pass(bar, moving):
+    """Three frames are no more than the window: the first joint pass decides (measured: its ratio 1.05 on the
+    six frames)."""
+    auto = _run(bar, moving[:3], "auto", noise=0.005)
+    report = auto.metrics()["stretch"]
+    assert report["window_ratio"] is None
+    assert report["kept"] == "arap" and report["passes"] == 1 and report["first_pass_ratio"] >= 0.95, report
 
 
 def test_on_keeps_the_elastic_motion_unmeasured(bar, moving):

@@ -199,10 +199,11 @@ def test_the_budget_reaches_a_grown_urshapes_tracking_and_the_kdtree_queries(bar
 
 def test_refinement_stops_when_a_pass_changes_little(bar_frames):
     bar, frames = bar_frames
-    every = solver.register_sequence(bar, frames, {"refine_iterations": 3, "refine_tolerance": 0.0})
+    off = {"refine_stretch": "off"}                 # the ARAP refinement's passes alone in the energy history
+    every = solver.register_sequence(bar, frames, {"refine_iterations": 3, "refine_tolerance": 0.0, **off})
     assert every.timings["refine_passes"] == 3 and len(every.energy_history) == 3
     # a pass that lowers the energy by less than half of it ends the refinement: one pass
-    early = solver.register_sequence(bar, frames, {"refine_iterations": 3, "refine_tolerance": 0.5})
+    early = solver.register_sequence(bar, frames, {"refine_iterations": 3, "refine_tolerance": 0.5, **off})
     assert early.timings["refine_passes"] == 1 and len(early.energy_history) == 1
     assert early.energy_history[0] >= every.energy_history[-1] * (1 - 1e-9)
 
