@@ -127,13 +127,13 @@ class SequenceParams(BaseModel):
                     "matrices and translations follow smooth trajectories; stretch costs registration."
                     "stretch_rigidity x what ARAP charges; photometric pairs as in the refinement; "
                     "solver.sequence.elastic), for shapes that stretch: 'auto' first tries one elastic pass on the "
-                    "last 3 frames and goes on only when it covers them better (where nothing stretches that is all "
-                    "it costs: 0.3-0.7 s, 4-8 % of the gallop's call), keeps the elastic motion when it covers the "
+                    "last 3 frames and goes on only when it covers them better (where nothing stretches that pass "
+                    "is all it costs), keeps the elastic motion when it covers the "
                     "frames clearly better than the ARAP motion (the pair registration's stretch test, summed over "
                     "the frames) and then tracks the frames again with pose_stiffness_share 0.8 (when lower), "
                     "keeping the motion that covers them better; it stops after one pass when that pass covers them "
-                    "no better. 'on' always keeps it (no second tracking). 'off' (the default: a stretching shape "
-                    "takes 3-7x as long with 'auto', also where ARAP is already close, the crane 0.041 -> 0.025 %; "
+                    "no better. 'on' always keeps it (no second tracking). 'off' (the default: with 'auto' a "
+                    "stretching shape takes several times as long, also where ARAP is already close; "
                     "bench/SEQUENCES.md) does not run it.")
     stretch_passes: int = Field(
         5, ge=1, le=100,
