@@ -21,6 +21,7 @@ more passes can get there (FIRST_PASS_RATIO).
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import numpy as np
 from scipy import sparse
@@ -216,8 +217,7 @@ def stretch_sequence(refinement: Refinement, samples, src, targets, graph, param
         scores = window_scores(refinement, samples, src, targets, graph, params, landmarks_per_frame)
         window = None if scores is None else score_ratio(*scores)
         if window is not None and window >= FIRST_PASS_RATIO:
-            return (Refinement(refinement.transforms, refinement.history,
-                               {**refinement.timings, "stretch_window": time.perf_counter() - t0}, refinement.terms),
+            return (replace(refinement, timings={**refinement.timings, "stretch_window": time.perf_counter() - t0}),
                     {"kept": "arap", "passes": 0, "score_arap": None, "score_elastic": None,
                      "first_pass_ratio": None, "window_ratio": window, "window_scores": scores})
 
@@ -244,5 +244,5 @@ def stretch_sequence(refinement: Refinement, samples, src, targets, graph, param
     out["kept"] = "elastic" if keep else "arap"
     timings = {**refinement.timings, **elastic.timings}
     if not keep:
-        return Refinement(refinement.transforms, refinement.history, timings, refinement.terms), out
+        return replace(refinement, timings=timings), out
     return Refinement(elastic.transforms, refinement.history + elastic.history, timings, elastic.terms), out
