@@ -201,7 +201,8 @@ class SequenceProgressOut(BaseModel):
 
 class SequenceJobLinks(BaseModel):
     self: str
-    result_glb: str = Field(description="The template with a morph target per frame and an animation over them.")
+    result_glb: str = Field(description="The template with a morph target per frame and an animation over them "
+                                        "(and a point-cloud template's mesh as a second node, animated alike).")
     result_json: str = Field(description="Per frame: vertices, correspondences, metrics; the node trajectories.")
     viewer: str = Field(description="A page that plays the result in the browser (enter the API key there).")
     fused_template_glb: str | None = Field(None, description=(

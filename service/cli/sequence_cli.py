@@ -69,12 +69,12 @@ def run(args: argparse.Namespace) -> int:
 
     from ..exports.export import (
         json_safe,
+        sequence_glb_bytes,
         sequence_json_bytes,
         template_colors,
         template_mesh_colors,
         template_mesh_glb_bytes,
     )
-    from ..exports.gltf_animation import animated_glb_bytes
 
     if args.urshape and args.template:
         print("deformreg: error: --urshape builds the template from the frames: drop --template or --urshape",
@@ -132,10 +132,8 @@ def run(args: argparse.Namespace) -> int:
         Path(args.output).write_bytes(sequence_json_bytes(result, metrics))
         written = [args.output]
         if args.glb:
-            Path(args.glb).write_bytes(animated_glb_bytes(result.template_vertices, result.template_faces,
-                                                          np.stack([f.vertices for f in result.frames]),
-                                                          args.frame_rate,
-                                                          colors=template_colors(result, template, frames)))
+            Path(args.glb).write_bytes(sequence_glb_bytes(result, args.frame_rate,
+                                                          template_colors(result, template, frames)))
             written.append(args.glb)
         if args.npz:
             np.savez_compressed(args.npz, vertices=np.stack([f.vertices for f in result.frames]),

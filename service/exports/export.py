@@ -18,7 +18,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from ..files.atomic import atomic_write_bytes
-from .gltf_animation import add_vertex_colors, animated_glb_bytes
+from .gltf_animation import AnimatedLayer, add_vertex_colors, animated_glb_bytes
 
 
 def glb_bytes(vertices: np.ndarray, faces: np.ndarray | None, colors: np.ndarray | None = None,
@@ -164,14 +164,25 @@ def template_mesh_glb_bytes(result, frame_rate: float, colors: np.ndarray | None
                               colors=template_mesh_colors(result, colors))
 
 
+def sequence_glb_bytes(result, frame_rate: float, colors: np.ndarray | None = None) -> bytes:
+    """A sequence result as its animated GLB (result.glb): node 0, "sequence", is the template (its points, or its
+    mesh) with a morph target per frame, vertex i being template vertex i; COLOR_0 from `colors` (N, 3), the
+    template's sRGB. When a point-cloud template was meshed (SequenceParams.mesh_template), node 1,
+    "template_mesh", is that mesh, animated by the same animation (as template_mesh.glb)."""
+    frames = np.stack([f.vertices for f in result.frames])
+    layers = ()
+    if result.template_mesh_faces is not None:
+        layers = (AnimatedLayer("template_mesh", result.template_mesh_vertices, result.template_mesh_faces,
+                                result.template_mesh_frames, template_mesh_colors(result, colors)),)
+    return animated_glb_bytes(result.template_vertices, result.template_faces, frames, frame_rate, colors=colors,
+                              layers=layers)
+
+
 def sequence_result_files(result, metrics: dict[str, Any], frame_rate: float,
                           colors: np.ndarray | None = None) -> dict[str, bytes]:
-    """A sequence job's result files as bytes: the animated GLB (a morph target per frame; COLOR_0 from `colors`,
-    the template's (N, 3) sRGB, when given), result.json, and the fused template's and the template mesh's GLBs
-    when it has them."""
-    frames = np.stack([f.vertices for f in result.frames])
-    glb = animated_glb_bytes(result.template_vertices, result.template_faces, frames, frame_rate, colors=colors)
-    files = {"glb": glb, "json": sequence_json_bytes(result, metrics)}
+    """A sequence job's result files as bytes: the animated GLB (sequence_glb_bytes), result.json, and the fused
+    template's and the template mesh's GLBs when it has them."""
+    files = {"glb": sequence_glb_bytes(result, frame_rate, colors), "json": sequence_json_bytes(result, metrics)}
     fused = fused_template_glb_bytes(result, colors)
     if fused is not None:
         files["fused_template"] = fused

@@ -1,4 +1,5 @@
-"""An animated binary glTF: one mesh (or point cloud) with a morph target per frame.
+"""An animated binary glTF: one mesh (or point cloud) with a morph target per frame (and optionally more such
+meshes, AnimatedLayer, played by the same animation).
 
     base       (N, 3)    the template's vertices (the mesh's POSITION)
     frames     (T, N, 3) the template deformed into every frame
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 import json
 import struct
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -32,16 +34,29 @@ MIN_FRAME_RATE, MAX_FRAME_RATE = 1e-3, 1000.0
 """The animation's frames per second: below, float32 key times overflow (1e-40 gave inf); above, they collapse."""
 
 
+@dataclass(frozen=True)
+class AnimatedLayer:
+    """One more animated mesh (or point cloud) of a GLB: its own node, mesh and morph targets, played by the same
+    animation: base (N, 3), faces (F, 3) or None, frames (T, N, 3), colors (N, 3) sRGB or None."""
+
+    name: str
+    base: np.ndarray
+    faces: np.ndarray | None
+    frames: np.ndarray
+    colors: np.ndarray | None = None
+
+
 def animated_glb_bytes(base: np.ndarray, faces: np.ndarray | None, frames: np.ndarray,
-                       frame_rate: float = 10.0, name: str = "sequence", colors: np.ndarray | None = None) -> bytes:
-    """base (N, 3), faces (F, 3) or None (a point cloud), frames (T, N, 3), colors (N, 3) or None -> GLB bytes."""
-    base = np.ascontiguousarray(base, dtype=np.float32)
-    frames = np.asarray(frames, dtype=np.float32)
-    if base.ndim != 2 or base.shape[1] != 3 or frames.ndim != 3 or frames.shape[1:] != base.shape:
-        raise ValueError(f"base must be (N, 3) and frames (T, N, 3); got {base.shape} and {frames.shape}")
+                       frame_rate: float = 10.0, name: str = "sequence", colors: np.ndarray | None = None,
+                       layers: tuple[AnimatedLayer, ...] = ()) -> bytes:
+    """base (N, 3), faces (F, 3) or None (a point cloud), frames (T, N, 3), colors (N, 3) or None -> GLB bytes.
+
+    The first node and mesh are this template's; each of `layers` (with T frames as well) adds a node and mesh of
+    its own after it, and the animation's one sampler drives the weights of every node."""
     if not MIN_FRAME_RATE <= frame_rate <= MAX_FRAME_RATE:
         raise ValueError(f"frame_rate must be in [{MIN_FRAME_RATE:g}, {MAX_FRAME_RATE:g}], got {frame_rate!r}")
-    count, num_frames = len(base), len(frames)
+    layers = (AnimatedLayer(name, base, faces, frames, colors), *layers)
+    num_frames = len(np.asarray(frames))
     blob = _Blob()
     accessors: list[dict] = []
 
@@ -52,6 +67,45 @@ def animated_glb_bytes(base: np.ndarray, faces: np.ndarray | None, frames: np.nd
         accessors.append(acc)
         return len(accessors) - 1
 
+    meshes = []
+    for layer in layers:
+        layer_base = np.ascontiguousarray(layer.base, dtype=np.float32)
+        layer_frames = np.asarray(layer.frames, dtype=np.float32)
+        if (layer_base.ndim != 2 or layer_base.shape[1] != 3 or layer_frames.ndim != 3
+                or layer_frames.shape[1:] != layer_base.shape):
+            raise ValueError(f"base must be (N, 3) and frames (T, N, 3); got {layer_base.shape} and "
+                             f"{layer_frames.shape}")
+        if len(layer_frames) != num_frames:
+            raise ValueError(f"every layer needs {num_frames} frames; {layer.name!r} has {len(layer_frames)}")
+        meshes.append(_primitive(blob, accessor, layer_base, layer.faces, layer_frames, layer.colors))
+    times = (np.arange(num_frames, dtype=np.float32) / np.float32(frame_rate))
+    time_accessor = accessor(blob.add(times), FLOAT, "SCALAR", num_frames, lo=times.min(), hi=times.max())
+    weights = np.eye(num_frames, dtype=np.float32).reshape(-1)  # keyframe k: one-hot e_k, T weights each
+    weight_accessor = accessor(blob.add(weights), FLOAT, "SCALAR", len(weights))
+    names = [f"frame_{t:03d}" for t in range(num_frames)]
+    document = {
+        "asset": {"version": "2.0", "generator": "deformreg"},
+        "scene": 0,
+        "scenes": [{"nodes": list(range(len(layers)))}],
+        "nodes": [{"mesh": k, "name": layer.name} for k, layer in enumerate(layers)],
+        "meshes": [{"name": layer.name, "primitives": [primitive], "weights": [1.0] + [0.0] * (num_frames - 1),
+                    "extras": {"targetNames": names}} for layer, primitive in zip(layers, meshes)],
+        "animations": [{"name": name,
+                        "channels": [{"sampler": 0, "target": {"node": k, "path": "weights"}}
+                                     for k in range(len(layers))],
+                        "samplers": [{"input": time_accessor, "output": weight_accessor,
+                                      "interpolation": "LINEAR"}]}],
+        "accessors": accessors,
+        "bufferViews": blob.views,
+        "buffers": [{"byteLength": blob.size}],
+    }
+    return _glb(document, blob.bytes())
+
+
+def _primitive(blob, accessor, base: np.ndarray, faces, frames: np.ndarray, colors) -> dict:
+    """The primitive of one layer: POSITION base (N, 3) float32, COLOR_0, indices, a morph target per frame of
+    frames (T, N, 3) float32 (its displacement from base)."""
+    count = len(base)
     position = accessor(blob.add(base, ARRAY_BUFFER), FLOAT, "VEC3", count, lo=base.min(0), hi=base.max(0))
     primitive: dict = {"attributes": {"POSITION": position}, "mode": MODE_POINTS}
     if colors is not None:
@@ -67,27 +121,8 @@ def animated_glb_bytes(base: np.ndarray, faces: np.ndarray | None, frames: np.nd
     primitive["targets"] = [
         {"POSITION": accessor(view, FLOAT, "VEC3", count, offset=t * stride,
                               lo=displacement[t].min(0), hi=displacement[t].max(0))}
-        for t in range(num_frames)]
-    times = (np.arange(num_frames, dtype=np.float32) / np.float32(frame_rate))
-    time_accessor = accessor(blob.add(times), FLOAT, "SCALAR", num_frames, lo=times.min(), hi=times.max())
-    weights = np.eye(num_frames, dtype=np.float32).reshape(-1)  # keyframe k: one-hot e_k, T weights each
-    weight_accessor = accessor(blob.add(weights), FLOAT, "SCALAR", len(weights))
-    names = [f"frame_{t:03d}" for t in range(num_frames)]
-    document = {
-        "asset": {"version": "2.0", "generator": "deformreg"},
-        "scene": 0,
-        "scenes": [{"nodes": [0]}],
-        "nodes": [{"mesh": 0, "name": name}],
-        "meshes": [{"name": name, "primitives": [primitive], "weights": [1.0] + [0.0] * (num_frames - 1),
-                    "extras": {"targetNames": names}}],
-        "animations": [{"name": name, "channels": [{"sampler": 0, "target": {"node": 0, "path": "weights"}}],
-                        "samplers": [{"input": time_accessor, "output": weight_accessor,
-                                      "interpolation": "LINEAR"}]}],
-        "accessors": accessors,
-        "bufferViews": blob.views,
-        "buffers": [{"byteLength": blob.size}],
-    }
-    return _glb(document, blob.bytes())
+        for t in range(len(frames))]
+    return primitive
 
 
 class _Blob:

@@ -95,6 +95,19 @@ def test_a_noisy_sequence_job_serves_its_fused_template(shared_server, frames, r
         np.testing.assert_allclose(result.template_mesh_vertices + last, result.template_mesh_frames[-1], rtol=0,
                                    atol=2e-6)
         np.testing.assert_array_equal(doc["template"]["mesh"]["faces"], result.template_mesh_faces)
+        # result.glb carries the mesh too: node 1, played by the one animation beside the template's points
+        gltf, blob = read_glb(c.get(job["links"]["result_glb"]).content)
+        assert [n["name"] for n in gltf["nodes"]] == ["sequence", "template_mesh"]
+        assert gltf["scenes"][0]["nodes"] == [0, 1]
+        assert [ch["target"]["node"] for ch in gltf["animations"][0]["channels"]] == [0, 1]
+        points, mesh = (m["primitives"][0] for m in gltf["meshes"])
+        assert points["mode"] == 0 and len(accessor_array(gltf, blob, points["attributes"]["POSITION"])) == \
+            len(result.template_vertices)
+        np.testing.assert_array_equal(accessor_array(gltf, blob, mesh["indices"]).reshape(-1, 3),
+                                      result.template_mesh_faces)
+        np.testing.assert_allclose(result.template_mesh_vertices
+                                   + accessor_array(gltf, blob, mesh["targets"][-1]["POSITION"]),
+                                   result.template_mesh_frames[-1], rtol=0, atol=2e-6)
         np.testing.assert_allclose(doc["template"]["mesh"]["vertices"], result.template_mesh_vertices, rtol=0,
                                    atol=1e-12)
 

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from service.exports.gltf_animation import accessor_array, animated_glb_bytes, read_glb
+from service.exports.gltf_animation import AnimatedLayer, accessor_array, animated_glb_bytes, read_glb
 
 from .helpers import REPO, load_glb, node_project, sphere
 
@@ -78,13 +78,40 @@ def test_bad_shapes_are_refused():
         read_glb(b"not a glb at all, not at all")
 
 
+def _points_and_mesh(mesh: trimesh.Trimesh) -> bytes:
+    """Points as the template (4 frames) and a coarser mesh as a second layer (a sequence's result.glb with a
+    template mesh)."""
+    coarse = sphere(1)
+    layer = AnimatedLayer("template_mesh", coarse.vertices, coarse.faces, _frames(coarse, 4))
+    return animated_glb_bytes(mesh.vertices, None, _frames(mesh, 4), layers=(layer,))
+
+
+def test_a_second_layer_has_its_own_node_and_morph_targets_on_the_same_animation():
+    mesh, coarse = sphere(2), sphere(1)
+    data = _points_and_mesh(mesh)
+    doc, binary = read_glb(data)
+    assert [n["mesh"] for n in doc["nodes"]] == [0, 1] and doc["scenes"][0]["nodes"] == [0, 1]
+    (channel_points, channel_mesh), = [a["channels"] for a in doc["animations"]]
+    assert channel_points["sampler"] == channel_mesh["sampler"] == 0 and channel_mesh["target"]["node"] == 1
+    prim = doc["meshes"][1]["primitives"][0]
+    base = accessor_array(doc, binary, prim["attributes"]["POSITION"])
+    np.testing.assert_allclose(base, coarse.vertices, rtol=0, atol=1e-6)
+    frames = np.stack([base + accessor_array(doc, binary, t["POSITION"]) for t in prim["targets"]])
+    np.testing.assert_allclose(frames, _frames(coarse, 4), rtol=0, atol=1e-5)
+    np.testing.assert_array_equal(accessor_array(doc, binary, prim["indices"]), coarse.faces.reshape(-1))
+    with pytest.raises(ValueError, match="every layer needs 4 frames"):
+        animated_glb_bytes(mesh.vertices, None, _frames(mesh, 4),
+                           layers=(AnimatedLayer("short", coarse.vertices, coarse.faces, _frames(coarse, 3)),))
+
+
 def test_khronos_validator_finds_no_issue(tmp_path):
     work = tmp_path / "validator"
     node = node_project(REPO / "tests" / "gltf_validator", work, "the GLB cannot be validated")
     mesh = sphere(2)
     files = {"mesh": animated_glb_bytes(mesh.vertices, mesh.faces, _frames(mesh, 5), 24),
              "points": animated_glb_bytes(mesh.vertices, None, _frames(mesh, 3)),
-             "one_frame": animated_glb_bytes(mesh.vertices, mesh.faces, _frames(mesh, 1))}
+             "one_frame": animated_glb_bytes(mesh.vertices, mesh.faces, _frames(mesh, 1)),
+             "points_and_mesh": _points_and_mesh(mesh)}
     paths = []
     for name, data in files.items():
         path = tmp_path / f"{name}.glb"
@@ -93,7 +120,7 @@ def test_khronos_validator_finds_no_issue(tmp_path):
     run = subprocess.run([node, "validate.mjs", *paths], cwd=work, capture_output=True, text=True, timeout=120)
     assert run.returncode == 0, run.stderr[-3000:]
     reports = [json.loads(line) for line in run.stdout.splitlines()]
-    assert len(reports) == 3
+    assert len(reports) == 4
     for report in reports:
         assert report["numErrors"] == 0 and report["numWarnings"] == 0, report["messages"]
         assert report["animationCount"] == 1

@@ -121,7 +121,8 @@ async def cancel_sequence_job(job: SequenceJobDep, response: Response, services:
 @router.get("/{job_id}/result.glb", response_class=Response, responses={
     **_PROBLEMS, 200: {"content": {"model/gltf-binary": {}}, "description": (
         "The template (its vertices in their order) with one morph target per frame and an animation "
-        "'sequence' that plays the frames at frame_rate; plays in any glTF 2.0 viewer.")},
+        "'sequence' that plays the frames at frame_rate; plays in any glTF 2.0 viewer. When a point-cloud template "
+        "was meshed (metrics.template_mesh), that mesh is a second node, 'template_mesh', played alike.")},
     304: {"description": "Not modified (If-None-Match)"}}, summary="The animated result as GLB")
 async def sequence_result_glb(job: SequenceJobDep, request: Request, services: ServicesDep) -> Response:
     return await result_response(job, "glb", request, services)
