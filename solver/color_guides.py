@@ -27,6 +27,7 @@ import numpy as np
 from scipy.spatial import cKDTree  # sparse_distance_matrix (pykdtree, solver.spatial's, has k-NN queries only)
 
 from .geodesic_match import GeodesicMatches
+from .kernels.windows import window_moments
 from .photometric import MAD_SIGMA, color_values
 from .target import thin
 
@@ -50,8 +51,6 @@ FLAT_SPREAD = 1e-3
 is left out of the comparison."""
 FLAT_LUMINANCE = 1e-3
 """A luminance spread below this (colors run from 0 to 1) is a flat color."""
-CENTER_CHUNK = 1024
-"""Descriptor centres per batch of window sums (bounds the memory of the neighbour pairs)."""
 
 
 def standardized_luminance(colors: np.ndarray) -> np.ndarray | None:
@@ -86,34 +85,17 @@ class ColorSupport:
         self.windows = []
         for sigma in DESCRIPTOR_SCALES:
             per_window = len(self.points) * np.pi * (WINDOW_SIGMAS * sigma) ** 2 / max(area, 1e-12)
-            subset = thin(len(self.points), int(np.ceil(len(self.points) * WINDOW_SAMPLES / per_window)))
-            self.windows.append((sigma, subset, tree if len(subset) == len(self.points)
-                                 else cKDTree(self.points[subset])))
+            self.windows.append((sigma, thin(len(self.points),
+                                             int(np.ceil(len(self.points) * WINDOW_SAMPLES / per_window)))))
 
     def descriptors(self, centers: np.ndarray) -> np.ndarray:
-        """(Q, 2 x len(DESCRIPTOR_SCALES)) descriptors (μ_σ, g_σ per scale) at centers (Q, 3)."""
+        """(Q, 2 x len(DESCRIPTOR_SCALES)) descriptors (μ_σ, g_σ per scale) at centers (Q, 3), each window summed
+        by the compiled kernel (solver.kernels.windows)."""
         out = np.zeros((len(centers), 2 * len(DESCRIPTOR_SCALES)))
-        for start in range(0, len(centers), CENTER_CHUNK):
-            block = centers[start:start + CENTER_CHUNK]
-            block_tree = cKDTree(block)
-            for s, (sigma, subset, tree) in enumerate(self.windows):
-                out[start:start + len(block), 2 * s:2 * s + 2] = self._window_sums(block, block_tree, sigma,
-                                                                                     subset, tree)
+        for s, (sigma, subset) in enumerate(self.windows):
+            out[:, 2 * s:2 * s + 2] = window_moments(centers, self.points[subset], self.luminance[subset],
+                                                     self.areas[subset], sigma, WINDOW_SIGMAS * sigma)
         return out
-
-    def _window_sums(self, centers, centers_tree, sigma, subset, tree) -> np.ndarray:
-        """(Q, 2) μ_σ and g_σ at centers (Q, 3) over the samples `subset` (indexed by `tree`)."""
-        pairs = centers_tree.sparse_distance_matrix(tree, WINDOW_SIGMAS * sigma, output_type="ndarray")
-        c, j, n = pairs["i"].astype(np.int64), subset[pairs["j"]], len(centers)
-        arm = self.points[j] - centers[c]                                  # (P, 3)
-        weight = self.areas[j] * np.exp(-pairs["v"] ** 2 / (2 * sigma * sigma))
-        luminance = self.luminance[j]
-        total = np.bincount(c, weight, n)
-        total = np.where(total > 0, total, 1.0)
-        mean = np.bincount(c, weight * luminance, n) / total
-        moment = weight * (luminance - mean[c])
-        first = np.stack([np.bincount(c, moment * arm[:, d], n) for d in range(3)], axis=1)
-        return np.column_stack([mean, np.linalg.norm(first, axis=1) / (sigma * total)])
 
 
 def color_consistent_guides(src_points: np.ndarray, src_colors: np.ndarray, tgt_points: np.ndarray,

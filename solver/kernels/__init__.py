@@ -1,4 +1,4 @@
-"""Compiled (numba) kernels of a Gauss-Newton step's per-point work.
+"""Compiled (numba) kernels of a Gauss-Newton step's per-point work, and of other per-point loops.
 
 - blend: the deformation of points, their arms and their normals by the blended node transforms;
 - pairs: the per-point metrics Q, Q (f - c) and r·r of the point-pair data terms;
@@ -6,6 +6,7 @@
   products with Bᵀ Q B kept factored;
 - sampling: farthest-point sampling (the graph's nodes, the global matching's samples);
 - planes: the k-NN plane fits of point-cloud normals (covariance, eigenvectors, the angular gap of boundaries).
+- windows: Gaussian-window moments of the luminance around points (the color guides' descriptors).
 
 Every kernel is serial (`parallel=False`), releases the GIL (`nogil=True`) and is cached on disk (`cache=True`,
 so a second process loads it instead of compiling). Threads come from the callers, within the thread budget

@@ -318,3 +318,35 @@ def test_plane_fits_match_eigh_and_the_angular_gaps(shape, k):
         cos = np.abs(np.einsum("ni,ni->n", vecs[distinct, :, j], ref_vecs[distinct, :, j]))
         np.testing.assert_allclose(cos, 1.0, atol=1e-9)
     np.testing.assert_allclose(gaps[distinct], ref_gaps[distinct], atol=1e-9)
+
+
+def _window_reference(centers, points, values, areas, sigma, radius):
+    """μ and g of solver.kernels.windows by the neighbour pairs of a KD-tree and per-centre sums."""
+    from scipy.spatial import cKDTree
+    out = np.zeros((len(centers), 2))
+    for q, near in enumerate(cKDTree(points).query_ball_point(centers, radius)):
+        if not near:
+            continue
+        arm = points[near] - centers[q]
+        w = areas[near] * np.exp(-(arm ** 2).sum(axis=1) / (2 * sigma * sigma))
+        mean = (w * values[near]).sum() / w.sum()
+        first = ((w * (values[near] - mean))[:, None] * arm).sum(axis=0)
+        out[q] = mean, np.linalg.norm(first) / (sigma * w.sum())
+    return out
+
+
+@pytest.mark.parametrize("count, radius", [(1, 0.5), (50, 0.05), (2000, 0.1), (2000, 0.7), (300, 5.0)])
+def test_window_moments_match_the_pairwise_sums(count, radius):
+    """Every centre's window, inside the samples' box, outside it and far away (no sample: zeros), at radii from
+    under the spacing to wider than the whole cloud."""
+    from solver.kernels.windows import window_moments
+    rng = np.random.default_rng(count)
+    points = rng.random((count, 3)) * [1.0, 0.6, 0.2]
+    values, areas = rng.normal(size=count), rng.random(count) + 0.1
+    centers = np.vstack([points[: min(count, 200)], rng.random((100, 3)) * 1.4 - 0.2, [[50.0, 50.0, 50.0]]])
+    sigma = radius / 2.5
+    actual = window_moments(centers, points, values, areas, sigma, radius)
+    expected = _window_reference(centers, points, values, areas, sigma, radius)
+    np.testing.assert_allclose(actual, expected, rtol=1e-9, atol=1e-12)
+    assert np.all(actual[-1] == 0.0)
+    assert window_moments(centers, points[:0], values[:0], areas[:0], sigma, radius).shape == (len(centers), 2)
