@@ -127,3 +127,12 @@ def test_a_turn_that_fits_most_points_is_not_settled():
     assert not result.orientation["settled"] and result.orientation["fit"] > 3.0
     assert result.orientation["kept"] == "searched"
     assert np.abs(result.vertices - truth).max() < 1e-6
+
+
+@pytest.mark.parametrize("count, size", [(1, 0.1), (2000, 0.05), (20000, 0.01), (3000, 1e-9)])
+def test_voxel_sample_keeps_the_first_point_of_every_voxel(count, size):
+    """Against a row-wise unique of the voxel indices, also where the voxels outnumber an int64 (1e-9)."""
+    points = np.random.default_rng(count).random((count, 3)) * [2.0, 1.0, 0.3]
+    keys = np.floor((points - points.min(axis=0)) / size).astype(np.int64)
+    _, first = np.unique(keys, axis=0, return_index=True)
+    np.testing.assert_array_equal(voxel_sample(points, size), np.sort(first))
