@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .geometry import Surface
+from .kernels.tables import vertex_faces
 from .normals import mesh_boundary_vertices, mesh_vertex_normals, point_cloud_normals
 from .spatial import KDTree, query_workers, spatial_order
 
@@ -155,18 +156,9 @@ def thin(n: int, limit: int) -> np.ndarray:
 
 
 def vertex_face_table(num_vertices: int, faces: np.ndarray) -> np.ndarray:
-    """(V, D) indices of the faces around each vertex, padded with -1 (D = max valence)."""
-    corners = faces.ravel()
-    face_ids = np.repeat(np.arange(len(faces)), 3)
-    order = np.argsort(corners, kind="stable")
-    corners, face_ids = corners[order], face_ids[order]
-    counts = np.bincount(corners, minlength=num_vertices)
-    width = int(counts.max()) if len(counts) else 0
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    slot = np.arange(len(corners)) - starts[corners]
-    table = np.full((num_vertices, max(width, 1)), -1, dtype=np.int64)
-    table[corners, slot] = face_ids
-    return table
+    """(V, D) indices of the faces around each vertex, padded with -1 (D = max valence; a compiled counting sort,
+    solver.kernels.tables: the argsort of a million-vertex mesh's corners took 0.6 s)."""
+    return vertex_faces(num_vertices, faces)
 
 
 def closest_points_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray):

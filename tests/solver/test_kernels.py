@@ -350,3 +350,22 @@ def test_window_moments_match_the_pairwise_sums(count, radius):
     np.testing.assert_allclose(actual, expected, rtol=1e-9, atol=1e-12)
     assert np.all(actual[-1] == 0.0)
     assert window_moments(centers, points[:0], values[:0], areas[:0], sigma, radius).shape == (len(centers), 2)
+
+
+@pytest.mark.parametrize("faces", [np.zeros((0, 3), dtype=np.int64), np.array([[0, 1, 2], [2, 1, 3], [3, 3, 0]]),
+                                   np.random.default_rng(3).integers(0, 50, (400, 3))])
+def test_vertex_faces_match_a_stable_sort_of_the_corners(faces):
+    """Each vertex's faces in increasing order, a face listed twice where it repeats the vertex, -1 padding; an
+    index out of range is an error, not a write past the table."""
+    from solver.kernels.tables import vertex_faces
+    n = 60
+    corners = faces.ravel()
+    order = np.argsort(corners, kind="stable")
+    counts = np.bincount(corners, minlength=n)
+    expected = np.full((n, max(int(counts.max(initial=0)), 1)), -1, dtype=np.int64)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    face_ids = np.repeat(np.arange(len(faces)), 3)[order]
+    expected[corners[order], np.arange(len(corners)) - starts[corners[order]]] = face_ids
+    np.testing.assert_array_equal(vertex_faces(n, faces), expected)
+    with pytest.raises(ValueError, match="face indices"):
+        vertex_faces(3, np.array([[0, 1, 3]]))
