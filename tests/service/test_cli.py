@@ -147,10 +147,23 @@ def test_submit_sequence_waits_and_downloads_the_animation(make_server, tmp_path
     assert len(doc["frames"]) == 3 and len(doc["frames"][2]["vertices"]) == len(template.vertices)
 
 
-def test_sequence_commands_refuse_bad_options_before_any_work(tmp_path):
+def _run_here(args, cwd, monkeypatch, capsys) -> tuple[int, str]:
+    """(exit code, stderr) of the CLI's main() run in this process: what `python -m service.cli` runs, without a
+    new interpreter, for the usage errors that end before any work."""
+    from service.cli.main import main
+    monkeypatch.chdir(cwd)
+    try:
+        code = main(args)
+    except SystemExit as exc:                        # argparse's own errors
+        code = exc.code
+    return code, capsys.readouterr().err
+
+
+def test_sequence_commands_refuse_bad_options_before_any_work(tmp_path, monkeypatch, capsys):
     """register-sequence and submit (--sequence or a pair): --urshape with --template, a missing output folder, a
     frame rate out of range, a missing frame file and --landmarks (not a sequence option) are usage errors (exit 2)
-    before any solve or upload (the server at port 9 is never reached)."""
+    before any solve or upload (the server at port 9 is never reached). The first runs as a command, the others in
+    this process."""
     (tmp_path / "f0.ply").write_bytes(ply_bytes(sphere(1)))
     cases = [
         (["register-sequence", "f0.ply", "--template", "f0.ply", "--urshape"], "--urshape"),
@@ -171,7 +184,9 @@ def test_sequence_commands_refuse_bad_options_before_any_work(tmp_path):
         (["submit", "--sequence", "f0.ply", "--landmarks", "f0.ply", "--server", "http://127.0.0.1:9"],
          "--landmarks"),
     ]
-    for args, says in cases:
-        r = _run(args, tmp_path, timeout=60)
-        assert r.returncode == 2 and says in r.stderr, (args, r.returncode, r.stderr)
+    r = _run(cases[0][0], tmp_path, timeout=60)
+    assert r.returncode == 2 and cases[0][1] in r.stderr, (cases[0][0], r.returncode, r.stderr)
+    for args, says in cases[1:]:
+        code, stderr = _run_here(args, tmp_path, monkeypatch, capsys)
+        assert code == 2 and says in stderr, (args, code, stderr)
     assert not list(tmp_path.glob("*.json"))

@@ -8,6 +8,7 @@ values with a margin (in the comments).
 import numpy as np
 import pytest
 import trimesh
+from scipy.spatial import cKDTree
 
 import solver
 from solver.deformation import NodeTransforms, rodrigues
@@ -43,14 +44,19 @@ def runs(noisy):
 
 def _surface_distance(mesh: trimesh.Trimesh, points: np.ndarray) -> float:
     """Mean distance of `points` to the surface of `mesh`, in % of its diagonal: exact point-to-triangle distances
-    over all triangles (trimesh's closest_point needs rtree, which is not a test dependency)."""
+    (trimesh's closest_point needs rtree, which is not a test dependency). A point's nearest vertex bounds its
+    distance d from above, so only the triangles whose centroid lies within d plus the largest centroid-to-corner
+    reach can hold its closest point: those are the ones tried."""
     triangles = mesh.triangles                                          # (F, 3, 3)
-    dist = np.empty(len(points))
-    for start in range(0, len(points), 64):
-        query = points[start:start + 64, None, :]                      # (C, 1, 3)
-        closest, _ = closest_points_on_triangles(query, triangles[None, :, 0], triangles[None, :, 1],
-                                                 triangles[None, :, 2])
-        dist[start:start + 64] = np.linalg.norm(closest - query, axis=2).min(axis=1)
+    centroids = triangles.mean(axis=1)
+    reach = float(np.linalg.norm(triangles - centroids[:, None], axis=2).max())
+    bound, _ = cKDTree(mesh.vertices).query(points)
+    near = cKDTree(centroids).query_ball_point(points, bound + reach * (1 + 1e-9))
+    rows = np.repeat(np.arange(len(points)), [len(n) for n in near])
+    tri = triangles[np.concatenate([np.asarray(n, dtype=np.int64) for n in near])]     # (pairs, 3, 3)
+    closest, _ = closest_points_on_triangles(points[rows], tri[:, 0], tri[:, 1], tri[:, 2])
+    dist = np.full(len(points), np.inf)
+    np.minimum.at(dist, rows, np.linalg.norm(closest - points[rows], axis=1))
     return float(dist.mean() / np.linalg.norm(np.ptp(mesh.vertices, axis=0)) * 100)
 
 
