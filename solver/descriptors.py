@@ -42,9 +42,9 @@ def voxel_sample(points: np.ndarray, size: float) -> np.ndarray:
 
     Each voxel's three indices are folded into one int64 key, so np.unique sorts scalars (a row-wise unique of
     (N, 3) keys took 0.9 s on a million points; the same voxels, the same first points)."""
-    keys = np.floor((points - points.min(axis=0)) / size).astype(np.int64)
-    if len(keys) == 0:
+    if len(points) == 0:
         return np.zeros(0, dtype=np.int64)
+    keys = np.floor((points - points.min(axis=0)) / size).astype(np.int64)
     dims = keys.max(axis=0) + 1
     if float(dims[0]) * float(dims[1]) * float(dims[2]) < 2.0**62:
         _, first = np.unique((keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2], return_index=True)

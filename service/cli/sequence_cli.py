@@ -10,7 +10,8 @@ Frames are registered in the order given (sort your file names). Without --templ
 the template (or, with --urshape, an urshape built from all frames). OUT.json is the service's result.json
 (service.exports.export.sequence_json_bytes): the template (and an urshape's origin of every point), per frame the
 deformed template vertices (template order), the correspondences (target points, weights) and the metrics,
-plus the node trajectories; --glb writes the animated GLB (a morph target per frame), --npz the arrays
+plus the node trajectories; --glb writes the animated GLB (a morph target per frame; a point-cloud template's
+mesh as a second node, animated alike), --npz the arrays
 compactly, --fused-template the fused template (the template refitted to all frames, in its own pose and vertex
 order; made without --template on noisy frames, SequenceParams.fuse_template) as its extension says; a .json holds
 {"vertices", "faces" (null for points)}. Without one (metrics.fused_template false) that file is not written and
@@ -36,7 +37,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--urshape", action="store_true", help="without --template: build an urshape from the frames")
     p.add_argument("--params", help="JSON file of SequenceParams fields (registration: RegistrationParams fields)")
     p.add_argument("-o", "--output", default="sequence.json", help="result JSON to write")
-    p.add_argument("--glb", help="also write the animated GLB (the template, a morph target per frame) here")
+    p.add_argument("--glb", help="also write the animated GLB (the template, a morph target per frame; a point-cloud "
+                                  "template's mesh as a second node) here")
     p.add_argument("--frame-rate", type=float, default=10.0, help="the GLB animation's frames per second")
     p.add_argument("--npz", help="also write the arrays to this .npz")
     p.add_argument("--fused-template", help="also write the fused template (the template refitted to all frames, "

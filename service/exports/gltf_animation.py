@@ -34,7 +34,7 @@ MIN_FRAME_RATE, MAX_FRAME_RATE = 1e-3, 1000.0
 """The animation's frames per second: below, float32 key times overflow (1e-40 gave inf); above, they collapse."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class AnimatedLayer:
     """One more animated mesh (or point cloud) of a GLB: its own node, mesh and morph targets, played by the same
     animation: base (N, 3), faces (F, 3) or None, frames (T, N, 3), colors (N, 3) sRGB or None."""
@@ -56,7 +56,7 @@ def animated_glb_bytes(base: np.ndarray, faces: np.ndarray | None, frames: np.nd
     if not MIN_FRAME_RATE <= frame_rate <= MAX_FRAME_RATE:
         raise ValueError(f"frame_rate must be in [{MIN_FRAME_RATE:g}, {MAX_FRAME_RATE:g}], got {frame_rate!r}")
     layers = (AnimatedLayer(name, base, faces, frames, colors), *layers)
-    num_frames = len(np.asarray(frames))
+    num_frames = len(frames) if np.ndim(frames) == 3 else -1          # the shape check below says what is wrong
     blob = _Blob()
     accessors: list[dict] = []
 
@@ -75,7 +75,7 @@ def animated_glb_bytes(base: np.ndarray, faces: np.ndarray | None, frames: np.nd
                 or layer_frames.shape[1:] != layer_base.shape):
             raise ValueError(f"base must be (N, 3) and frames (T, N, 3); got {layer_base.shape} and "
                              f"{layer_frames.shape}")
-        if len(layer_frames) != num_frames:
+        if len(layer_frames) != max(num_frames, 0):
             raise ValueError(f"every layer needs {num_frames} frames; {layer.name!r} has {len(layer_frames)}")
         meshes.append(_primitive(blob, accessor, layer_base, layer.faces, layer_frames, layer.colors))
     times = (np.arange(num_frames, dtype=np.float32) / np.float32(frame_rate))

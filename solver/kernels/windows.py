@@ -3,8 +3,9 @@
     S0 = Σ_i w_i,   μ = Σ_i w_i L_i / S0,   g = ‖Σ_i w_i (L_i - μ)(x_i - p)‖ / (σ S0),
 
 over the samples x_i within `radius` of p, with w_i = a_i exp(-‖x_i - p‖² / 2σ²) (a_i the area a sample stands
-for). The samples are bucketed once in a grid of cells `radius` wide (sorted by cell), so each centre visits the
-27 cells around its own; the sums run in one pass, Σ w (L - μ)(x - p) = Σ w L (x - p) - μ Σ w (x - p).
+for). The samples are bucketed once in a grid of cells `radius` wide (sorted by cell; wider where a huge extent
+would overflow the int64 cell keys), so each centre visits the 27 cells around its own; the sums run in one pass,
+Σ w (L - μ)(x - p) = Σ w L (x - p) - μ Σ w (x - p).
 """
 from __future__ import annotations
 
@@ -21,7 +22,10 @@ def window_moments(centers: np.ndarray, points: np.ndarray, values: np.ndarray, 
     if len(points) == 0 or len(centers) == 0:
         return out
     lo = points.min(axis=0)
-    cells = np.floor((points - lo) / radius).astype(np.int64)
+    cell = float(radius)
+    while float(np.prod(np.floor(np.ptp(points, axis=0) / cell) + 1)) >= 2.0**62:
+        cell *= 2.0                # wider cells still hold every sample within radius among the 27 around a centre
+    cells = np.floor((points - lo) / cell).astype(np.int64)
     dims = cells.max(axis=0) + 1
     keys = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
     order = np.argsort(keys, kind="stable")
@@ -31,21 +35,21 @@ def window_moments(centers: np.ndarray, points: np.ndarray, values: np.ndarray, 
     _window_moments(np.ascontiguousarray(centers, dtype=np.float64), points[order],
                     np.ascontiguousarray(values, dtype=np.float64)[order],
                     np.ascontiguousarray(areas, dtype=np.float64)[order], lo, dims, unique, starts.astype(np.int64),
-                    ends.astype(np.int64), float(sigma), float(radius), out)
+                    ends.astype(np.int64), float(sigma), float(radius), cell, out)
     return out
 
 
 @numba.njit(cache=True, nogil=True)
-def _window_moments(centers, points, values, areas, lo, dims, unique, starts, ends, sigma, radius, out):
+def _window_moments(centers, points, values, areas, lo, dims, unique, starts, ends, sigma, radius, cell, out):
     r2 = radius * radius
     inv2s2 = 1.0 / (2.0 * sigma * sigma)
     for q in range(len(centers)):
         px = centers[q, 0]
         py = centers[q, 1]
         pz = centers[q, 2]
-        cx = int(np.floor((px - lo[0]) / radius))
-        cy = int(np.floor((py - lo[1]) / radius))
-        cz = int(np.floor((pz - lo[2]) / radius))
+        cx = int(np.floor((px - lo[0]) / cell))
+        cy = int(np.floor((py - lo[1]) / cell))
+        cz = int(np.floor((pz - lo[2]) / cell))
         s0 = 0.0
         s1 = 0.0
         v0x = 0.0

@@ -44,13 +44,13 @@ def runs(noisy):
 
 def _surface_distance(mesh: trimesh.Trimesh, points: np.ndarray) -> float:
     """Mean distance of `points` to the surface of `mesh`, in % of its diagonal: exact point-to-triangle distances
-    (trimesh's closest_point needs rtree, which is not a test dependency). A point's nearest vertex bounds its
+    (trimesh's closest_point needs rtree, which is not a test dependency). A point's nearest face corner bounds its
     distance d from above, so only the triangles whose centroid lies within d plus the largest centroid-to-corner
     reach can hold its closest point: those are the ones tried."""
     triangles = mesh.triangles                                          # (F, 3, 3)
     centroids = triangles.mean(axis=1)
     reach = float(np.linalg.norm(triangles - centroids[:, None], axis=2).max())
-    bound, _ = cKDTree(mesh.vertices).query(points)
+    bound, _ = cKDTree(triangles.reshape(-1, 3)).query(points)     # corners of faces: a vertex in none bounds nothing
     near = cKDTree(centroids).query_ball_point(points, bound + reach * (1 + 1e-9))
     rows = np.repeat(np.arange(len(points)), [len(n) for n in near])
     tri = triangles[np.concatenate([np.asarray(n, dtype=np.int64) for n in near])]     # (pairs, 3, 3)

@@ -369,3 +369,15 @@ def test_vertex_faces_match_a_stable_sort_of_the_corners(faces):
     np.testing.assert_array_equal(vertex_faces(n, faces), expected)
     with pytest.raises(ValueError, match="face indices"):
         vertex_faces(3, np.array([[0, 1, 3]]))
+
+
+def test_window_moments_over_a_huge_extent_widen_the_cells_instead_of_overflowing():
+    """Two clusters 1e17 window radii apart: the cell keys would wrap an int64; each cluster's windows are its own."""
+    from solver.kernels.windows import window_moments
+    rng = np.random.default_rng(1)
+    near, far = rng.random((200, 3)) * 0.1, rng.random((200, 3)) * 0.1 + 1e16
+    points = np.vstack([near, far])
+    values, areas = rng.normal(size=400), rng.random(400) + 0.1
+    actual = window_moments(near[:20], points, values, areas, 0.02, 0.05)
+    expected = _window_reference(near[:20], near, values[:200], areas[:200], 0.02, 0.05)
+    np.testing.assert_allclose(actual, expected, rtol=1e-9, atol=1e-12)
