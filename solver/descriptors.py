@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .grid import cell_keys, first_of_each, fits_keys
 from .spatial import KDTree
 
 BINS = 8
@@ -40,16 +41,15 @@ def voxel_size_for(points: np.ndarray, count: int) -> float:
 def voxel_sample(points: np.ndarray, size: float) -> np.ndarray:
     """Indices (S,) of one point per occupied voxel of edge `size` (the first in input order), sorted.
 
-    Each voxel's three indices are folded into one int64 key, so np.unique sorts scalars (a row-wise unique of
-    (N, 3) keys took 0.9 s on a million points; the same voxels, the same first points)."""
+    Each voxel's three indices are folded into one int64 key (solver.grid), so np.unique sorts scalars; the same
+    voxels and first points as a row-wise unique, which took 0.9 s on a million points."""
     if len(points) == 0:
         return np.zeros(0, dtype=np.int64)
     keys = np.floor((points - points.min(axis=0)) / size).astype(np.int64)
     dims = keys.max(axis=0) + 1
-    if float(dims[0]) * float(dims[1]) * float(dims[2]) < 2.0**62:
-        _, first = np.unique((keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2], return_index=True)
-    else:                                                 # more voxels than an int64 numbers: rows as they are
-        _, first = np.unique(keys, axis=0, return_index=True)
+    if not fits_keys(dims):                               # more voxels than an int64 numbers: rows as they are
+        return first_of_each(keys)
+    _, first = np.unique(cell_keys(keys, dims), return_index=True)
     return np.sort(first)
 
 

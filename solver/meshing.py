@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .grid import cell_keys, first_of_each
 from .spatial import KDTree, query_workers
 from .target import thin
 
@@ -57,7 +58,8 @@ load: 20 000 points 1.25 s, 263 MB peak for the process; 200 000 and 1 000 000 p
 CHUNK = 100_000
 """Signed distances are evaluated this many query points at a time."""
 MAX_CELLS = 2**20
-"""The grid spans at most this many cells along an axis (its node keys are int64: 2^60 nodes in all)."""
+"""The grid spans at most this many cells along an axis (its node keys, solver.grid.cell_keys, are int64: 2^60 nodes in
+all)."""
 
 
 class MeshingError(ValueError):
@@ -107,10 +109,6 @@ def _support(x: np.ndarray, points: np.ndarray, normals: np.ndarray, tree: KDTre
     return dist[:, 0], np.linalg.norm(tangential, axis=1) / np.maximum(dist.mean(axis=1), 1e-300)
 
 
-def _keys(ijk: np.ndarray, dims: np.ndarray) -> np.ndarray:
-    return (ijk[..., 0] * dims[1] + ijk[..., 1]) * dims[2] + ijk[..., 2]
-
-
 def _sorted_unique(keys: np.ndarray) -> np.ndarray:
     """The distinct values of `keys`, sorted (a sort and a mask: faster than np.unique's hashing here)."""
     keys = np.sort(keys)
@@ -152,7 +150,7 @@ def mesh_from_points(points: np.ndarray, normals: np.ndarray, cell: float | None
     length = np.linalg.norm(normals, axis=1)
     usable = length > 0.0
     points, normals = points[usable], normals[usable] / length[usable, None]
-    first = np.sort(np.unique(points, axis=0, return_index=True)[1])     # repeated points: the first of each
+    first = first_of_each(points)                                        # repeated points: the first of each
     points, normals = points[first], normals[first]
     keep = thin(len(points), max_points)
     points, normals = points[keep], normals[keep]
@@ -170,15 +168,15 @@ def mesh_from_points(points: np.ndarray, normals: np.ndarray, cell: float | None
     dims = (np.ceil((points.max(axis=0) - origin) / h).astype(np.int64) + BAND + 2)
 
     # the band: grid nodes around every point's cell
-    cells = _sorted_unique(_keys(np.floor((points - origin) / h).astype(np.int64), dims))
+    cells = _sorted_unique(cell_keys(np.floor((points - origin) / h).astype(np.int64), dims))
     cell = np.stack(np.unravel_index(cells, tuple(dims)), axis=1)
     offsets = np.stack(np.meshgrid(*[np.arange(-BAND + 1, BAND + 1)] * 3, indexing="ij"), -1).reshape(-1, 3)
-    band = _sorted_unique(_keys(cell[:, None, :] + offsets[None], dims).ravel())
+    band = _sorted_unique(cell_keys(cell[:, None, :] + offsets[None], dims).ravel())
     ijk = np.stack(np.unravel_index(band, tuple(dims)), axis=1)
     value, _, _ = signed_distance(origin + ijk * h, points, normals, tree, h)
 
     # cells: all eight corners in the band, and a sign change
-    corner = _lookup(band, _keys(ijk[:, None, :] + _CORNERS[None], dims))                  # (B, 8)
+    corner = _lookup(band, cell_keys(ijk[:, None, :] + _CORNERS[None], dims))                  # (B, 8)
     full = (corner >= 0).all(axis=1)
     cells, corner = np.flatnonzero(full), corner[full]
     inside = value[corner] < 0.0
@@ -194,14 +192,14 @@ def mesh_from_points(points: np.ndarray, normals: np.ndarray, cell: float | None
     local = pa[None] + t[..., None] * (pb - pa)[None]                                       # (C, 12, 3)
     local = (local * change[..., None]).sum(axis=1) / change.sum(axis=1, keepdims=True)
     vertices = origin + (ijk[cells] + local) * h
-    cell_keys = band[cells]                                     # sorted: band is, and cells keeps its order
+    vertex_keys = band[cells]                                   # sorted: band is, and cells keeps its order
 
     # faces: a quad for every band edge with a sign change whose four cells have vertices
     faces = []
     for a in range(3):
         step = np.zeros(3, dtype=np.int64)
         step[a] = 1
-        other = _lookup(band, _keys(ijk + step, dims))
+        other = _lookup(band, cell_keys(ijk + step, dims))
         has = other >= 0
         u = np.flatnonzero(has)
         v = other[has]
@@ -211,7 +209,7 @@ def mesh_from_points(points: np.ndarray, normals: np.ndarray, cell: float | None
         around = np.zeros((4, 3), dtype=np.int64)
         around[:, b] = _AROUND[a][:, 0] - 1
         around[:, c] = _AROUND[a][:, 1] - 1
-        quad = _lookup(cell_keys, _keys(ijk[u][:, None, :] + around[None], dims))           # (E, 4)
+        quad = _lookup(vertex_keys, cell_keys(ijk[u][:, None, :] + around[None], dims))         # (E, 4)
         ok = (quad >= 0).all(axis=1)
         quad, outward = quad[ok], value[u][ok] < 0.0              # inside at u: the normal points along +a
         quad = np.where(outward[:, None], quad, quad[:, ::-1])

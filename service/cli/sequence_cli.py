@@ -71,11 +71,11 @@ def run(args: argparse.Namespace) -> int:
 
     from ..exports.export import (
         json_safe,
+        layer_glb_bytes,
         sequence_glb_bytes,
         sequence_json_bytes,
         template_colors,
-        template_mesh_colors,
-        template_mesh_glb_bytes,
+        template_mesh_layer,
     )
 
     if args.urshape and args.template:
@@ -133,9 +133,10 @@ def run(args: argparse.Namespace) -> int:
         metrics = json_safe(result.metrics())                                          # NaN -> null
         Path(args.output).write_bytes(sequence_json_bytes(result, metrics))
         written = [args.output]
+        colors = template_colors(result, template, frames)
+        mesh = template_mesh_layer(result, colors) if args.glb or args.template_mesh else None
         if args.glb:
-            Path(args.glb).write_bytes(sequence_glb_bytes(result, args.frame_rate,
-                                                          template_colors(result, template, frames)))
+            Path(args.glb).write_bytes(sequence_glb_bytes(result, args.frame_rate, colors, mesh))
             written.append(args.glb)
         if args.npz:
             np.savez_compressed(args.npz, vertices=np.stack([f.vertices for f in result.frames]),
@@ -150,20 +151,17 @@ def run(args: argparse.Namespace) -> int:
                       f"the frames are clean); {args.fused_template} not written", file=sys.stderr)
             else:
                 note = write_template_geometry(Path(args.fused_template), result.fused_template,
-                                               result.template_faces, template_colors(result, template, frames))
+                                               result.template_faces, colors)
                 written.append(args.fused_template + note)
         if args.template_mesh:
-            if result.template_mesh_faces is None:
-                print(f"deformreg: {no_template_mesh(result.metrics()['template_mesh'])}; {args.template_mesh} not "
-                      f"written", file=sys.stderr)
+            if mesh is None:
+                print(f"deformreg: {no_template_mesh(metrics['template_mesh'])}; {args.template_mesh} not written",
+                      file=sys.stderr)
             elif Path(args.template_mesh).suffix.lower() == ".glb":       # animated, as the service serves it
-                Path(args.template_mesh).write_bytes(template_mesh_glb_bytes(
-                    result, args.frame_rate, template_colors(result, template, frames)))
+                Path(args.template_mesh).write_bytes(layer_glb_bytes(mesh, args.frame_rate))
                 written.append(args.template_mesh + " (animated)")
             else:
-                note = write_template_geometry(Path(args.template_mesh), result.template_mesh_vertices,
-                                               result.template_mesh_faces,
-                                               template_mesh_colors(result, template_colors(result, template, frames)))
+                note = write_template_geometry(Path(args.template_mesh), mesh.base, mesh.faces, mesh.colors)
                 written.append(args.template_mesh + note)
     except OSError as exc:
         print(f"deformreg: error: could not write the result: {exc}", file=sys.stderr)

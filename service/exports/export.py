@@ -152,41 +152,47 @@ def template_mesh_colors(result, colors: np.ndarray | None) -> np.ndarray | None
     return np.asarray(colors)[nearest]
 
 
-def template_mesh_glb_bytes(result, frame_rate: float, colors: np.ndarray | None = None) -> bytes | None:
-    """A sequence result's template mesh (solver.SequenceResult.template_mesh_*: a point-cloud template meshed) as
-    an animated GLB like result.glb: the mesh in the template's pose with a morph target per frame
-    (template_mesh_frames); COLOR_0 from `colors` (N, 3), the template points' (template_mesh_colors). None when
-    it has none."""
+def template_mesh_layer(result, colors: np.ndarray | None = None) -> AnimatedLayer | None:
+    """A sequence result's template mesh (solver.SequenceResult.template_mesh_*: a point-cloud template meshed) as an
+    animated layer "template_mesh": the mesh in the template's pose, a frame per template_mesh_frames, COLOR_0 from
+    `colors` (N, 3), the template points' (template_mesh_colors). None when it has none."""
     if result.template_mesh_faces is None:
         return None
-    return animated_glb_bytes(result.template_mesh_vertices, result.template_mesh_faces,
-                              result.template_mesh_frames, frame_rate, name="template_mesh",
-                              colors=template_mesh_colors(result, colors))
+    return AnimatedLayer("template_mesh", result.template_mesh_vertices, result.template_mesh_faces,
+                         result.template_mesh_frames, template_mesh_colors(result, colors))
 
 
-def sequence_glb_bytes(result, frame_rate: float, colors: np.ndarray | None = None) -> bytes:
+def layer_glb_bytes(layer: AnimatedLayer, frame_rate: float) -> bytes:
+    """One animated layer as a GLB of its own (template_mesh.glb): a morph target per frame."""
+    return animated_glb_bytes(layer.base, layer.faces, layer.frames, frame_rate, name=layer.name,
+                              colors=layer.colors)
+
+
+def template_mesh_glb_bytes(result, frame_rate: float, colors: np.ndarray | None = None) -> bytes | None:
+    """The template mesh (template_mesh_layer) as an animated GLB like result.glb; None when it has none."""
+    layer = template_mesh_layer(result, colors)
+    return None if layer is None else layer_glb_bytes(layer, frame_rate)
+
+
+def sequence_glb_bytes(result, frame_rate: float, colors: np.ndarray | None, mesh: AnimatedLayer | None) -> bytes:
     """A sequence result as its animated GLB (result.glb): node 0, "sequence", is the template (its points, or its
     mesh) with a morph target per frame, vertex i being template vertex i; COLOR_0 from `colors` (N, 3), the
-    template's sRGB. When a point-cloud template was meshed (SequenceParams.mesh_template), node 1,
-    "template_mesh", is that mesh, animated by the same animation (as template_mesh.glb)."""
+    template's sRGB. `mesh`, the template mesh's layer (template_mesh_layer) when a point-cloud template was meshed,
+    is node 1, animated by the same animation."""
     frames = np.stack([f.vertices for f in result.frames])
-    layers = ()
-    if result.template_mesh_faces is not None:
-        layers = (AnimatedLayer("template_mesh", result.template_mesh_vertices, result.template_mesh_faces,
-                                result.template_mesh_frames, template_mesh_colors(result, colors)),)
     return animated_glb_bytes(result.template_vertices, result.template_faces, frames, frame_rate, colors=colors,
-                              layers=layers)
+                              layers=() if mesh is None else (mesh,))
 
 
 def sequence_result_files(result, metrics: dict[str, Any], frame_rate: float,
                           colors: np.ndarray | None = None) -> dict[str, bytes]:
     """A sequence job's result files as bytes: the animated GLB (sequence_glb_bytes), result.json, and the fused
     template's and the template mesh's GLBs when it has them."""
-    files = {"glb": sequence_glb_bytes(result, frame_rate, colors), "json": sequence_json_bytes(result, metrics)}
+    mesh = template_mesh_layer(result, colors)
+    files = {"glb": sequence_glb_bytes(result, frame_rate, colors, mesh), "json": sequence_json_bytes(result, metrics)}
     fused = fused_template_glb_bytes(result, colors)
     if fused is not None:
         files["fused_template"] = fused
-    mesh = template_mesh_glb_bytes(result, frame_rate, colors)
     if mesh is not None:
-        files["template_mesh"] = mesh
+        files["template_mesh"] = layer_glb_bytes(mesh, frame_rate)
     return files

@@ -56,7 +56,7 @@ def animated_glb_bytes(base: np.ndarray, faces: np.ndarray | None, frames: np.nd
     if not MIN_FRAME_RATE <= frame_rate <= MAX_FRAME_RATE:
         raise ValueError(f"frame_rate must be in [{MIN_FRAME_RATE:g}, {MAX_FRAME_RATE:g}], got {frame_rate!r}")
     layers = (AnimatedLayer(name, base, faces, frames, colors), *layers)
-    num_frames = len(frames) if np.ndim(frames) == 3 else -1          # the shape check below says what is wrong
+    num_frames = None                                                  # the first layer's
     blob = _Blob()
     accessors: list[dict] = []
 
@@ -75,7 +75,9 @@ def animated_glb_bytes(base: np.ndarray, faces: np.ndarray | None, frames: np.nd
                 or layer_frames.shape[1:] != layer_base.shape):
             raise ValueError(f"base must be (N, 3) and frames (T, N, 3); got {layer_base.shape} and "
                              f"{layer_frames.shape}")
-        if len(layer_frames) != max(num_frames, 0):
+        if num_frames is None:
+            num_frames = len(layer_frames)
+        elif len(layer_frames) != num_frames:
             raise ValueError(f"every layer needs {num_frames} frames; {layer.name!r} has {len(layer_frames)}")
         meshes.append(_primitive(blob, accessor, layer_base, layer.faces, layer_frames, layer.colors))
     times = (np.arange(num_frames, dtype=np.float32) / np.float32(frame_rate))

@@ -12,6 +12,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from ..grid import cell_keys, fits_keys
+
 
 def window_moments(centers: np.ndarray, points: np.ndarray, values: np.ndarray, areas: np.ndarray, sigma: float,
                    radius: float) -> np.ndarray:
@@ -23,14 +25,15 @@ def window_moments(centers: np.ndarray, points: np.ndarray, values: np.ndarray, 
         return out
     lo = points.min(axis=0)
     cell = float(radius)
-    while float(np.prod(np.floor(np.ptp(points, axis=0) / cell) + 1)) >= 2.0**62:
+    while not fits_keys(np.floor(np.ptp(points, axis=0) / cell) + 1):
         cell *= 2.0                # wider cells still hold every sample within radius among the 27 around a centre
     cells = np.floor((points - lo) / cell).astype(np.int64)
     dims = cells.max(axis=0) + 1
-    keys = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
+    keys = cell_keys(cells, dims)
     order = np.argsort(keys, kind="stable")
     keys = keys[order]
-    unique, starts = np.unique(keys, return_index=True)
+    starts = np.flatnonzero(np.concatenate([[True], keys[1:] != keys[:-1]]))     # each cell's run in the sorted keys
+    unique = keys[starts]
     ends = np.append(starts[1:], len(keys))
     _window_moments(np.ascontiguousarray(centers, dtype=np.float64), points[order],
                     np.ascontiguousarray(values, dtype=np.float64)[order],
