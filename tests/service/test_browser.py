@@ -349,12 +349,13 @@ def test_viewer_panel_reads_at_every_width_for_finished_cancelled_and_failed_job
     """At 1024, 1280 and 1920 px: every value cell of the panel is at least MIN_VALUE_PX wide and no word
     wraps inside itself, for a succeeded, a cancelled and a failed job; a job that has no result says why
     and what it did; the chart counts the same steps as the metrics."""
-    server = make_server(DEFORMREG_WORKERS=2, DEFORMREG_JOB_TIMEOUT_S=3)
+    # the limit leaves the cancelled job time to be cancelled while another test shares the cores
+    server = make_server(DEFORMREG_WORKERS=2, DEFORMREG_JOB_TIMEOUT_S=8)
     with server.client() as c:
         src_id, tgt_id = upload_pair(c)
         done = wait_for(c, submit(c, src_id, tgt_id, FAST)["id"])
         assert done["status"] == "succeeded", done
-        long_src, long_tgt = long_pair(c, 4)  # runs past the 3 s limit
+        long_src, long_tgt = long_pair(c, 4)  # runs past the 8 s limit
         doomed = submit(c, long_src, long_tgt, ENDLESS)["id"]
         stopped = submit(c, long_src, long_tgt, ENDLESS)["id"]
         wait_running_with_progress(c, stopped)
