@@ -79,9 +79,10 @@ class RegistrationResult:
     orientation    : the rigid pre-alignment's orientation search (empty when it did not run;
                      solver.prealign.rigid_icp): kept ("given" or "searched"), the descriptor consensus of the given
                      and the kept orientation, the angle between them, the candidates compared, fit (the given
-                     orientation's largest rigid distance over the target's sampling floor) and settled (true when
-                     that fit left no orientation to search for: the search was skipped, and the report has only
-                     kept, settled, fit and turned_deg)
+                     orientation's largest rigid distance over the target's point spacing, on a point cloud over
+                     twice its widest gaps if larger: solver.prealign.settled_floor) and settled (true when that fit
+                     left no orientation to search for: the search was skipped, and the report has only kept,
+                     settled, fit and turned_deg)
     """
 
     vertices: np.ndarray

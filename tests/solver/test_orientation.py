@@ -14,7 +14,7 @@ from solver.descriptors import local_descriptors, voxel_sample, voxel_size_for
 from solver.orientation import kabsch, rotation_angle
 from solver.prealign import uniform_rotations
 
-from .shapes import add_noise, bend, bumpy_bar, error_percent
+from .shapes import add_noise, bend, bumpy_bar, error_percent, resample
 
 
 @pytest.fixture(scope="module")
@@ -107,6 +107,41 @@ def test_a_settled_fit_skips_the_search_and_changes_nothing(bar, monkeypatch):
     turned = trimesh.Trimesh(_turned(bend(bar.vertices, 0.8), [0.0, 0.0, np.pi]), bar.faces, process=False)
     found = solver.register(bar, turned)
     assert not found.orientation["settled"] and found.orientation["kept"] == "searched"
+
+
+def test_a_noisy_cloud_of_the_same_surface_is_settled_and_a_turned_one_is_not(bar, monkeypatch):
+    """A point cloud sampled at random on the bar (as many points as vertices, 0.5 % noise) in its own place: the
+    fit's largest distance is a few spacings (random samples leave gaps) but within twice the cloud's widest gaps,
+    so the search is skipped, and what it would have kept is the same rigid transform bit for bit (measured: fit 0.50;
+    0.41-0.64 over three samplings and 0-1 % noise). The clean cloud turned end over end is not settled (measured fit
+    1.63; 1.55-1.63 over the samplings) and the search turns it back. A mesh target's floor is its spacing alone."""
+    import solver.prealign as prealign
+    from solver.geometry import Surface
+    from solver.target import prepare_target
+
+    cloud = add_noise(resample(bar, len(bar.vertices), seed=5), 0.005, seed=6)
+    target = prepare_target(Surface(cloud, None), 12, 10**6)
+    rot, trans, _, report = prealign.rigid_icp(bar.vertices, target, 30, search=True)
+    assert report["settled"] and report["fit"] <= 0.75
+    tree = target.tree
+    assert prealign.settled_floor(target.points, tree, 1000, True) > 2.0 * prealign.sampling_floor(target.points,
+                                                                                                      tree)
+    monkeypatch.setattr(prealign, "SETTLED_FIT", 0.0)
+    rot_s, trans_s, _, searched = prealign.rigid_icp(bar.vertices, target, 30, search=True)
+    assert searched["kept"] == "given" and not searched["settled"]
+    np.testing.assert_array_equal(rot_s, rot)
+    np.testing.assert_array_equal(trans_s, trans)
+    monkeypatch.undo()
+
+    clean = resample(bar, len(bar.vertices), seed=5)
+    turned = prepare_target(Surface(_turned(clean, [0.0, 0.0, np.pi]), None), 12, 10**6)
+    _, _, _, report = prealign.rigid_icp(bar.vertices, turned, 30, search=True)
+    assert not report["settled"] and report["fit"] > 1.3
+    assert report["kept"] == "searched" and report["turned_deg"] > 170
+
+    mesh = prepare_target(Surface(bar.vertices, bar.faces), 12, 10**6)
+    assert prealign.settled_floor(mesh.points, mesh.tree, 1000, False) == prealign.sampling_floor(mesh.points,
+                                                                                                   mesh.tree)
 
 
 def test_a_turn_that_fits_most_points_is_not_settled():
