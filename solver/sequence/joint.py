@@ -34,7 +34,16 @@ converges on the shared factor, without the 16 block factorizations). 1e-5 -> 1e
 iterations and 8 -> 5 rounds of block factorizations (linear solves 5.3 -> 3.9 s), noisy crane 102 -> 82
 iterations, gallop 310 -> 262; errors the same to 0.001 % (the tracking's REUSE_TOLERANCE is 1e-4 too)."""
 SHARED_MAX_ITERATIONS = 60
-"""CG preconditioned by one shared factor gives up after this many iterations (then the blocks are factored)."""
+"""CG preconditioned by one shared factor, or by block factors kept from an earlier pass, gives up after this many
+iterations (then the blocks are factored), until a fresh factorization has shown what it costs (REFACTOR_ITERATIONS)."""
+REFACTOR_ITERATIONS = 25
+"""Factoring the blocks costs about as much as this many CG iterations on the joint system (measured: 0.35 s against
+12.5 ms per iteration on the noisy cow, 0.18 s against 8.3 ms on the gallop). So once fresh factors have shown how
+many iterations they need, a kept preconditioner gets that many plus this many before the blocks are factored again;
+and one that failed is not tried again for the next 1, 2, 4, ... solves (doubling while it keeps failing, back to 1
+when it succeeds): the robust refinement's edge weights change every pass, and on the noisy cow the kept factors
+failed all 60 iterations on 7 of 9 passes, where fresh ones converge in 11-14. After giving up, CG on the fresh
+factors goes on from the kept one's iterate."""
 
 
 class BlockJacobi:
@@ -69,43 +78,58 @@ class SharedBlock:
 
 
 def pcg(matrix: sparse.csr_matrix, rhs: np.ndarray, block: int, tolerance: float = PCG_TOLERANCE,
-        max_iterations: int = PCG_MAX_ITERATIONS, preconditioner=None):
+        max_iterations: int = PCG_MAX_ITERATIONS, preconditioner=None, start=None):
     """x with matrix @ x ≈ rhs by block-Jacobi preconditioned CG (the blocks factored here unless a
-    `preconditioner` with .solve(r) is given). Returns x and the iterations taken."""
+    `preconditioner` with .solve(r) is given), from `start` if given. Returns x and the iterations taken."""
     pre = BlockJacobi(matrix, block) if preconditioner is None else preconditioner
-    x, iterations, _ = pcg_with(matrix, rhs, pre.solve, tolerance, max_iterations)
+    x, iterations, _ = pcg_with(matrix, rhs, pre.solve, tolerance, max_iterations, start)
     return x, iterations
 
 
 class JointPreconditioner:
     """The preconditioner carried over the refinement's passes: first one shared factor on every block
     (SharedBlock, e.g. the tracking's last), then the per-frame block factors of the latest pass that
-    needed them (BlockJacobi). Each is kept while CG on it converges within SHARED_MAX_ITERATIONS, and
-    replaced by BlockJacobi of the current matrix when it does not."""
+    needed them (BlockJacobi). Each is kept while CG on it converges within its budget (SHARED_MAX_ITERATIONS;
+    after a block factorization, REFACTOR_ITERATIONS more than the fresh factors took), and replaced by BlockJacobi
+    of the current matrix when it does not, CG then going on from where the kept one stopped; after a failure kept
+    block factors sit out the next solves (REFACTOR_ITERATIONS)."""
 
     def __init__(self, block: int, shared=None, tolerance: float = REFINE_TOLERANCE, share_first: bool = False):
         self.block = block
         self.tolerance = tolerance
         self.current = None if shared is None else SharedBlock(shared, block)
         self.share_first = share_first and shared is None
+        self.fresh_iterations: int | None = None     # CG iterations right after the latest block factorization
+        self.sit_out = 0                              # solves left before a kept preconditioner is tried again
+        self.backoff = 1
         self.counts = {"refactors": 0}
 
     def solve(self, matrix, rhs: np.ndarray):
         """x and the CG iterations taken."""
         taken = 0
+        x = None
         if self.share_first:            # the middle frame's block of the first matrix, for every block
             self.share_first = False
             middle = (matrix.shape[0] // self.block) // 2
             sl = slice(middle * self.block, (middle + 1) * self.block)
             self.current = SharedBlock(factor_spd(matrix[sl, sl]), self.block)
             self.counts["refactors"] += 1
-        if self.current is not None:
-            x, taken, ok = pcg_with(matrix, rhs, self.current.solve, self.tolerance, SHARED_MAX_ITERATIONS)
+        if self.current is not None and self.sit_out > 0:
+            self.sit_out -= 1
+        elif self.current is not None:
+            budget = SHARED_MAX_ITERATIONS
+            if self.fresh_iterations is not None:
+                budget = min(budget, self.fresh_iterations + REFACTOR_ITERATIONS)
+            x, taken, ok = pcg_with(matrix, rhs, self.current.solve, self.tolerance, budget)
             if ok:
+                self.backoff = 1
                 return x, taken
+            if isinstance(self.current, BlockJacobi):      # a shared factor is tried once, whatever it gives
+                self.sit_out, self.backoff = self.backoff, 2 * self.backoff
         self.current = BlockJacobi(matrix, self.block)
         self.counts["refactors"] += 1
-        x, more = pcg(matrix, rhs, self.block, self.tolerance, preconditioner=self.current)
+        x, more = pcg(matrix, rhs, self.block, self.tolerance, preconditioner=self.current, start=x)
+        self.fresh_iterations = more
         return x, taken + more
 
 

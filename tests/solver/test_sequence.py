@@ -207,6 +207,50 @@ def test_joint_pcg_with_a_shared_block_factor_matches_the_direct_solve():
     assert pre.counts["refactors"] == 1
 
 
+def test_kept_block_factors_that_fail_sit_out_the_next_solves():
+    """Block factors kept from an earlier matrix get the fresh factors' iterations plus REFACTOR_ITERATIONS; when
+    they fail (the matrix changed too much), the blocks are factored again, CG going on from the kept one's iterate,
+    and the kept factors are not tried on the next 1, then 2, ... solves. Every solve
+    still converges."""
+    from solver.sequence import joint
+
+    rng = np.random.default_rng(10)
+    frames, block = 4, 24
+    coupling = TrajectoryTerm(frames, block // 6, 3.0, 0.1).hessian
+
+    def system(scale):
+        return (sparse.block_diag([_spd(rng, block, scale) for _ in range(frames)]) + coupling).tocsr()
+
+    calls = []
+    original = joint.pcg_with
+
+    def recording(matrix, rhs, precondition, tolerance, max_iterations, start=None):
+        x, taken, ok = original(matrix, rhs, precondition, tolerance, max_iterations, start)
+        fresh = max_iterations == joint.PCG_MAX_ITERATIONS
+        calls.append(("fresh" if fresh else "kept") + (" from kept" if start is not None else "")
+                     + ("" if fresh or ok else " failed"))
+        if not fresh:
+            assert max_iterations == pre.fresh_iterations + joint.REFACTOR_ITERATIONS
+        return x, taken, ok
+
+    pre = JointPreconditioner(block, tolerance=1e-10)
+    rhs = rng.normal(size=frames * block)
+    try:
+        joint.pcg_with = recording
+        for scale in (1.0, 30.0, 1.0, 30.0, 1.0, 1.0):     # each matrix unlike the one before
+            matrix = system(scale)
+            x, _ = pre.solve(matrix, rhs)
+            np.testing.assert_allclose(matrix @ x, rhs, rtol=1e-7, atol=1e-7)
+    finally:
+        joint.pcg_with = original
+    assert calls == ["fresh",                                  # nothing kept yet
+                     "kept failed", "fresh from kept",         # fails, goes on from its iterate
+                     "fresh",                                  # sits out 1 solve
+                     "kept failed", "fresh from kept",
+                     "fresh", "fresh"]                         # sits out 2
+    assert pre.counts["refactors"] == 6
+
+
 def test_extrapolation_continues_a_constant_motion():
     rng, seq = _random_sequence(6, frames=1, m=4)
     base = seq.frames[0]
