@@ -58,7 +58,10 @@ def register(source, target, params: RegistrationParams | dict | None = None,
         solve = solve_levels(src, tgt, graphs, landmarks_n, None, params, local_progress)
         timings.update(solve.timings)
     global_report: dict = {}
-    if params.global_matching:
+    settled = bool(orientation.get("settled"))   # every source point already on the target: no part on a wrong one
+    if params.global_matching and settled:
+        global_report = {"skipped": "settled"}
+    elif params.global_matching:
         with timings.stage("global"):
             solve, global_report = global_pass(src, tgt, graphs, landmarks_n, params, solve, global_progress)
             timings.update(solve.timings)  # adds the guided solve's phases as guided_*
