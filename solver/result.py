@@ -69,9 +69,9 @@ class RegistrationResult:
     node_positions : (M, 3) deformed node positions
     global_matching: the geodesic check's report (empty when off): anchors, guides, disagreement,
                      guided_solve, kept ("first" or "guided"), and the two coverage scores and the noise scale they
-                     were measured with when it ran; {"skipped": "settled"} when the rigid fit was settled
-                     (orientation below: every source point already on the target, so no part can be on the wrong
-                     one)
+                     were measured with when it ran; skipped "settled" (kept "first", no guided solve) when the
+                     rigid fit was settled (orientation below: every source point already on the target, so no
+                     part can be on the wrong one)
     color          : the photometric term's report: used (bool); when used, pairs (kept in its last step),
                      gain and offset (per channel, last stage) applied to the source's colors
     stretch        : the stretch refinement's report (empty when off; solver.stretch.stretch_pass): kept ("arap"

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..deformation import NodeTransforms
-from ..global_matching import global_pass
+from ..global_matching import global_pass, settled_report
 from ..graph import DeformationGraph
 from ..params import RegistrationParams
 from ..pipeline import graph_levels, solve_levels
@@ -70,7 +70,7 @@ def register_first_frame(prepared: PreparedSequence, params: RegistrationParams,
     # the template may be in another pose than frame 0 (legs swapped past each other); not when its rigid fit is
     # settled (solver.prealign.SETTLED_FIT: every template point already on frame 0, as solver.register skips it)
     if params.global_matching and orientation.get("settled"):
-        report = {"skipped": "settled"}
+        report = settled_report()
     elif params.global_matching:
         solve, report = global_pass(src, target, graphs, landmarks, params, solve, global_progress)
     return FirstFrame(src, target, rot, trans, graphs[-1], solve.transforms, solve.iterations, report)

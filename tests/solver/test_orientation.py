@@ -100,7 +100,8 @@ def test_a_settled_fit_skips_the_search_and_changes_nothing(bar, monkeypatch):
     settled = solver.register(bar, target)
     assert settled.orientation["settled"] and settled.orientation["fit"] <= prealign.SETTLED_FIT
     assert "candidates" not in settled.orientation
-    assert settled.global_matching == {"skipped": "settled"} and "global" not in settled.timings
+    assert settled.global_matching == {"skipped": "settled", "guided_solve": False, "kept": "first"}
+    assert "global" not in settled.timings
     monkeypatch.setattr(prealign, "SETTLED_FIT", 0.0)
     searched = solver.register(bar, target)
     assert searched.orientation["kept"] == "given" and not searched.orientation["settled"]
