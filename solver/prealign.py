@@ -44,21 +44,23 @@ COMPARE_SOURCE, COMPARE_TARGET, COMPARE_STEPS = 1500, 6000, 20
 """The candidates are refined and compared on these samples (the given result scored on them as it is); only the
 one kept is refined on the full samples."""
 SETTLED_FIT = 1.0
-"""The orientation search is left out when the given orientation's rigid fit is settled: every sampled source point
-within this x the target's settled floor of it (settled_floor; the largest distance over it), i.e. the same surface
-in the same place (a sequence's template onto its clean or noisy frame 0 fits at 0 and 0.5-0.6). The largest distance,
-not the trimmed score: a turned copy of a shape can fit most of its points as closely (a tessellation that maps onto
-itself under the turn, an outline symmetric but for features on a fifth of the surface), but not those features.
-Deformed targets keep the search (crane 0-5, cow 1-3)."""
-CLOUD_GAP_QUANTILE = 0.999
-CLOUD_GAP_SCALE = 2.0
-"""On a point-cloud target (and a mesh thinned to points) the settled floor is at least CLOUD_GAP_SCALE x the
-CLOUD_GAP_QUANTILE quantile of the cloud's own nearest-neighbour distances: points sampled at random on a surface
-(and noisy) leave gaps several spacings wide, so the same surface in the same place lies up to 2.5-3.6 spacings from
-the nearest sample. Measured (benchmark sequences' frame 0, resampled as clouds of as many points with 0.25-1 % noise,
-against the template): the same pose 0.64-1.23 x that quantile, so a fit of 0.32-0.62; the same frame turned 90 or 180
-degrees 2.6-7.9 x (fit 1.3-3.9); the test suite's bumpy ellipsoid turned end over end, as a cloud with 0-0.5 % noise,
-2.8-3.7 x (fit 1.41-1.85). On a mesh its vertices are the samples, and the floor is their spacing alone."""
+"""The orientation search (and the global matching) is left out when the given orientation's rigid fit is settled:
+every sampled source point within this x the target's own spacing of it (settled_fit), i.e. the same surface in
+the same place (a sequence's template onto its clean frame 0 fits at 0, onto its noisy frame 0 at 0.5-0.6). The
+largest distance, not the trimmed score: a turned copy of a shape can fit most of its points as closely (a
+tessellation that maps onto itself under the turn, an outline symmetric but for features on a fifth of the
+surface), but not those features. Deformed targets keep the search (crane 0-5, cow 1-3)."""
+CLOUD_GAP_NEIGHBOURS = 16
+CLOUD_GAP_SCALE = 3.0
+"""On a point-cloud target (and on a mesh matched through a thinned sample of its vertices) each source point's
+distance is measured against the sample's spacing or CLOUD_GAP_SCALE x the widest nearest-neighbour gap among its
+CLOUD_GAP_NEIGHBOURS nearest target points, whichever is larger: points sampled at random on a surface (and noisy)
+leave gaps several spacings wide, and denser and sparser parts of a scan leave gaps of their own sizes. Measured
+with that gap alone (scale 1; the benchmark sequences' frame 0 resampled as clouds of as many points with 0-1 %
+noise, the test suite's bumpy bar as clouds of its vertex count with 0-1 % noise, and the bar with 30 % of its
+length sampled 5x sparser): the same surface in the same place at most 2.62 (so a fit of 0.87), the same clouds
+turned 90 or 180 degrees at least 4.46 where the search finds the turn (fit 1.49) and 6.0 on the uneven bar, whose
+turn a single gap quantile over the whole cloud had taken as settled."""
 SCORE_MARGIN = 1.3
 """Results whose trimmed distance is within this x the lowest compete on consensus."""
 CONSENSUS_MARGIN = 1.3
@@ -77,9 +79,9 @@ def rigid_icp(points: np.ndarray, target: PreparedTarget, iterations: int,
               search: bool = False):
     """Rigid transform (R (3, 3), t (3,)) taking points (N, 3) onto the target, the steps taken, and the
     orientation search's report (search_orientation's, with settled False and fit, the given orientation's largest
-    distance over the target's settled_floor (settled_fit; absent when the floor is 0); {"kept": "given", "settled":
-    True, "fit", "turned_deg": 0} when that fit is within SETTLED_FIT and the search is left out; {} when it did not
-    run: `search` off, landmarks given or no iterations)."""
+    distance over the target's spacing or, on a point cloud, its local gaps (settled_fit; absent when the floor is
+    0); {"kept": "given", "settled": True, "fit", "turned_deg": 0} when that fit is within SETTLED_FIT and the search
+    is left out; {} when it did not run: `search` off, landmarks given or no iterations)."""
     sample = points[thin(len(points), RIGID_SAMPLE)]
     usable = target.points[target.usable_index]
     target_points = usable[thin(len(usable), RIGID_TARGET_SAMPLE)]
@@ -99,7 +101,8 @@ def rigid_icp(points: np.ndarray, target: PreparedTarget, iterations: int,
             best = (rot, trans, steps, score)
     if not search or lm_src is not None or iterations == 0:
         return best[0], best[1], best[2], {}
-    fit = settled_fit(sample @ best[0].T + best[1], target_points, target_tree, cloud=target.faces is None)
+    thinned = target.faces is None or len(target_points) < len(usable)     # matched as points
+    fit = settled_fit(sample @ best[0].T + best[1], target_points, target_tree, cloud=thinned)
     if fit is not None and fit <= SETTLED_FIT:
         return best[0], best[1], best[2], {"kept": "given", "settled": True, "fit": fit, "turned_deg": 0.0}
     searched, report = search_orientation(points, usable, best[:2])
@@ -115,42 +118,45 @@ def rigid_icp(points: np.ndarray, target: PreparedTarget, iterations: int,
 
 def settled_fit(moved: np.ndarray, target_points: np.ndarray, tree: KDTree, cloud: bool = False) -> float | None:
     """The largest distance from the fitted sample points moved (S, 3) to target_points (M, 3) (tree: their KD-tree),
-    over the target's settled_floor; None when the floor is 0 (fewer than 2 distinct target points). cloud: the
-    target is a point cloud (its floor allows for the gaps of random samples, CLOUD_GAP_SCALE)."""
-    floor = settled_floor(target_points, tree, len(moved), cloud)
+    each over its floor: the target's sampling_floor, and on a point cloud (cloud) at least CLOUD_GAP_SCALE x the
+    widest nearest-neighbour gap among the point's CLOUD_GAP_NEIGHBOURS nearest target points. None when the
+    sampling floor is 0 (fewer than 2 distinct target points)."""
+    gaps = nearest_gaps(target_points, tree)
+    floor = _trimmed_spacing(gaps)
     if floor <= 0:
         return None
-    dist, _ = tree.query(moved, k=1, workers=query_workers(len(moved)))
-    return float(np.max(dist)) / floor
+    if not cloud:
+        dist, _ = tree.query(moved, k=1, workers=query_workers(len(moved)))
+        return float(np.max(dist)) / floor
+    k = min(CLOUD_GAP_NEIGHBOURS, len(target_points))
+    dist, idx = tree.query(moved, k=k, workers=query_workers(len(moved)))
+    dist, idx = dist.reshape(len(moved), k), idx.reshape(len(moved), k)
+    local = np.maximum(floor, CLOUD_GAP_SCALE * gaps[idx].max(axis=1))
+    return float(np.max(dist[:, 0] / local))
 
 
-def settled_floor(target_points: np.ndarray, tree: KDTree, count: int, cloud: bool) -> float:
-    """The distance the settled test measures a fit against: the target's sampling_floor, and on a point cloud at
-    least CLOUD_GAP_SCALE x the CLOUD_GAP_QUANTILE quantile of the nearest-neighbour distances of `count` of its points
-    (a fixed subset; duplicates left out)."""
-    floor = sampling_floor(target_points, tree)
-    if not cloud or floor <= 0:
-        return floor
-    own = target_points[thin(len(target_points), max(int(count), 2))]
-    dist, _ = tree.query(own, k=2, workers=query_workers(len(own)))
-    gaps = dist[:, 1][dist[:, 1] > 0]
-    if not len(gaps):
-        return floor
-    return max(floor, CLOUD_GAP_SCALE * float(np.quantile(gaps, CLOUD_GAP_QUANTILE)))
+def nearest_gaps(target_points: np.ndarray, tree: KDTree) -> np.ndarray:
+    """(M,) the distance from each of target_points (M, 3) to its nearest other one (tree: their KD-tree; 0 for a
+    duplicate point, nothing when M < 2)."""
+    if len(target_points) < 2:
+        return np.zeros(len(target_points))
+    dist, _ = tree.query(target_points, k=2, workers=query_workers(len(target_points)))
+    return dist[:, 1]
+
+
+def _trimmed_spacing(gaps: np.ndarray) -> float:
+    nearest = np.sort(gaps)
+    nearest = nearest[nearest > 0]
+    if not len(nearest):
+        return 0.0
+    return float(np.mean(nearest[: max(1, int(TRIM_QUANTILE * len(nearest)))]))
 
 
 def sampling_floor(target_points: np.ndarray, tree: KDTree) -> float:
     """The trimmed mean (TRIM_QUANTILE) distance from each of target_points (M, 3) to its nearest other one (tree:
     their KD-tree), duplicates left out: the spacing of the target's sample (0 when it has no two distinct
     points)."""
-    if len(target_points) < 2:
-        return 0.0
-    dist, _ = tree.query(target_points, k=2, workers=query_workers(len(target_points)))
-    nearest = np.sort(dist[:, 1])
-    nearest = nearest[nearest > 0]
-    if not len(nearest):
-        return 0.0
-    return float(np.mean(nearest[: max(1, int(TRIM_QUANTILE * len(nearest)))]))
+    return _trimmed_spacing(nearest_gaps(target_points, tree))
 
 
 def search_orientation(points: np.ndarray, target_points: np.ndarray,

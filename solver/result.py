@@ -81,8 +81,8 @@ class RegistrationResult:
     orientation    : the rigid pre-alignment's orientation search (empty when it did not run;
                      solver.prealign.rigid_icp): kept ("given" or "searched"), the descriptor consensus of the given
                      and the kept orientation, the angle between them, the candidates compared, fit (the given
-                     orientation's largest rigid distance over the target's point spacing, on a point cloud over
-                     twice its widest gaps if larger: solver.prealign.settled_floor) and settled (true when that fit
+                     orientation's largest rigid distance over the target's point spacing, on a point cloud over 3x
+                     its widest local gaps if larger: solver.prealign.settled_fit) and settled (true when that fit
                      left no orientation to search for: the search was skipped, and so was the global matching; the
                      report has only kept, settled, fit and turned_deg)
     """

@@ -115,10 +115,11 @@ def test_a_settled_fit_skips_the_search_and_changes_nothing(bar, monkeypatch):
 
 def test_a_noisy_cloud_of_the_same_surface_is_settled_and_a_turned_one_is_not(bar, monkeypatch):
     """A point cloud sampled at random on the bar (as many points as vertices, 0.5 % noise) in its own place: the
-    fit's largest distance is a few spacings (random samples leave gaps) but within twice the cloud's widest gaps,
-    so the search is skipped, and what it would have kept is the same rigid transform bit for bit (measured: fit 0.50;
-    0.41-0.64 over three samplings and 0-1 % noise). The clean cloud turned end over end is not settled (measured fit
-    1.63; 1.55-1.63 over the samplings) and the search turns it back. A mesh target's floor is its spacing alone."""
+    fit's largest distance is a few spacings (random samples leave gaps) but within CLOUD_GAP_SCALE x the local
+    gaps, so the search is skipped, and what it would have kept is the same rigid transform bit for bit (measured:
+    fit 0.51; at most 0.87 over the samplings, noise levels and sequences of prealign.CLOUD_GAP_SCALE's docstring).
+    The clean cloud turned end over end is not settled (measured fit 1.49) and the search turns it back. A mesh
+    target's floor is its spacing alone."""
     import solver.prealign as prealign
     from solver.geometry import Surface
     from solver.target import prepare_target
@@ -126,10 +127,7 @@ def test_a_noisy_cloud_of_the_same_surface_is_settled_and_a_turned_one_is_not(ba
     cloud = add_noise(resample(bar, len(bar.vertices), seed=5), 0.005, seed=6)
     target = prepare_target(Surface(cloud, None), 12, 10**6)
     rot, trans, _, report = prealign.rigid_icp(bar.vertices, target, 30, search=True)
-    assert report["settled"] and report["fit"] <= 0.75
-    tree = target.tree
-    assert prealign.settled_floor(target.points, tree, 1000, True) > 2.0 * prealign.sampling_floor(target.points,
-                                                                                                      tree)
+    assert report["settled"] and report["fit"] <= 0.8
     monkeypatch.setattr(prealign, "SETTLED_FIT", 0.0)
     rot_s, trans_s, _, searched = prealign.rigid_icp(bar.vertices, target, 30, search=True)
     assert searched["kept"] == "given" and not searched["settled"]
@@ -144,8 +142,28 @@ def test_a_noisy_cloud_of_the_same_surface_is_settled_and_a_turned_one_is_not(ba
     assert report["kept"] == "searched" and report["turned_deg"] > 170
 
     mesh = prepare_target(Surface(bar.vertices, bar.faces), 12, 10**6)
-    assert prealign.settled_floor(mesh.points, mesh.tree, 1000, False) == prealign.sampling_floor(mesh.points,
-                                                                                                   mesh.tree)
+    moved = bar.vertices + [0.0, 0.0, 0.5 * prealign.sampling_floor(mesh.points, mesh.tree)]
+    assert prealign.settled_fit(moved, mesh.points, mesh.tree) == pytest.approx(0.5, rel=0.05)
+
+
+def test_a_turned_cloud_denser_in_one_part_is_not_settled(bar):
+    """The bar as a cloud whose last 30 % along its length is sampled 5x sparser, turned end over end: one gap
+    size for the whole cloud (its sparse part's) let the turned fit pass as settled, skipping the search and the
+    global matching (47 % of the diagonal off). Each point's own neighbourhood's gaps do not (measured fit 2.0), and
+    the search turns it back; the same cloud in its own place is settled (measured 0.87)."""
+    import solver.prealign as prealign
+    from solver.geometry import Surface
+    from solver.target import prepare_target
+
+    points = resample(bar, len(bar.vertices), seed=5)
+    x = points[:, 0]
+    uneven = points[(x < np.quantile(x, 0.7)) | (np.random.default_rng(0).random(len(points)) < 0.2)]
+    turned = prepare_target(Surface(_turned(uneven, [0.0, 0.0, np.pi]), None), 12, 10**6)
+    _, _, _, report = prealign.rigid_icp(bar.vertices, turned, 30, search=True)
+    assert not report["settled"] and report["fit"] > 1.5
+    assert report["kept"] == "searched" and report["turned_deg"] > 170
+    same = prepare_target(Surface(uneven, None), 12, 10**6)
+    assert prealign.rigid_icp(bar.vertices, same, 30, search=True)[3]["settled"]
 
 
 def test_a_turn_that_fits_most_points_is_not_settled():
