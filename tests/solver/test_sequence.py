@@ -210,7 +210,8 @@ def test_joint_pcg_with_a_shared_block_factor_matches_the_direct_solve():
 def test_kept_block_factors_that_fail_sit_out_the_next_solves():
     """Block factors kept from an earlier matrix get the fresh factors' iterations plus REFACTOR_ITERATIONS; when
     they fail (the matrix changed too much), the blocks are factored again, CG going on from the kept one's iterate,
-    and the kept factors are not tried on the next 1, then 2, ... solves. Every solve
+    and the kept factors are not tried on the next 1, then 2, ... solves; a shared factor that fails sets no such
+    pause, and kept factors that succeed reset it. Every solve
     still converges."""
     from solver.sequence import joint
 
@@ -229,8 +230,9 @@ def test_kept_block_factors_that_fail_sit_out_the_next_solves():
         fresh = max_iterations == joint.PCG_MAX_ITERATIONS
         calls.append(("fresh" if fresh else "kept") + (" from kept" if start is not None else "")
                      + ("" if fresh or ok else " failed"))
-        if not fresh:
-            assert max_iterations == pre.fresh_iterations + joint.REFACTOR_ITERATIONS
+        if not fresh:       # a shared factor before any fresh one has its own budget
+            assert max_iterations == (joint.SHARED_MAX_ITERATIONS if pre.fresh_iterations is None
+                                      else pre.fresh_iterations + joint.REFACTOR_ITERATIONS)
         return x, taken, ok
 
     pre = JointPreconditioner(block, tolerance=1e-10)
@@ -249,6 +251,20 @@ def test_kept_block_factors_that_fail_sit_out_the_next_solves():
                      "kept failed", "fresh from kept",
                      "fresh", "fresh"]                         # sits out 2
     assert pre.counts["refactors"] == 6
+
+    # a shared factor that fails does not make the block factors sit out; kept ones that succeed reset the backoff
+    calls.clear()
+    matrix = system(1.0)
+    pre = JointPreconditioner(block, factor_spd(_spd(rng, block, 30.0)), tolerance=1e-10)
+    try:
+        joint.pcg_with = recording
+        for _ in range(2):
+            x, _ = pre.solve(matrix, rhs)
+            np.testing.assert_allclose(matrix @ x, rhs, rtol=1e-7, atol=1e-7)
+    finally:
+        joint.pcg_with = original
+    assert calls[0] == "kept failed" and calls[1:] == ["fresh from kept", "kept"], calls
+    assert pre.sit_out == 0 and pre.backoff == 1
 
 
 def test_extrapolation_continues_a_constant_motion():
