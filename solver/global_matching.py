@@ -135,13 +135,6 @@ def global_pass(src: PreparedSource, tgt: PreparedTarget, graphs: list[Deformati
     return Solve(kept.transforms, kept.history, kept.iterations, kept.converged, timings, kept.color), report
 
 
-def settled_report() -> dict:
-    """The global matching's report when it was skipped because the rigid fit was settled
-    (solver.prealign.SETTLED_FIT: every source point already on the target, so no part can be on a wrong one): the
-    first solve kept, no guided solve."""
-    return {"skipped": "settled", "guided_solve": False, "kept": "first"}
-
-
 def disagreeing(gaps: np.ndarray, samples: int, wide: int | None = None) -> tuple[int, float, bool]:
     """(the number of disagreeing geodesic matches, the distance bound they were counted at, whether that is the
     near bound) from the gaps (G,) between the matches and the registered positions of the `samples` points

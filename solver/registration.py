@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from .geometry import as_surface
-from .global_matching import global_pass, settled_report
+from .global_matching import global_pass
 from .matching import final_matches
 from .params import RegistrationParams, coerce_params
 from .pipeline import graph_levels, solve_levels
@@ -58,10 +58,7 @@ def register(source, target, params: RegistrationParams | dict | None = None,
         solve = solve_levels(src, tgt, graphs, landmarks_n, None, params, local_progress)
         timings.update(solve.timings)
     global_report: dict = {}
-    settled = bool(orientation.get("settled"))   # every source point already on the target: no part on a wrong one
-    if params.global_matching and settled:
-        global_report = settled_report()
-    elif params.global_matching:
+    if params.global_matching:
         with timings.stage("global"):
             solve, global_report = global_pass(src, tgt, graphs, landmarks_n, params, solve, global_progress)
             timings.update(solve.timings)  # adds the guided solve's phases as guided_*
