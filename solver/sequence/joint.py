@@ -40,11 +40,11 @@ REFACTOR_ITERATIONS = 25
 """Factoring the blocks costs about as much as this many CG iterations on the joint system (measured: 0.35 s against
 12.5 ms per iteration on the noisy cow, 0.18 s against 8.3 ms on the gallop). So once fresh factors have shown how
 many iterations they need (counted from the kept one's iterate when CG went on from one), a kept preconditioner gets
-that many plus this many before the blocks are factored again;
-and one that failed is not tried again for the next 1, 2, 4, ... solves (doubling while it keeps failing, back to 1
-when it succeeds): the robust refinement's edge weights change every pass, and on the noisy cow the kept factors
-failed all 60 iterations on 7 of 9 passes, where fresh ones converge in 11-14. After giving up, CG on the fresh
-factors goes on from the kept one's iterate."""
+that many plus this many before the blocks are factored again; and one that failed is not tried again for the next
+1, 2, 4, ... solves (doubling while it keeps failing, back to 1 when it succeeds): the robust refinement's edge
+weights change every pass, and on the noisy cow the kept factors failed all 60 iterations on 7 of 9 passes, where
+fresh ones converge in 11-14. After giving up, CG on the fresh factors goes on from the kept one's iterate (from
+the fresh factors' own start if that iterate is not finite)."""
 
 
 class BlockJacobi:
@@ -127,6 +127,8 @@ class JointPreconditioner:
                 return x, taken
             if isinstance(self.current, BlockJacobi):      # a shared factor is tried once, whatever it gives
                 self.sit_out, self.backoff = self.backoff, 2 * self.backoff
+            if not np.all(np.isfinite(x)):
+                x = None
         self.current = BlockJacobi(matrix, self.block)
         self.counts["refactors"] += 1
         x, more = pcg(matrix, rhs, self.block, self.tolerance, preconditioner=self.current, start=x)
