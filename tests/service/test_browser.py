@@ -355,7 +355,8 @@ def test_viewer_panel_reads_at_every_width_for_finished_cancelled_and_failed_job
         src_id, tgt_id = upload_pair(c)
         done = wait_for(c, submit(c, src_id, tgt_id, FAST)["id"])
         assert done["status"] == "succeeded", done
-        long_src, long_tgt = long_pair(c, 4)  # runs past the 8 s limit
+        long_src, long_tgt = long_pair(c, 5)  # runs well past the 8 s limit on any machine (the 4-subdivision pair
+        # takes about 10 s, and finished inside 8 s once on a fast hour)
         doomed = submit(c, long_src, long_tgt, ENDLESS)["id"]
         stopped = submit(c, long_src, long_tgt, ENDLESS)["id"]
         wait_running_with_progress(c, stopped)
