@@ -133,7 +133,8 @@ def run(args: argparse.Namespace) -> int:
         metrics = json_safe(result.metrics())                                          # NaN -> null
         Path(args.output).write_bytes(sequence_json_bytes(result, metrics))
         written = [args.output]
-        colors = template_colors(result, template, frames)
+        colors = (template_colors(result, template, frames)
+                  if args.glb or args.fused_template or args.template_mesh else None)     # the outputs' colors
         mesh = template_mesh_layer(result, colors) if args.glb or args.template_mesh else None
         if args.glb:
             Path(args.glb).write_bytes(sequence_glb_bytes(result, args.frame_rate, colors, mesh))

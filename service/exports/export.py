@@ -168,12 +168,6 @@ def layer_glb_bytes(layer: AnimatedLayer, frame_rate: float) -> bytes:
                               colors=layer.colors)
 
 
-def template_mesh_glb_bytes(result, frame_rate: float, colors: np.ndarray | None = None) -> bytes | None:
-    """The template mesh (template_mesh_layer) as an animated GLB like result.glb; None when it has none."""
-    layer = template_mesh_layer(result, colors)
-    return None if layer is None else layer_glb_bytes(layer, frame_rate)
-
-
 def sequence_glb_bytes(result, frame_rate: float, colors: np.ndarray | None, mesh: AnimatedLayer | None) -> bytes:
     """A sequence result as its animated GLB (result.glb): node 0, "sequence", is the template (its points, or its
     mesh) with a morph target per frame, vertex i being template vertex i; COLOR_0 from `colors` (N, 3), the

@@ -160,7 +160,7 @@ def test_the_template_mesh_takes_its_nearest_template_points_colors():
         template_mesh_frames = np.stack([vertices + [0.1 * t, 0.0, 0.0] for t in range(3)])
 
     np.testing.assert_array_equal(export.template_mesh_colors(Result, colors), colors[pick])
-    glb = export.template_mesh_glb_bytes(Result, 10.0, colors)
+    glb = export.layer_glb_bytes(export.template_mesh_layer(Result, colors), 10.0)
     np.testing.assert_allclose(_color_0(glb), srgb_to_linear(colors[pick]), atol=1e-6)
     document, _ = read_glb(glb)
     assert len(document["meshes"][0]["primitives"][0]["targets"]) == 3
