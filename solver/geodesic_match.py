@@ -28,8 +28,10 @@ from scipy.sparse import csgraph
 from scipy.spatial import cKDTree
 
 from .graph import sample_nodes, surface_graph
+from .kernels.paths import graph_distances
 from .spatial import KDTree, query_workers
 from .target import thin
+from .threads import available_threads
 
 GEODESIC_MAX_MESH_VERTICES = 300_000
 """Meshes up to this size use their own edges on every vertex (32 Dijkstra runs on 160k vertices: ~1 s)."""
@@ -99,8 +101,9 @@ class GeodesicSide:
         return float(np.median(self.graph.data)) if self.graph.nnz else 0.0
 
     def distances(self, sources: np.ndarray) -> np.ndarray:
-        """(K, P) geodesic distances from points `sources` (K,) (indices into self.points) to every point."""
-        return csgraph.dijkstra(self.graph, directed=False, indices=sources)
+        """(K, P) geodesic distances from points `sources` (K,) (indices into self.points) to every point, the
+        sources split over the threads the budget allows (solver.threads)."""
+        return graph_distances(self.graph, sources, available_threads())
 
 
 def geodesic_sides(src_points: np.ndarray, src_faces: np.ndarray | None, tgt_points: np.ndarray,

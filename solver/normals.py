@@ -16,8 +16,9 @@ import numpy as np
 from scipy import sparse
 from scipy.sparse import csgraph
 
-from .kernels.planes import plane_fits
+from .kernels.planes import edge_dots, plane_fits
 from .spatial import KDTree, query_workers
+from .threads import available_threads
 
 BOUNDARY_ANGLE_GAP = np.radians(110.0)
 """A point-cloud point is on the boundary when its neighbours, seen in its tangent plane, leave an
@@ -73,7 +74,7 @@ def point_cloud_normals(points: np.ndarray, k: int, tree: KDTree | None = None):
     tree = tree or KDTree(points)
     # (N, k+1), the first column is the point itself
     dist, idx = tree.query(points, k=k + 1, workers=query_workers(len(points)))
-    _, eigvec, gap = plane_fits(points, idx)                # eigvec (N, 3, 3), columns by ascending eigenvalue
+    _, eigvec, gap = plane_fits(points, idx, available_threads())  # eigvec (N, 3, 3), columns by ascending eigenvalue
     normals = eigvec[:, :, 0]                               # smallest eigenvalue's vector
     knn_dist = dist[:, 1:].mean(axis=1)
     boundary = gap > BOUNDARY_ANGLE_GAP
@@ -92,13 +93,13 @@ def orient_normals(points: np.ndarray, normals: np.ndarray, neighbors: np.ndarra
     n, k = neighbors.shape
     rows = np.repeat(np.arange(n), k)
     cols = neighbors.ravel()
-    dots = np.einsum("ij,ij->i", normals[rows], normals[cols])
+    dots = edge_dots(normals, rows, cols)
     # MST on weights favouring parallel normals (Hoppe): 1 - |cos| (+eps so no weight is 0). The k-NN graph is
     # not symmetric; minimum_spanning_tree takes every stored entry as an undirected edge, and an edge stored both
     # ways has one weight, so symmetrizing first would only cost time (0.4 s on 300k points).
     graph = sparse.csr_matrix((1.0 - np.abs(dots) + 1e-6, (rows, cols)), shape=(n, n))
     tree = csgraph.minimum_spanning_tree(graph).tocoo()
-    tree_dots = np.einsum("ij,ij->i", normals[tree.row], normals[tree.col])
+    tree_dots = edge_dots(normals, tree.row, tree.col)
     big = float(n + 1)
     cost = np.where(tree_dots < 0, 1.0 + big, 1.0)
     tree_graph = sparse.csr_matrix((cost, (tree.row, tree.col)), shape=(n, n))   # each edge once; read undirected

@@ -13,13 +13,11 @@ from __future__ import annotations
 import ctypes
 import glob
 import os
-import threading
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .threads import current_budget
+from .threads import current_budget, shared_pool
 
 PARALLEL_QUERY_MIN = 2000
 """Below this many queries a KD-tree query runs on one thread: starting threads costs more than it saves. Measured
@@ -124,7 +122,7 @@ class KDTree:
             dist, idx = self._one_thread(queries, k)
         else:
             chunks = np.array_split(queries, threads)
-            parts = list(_query_pool(threads).map(self._one_thread, chunks, [k] * threads))
+            parts = list(shared_pool(threads).map(self._one_thread, chunks, [k] * threads))
             dist = np.concatenate([d for d, _ in parts])
             idx = np.concatenate([i for _, i in parts])
         idx = idx.astype(np.intp)
@@ -139,20 +137,6 @@ class KDTree:
     def _one_thread(self, queries: np.ndarray, k: int):
         _SET_THREADS(1)                # OpenMP's count is the calling thread's: one, no team to spin-wait
         return self._tree.query(queries, k=k)
-
-
-_POOL: tuple[ThreadPoolExecutor, int] | None = None
-_POOL_LOCK = threading.Lock()
-
-
-def _query_pool(threads: int) -> ThreadPoolExecutor:
-    """The threads that run a large query's chunks (pykdtree releases the GIL), grown to `threads` on demand (a
-    pool's threads wait on a queue when idle: they take no CPU)."""
-    global _POOL
-    with _POOL_LOCK:
-        if _POOL is None or _POOL[1] < threads:
-            _POOL = (ThreadPoolExecutor(max_workers=threads, thread_name_prefix="deformreg-kdtree"), threads)
-        return _POOL[0]
 
 
 def _thread_count(workers: int) -> int:

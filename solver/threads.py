@@ -7,7 +7,10 @@ each piece uses its own default (sized by the machine's cores).
 from __future__ import annotations
 
 import contextvars
+import os
+import threading
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 
 _BUDGET: contextvars.ContextVar[int | None] = contextvars.ContextVar("deformreg_threads", default=None)
@@ -31,3 +34,24 @@ def thread_budget(threads: int | None) -> Iterator[None]:
         yield
     finally:
         _BUDGET.reset(token)
+
+
+def available_threads() -> int:
+    """The budget in force, or every core (os.cpu_count) when none is set."""
+    budget = current_budget()
+    return (os.cpu_count() or 1) if budget is None else budget
+
+
+_POOL: tuple[ThreadPoolExecutor, int] | None = None
+_POOL_LOCK = threading.Lock()
+
+
+def shared_pool(threads: int) -> ThreadPoolExecutor:
+    """The process's threads for splitting one piece of compiled work (a large KD-tree query's chunks, the geodesic
+    distances' sources), grown to `threads` on demand; idle threads wait on a queue and take no CPU. Work given to
+    it must not wait on other work given to it."""
+    global _POOL
+    with _POOL_LOCK:
+        if _POOL is None or _POOL[1] < threads:
+            _POOL = (ThreadPoolExecutor(max_workers=threads, thread_name_prefix="deformreg-worker"), threads)
+        return _POOL[0]

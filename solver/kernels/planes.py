@@ -1,14 +1,22 @@
 """Plane fits to k-nearest-neighbour patches (solver.normals.point_cloud_normals), compiled: each point's patch
 covariance, its eigenvectors and the widest angular gap between neighbours in the tangent plane, in one pass
-without the (N, k, 3) temporaries of the numpy version (300k points, k = 12: 0.3 s against 1.9 s)."""
+without the (N, k, 3) temporaries of the numpy version (300k points, k = 12: 0.3 s against 1.9 s); and the dot
+products of normals along the edges of a graph, for their orientation (1.8M edges: 17 ms against 0.28 s gathered)."""
 from __future__ import annotations
 
 import numba
 import numpy as np
 
+from ..threads import shared_pool
 
-def plane_fits(points: np.ndarray, neighbors: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """points (N, 3); neighbors (N, m) indices, each row the point itself first and then its neighbours.
+PARALLEL_MIN_ROWS = 10_000
+"""Each thread of a split plane fit takes at least this many rows (300k rows: 0.28 s on one thread)."""
+
+
+def plane_fits(points: np.ndarray, neighbors: np.ndarray,
+               threads: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """points (N, 3); neighbors (N, m) indices, each row the point itself first and then its neighbours; the rows
+    split over up to `threads` threads (each row's fit is its own, so the result is the same on any count).
 
     Returns eigvals (N, 3) ascending, eigvecs (N, 3, 3) with eigvecs[:, :, j] the unit eigenvector of eigvals[:, j]
     of the covariance Σ_k (p_k - c)(p_k - c)ᵀ of the m points about their centroid c (as np.linalg.eigh, up to
@@ -16,7 +24,12 @@ def plane_fits(points: np.ndarray, neighbors: np.ndarray) -> tuple[np.ndarray, n
     first, offset from the first) around the point in the plane of the two largest eigenvectors."""
     pts = np.ascontiguousarray(points, dtype=np.float64)
     idx = np.ascontiguousarray(neighbors, dtype=np.int64)
-    return _plane_fits(pts, idx)
+    threads = max(1, min(int(threads), len(idx) // PARALLEL_MIN_ROWS))
+    if threads == 1:
+        return _plane_fits(pts, idx)
+    bounds = np.linspace(0, len(idx), threads + 1).astype(np.int64)
+    parts = list(shared_pool(threads).map(lambda a, b: _plane_fits(pts, idx[a:b]), bounds[:-1], bounds[1:]))
+    return tuple(np.concatenate([part[i] for part in parts]) for i in range(3))
 
 
 @numba.njit(cache=True, nogil=True)
@@ -162,3 +175,26 @@ def _jacobi_eigen(cov, val, vec):
         vec[k, 0] = x0
         vec[k, 1] = x1
         vec[k, 2] = x2
+
+
+def edge_dots(vectors: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """(E,) vectors[rows[e]] · vectors[cols[e]] for vectors (N, 3) and edges rows, cols (E,), summed in the order of
+    np.einsum("ij,ij->i", vectors[rows], vectors[cols]), (x + z) + y, so the same bit for bit."""
+    vec = np.ascontiguousarray(vectors, dtype=np.float64)
+    a = np.ascontiguousarray(rows, dtype=np.int64)
+    b = np.ascontiguousarray(cols, dtype=np.int64)
+    if len(a) != len(b):
+        raise ValueError("rows and cols differ in length")
+    if len(a) and (min(a.min(), b.min()) < 0 or max(a.max(), b.max()) >= len(vec)):
+        raise ValueError("edge indices out of range")
+    return _edge_dots(vec, a, b)
+
+
+@numba.njit(cache=True, nogil=True)
+def _edge_dots(vec, rows, cols):
+    out = np.empty(len(rows))
+    for e in range(len(rows)):
+        i = rows[e]
+        j = cols[e]
+        out[e] = (vec[i, 0] * vec[j, 0] + vec[i, 2] * vec[j, 2]) + vec[i, 1] * vec[j, 1]
+    return out

@@ -381,3 +381,70 @@ def test_window_moments_over_a_huge_extent_widen_the_cells_instead_of_overflowin
     actual = window_moments(near[:20], points, values, areas, 0.02, 0.05)
     expected = _window_reference(near[:20], near, values[:200], areas[:200], 0.02, 0.05)
     np.testing.assert_allclose(actual, expected, rtol=1e-9, atol=1e-12)
+
+
+def _mesh_like_graph(seed, n, pieces):
+    """A symmetric k-NN length graph on random points (n,) in `pieces` far-apart clusters, with repeated lengths."""
+    rng = np.random.default_rng(seed)
+    points = rng.random((n, 3)) + 10.0 * rng.integers(0, pieces, n)[:, None]
+    points[::7] = np.round(points[::7], 1)                       # lattice-like ties among the lengths
+    k = min(6, n - 1)
+    dist = np.linalg.norm(points[:, None] - points[None], axis=2)
+    nearest = np.argsort(dist, axis=1)[:, 1:k + 1]
+    rows = np.repeat(np.arange(n), k)
+    g = sparse.coo_matrix((dist[rows, nearest.ravel()] + 1e-12, (rows, nearest.ravel())), shape=(n, n)).tocsr()
+    return g.maximum(g.T).tocsr()
+
+
+@pytest.mark.parametrize("n, pieces, sources, threads", [
+    (1, 1, [0], 1), (30, 1, [0, 5, 5], 1), (400, 1, list(range(0, 400, 13)), 2), (300, 3, [0, 1, 299], 3),
+    (500, 2, list(range(0, 500, 17)), 2)])
+def test_graph_distances_are_scipys_dijkstra_bit_for_bit(n, pieces, sources, threads, monkeypatch):
+    """Every source's distances equal csgraph.dijkstra's to the last bit, unreachable nodes inf, a source listed
+    twice twice; on one thread and split over threads (the split forced at any size)."""
+    from scipy.sparse import csgraph
+
+    from solver.kernels import paths
+    graph = _mesh_like_graph(n, n, pieces)
+    expected = csgraph.dijkstra(graph, directed=False, indices=np.asarray(sources))
+    np.testing.assert_array_equal(paths.graph_distances(graph, np.asarray(sources), threads=1), expected)
+    monkeypatch.setattr(paths, "PARALLEL_MIN_WORK", 0)
+    np.testing.assert_array_equal(paths.graph_distances(graph, np.asarray(sources), threads=threads), expected)
+    if pieces > 1:
+        assert np.isinf(expected).any()
+
+
+def test_graph_distances_refuse_bad_sources_and_negative_lengths():
+    from solver.kernels.paths import graph_distances
+    graph = _mesh_like_graph(0, 20, 1)
+    assert graph_distances(graph, np.zeros(0, dtype=np.int64)).shape == (0, 20)
+    with pytest.raises(ValueError, match="out of range"):
+        graph_distances(graph, np.array([20]))
+    with pytest.raises(ValueError, match="non-negative"):
+        graph_distances(-graph, np.array([0]))
+
+
+@pytest.mark.parametrize("n, edges", [(1, 0), (2, 1), (50, 300), (3000, 18000)])
+def test_edge_dots_are_the_gathered_einsum_bit_for_bit(n, edges):
+    from solver.kernels.planes import edge_dots
+    rng = np.random.default_rng(n)
+    vectors = rng.normal(size=(n, 3))
+    rows, cols = rng.integers(0, n, edges), rng.integers(0, n, edges)
+    expected = np.einsum("ij,ij->i", vectors[rows], vectors[cols])
+    np.testing.assert_array_equal(edge_dots(vectors, rows, cols), expected)
+    with pytest.raises(ValueError, match="out of range"):
+        edge_dots(vectors, np.array([n]), np.array([0]))
+
+
+@pytest.mark.parametrize("threads", [2, 3])
+def test_plane_fits_split_over_threads_are_the_same_bit_for_bit(threads, monkeypatch):
+    from scipy.spatial import cKDTree
+
+    from solver.kernels import planes
+    rng = np.random.default_rng(threads)
+    points = rng.normal(size=(1001, 3))
+    _, idx = cKDTree(points).query(points, k=9)
+    expected = planes.plane_fits(points, idx)
+    monkeypatch.setattr(planes, "PARALLEL_MIN_ROWS", 100)
+    for actual, wanted in zip(planes.plane_fits(points, idx, threads=threads), expected):
+        np.testing.assert_array_equal(actual, wanted)
