@@ -18,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from .grid import cell_keys, first_of_each, fits_keys
+from .kernels.descriptors import histogram_block
 from .spatial import KDTree
 
 BINS = 8
@@ -65,18 +66,7 @@ def local_descriptors(points: np.ndarray) -> np.ndarray:
 
 
 def _block(points: np.ndarray, neighbors: np.ndarray) -> np.ndarray:
-    """(P, 3 BINS) FPFH-weighted histograms of the pair features over neighbors (P, k) (self left out)."""
-    k = neighbors.shape[1]
-    offset = points[neighbors] - points[:, None, :]                        # (P, k, 3)
-    spread = offset - offset.mean(axis=1, keepdims=True)
-    normals = np.linalg.eigh(np.einsum("pki,pkj->pij", spread, spread))[1][:, :, 0]   # (P, 3), unit
-    direction = offset / np.maximum(np.linalg.norm(offset, axis=2, keepdims=True), 1e-12)
-    n_p, n_q = normals[:, None, :], normals[neighbors]
-    features = np.stack([np.abs(np.sum(n_p * direction, axis=2)), np.abs(np.sum(n_q * direction, axis=2)),
-                         np.abs(np.sum(n_p * n_q, axis=2))], axis=2)       # (P, k, 3) in [0, 1]
-    bins = np.minimum((features * BINS).astype(np.int64), BINS - 1)
-    slots = bins + BINS * np.arange(3)                                     # (P, k, 3) slot in the histogram
-    rows = np.repeat(np.arange(len(points)), k * 3)
-    simple = np.bincount(rows * 3 * BINS + slots.ravel(), minlength=len(points) * 3 * BINS)
-    simple = simple.reshape(len(points), 3 * BINS) / k                     # each feature's block sums to 1
-    return 0.5 * (simple + simple[neighbors].mean(axis=1))
+    """(P, 3 BINS) FPFH-weighted histograms of the pair features over neighbors (P, k) (self left out): each point's
+    normal is the smallest principal axis of its neighbours' offsets, each feature's histogram sums to 1, and a
+    block is half the point's own histogram plus half its neighbours' mean one (solver.kernels.descriptors)."""
+    return histogram_block(points, neighbors, BINS)

@@ -5,8 +5,11 @@
 - blocks: Bᵀ Q B as 6x6 (or 12x12) blocks per node pair scattered into its sparse pattern, Bᵀ Q r, and the
   products with Bᵀ Q B kept factored;
 - sampling: farthest-point sampling (the graph's nodes, the global matching's samples);
-- planes: the k-NN plane fits of point-cloud normals (covariance, eigenvectors, the angular gap of boundaries).
-- windows: Gaussian-window moments of the luminance around points (the color guides' descriptors).
+- planes: the k-NN plane fits of point-cloud normals (covariance, eigenvectors, the angular gap of boundaries),
+  and normals' dot products along graph edges;
+- windows: Gaussian-window moments of the luminance around points (the color guides' descriptors);
+- descriptors: the local shape descriptors' histogram blocks (the orientation search's cues);
+- paths: shortest-path distances from a few sources (the global matching's geodesics).
 
 Every kernel is serial (`parallel=False`), releases the GIL (`nogil=True`) and is cached on disk (`cache=True`,
 so a second process loads it instead of compiling). Threads come from the callers, within the thread budget

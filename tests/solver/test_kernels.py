@@ -448,3 +448,42 @@ def test_plane_fits_split_over_threads_are_the_same_bit_for_bit(threads, monkeyp
     monkeypatch.setattr(planes, "PARALLEL_MIN_ROWS", 100)
     for actual, wanted in zip(planes.plane_fits(points, idx, threads=threads), expected):
         np.testing.assert_array_equal(actual, wanted)
+
+
+def _histogram_reference(points, neighbors, bins):
+    """The descriptors' block as numpy computed it (eigh normals, gathered features, bincount histograms)."""
+    k = neighbors.shape[1]
+    offset = points[neighbors] - points[:, None, :]
+    spread = offset - offset.mean(axis=1, keepdims=True)
+    normals = np.linalg.eigh(np.einsum("pki,pkj->pij", spread, spread))[1][:, :, 0]
+    direction = offset / np.maximum(np.linalg.norm(offset, axis=2, keepdims=True), 1e-12)
+    n_p, n_q = normals[:, None, :], normals[neighbors]
+    features = np.stack([np.abs(np.sum(n_p * direction, axis=2)), np.abs(np.sum(n_q * direction, axis=2)),
+                         np.abs(np.sum(n_p * n_q, axis=2))], axis=2)
+    slots = np.minimum((features * bins).astype(np.int64), bins - 1) + bins * np.arange(3)
+    rows = np.repeat(np.arange(len(points)), k * 3)
+    simple = np.bincount(rows * 3 * bins + slots.ravel(), minlength=len(points) * 3 * bins)
+    simple = simple.reshape(len(points), 3 * bins) / k
+    return 0.5 * (simple + simple[neighbors].mean(axis=1))
+
+
+@pytest.mark.parametrize("shape, k", [("blob", 5), ("blob", 24), ("sphere", 24), ("sphere", 96), ("plane", 12)])
+def test_histogram_blocks_match_the_numpy_reference(shape, k):
+    """The compiled descriptor block against the numpy one it replaced: the same histograms (Jacobi normals instead
+    of eigh's change a bin only at a bin edge); each feature's histogram sums to 1."""
+    from scipy.spatial import cKDTree
+
+    from solver.kernels.descriptors import histogram_block
+    rng = np.random.default_rng(k)
+    points = rng.normal(size=(600, 3))
+    if shape == "sphere":
+        points /= np.linalg.norm(points, axis=1, keepdims=True)
+    elif shape == "plane":
+        points[:, 2] = 0.1 * np.sin(3 * points[:, 0])
+    _, idx = cKDTree(points).query(points, k=k + 1)
+    actual = histogram_block(points, idx[:, 1:], 8)
+    expected = _histogram_reference(points, idx[:, 1:], 8)
+    assert (actual != expected).any(axis=1).mean() <= 0.005
+    np.testing.assert_allclose(actual.reshape(-1, 3, 8).sum(axis=2), 1.0, rtol=1e-12)
+    with pytest.raises(ValueError, match="out of range"):
+        histogram_block(points, np.full((600, 2), 600), 8)
