@@ -1,13 +1,18 @@
 """The local shape descriptors' histogram blocks (solver.descriptors), compiled: per point, the normal of its
 neighbourhood, the three pair features against each neighbour and their histogram, then the FPFH weighting, in one
-pass without the (P, k, 3) temporaries of the numpy version (FAUST, 2 x 2000 voxel samples, k = 24 and 96: 0.37 s
-against 0.03 s).
+pass without the (P, k, 3) temporaries of the numpy version (a FAUST body's 1979 voxel samples: k = 96 0.19 s ->
+4 ms, k = 24 38 -> 2 ms).
 
 The numpy version's sums are kept where they decide a bin or enter the result: the histograms are counts over k,
 the neighbours' mean sums their histograms in neighbour order, as numpy's mean over that axis does. The normal is
 the smallest eigenvector of the neighbours' covariance by Jacobi rotations (solver.kernels.planes) instead of
-LAPACK's eigh: the two agree to rounding and the features take absolute values, so a feature changes its bin
-only when it lies within rounding of a bin edge."""
+LAPACK's eigh. Where the smallest eigenvalue is distinct the two agree to rounding and the features take absolute
+values, so a feature changes its bin only within rounding of a bin edge (no histogram differed on the test shapes,
+the FAUST samples or the benchmark's cases); where a neighbourhood is collinear its normal is any vector across the
+line, and the two pick different ones.
+
+numba's disk cache keys `_histogram_block` on this file only: after an edit to solver.kernels.planes._jacobi_eigen,
+which it calls, clear solver/kernels/__pycache__."""
 from __future__ import annotations
 
 import numba
@@ -21,6 +26,10 @@ def histogram_block(points: np.ndarray, neighbors: np.ndarray, bins: int) -> np.
     self left out), each feature's histogram summing to 1 (solver.descriptors explains the features)."""
     pts = np.ascontiguousarray(points, dtype=np.float64)
     idx = np.ascontiguousarray(neighbors, dtype=np.int64)
+    if pts.ndim != 2 or pts.shape[1] != 3 or not np.isfinite(pts).all():
+        raise ValueError("points must be finite, (P, 3)")
+    if int(bins) < 1:
+        raise ValueError(f"bins must be at least 1, got {bins}")
     if idx.ndim != 2 or len(idx) != len(pts):
         raise ValueError("neighbors must be (P, k) for P points")
     if idx.size and (idx.min() < 0 or idx.max() >= len(pts)):

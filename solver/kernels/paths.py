@@ -22,19 +22,30 @@ PARALLEL_MIN_WORK = 200_000
 
 def graph_distances(graph: sparse.csr_matrix, sources: np.ndarray, threads: int = 1) -> np.ndarray:
     """(K, P) shortest-path lengths from `sources` (K,) to every node of the symmetric graph (P, P) of
-    non-negative edge lengths (stored entries are edges; inf where a node cannot be reached), on up to
-    `threads` threads. The same as `csgraph.dijkstra(graph, directed=False, indices=sources)` for such a graph."""
+    non-negative edge lengths (stored entries are edges, explicit zeros included; inf where a node cannot be
+    reached), on up to `threads` threads. The same as `csgraph.dijkstra(graph, directed=False, indices=sources)`;
+    a graph that is not square or not symmetric is refused (ValueError), as the kernel follows each row's entries
+    only."""
     graph = sparse.csr_matrix(graph)
+    if graph.shape[0] != graph.shape[1]:
+        raise ValueError(f"the graph must be square, got {graph.shape}")
+    if not graph.has_canonical_format:          # sorted indices, one entry per edge (on a copy: the caller's stays)
+        graph = graph.copy()
+        graph.sort_indices()
+        if not graph.has_canonical_format:
+            raise ValueError("the graph has duplicate entries")
+    if not _symmetric(graph):
+        raise ValueError("the graph must be symmetric (an undirected graph stored both ways)")
     indptr = graph.indptr.astype(np.int64)
     indices = graph.indices.astype(np.int64)
     weights = np.ascontiguousarray(graph.data, dtype=np.float64)
-    sources = np.asarray(sources, dtype=np.int64).reshape(-1)
+    sources = np.ascontiguousarray(sources, dtype=np.int64).reshape(-1)
     out = np.empty((len(sources), graph.shape[0]))
     if len(sources) == 0:
         return out
     if (sources < 0).any() or (sources >= graph.shape[0]).any():
         raise ValueError("source indices out of range")
-    if (weights < 0).any():
+    if not (weights >= 0).all():
         raise ValueError("edge lengths must be non-negative")
     threads = max(1, min(int(threads), len(sources)))
     if threads == 1 or len(sources) * max(graph.nnz, 1) < PARALLEL_MIN_WORK:
@@ -47,6 +58,14 @@ def graph_distances(graph: sparse.csr_matrix, sources: np.ndarray, threads: int 
     for job in jobs:
         job.result()
     return out
+
+
+def _symmetric(graph: sparse.csr_matrix) -> bool:
+    """Whether the CSR graph (canonical: sorted indices, no duplicates) equals its transpose, entry for entry."""
+    transpose = graph.T.tocsr()
+    transpose.sort_indices()
+    return (np.array_equal(graph.indptr, transpose.indptr) and np.array_equal(graph.indices, transpose.indices)
+            and np.array_equal(graph.data, transpose.data))
 
 
 @numba.njit(cache=True, nogil=True)

@@ -114,7 +114,8 @@ def _plane_fits(points, idx):
 def _jacobi_eigen(cov, val, vec):
     """Eigen-decomposition of a symmetric 3x3 by cyclic Jacobi rotations (converges quadratically; stops when the
     off-diagonal is below 1e-30 of the diagonal's scale). cov is overwritten; val (3,) ascending, vec (3, 3) the
-    eigenvectors as columns."""
+    eigenvectors as columns. solver.kernels.descriptors calls it too: numba's disk cache of that caller does not see
+    an edit here (clear solver/kernels/__pycache__ after one)."""
     for r in range(3):
         for c in range(3):
             vec[r, c] = 1.0 if r == c else 0.0
@@ -178,8 +179,9 @@ def _jacobi_eigen(cov, val, vec):
 
 
 def edge_dots(vectors: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-    """(E,) vectors[rows[e]] · vectors[cols[e]] for vectors (N, 3) and edges rows, cols (E,), summed in the order of
-    np.einsum("ij,ij->i", vectors[rows], vectors[cols]), (x + z) + y, so the same bit for bit."""
+    """(E,) vectors[rows[e]] · vectors[cols[e]] for vectors (N, 3) and edges rows, cols (E,), in float64, summed in
+    the order numpy's einsum("ij,ij->i", vectors[rows], vectors[cols]) sums float64 rows here, (x + z) + y, so the
+    same bit for bit (tests/solver/test_kernels.py checks it on the installed numpy)."""
     vec = np.ascontiguousarray(vectors, dtype=np.float64)
     a = np.ascontiguousarray(rows, dtype=np.int64)
     b = np.ascontiguousarray(cols, dtype=np.int64)

@@ -414,7 +414,9 @@ def test_graph_distances_are_scipys_dijkstra_bit_for_bit(n, pieces, sources, thr
         assert np.isinf(expected).any()
 
 
-def test_graph_distances_refuse_bad_sources_and_negative_lengths():
+def test_graph_distances_refuse_bad_sources_lengths_and_graphs():
+    """Out-of-range sources, negative lengths, a non-square graph and a graph stored one way only (scipy's
+    undirected reading would take either direction; the kernel reads rows) are refused."""
     from solver.kernels.paths import graph_distances
     graph = _mesh_like_graph(0, 20, 1)
     assert graph_distances(graph, np.zeros(0, dtype=np.int64)).shape == (0, 20)
@@ -422,6 +424,41 @@ def test_graph_distances_refuse_bad_sources_and_negative_lengths():
         graph_distances(graph, np.array([20]))
     with pytest.raises(ValueError, match="non-negative"):
         graph_distances(-graph, np.array([0]))
+    with pytest.raises(ValueError, match="square"):
+        graph_distances(sparse.csr_matrix(([1.0], ([0], [4000])), shape=(2, 5000)), np.array([0]))
+    with pytest.raises(ValueError, match="symmetric"):
+        graph_distances(sparse.triu(graph, format="csr"), np.array([0]))
+    end = graph.indptr[1]                                 # row 0's first edge stored once more, at its end
+    twice = sparse.csr_matrix((np.r_[graph.data[:end], 1.0, graph.data[end:]],
+                               np.r_[graph.indices[:end], graph.indices[0], graph.indices[end:]],
+                               np.r_[0, graph.indptr[1:] + 1]), shape=graph.shape)
+    with pytest.raises(ValueError, match="duplicate"):
+        graph_distances(twice, np.array([0]))
+    unsorted = graph.copy()
+    unsorted.indices[:2], unsorted.data[:2] = unsorted.indices[1::-1].copy(), unsorted.data[1::-1].copy()
+    unsorted.has_sorted_indices = False
+    np.testing.assert_array_equal(graph_distances(unsorted, np.array([0, 3])), graph_distances(graph, np.array([0, 3])))
+
+
+def test_geodesic_distances_keep_to_the_thread_budget(monkeypatch):
+    """Within thread_budget(1) the distances are computed in the calling thread, the pool untouched; with a budget
+    of 2 the sources are split (the same distances)."""
+    from solver import threads
+    from solver.geodesic_match import GeodesicSide
+    from solver.kernels import paths
+    graph = _mesh_like_graph(5, 300, 1)
+    side = GeodesicSide(np.zeros((300, 3)), np.arange(300), graph)
+    sources = np.arange(0, 300, 10)
+    monkeypatch.setattr(paths, "PARALLEL_MIN_WORK", 0)
+    with threads.thread_budget(2):
+        split = side.distances(sources)
+
+    def refuse(count):
+        raise AssertionError("the pool was used within a budget of one thread")
+    monkeypatch.setattr(paths, "shared_pool", refuse)
+    with threads.thread_budget(1):
+        alone = side.distances(sources)
+    np.testing.assert_array_equal(alone, split)
 
 
 @pytest.mark.parametrize("n, edges", [(1, 0), (2, 1), (50, 300), (3000, 18000)])
@@ -470,7 +507,8 @@ def _histogram_reference(points, neighbors, bins):
 @pytest.mark.parametrize("shape, k", [("blob", 5), ("blob", 24), ("sphere", 24), ("sphere", 96), ("plane", 12)])
 def test_histogram_blocks_match_the_numpy_reference(shape, k):
     """The compiled descriptor block against the numpy one it replaced: the same histograms (Jacobi normals instead
-    of eigh's change a bin only at a bin edge); each feature's histogram sums to 1."""
+    of eigh's could change a bin only within rounding of a bin edge); each feature's histogram sums to 1; bad
+    inputs are refused."""
     from scipy.spatial import cKDTree
 
     from solver.kernels.descriptors import histogram_block
@@ -483,7 +521,22 @@ def test_histogram_blocks_match_the_numpy_reference(shape, k):
     _, idx = cKDTree(points).query(points, k=k + 1)
     actual = histogram_block(points, idx[:, 1:], 8)
     expected = _histogram_reference(points, idx[:, 1:], 8)
-    assert (actual != expected).any(axis=1).mean() <= 0.005
+    np.testing.assert_array_equal(actual, expected)
     np.testing.assert_allclose(actual.reshape(-1, 3, 8).sum(axis=2), 1.0, rtol=1e-12)
     with pytest.raises(ValueError, match="out of range"):
         histogram_block(points, np.full((600, 2), 600), 8)
+    with pytest.raises(ValueError, match="finite"):
+        histogram_block(np.where(np.arange(600)[:, None] == 7, np.nan, points), idx[:, 1:], 8)
+    with pytest.raises(ValueError, match="bins"):
+        histogram_block(points, idx[:, 1:], 0)
+
+
+def test_histogram_blocks_of_collinear_neighbourhoods_are_still_histograms():
+    """On a line every normal across it is a smallest eigenvector: Jacobi's and eigh's may differ there, so only the
+    histograms' form is checked."""
+    from solver.kernels.descriptors import histogram_block
+    points = np.c_[np.linspace(0, 1, 200), np.zeros((200, 2))]
+    idx = np.array([[(i + d) % 200 for d in range(1, 9)] for i in range(200)])
+    actual = histogram_block(points, idx, 8)
+    assert np.isfinite(actual).all()
+    np.testing.assert_allclose(actual.reshape(-1, 3, 8).sum(axis=2), 1.0, rtol=1e-12)
