@@ -247,8 +247,9 @@ class RegistrationParams(BaseModel):
                     "that swung past another) or stayed a few percent off where the matches are precise, register "
                     "again guided by those matches and keep whichever "
                     "covers the target clearly better. The check is cheap (a fraction of a second on 10k "
-                    "vertices); a guided solve doubles the time. Sequences run it for the template-to-first-frame "
-                    "registration.")
+                    "vertices); a guided solve doubles the time. Skipped after a settled rigid fit (every source "
+                    "point already on the target) when no colors are used. Sequences run it for the "
+                    "template-to-first-frame registration.")
     guided_polish_stages: int = Field(
         2, ge=0, le=20,
         description="After a guided solve (global_matching), run this many of the softest stiffness stages again "

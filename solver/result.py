@@ -69,7 +69,8 @@ class RegistrationResult:
     node_positions : (M, 3) deformed node positions
     global_matching: the geodesic check's report (empty when off): anchors, guides, disagreement,
                      guided_solve, kept ("first" or "guided"), and the two coverage scores and the noise scale they
-                     were measured with when it ran
+                     were measured with when it ran; {"skipped": "settled"} when the rigid fit was settled and no
+                     colors are used (solver.global_matching.skip_reason: no part can be on a wrong one)
     color          : the photometric term's report: used (bool); when used, pairs (kept in its last step),
                      gain and offset (per channel, last stage) applied to the source's colors
     stretch        : the stretch refinement's report (empty when off; solver.stretch.stretch_pass): kept ("arap"
@@ -81,8 +82,8 @@ class RegistrationResult:
                      and the kept orientation, the angle between them, the candidates compared, fit (the given
                      orientation's largest rigid distance over the target's point spacing, on a point cloud over 3x
                      its widest local gaps if larger: solver.prealign.settled_fit) and settled (true when that fit
-                     left no orientation to search for: the search was skipped, and the report has only kept,
-                     settled, fit and turned_deg)
+                     left no orientation to search for: the search was skipped, and without colors the global
+                     matching too; the report has only kept, settled, fit and turned_deg)
     """
 
     vertices: np.ndarray

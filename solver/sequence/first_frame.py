@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..deformation import NodeTransforms
-from ..global_matching import global_pass
+from ..global_matching import global_pass, skip_reason
 from ..graph import DeformationGraph
 from ..params import RegistrationParams
 from ..pipeline import graph_levels, solve_levels
@@ -49,7 +49,7 @@ def register_first_frame(prepared: PreparedSequence, params: RegistrationParams,
     target = prepared.target(0)
     landmarks = prepared.landmarks(0)
     src = prepared.source
-    rot, trans = np.eye(3), np.zeros(3)
+    rot, trans, orientation = np.eye(3), np.zeros(3), {}
     # an urshape (or a template grown from frame 0) is in frame 0's pose already. Onto a point cloud, a rigid fit is
     # pulled off by the parts frame 0 lacks (its boundary test does not reject their matches; measured: 4 % of the
     # diagonal on a bar missing 45 % in frame 0), so it is skipped; onto a mesh, whose boundary rejects them, it
@@ -58,8 +58,8 @@ def register_first_frame(prepared: PreparedSequence, params: RegistrationParams,
     skip_rigid = in_frame0_pose and not prepared.surfaces[0].is_mesh
     if params.rigid_prealign and params.rigid_iterations > 0 and not skip_rigid:
         search = params.rigid_orientation_search and not in_frame0_pose
-        rot, trans, _, _ = rigid_icp(src.points, target, params.rigid_iterations, landmarks, params.landmark_weight,
-                                     search)
+        rot, trans, _, orientation = rigid_icp(src.points, target, params.rigid_iterations, landmarks,
+                                               params.landmark_weight, search)
     src = src.moved(rot, trans)
     orient_target_like_source(target, src.points, src.normals)
     graphs = graph_levels(src, params)
@@ -67,6 +67,11 @@ def register_first_frame(prepared: PreparedSequence, params: RegistrationParams,
                                                   params.global_matching)
     solve = solve_levels(src, target, graphs, landmarks, None, params, local_progress)
     report: dict = {}
-    if params.global_matching:  # the template may be in another pose than frame 0 (legs swapped past each other)
+    # the template may be in another pose than frame 0 (legs swapped past each other); not when its rigid fit is
+    # settled and no colors are used (global_matching.skip_reason, as solver.register skips it)
+    skipped = skip_reason(orientation, params, src, target)
+    if params.global_matching and skipped:
+        report = {"skipped": skipped}
+    elif params.global_matching:
         solve, report = global_pass(src, target, graphs, landmarks, params, solve, global_progress)
     return FirstFrame(src, target, rot, trans, graphs[-1], solve.transforms, solve.iterations, report)

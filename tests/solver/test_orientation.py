@@ -90,9 +90,10 @@ def test_a_target_given_aligned_keeps_the_given_orientation_bit_for_bit(bar):
 
 def test_a_settled_fit_skips_the_search_and_changes_nothing(bar, monkeypatch):
     """A target that the given orientation already fits as closely as the target's own points lie to each other
-    (the bar slightly bent and moved) needs no search: it is skipped, and the result is what the search would have
-    kept, bit for bit (measured: the largest distance 0.78x the target's spacing). The global matching still runs
-    (a settled fit can still be slid along the surface: tests/solver/test_color_guides.py's spun sphere). The same
+    (the bar slightly bent and moved) needs no search, nor, without colors, a global matching: both are skipped, and
+    the result is what the search and the global matching would have kept, bit for bit (measured: the largest
+    distance 0.78x the target's spacing). With colors the global matching runs (a settled fit can still be slid
+    along the surface, which only the color guides see: tests/solver/test_color_guides.py's spun sphere). The same
     bar turned end over end is not settled: the search runs and turns it."""
     import solver.prealign as prealign
 
@@ -100,7 +101,11 @@ def test_a_settled_fit_skips_the_search_and_changes_nothing(bar, monkeypatch):
     settled = solver.register(bar, target)
     assert settled.orientation["settled"] and settled.orientation["fit"] <= prealign.SETTLED_FIT
     assert "candidates" not in settled.orientation
-    assert settled.global_matching["kept"] == "first" and "global" in settled.timings
+    assert settled.global_matching == {"skipped": "settled"} and "global" not in settled.timings
+    gray = np.full((len(bar.vertices), 3), 0.5)
+    colored = solver.register(solver.Surface(bar.vertices, bar.faces, gray),
+                              solver.Surface(target.vertices, target.faces, gray))
+    assert colored.orientation["settled"] and "kept" in colored.global_matching
     monkeypatch.setattr(prealign, "SETTLED_FIT", 0.0)
     searched = solver.register(bar, target)
     assert searched.orientation["kept"] == "given" and not searched.orientation["settled"]
