@@ -49,8 +49,9 @@ within this x the target's own spacing of it (settled_fit), i.e. the same surfac
 template onto its clean frame 0 fits at 0, onto its noisy frame 0 at 0.5-0.6). The largest distance, not the trimmed
 score: a turned copy of a shape can fit most of its points as closely (a tessellation that maps onto itself under
 the turn, an outline symmetric but for features on a fifth of the surface), but not those features. Deformed
-targets keep the search (crane 0-5, cow 1-3). The global matching still runs: a settled fit can be slid along the
-surface (a textured sphere spun along itself), which only its color guides see."""
+targets keep the search (crane 0-5, cow 1-3). Without colors the global matching is left out too
+(global_matching.skip_reason); with colors it runs: a settled fit can be slid along the surface (a textured sphere
+spun along itself), which only its color guides see."""
 CLOUD_GAP_NEIGHBOURS = 16
 CLOUD_GAP_SCALE = 3.0
 """On a point-cloud target (and on a mesh matched through a thinned sample of its vertices) each source point's
