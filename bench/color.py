@@ -108,8 +108,9 @@ def run(case: Case, params: dict) -> dict:
     res = solver.register(src, tgt, params=params, landmarks=case.landmarks)
     cpu = time.process_time() - t0
     scores = metrics.score(res.vertices, case)
+    report = res.metrics()
     return {"mean": scores["mean"], "under_1": scores["under_1"], "cpu": cpu, "iterations": res.iterations,
-            "color": res.metrics()["color"]}
+            "color": report["color"], "stretch": report.get("stretch", {}), "timings": res.timings}
 
 
 def model_check(case: Case) -> dict:

@@ -20,6 +20,7 @@ from dataclasses import replace
 import numpy as np
 
 from .affine import AffineNodeTransforms
+from .deformation import NodeTransforms
 from .global_matching import coverage_scores
 from .graph import DeformationGraph
 from .params import RegistrationParams
@@ -36,12 +37,17 @@ and 2-8, the crane, the partial target, FAUST's two people, the smoothly warped 
 0.86 and above no better or worse (FAUST 0-7 with landmarks, the noisy synthetic clouds, the articulated shapes),
 but the cow 5-8 (0.95, 0.36 -> 0.33 %)."""
 
-GEOMETRIC_RETRY = True
-"""A refinement that carried the photometric term and was not kept is tried once more without it. Far from the
-truth (an ARAP result 4-5 % off on the stretching cow 2-8 as a colored point cloud) the color residuals point past
-their texture features and hold the surface where it is, so the colored refinement covers the target no better
-(1.11x ARAP's score) while the geometric one does (0.67x): measured on bench/color.py's textured pairs, cow 2-8
-points 4.45 -> 2.27 %, the bunny as points 0.402 -> 0.326 %, the other 18 variants the same (bench/COLOR.md)."""
+COLORED_POLISH = True
+"""With colors, the refinement runs on the geometry alone first (color_weight 0, from the colored ARAP solve) and
+decides by the same test whether the shape stretches; only when it is kept does the refinement run once more with
+the photometric term, from its result, and that colored polish is kept unless its score exceeds the geometric one's
+by 1 / STRETCH_MARGIN. Far from the truth (an ARAP result 4-5 % off on the stretching cow 2-8) the color residuals
+point past their texture features and hold the surface where it is; from the geometric refinement's result they pin
+where the stretched surface slides. Measured on bench/color.py's 20 textured variants against the colored
+refinement first with a geometric retry: cow 2-8 tex 0.694 -> 0.382 %, gain 0.541 -> 0.405, color noise 0.744 ->
+0.442, points 1.953 -> 1.705; the other 16 the same to 0.001 %; where nothing stretches (the gallops, cow 5-8) one
+refinement runs instead of two (bench/COLOR.md). The polish is not kept on the bunny with color noise and as points
+(16x and 1.7x the geometric score). False: the geometric refinement alone."""
 
 STRETCH_CG_TOLERANCE = 1e-3
 """The refinement's linear solves stop at ‖r‖ ≤ this x ‖b‖ (conjugate gradients on a reused factor; the other
@@ -52,15 +58,16 @@ jumping d07, the same errors to 0.001 % and a third less time in the refinement'
 def stretch_pass(src: PreparedSource, tgt: PreparedTarget, graphs: list[DeformationGraph], landmarks,
                  params: RegistrationParams, arap: Solve, progress) -> tuple[Solve, dict]:
     """Refine the ARAP solve `arap` with the elastic model over its last params.stretch_stages stages (on the finest
-    graph); keep whichever covers the target better by STRETCH_MARGIN. When the refinement carried the photometric
-    term and is not kept, it runs again without it (the geometry alone; see GEOMETRIC_RETRY), kept by the same test.
+    graph); keep whichever covers the target better by STRETCH_MARGIN. When the ARAP solve used the photometric
+    term, the refinement runs on the geometry alone and, when kept, is polished with the colors (COLORED_POLISH).
 
-    Returns the solve kept and a report: kept ("arap" or "elastic"), iterations (the refinement's steps), the two
-    coverage scores (score_arap, score_elastic: the refinement kept, else the last one tried) and their noise scale,
-    the graph's edge strain (the 90th percentile of |log(deformed length / rest length)| over its edges) of both
-    results (strain_arap, strain_elastic), and colors (whether the refinement reported used the photometric term;
-    with the retry, colored_ratio and colored_iterations: the colored refinement's score over ARAP's and its steps;
-    the registration's color report stays the ARAP solve's)."""
+    Returns the solve kept and a report: kept ("arap" or "elastic"), iterations (the refinement's steps, the polish's
+    included when kept), the coverage scores of the ARAP solve and the (geometric) refinement (score_arap,
+    score_elastic) and their noise scale, the graph's edge strain (the 90th percentile of |log(deformed length /
+    rest length)| over its edges) of both results (strain_arap, strain_elastic), and colors (whether the result
+    kept used the photometric term); when the polish ran, polish_ratio (its score over the geometric
+    refinement's, measured together) and polish_iterations. The registration's color report stays the ARAP solve's
+    unless the polish is kept."""
     level = len(graphs) - 1
     graph = graphs[level]
     schedule = level_schedule(params, level, len(graphs))
@@ -73,25 +80,29 @@ def stretch_pass(src: PreparedSource, tgt: PreparedTarget, graphs: list[Deformat
         "landmark_weight": params.landmark_weight * (0.5**skipped if params.landmark_decay else 1.0)})
     arap_surface = arap.transforms.apply(src.points, graph.point_nodes, graph.point_weights)
 
-    def refine(model: RegistrationParams, start: float, end: float):
-        refined = deform_level(src, tgt, graph, AffineNodeTransforms.from_rigid(arap.transforms), landmarks, model,
+    def refine(model: RegistrationParams, initial: NodeTransforms, reference: np.ndarray, start: float, end: float):
+        """The refinement from `initial`, and the coverage scores of `reference` (N, 3) and of its result."""
+        refined = deform_level(src, tgt, graph, initial, landmarks, model,
                                scaled(progress, start, end, phase="stretch"), level, len(graphs), schedule[skipped:],
                                factors=StageFactors(shared=True, tolerance=STRETCH_CG_TOLERANCE))
         surface = refined.transforms.apply(src.points, graph.point_nodes, graph.point_weights)
-        (score_arap, score_elastic), noise = coverage_scores(tgt, src.faces, [arap_surface, surface])
-        return refined, score_arap, score_elastic, noise
+        (score_reference, score_refined), noise = coverage_scores(tgt, src.faces, [reference, surface])
+        return refined, surface, score_reference, score_refined, noise
 
-    colored = bool(arap.color.get("used"))
-    candidate, score_arap, score_elastic, noise = refine(elastic, 0.0, 0.5 if colored else 1.0)
+    polish = bool(arap.color.get("used")) and COLORED_POLISH
+    geometric = elastic.model_copy(update={"color_weight": 0.0}) if arap.color.get("used") else elastic
+    candidate, surface, score_arap, score_elastic, noise = refine(
+        geometric, AffineNodeTransforms.from_rigid(arap.transforms), arap_surface, 0.0, 0.5 if polish else 1.0)
     keep = score_elastic < STRETCH_MARGIN * score_arap
     timings = {**arap.timings, **{"stretch_" + key: value for key, value in candidate.timings.items()}}
     report = {"colors": bool(candidate.color.get("used"))}
-    if not keep and colored and report["colors"] and GEOMETRIC_RETRY:
-        report.update(colored_ratio=score_elastic / max(score_arap, 1e-300), colored_iterations=candidate.iterations)
-        candidate, score_arap, score_elastic, noise = refine(elastic.model_copy(update={"color_weight": 0.0}), 0.5,
-                                                             1.0)
-        timings.update({"stretch_geometric_" + key: value for key, value in candidate.timings.items()})
-        keep, report["colors"] = score_elastic < STRETCH_MARGIN * score_arap, False
+    if keep and polish:
+        polished, _, score_before, score_polished, _ = refine(elastic, candidate.transforms, surface, 0.5, 1.0)
+        timings.update({"stretch_colored_" + key: value for key, value in polished.timings.items()})
+        report.update(polish_ratio=score_polished / max(score_before, 1e-300), polish_iterations=polished.iterations)
+        if score_polished * STRETCH_MARGIN <= score_before:
+            candidate = candidate.then(polished)
+            report["colors"] = bool(polished.color.get("used"))
     report.update({"kept": "elastic" if keep else "arap", "iterations": candidate.iterations,
                    "score_arap": score_arap, "score_elastic": score_elastic, "noise_scale": noise,
                    "strain_arap": edge_strain(graph, arap.transforms),
