@@ -183,11 +183,11 @@ class RegistrationParams(BaseModel):
                     "stiffness stages again with the elastic model (affine nodes) from its result, and keep that "
                     "refinement when it explains the target clearly better (the global matching's coverage score, "
                     "beyond the target's noise, below 0.8x the ARAP result's): a shape that stretches is fitted "
-                    "without choosing the model beforehand, a pose ARAP fits stays ARAP's. With colors, the "
-                    "refinement runs on the geometry alone (colors far from the truth can hold a stretch back) "
-                    "and, when kept, once more with the colors from its result. The refinement costs about a third "
-                    "to a half of the solve's time, also when it is not kept; false turns it off. result.stretch "
-                    "reports what was decided.")
+                    "without choosing the model beforehand, a pose ARAP fits stays ARAP's. With colors, a kept "
+                    "refinement runs once more from its result (kept when it covers the target no worse), and one "
+                    "that is not kept runs once more on the geometry alone (colors far from the truth can hold a "
+                    "stretch back). The refinement costs about a third to a half of the solve's time, also when it "
+                    "is not kept; false turns it off. result.stretch reports what was decided.")
     stretch_stages: int = Field(
         4, ge=1, le=50,
         description="Stiffness stages of the stretch refinement: the last this many of the finest graph's schedule "

@@ -75,9 +75,9 @@ class RegistrationResult:
                      gain and offset (per channel, last stage) applied to the source's colors
     stretch        : the stretch refinement's report (empty when off; solver.stretch.stretch_pass): kept ("arap"
                      or "elastic"), its steps, the two coverage scores and their noise scale, the graph's edge
-                     strain in both results, whether the result kept used colors (with colors the refinement runs
-                     on the geometry alone, then a colored polish: polish_ratio, its score over the geometric
-                     refinement's, and polish_iterations)
+                     strain in both results, whether the refinement used colors (a kept colored one is polished
+                     once more: polish_ratio, its score over the refinement's, polish_iterations, polished; one
+                     not kept runs again on the geometry alone: colored_ratio, its score over ARAP's)
     orientation    : the rigid pre-alignment's orientation search (empty when it did not run;
                      solver.prealign.rigid_icp): kept ("given" or "searched"), the descriptor consensus of the given
                      and the kept orientation, the angle between them, the candidates compared, fit (the given

@@ -37,17 +37,27 @@ and 2-8, the crane, the partial target, FAUST's two people, the smoothly warped 
 0.86 and above no better or worse (FAUST 0-7 with landmarks, the noisy synthetic clouds, the articulated shapes),
 but the cow 5-8 (0.95, 0.36 -> 0.33 %)."""
 
+GEOMETRIC_RETRY = True
+"""A refinement that carried the photometric term and was not kept is tried once more without it. Far from the
+truth (an ARAP result 4-5 % off on the stretching cow 2-8 as a colored point cloud) the color residuals point past
+their texture features and hold the surface where it is, so the colored refinement covers the target no better
+(1.11x ARAP's score) while the geometric one does (0.67x): measured on bench/color.py's textured pairs, cow 2-8
+points 4.45 -> 2.27 %, the bunny as points 0.402 -> 0.326 %, the other 18 variants the same (bench/COLOR.md)."""
+
 COLORED_POLISH = True
-"""With colors, the refinement runs on the geometry alone first (color_weight 0, from the colored ARAP solve) and
-decides by the same test whether the shape stretches; only when it is kept does the refinement run once more with
-the photometric term, from its result, and that colored polish is kept unless its score exceeds the geometric one's
-by 1 / STRETCH_MARGIN. Far from the truth (an ARAP result 4-5 % off on the stretching cow 2-8) the color residuals
-point past their texture features and hold the surface where it is; from the geometric refinement's result they pin
-where the stretched surface slides. Measured on bench/color.py's 20 textured variants against the colored
-refinement first with a geometric retry: cow 2-8 tex 0.694 -> 0.382 %, gain 0.541 -> 0.405, color noise 0.744 ->
-0.442, points 1.953 -> 1.705; the other 16 the same to 0.001 %; where nothing stretches (the gallops, cow 5-8) one
-refinement runs instead of two (bench/COLOR.md). The polish is not kept on the bunny with color noise and as points
-(16x and 1.7x the geometric score). False: the geometric refinement alone."""
+"""A colored refinement that is kept runs once more, with the colors, from its own result (its stages again), and
+that polish is kept when it covers the target no worse (its coverage score, measured beside the refinement's, at
+most the refinement's). From the first refinement's result, nearer the truth, the color residuals pin more of where
+the stretched surface slides. Measured on bench/color.py's textured cow 2-8, seeds 7, 11, 12, 13: tex 0.694 / 0.791
+/ 0.525 / 0.404 -> 0.422 / 0.389 / 0.317 / 0.359 %; seed 7 gain 0.541 -> 0.421, color noise 0.744 -> 0.385; points
+1.864 / 1.701 -> 1.652 / 1.455 on seeds 11 and 13 (on seeds 7 and 12 the polish scores 1.20x and 1.15x the
+refinement and is not kept: with it 1.646 / 1.122 against 1.953 / 0.980); of the other 40 colored runs 38 the same,
+cow 5-8 noise 0.298 -> 0.294 and cow 5-8 tex seed 12 0.205 -> 0.208 (bench/COLOR.md, last section).
+
+Tried instead: the refinement on the geometry alone first, the colors polishing it only when it is kept (one
+refinement instead of two where nothing stretches): seed 7 as good, but on other textures the geometric refinement
+from a colored ARAP result missed the stretch (cow 2-8 tex seed 12: 2.007 % against 0.525) or the polish was not
+kept (points seed 13: 2.700 against 1.701)."""
 
 STRETCH_CG_TOLERANCE = 1e-3
 """The refinement's linear solves stop at ‖r‖ ≤ this x ‖b‖ (conjugate gradients on a reused factor; the other
@@ -58,16 +68,17 @@ jumping d07, the same errors to 0.001 % and a third less time in the refinement'
 def stretch_pass(src: PreparedSource, tgt: PreparedTarget, graphs: list[DeformationGraph], landmarks,
                  params: RegistrationParams, arap: Solve, progress) -> tuple[Solve, dict]:
     """Refine the ARAP solve `arap` with the elastic model over its last params.stretch_stages stages (on the finest
-    graph); keep whichever covers the target better by STRETCH_MARGIN. When the ARAP solve used the photometric
-    term, the refinement runs on the geometry alone and, when kept, is polished with the colors (COLORED_POLISH).
+    graph); keep whichever covers the target better by STRETCH_MARGIN. When the refinement carried the photometric
+    term and is not kept, it runs again without it (the geometry alone; see GEOMETRIC_RETRY), kept by the same test;
+    when it carried the term and is kept, it is polished with it once more (COLORED_POLISH).
 
-    Returns the solve kept and a report: kept ("arap" or "elastic"), iterations (the refinement's steps, the polish's
-    included when kept), the coverage scores of the ARAP solve and the (geometric) refinement (score_arap,
-    score_elastic) and their noise scale, the graph's edge strain (the 90th percentile of |log(deformed length /
-    rest length)| over its edges) of both results (strain_arap, strain_elastic), and colors (whether the result
-    kept used the photometric term); when the polish ran, polish_ratio (its score over the geometric
-    refinement's, measured together) and polish_iterations. The registration's color report stays the ARAP solve's
-    unless the polish is kept."""
+    Returns the solve kept and a report: kept ("arap" or "elastic"), iterations (the refinement's steps), the two
+    coverage scores (score_arap, score_elastic: the refinement kept, else the last one tried) and their noise scale,
+    the graph's edge strain (the 90th percentile of |log(deformed length / rest length)| over its edges) of both
+    results (strain_arap, strain_elastic), and colors (whether the refinement reported used the photometric term;
+    with the retry, colored_ratio and colored_iterations: the colored refinement's score over ARAP's and its steps;
+    with the polish, polish_ratio (its score over the refinement's), polish_iterations and polished (whether it was
+    kept); the registration's color report stays the ARAP solve's unless a colored refinement is kept)."""
     level = len(graphs) - 1
     graph = graphs[level]
     schedule = level_schedule(params, level, len(graphs))
@@ -81,7 +92,8 @@ def stretch_pass(src: PreparedSource, tgt: PreparedTarget, graphs: list[Deformat
     arap_surface = arap.transforms.apply(src.points, graph.point_nodes, graph.point_weights)
 
     def refine(model: RegistrationParams, initial: NodeTransforms, reference: np.ndarray, start: float, end: float):
-        """The refinement from `initial`, and the coverage scores of `reference` (N, 3) and of its result."""
+        """The refinement from `initial`, its surface (N, 3), and the coverage scores of `reference` (N, 3) and of
+        that surface, measured together, with their noise scale."""
         refined = deform_level(src, tgt, graph, initial, landmarks, model,
                                scaled(progress, start, end, phase="stretch"), level, len(graphs), schedule[skipped:],
                                factors=StageFactors(shared=True, tolerance=STRETCH_CG_TOLERANCE))
@@ -89,20 +101,26 @@ def stretch_pass(src: PreparedSource, tgt: PreparedTarget, graphs: list[Deformat
         (score_reference, score_refined), noise = coverage_scores(tgt, src.faces, [reference, surface])
         return refined, surface, score_reference, score_refined, noise
 
-    polish = bool(arap.color.get("used")) and COLORED_POLISH
-    geometric = elastic.model_copy(update={"color_weight": 0.0}) if arap.color.get("used") else elastic
+    colored = bool(arap.color.get("used"))
     candidate, surface, score_arap, score_elastic, noise = refine(
-        geometric, AffineNodeTransforms.from_rigid(arap.transforms), arap_surface, 0.0, 0.5 if polish else 1.0)
+        elastic, AffineNodeTransforms.from_rigid(arap.transforms), arap_surface, 0.0, 0.5 if colored else 1.0)
     keep = score_elastic < STRETCH_MARGIN * score_arap
     timings = {**arap.timings, **{"stretch_" + key: value for key, value in candidate.timings.items()}}
     report = {"colors": bool(candidate.color.get("used"))}
-    if keep and polish:
+    if keep and colored and report["colors"] and COLORED_POLISH:
         polished, _, score_before, score_polished, _ = refine(elastic, candidate.transforms, surface, 0.5, 1.0)
-        timings.update({"stretch_colored_" + key: value for key, value in polished.timings.items()})
-        report.update(polish_ratio=score_polished / max(score_before, 1e-300), polish_iterations=polished.iterations)
-        if score_polished * STRETCH_MARGIN <= score_before:
+        timings.update({"stretch_polish_" + key: value for key, value in polished.timings.items()})
+        report.update(polish_ratio=score_polished / max(score_before, 1e-300), polish_iterations=polished.iterations,
+                      polished=score_polished <= score_before)
+        if report["polished"]:
             candidate = candidate.then(polished)
-            report["colors"] = bool(polished.color.get("used"))
+    elif not keep and colored and report["colors"] and GEOMETRIC_RETRY:
+        report.update(colored_ratio=score_elastic / max(score_arap, 1e-300), colored_iterations=candidate.iterations)
+        candidate, _, score_arap, score_elastic, noise = refine(elastic.model_copy(update={"color_weight": 0.0}),
+                                                                AffineNodeTransforms.from_rigid(arap.transforms),
+                                                                arap_surface, 0.5, 1.0)
+        timings.update({"stretch_geometric_" + key: value for key, value in candidate.timings.items()})
+        keep, report["colors"] = score_elastic < STRETCH_MARGIN * score_arap, False
     report.update({"kept": "elastic" if keep else "arap", "iterations": candidate.iterations,
                    "score_arap": score_arap, "score_elastic": score_elastic, "noise_scale": noise,
                    "strain_arap": edge_strain(graph, arap.transforms),

@@ -47,30 +47,51 @@ def _texture(points, seed):
     return out / out.max(axis=0)
 
 
-def test_with_colors_the_geometry_decides_and_the_colors_polish(source, stretched, monkeypatch):
-    """The same stretch with colors: the refinement runs on the geometry alone first, kept, then again with the
-    photometric term from its result. With the target painted by the source's texture the colored polish is kept;
-    painted with another texture, the colors would hold the surface off the stretch and the polish is not kept, so
-    the geometric result stands. Without the polish (COLORED_POLISH False) only the geometric refinement runs.
-    Measured: the right texture 0.008 % (the polish's score 0.65x the geometric one's), the wrong one 0.013 % (the
-    polish 545x, not kept), without the polish 0.012 %."""
+def test_a_colored_refinement_that_is_not_kept_runs_again_on_the_geometry(source, stretched, monkeypatch):
+    """The same stretch, the target painted with another texture than the source: the colors hold the colored
+    refinement off the stretch (measured: 0.96x ARAP's score, not kept; the result without the retry 3.77 % mean),
+    the geometric retry fits it (0.013 %). With the right texture the colored refinement is kept and no retry
+    runs."""
     truth, target = stretched
     colored = solver.Surface(source.vertices, source.faces, _texture(source.vertices, 3))
-    right = solver.register(colored, solver.Surface(truth, source.faces, _texture(source.vertices, 3)))
-    assert right.stretch["kept"] == "elastic" and right.stretch["colors"], right.stretch
-    assert right.stretch["polish_ratio"] <= 1 / solver.stretch.STRETCH_MARGIN
-    assert "stretch_assembly" in right.timings and "stretch_colored_assembly" in right.timings
-    assert right.stretch["iterations"] > right.stretch["polish_iterations"] > 0
-    assert right.color["used"] and error_percent(right.vertices, truth).mean() < 0.1
     wrong = solver.register(colored, solver.Surface(truth, source.faces, _texture(source.vertices, 9)))
     assert wrong.stretch["kept"] == "elastic" and not wrong.stretch["colors"], wrong.stretch
-    assert wrong.stretch["polish_ratio"] > 1 / solver.stretch.STRETCH_MARGIN
-    assert wrong.stretch["iterations"] > 0 and error_percent(wrong.vertices, truth).mean() < 0.1
+    assert wrong.stretch["colored_ratio"] >= solver.stretch.STRETCH_MARGIN
+    assert "stretch_geometric_assembly" in wrong.timings
+    assert error_percent(wrong.vertices, truth).mean() < 0.1
+    right = solver.register(colored, solver.Surface(truth, source.faces, _texture(source.vertices, 3)))
+    assert right.stretch["kept"] == "elastic" and right.stretch["colors"]
+    assert "colored_ratio" not in right.stretch and "stretch_geometric_assembly" not in right.timings
+    assert error_percent(right.vertices, truth).mean() < 0.1
+    assert "polish_ratio" in right.stretch and "polish_ratio" not in wrong.stretch
+    assert wrong.stretch["colored_iterations"] > 0 and wrong.stretch["iterations"] > 0
+    monkeypatch.setattr(solver.stretch, "GEOMETRIC_RETRY", False)
+    without = solver.register(colored, solver.Surface(truth, source.faces, _texture(source.vertices, 9)))
+    assert without.stretch["kept"] == "arap" and without.stretch["colors"]
+    assert error_percent(without.vertices, truth).mean() > 1.0
+
+
+def test_a_kept_colored_refinement_is_polished_when_that_covers_no_worse(source, stretched, monkeypatch):
+    """The kept colored refinement runs once more with the colors from its result; the polish is kept when its
+    coverage score is at most the refinement's (polished), else the refinement stands as it was. Measured: the
+    refinement has converged here, so the polish takes 8 steps and changes nothing that shows (0.0079 % either
+    way, its score 1.0000x the refinement's)."""
+    truth, target = stretched
+    colored = solver.Surface(source.vertices, source.faces, _texture(source.vertices, 3))
+    painted = solver.Surface(truth, source.faces, _texture(source.vertices, 3))
+    result = solver.register(colored, painted)
+    report = result.stretch
+    assert report["kept"] == "elastic" and report["colors"], report
+    assert report["polish_iterations"] > 0 and "stretch_polish_assembly" in result.timings
+    assert report["polished"] == (report["polish_ratio"] <= 1.0)
     monkeypatch.setattr(solver.stretch, "COLORED_POLISH", False)
-    alone = solver.register(colored, solver.Surface(truth, source.faces, _texture(source.vertices, 3)))
-    assert alone.stretch["kept"] == "elastic" and not alone.stretch["colors"], alone.stretch
-    assert "polish_ratio" not in alone.stretch and "stretch_colored_assembly" not in alone.timings
-    assert error_percent(alone.vertices, truth).mean() < 0.1
+    unpolished = solver.register(colored, painted)
+    assert "polish_ratio" not in unpolished.stretch and "stretch_polish_assembly" not in unpolished.timings
+    if report["polished"]:
+        assert result.stretch["iterations"] == unpolished.stretch["iterations"] + report["polish_iterations"]
+    else:
+        np.testing.assert_array_equal(result.vertices, unpolished.vertices)
+    assert error_percent(result.vertices, truth).mean() < 0.1
 
 
 def test_a_stretch_against_a_point_cloud(source, stretched):
