@@ -79,6 +79,12 @@ def skip_reason(orientation: dict, params: RegistrationParams, src: PreparedSour
     return None
 
 
+def skipped_report(reason: str) -> dict:
+    """The report of a global matching left out for `reason` (skip_reason): the first solve is kept, no guided solve
+    ran, as the keys of a report of the check that ran say."""
+    return {"skipped": reason, "kept": "first", "guided_solve": False}
+
+
 def global_pass(src: PreparedSource, tgt: PreparedTarget, graphs: list[DeformationGraph], landmarks,
                 params: RegistrationParams, first: Solve, progress) -> tuple[Solve, dict]:
     """Check `first` against geodesic matches; where they disagree, solve again guided by them.

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from .geometry import as_surface
-from .global_matching import global_pass, skip_reason
+from .global_matching import global_pass, skip_reason, skipped_report
 from .matching import final_matches
 from .params import RegistrationParams, coerce_params
 from .pipeline import graph_levels, solve_levels
@@ -60,7 +60,7 @@ def register(source, target, params: RegistrationParams | dict | None = None,
     global_report: dict = {}
     skipped = skip_reason(orientation, params, src, tgt)
     if params.global_matching and skipped:
-        global_report = {"skipped": skipped}
+        global_report = skipped_report(skipped)
     elif params.global_matching:
         with timings.stage("global"):
             solve, global_report = global_pass(src, tgt, graphs, landmarks_n, params, solve, global_progress)

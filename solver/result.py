@@ -69,8 +69,9 @@ class RegistrationResult:
     node_positions : (M, 3) deformed node positions
     global_matching: the geodesic check's report (empty when off): anchors, guides, disagreement,
                      guided_solve, kept ("first" or "guided"), and the two coverage scores and the noise scale they
-                     were measured with when it ran; {"skipped": "settled"} when the rigid fit was settled and no
-                     colors are used (solver.global_matching.skip_reason: no part can be on a wrong one)
+                     were measured with when it ran; when the rigid fit was settled and no colors are used
+                     {"skipped": "settled", "kept": "first", "guided_solve": false}
+                     (solver.global_matching.skip_reason: no part can be on a wrong one)
     color          : the photometric term's report: used (bool); when used, pairs (kept in its last step),
                      gain and offset (per channel, last stage) applied to the source's colors
     stretch        : the stretch refinement's report (empty when off; solver.stretch.stretch_pass): kept ("arap"

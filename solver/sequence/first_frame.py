@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..deformation import NodeTransforms
-from ..global_matching import global_pass, skip_reason
+from ..global_matching import global_pass, skip_reason, skipped_report
 from ..graph import DeformationGraph
 from ..params import RegistrationParams
 from ..pipeline import graph_levels, solve_levels
@@ -71,7 +71,7 @@ def register_first_frame(prepared: PreparedSequence, params: RegistrationParams,
     # settled and no colors are used (global_matching.skip_reason, as solver.register skips it)
     skipped = skip_reason(orientation, params, src, target)
     if params.global_matching and skipped:
-        report = {"skipped": skipped}
+        report = skipped_report(skipped)
     elif params.global_matching:
         solve, report = global_pass(src, target, graphs, landmarks, params, solve, global_progress)
     return FirstFrame(src, target, rot, trans, graphs[-1], solve.transforms, solve.iterations, report)

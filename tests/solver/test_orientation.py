@@ -101,7 +101,8 @@ def test_a_settled_fit_skips_the_search_and_changes_nothing(bar, monkeypatch):
     settled = solver.register(bar, target)
     assert settled.orientation["settled"] and settled.orientation["fit"] <= prealign.SETTLED_FIT
     assert "candidates" not in settled.orientation
-    assert settled.global_matching == {"skipped": "settled"} and "global" not in settled.timings
+    assert settled.global_matching == {"skipped": "settled", "kept": "first", "guided_solve": False}
+    assert "global" not in settled.timings
     gray = np.full((len(bar.vertices), 3), 0.5)
     colored = solver.register(solver.Surface(bar.vertices, bar.faces, gray),
                               solver.Surface(target.vertices, target.faces, gray))
