@@ -13,10 +13,11 @@ Targets:
              POINT_COUNT-point cloud (area-weighted, seeded); its truth is the rotated target vertex i
 
     python -m bench.faust [--targets mesh rotated] [--pairs 000-008 ...] [--workers 2] [--json FILE]
-                          [--params JSON] [--markdown FILE]
+                          [--threads 1] [--params JSON] [--markdown FILE]
 
-Each registration runs in a worker process of its own pool (--workers at a time, OPENBLAS_NUM_THREADS=1 and one
-solver thread each); the time is the register call's wall time in its worker.
+Each registration runs in a worker process of its own pool (--workers at a time, OPENBLAS_NUM_THREADS=1 and a
+thread budget of --threads each, default 1); the time is the register call's wall time in its worker. The threads
+change no result: what they split (KD-tree queries, geodesic sources, plane fits) is computed row by row.
 """
 from __future__ import annotations
 
@@ -79,13 +80,14 @@ def normalized_rmse(vertices: np.ndarray, truth: np.ndarray, source: np.ndarray,
     return float(np.sqrt(np.mean(np.sum((vertices - truth) ** 2, axis=1))) / diagonal)
 
 
-def run_pair(data: Path, name: str, target: str, params: dict) -> dict:
-    """One registration in this process: its normalized RMSE, mean error in % of the target's diagonal, time."""
+def run_pair(data: Path, name: str, target: str, params: dict, threads: int = 1) -> dict:
+    """One registration in this process, within a thread budget of `threads`: its normalized RMSE, mean error in %
+    of the target's diagonal, time."""
     import solver
     from solver.threads import thread_budget
     src, tgt, truth = make_inputs(data, name, target)
     start = time.perf_counter()
-    with thread_budget(1):
+    with thread_budget(threads):
         result = solver.register(src, tgt, params)
     seconds = time.perf_counter() - start
     tgt_points = np.asarray(tgt.vertices)
@@ -96,6 +98,7 @@ def run_pair(data: Path, name: str, target: str, params: dict) -> dict:
             "mean_pct": mean, "seconds": seconds, "global_kept": result.global_matching.get("kept"),
             "guided_solve": bool(result.global_matching.get("guided_solve")),
             "disagreement_bound": result.global_matching.get("disagreement_bound"),
+            "stretch_kept": result.stretch.get("kept"), "threads": threads,
             "rigid": result.rigid_transform[:3, :3].tolist()}
 
 
@@ -137,6 +140,8 @@ def main(argv=None) -> None:
     p.add_argument("--targets", nargs="*", default=["mesh", "rotated"], choices=["mesh", "rotated"])
     p.add_argument("--pairs", nargs="*", default=None, help="pair names like 000-008 (default: all 90)")
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--threads", type=int, default=1,
+                   help="each registration's thread budget (solver.threads; default 1: one core per worker)")
     p.add_argument("--params", default=None, help="JSON object of RegistrationParams fields for every run")
     p.add_argument("--json", type=Path, default=None, help="write every run's row here (JSON lines)")
     p.add_argument("--markdown", type=Path, default=None, help="write the per-pair table here")
@@ -150,7 +155,7 @@ def main(argv=None) -> None:
     jobs = [(name, target) for target in args.targets for name in pairs]
     rows: list[dict] = []
     with ProcessPoolExecutor(args.workers, initializer=_init_worker) as pool:
-        futures = [pool.submit(run_pair, args.data, name, target, params) for name, target in jobs]
+        futures = [pool.submit(run_pair, args.data, name, target, params, args.threads) for name, target in jobs]
         for future in futures:
             row = future.result()
             rows.append(row)

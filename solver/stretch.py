@@ -72,8 +72,9 @@ def stretch_pass(src: PreparedSource, tgt: PreparedTarget, graphs: list[Deformat
     term and is not kept, it runs again without it (the geometry alone; see GEOMETRIC_RETRY), kept by the same test;
     when it carried the term and is kept, it is polished with it once more (COLORED_POLISH).
 
-    Returns the solve kept and a report: kept ("arap" or "elastic"), iterations (the refinement's steps), the two
-    coverage scores (score_arap, score_elastic: the refinement kept, else the last one tried) and their noise scale,
+    Returns the solve kept and a report: kept ("arap" or "elastic"), iterations (the refinement's steps, with its
+    polish's when that is kept), the two coverage scores (score_arap, score_elastic: the refinement kept, before any
+    polish, else the last one tried) and their noise scale,
     the graph's edge strain (the 90th percentile of |log(deformed length / rest length)| over its edges) of both
     results (strain_arap, strain_elastic), and colors (whether the refinement reported used the photometric term;
     with the retry, colored_ratio and colored_iterations: the colored refinement's score over ARAP's and its steps;
