@@ -3,6 +3,7 @@ it match, and left where they are on a flat color."""
 import numpy as np
 import trimesh
 
+import solver.stretch
 from solver.color_guides import ColorSupport, color_consistent_guides, standardized_luminance
 from solver.geodesic_match import GeodesicMatches
 
@@ -98,9 +99,11 @@ def test_descriptors_of_a_constant_color_are_its_value_with_no_gradient_and_a_fl
     assert standardized_luminance(np.full((50, 3), 0.7)) is None
 
 
-def test_the_defaults_find_a_textured_spheres_spin_by_the_color_guides():
+def test_the_defaults_find_a_textured_spheres_spin_by_the_color_guides(monkeypatch):
     """A 12° spin of a textured sphere along itself: geometry cannot see it, and the guided solve of the global
-    matching with geodesic guides alone ends about 1 % off; with the guides moved by the colors it is exact."""
+    matching with geodesic guides alone ends about 1 % off; with the guides moved by the colors it is exact. (The
+    stretch refinement's colored polish, solver.stretch.COLORED_POLISH, also ends exact from the 1 % result, so the
+    comparison without the color guides runs without it.)"""
     from solver import Surface, register
     mesh = trimesh.creation.icosphere(3)
     v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
@@ -112,6 +115,7 @@ def test_the_defaults_find_a_textured_spheres_spin_by_the_color_guides():
     report = colored.metrics()["global_matching"]
     assert 0.5 < report["color_guides_moved"] <= 1.0 and report["kept"] == "guided"
     assert np.linalg.norm(colored.vertices - spun, axis=1).mean() / diagonal < 1e-6
+    monkeypatch.setattr(solver.stretch, "COLORED_POLISH", False)
     off = register(Surface(v, f, tex), Surface(spun, f, tex), {"color_guides": False})
     assert np.linalg.norm(off.vertices - spun, axis=1).mean() / diagonal > 0.005
     assert "color_guides_moved" not in off.metrics()["global_matching"]
