@@ -146,6 +146,8 @@ def main(argv=None) -> None:
     p.add_argument("--json", type=Path, default=None, help="write every run's row here (JSON lines)")
     p.add_argument("--markdown", type=Path, default=None, help="write the per-pair table here")
     args = p.parse_args(argv)
+    if args.threads < 1:
+        p.error("--threads must be at least 1")
     if not (args.data / FOLDER).is_dir():
         raise SystemExit(f"no {FOLDER} under {args.data}: pass --data")
     published_path = args.data / FOLDER / PUBLISHED

@@ -20,7 +20,6 @@ from dataclasses import replace
 import numpy as np
 
 from .affine import AffineNodeTransforms
-from .deformation import NodeTransforms
 from .global_matching import coverage_scores
 from .graph import DeformationGraph
 from .params import RegistrationParams
@@ -55,7 +54,8 @@ refinement and is not kept: with it 1.646 / 1.122 against 1.953 / 0.980); of the
 cow 5-8 noise 0.298 -> 0.294 and cow 5-8 tex seed 12 0.205 -> 0.208 (bench/COLOR.md, last section).
 
 Tried instead: the refinement on the geometry alone first, the colors polishing it only when it is kept (one
-refinement instead of two where nothing stretches): seed 7 as good, but on other textures the geometric refinement
+refinement instead of two where nothing stretches): on seed 7 better on three of the cow 2-8's four variants and
+worse with color noise, but on other textures the geometric refinement
 from a colored ARAP result missed the stretch (cow 2-8 tex seed 12: 2.007 % against 0.525) or the polish was not
 kept (points seed 13: 2.700 against 1.701)."""
 
@@ -74,9 +74,9 @@ def stretch_pass(src: PreparedSource, tgt: PreparedTarget, graphs: list[Deformat
 
     Returns the solve kept and a report: kept ("arap" or "elastic"), iterations (the refinement's steps, with its
     polish's when that is kept), the two coverage scores (score_arap, score_elastic: the refinement kept, before any
-    polish, else the last one tried) and their noise scale,
-    the graph's edge strain (the 90th percentile of |log(deformed length / rest length)| over its edges) of both
-    results (strain_arap, strain_elastic), and colors (whether the refinement reported used the photometric term;
+    polish, else the last one tried) and their noise scale, the graph's edge strain (the 90th percentile of
+    |log(deformed length / rest length)| over its edges) of the ARAP solve and of the refinement kept, after any
+    polish (strain_arap, strain_elastic), and colors (whether the refinement reported used the photometric term;
     with the retry, colored_ratio and colored_iterations: the colored refinement's score over ARAP's and its steps;
     with the polish, polish_ratio (its score over the refinement's), polish_iterations and polished (whether it was
     kept); the registration's color report stays the ARAP solve's unless a colored refinement is kept)."""
@@ -92,7 +92,8 @@ def stretch_pass(src: PreparedSource, tgt: PreparedTarget, graphs: list[Deformat
         "landmark_weight": params.landmark_weight * (0.5**skipped if params.landmark_decay else 1.0)})
     arap_surface = arap.transforms.apply(src.points, graph.point_nodes, graph.point_weights)
 
-    def refine(model: RegistrationParams, initial: NodeTransforms, reference: np.ndarray, start: float, end: float):
+    def refine(model: RegistrationParams, initial: AffineNodeTransforms, reference: np.ndarray, start: float,
+               end: float):
         """The refinement from `initial`, its surface (N, 3), and the coverage scores of `reference` (N, 3) and of
         that surface, measured together, with their noise scale."""
         refined = deform_level(src, tgt, graph, initial, landmarks, model,

@@ -286,6 +286,8 @@ def test_tracks_a_bending_bar(bar, truth, clean_result):
     assert err.max() < 0.3, err
     assert err[-1] < 0.3 and err[-1] < err[1] + 0.25, err    # no growth beyond the deformation's own
     assert result.num_frames == FRAMES
+    # the template is frame 0 itself: its rigid fit is settled, so the global matching is left out
+    assert result.first_frame_global_matching == {"skipped": "settled", "kept": "first", "guided_solve": False}
     assert all(f.vertices.shape == bar.vertices.shape for f in result.frames)
     assert all(f.target_points.shape == bar.vertices.shape and f.weights.shape == (len(bar.vertices),)
                for f in result.frames)

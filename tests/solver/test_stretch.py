@@ -73,25 +73,41 @@ def test_a_colored_refinement_that_is_not_kept_runs_again_on_the_geometry(source
 
 def test_a_kept_colored_refinement_is_polished_when_that_covers_no_worse(source, stretched, monkeypatch):
     """The kept colored refinement runs once more with the colors from its result; the polish is kept when its
-    coverage score is at most the refinement's (polished), else the refinement stands as it was. Measured: the
-    refinement has converged here, so the polish takes 8 steps and changes nothing that shows (0.0079 % either
-    way, its score 1.0000x the refinement's)."""
-    truth, target = stretched
+    coverage score is at most the refinement's (polished), else the refinement stands as it was. Both outcomes are
+    forced by scaling the polish's score (the second comparison of the pass): on this converged refinement the
+    polish's own score is 1.0000x the refinement's (measured; 0.0079 % either way)."""
+    truth, _ = stretched
     colored = solver.Surface(source.vertices, source.faces, _texture(source.vertices, 3))
     painted = solver.Surface(truth, source.faces, _texture(source.vertices, 3))
-    result = solver.register(colored, painted)
-    report = result.stretch
-    assert report["kept"] == "elastic" and report["colors"], report
-    assert report["polish_iterations"] > 0 and "stretch_polish_assembly" in result.timings
-    assert report["polished"] == (report["polish_ratio"] <= 1.0)
+    original = solver.stretch.coverage_scores
+
+    def polish_scored_times(factor):
+        calls = []
+
+        def scores(*args, **kwargs):
+            (reference, refined), noise = original(*args, **kwargs)
+            calls.append(None)
+            return [reference, refined * factor if len(calls) == 2 else refined], noise
+        return scores
+
     monkeypatch.setattr(solver.stretch, "COLORED_POLISH", False)
     unpolished = solver.register(colored, painted)
+    assert unpolished.stretch["kept"] == "elastic" and unpolished.stretch["colors"], unpolished.stretch
     assert "polish_ratio" not in unpolished.stretch and "stretch_polish_assembly" not in unpolished.timings
-    if report["polished"]:
-        assert result.stretch["iterations"] == unpolished.stretch["iterations"] + report["polish_iterations"]
-    else:
-        np.testing.assert_array_equal(result.vertices, unpolished.vertices)
-    assert error_percent(result.vertices, truth).mean() < 0.1
+    monkeypatch.setattr(solver.stretch, "COLORED_POLISH", True)
+    monkeypatch.setattr(solver.stretch, "coverage_scores", polish_scored_times(2.0))
+    rejected = solver.register(colored, painted)
+    report = rejected.stretch
+    assert not report["polished"] and report["polish_ratio"] > 1 and report["polish_iterations"] > 0, report
+    assert "stretch_polish_assembly" in rejected.timings and report["iterations"] == unpolished.stretch["iterations"]
+    np.testing.assert_array_equal(rejected.vertices, unpolished.vertices)
+    monkeypatch.setattr(solver.stretch, "coverage_scores", polish_scored_times(0.5))
+    accepted = solver.register(colored, painted)
+    report = accepted.stretch
+    assert report["polished"] and report["colors"] and report["polish_ratio"] < 1, report
+    assert report["iterations"] == unpolished.stretch["iterations"] + report["polish_iterations"]
+    assert len(accepted.energy_history) == len(unpolished.energy_history) + report["polish_iterations"]
+    assert error_percent(accepted.vertices, truth).mean() < 0.1
 
 
 def test_a_stretch_against_a_point_cloud(source, stretched):
