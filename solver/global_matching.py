@@ -65,24 +65,19 @@ FACE_CHUNK = 4096
 """Target points per batch in the point-to-triangle distances (bounds the temporary arrays)."""
 
 
-def skip_reason(orientation: dict, params: RegistrationParams, src: PreparedSource,
-                tgt: PreparedTarget) -> str | None:
-    """Why the global matching need not run after this rigid pre-alignment, or None when it must.
+def skipped_report(orientation: dict, params: RegistrationParams, src: PreparedSource,
+                   tgt: PreparedTarget) -> dict | None:
+    """The report of a global matching left out after this rigid pre-alignment, or None when it must run.
 
-    "settled": the rigid fit was settled (solver.prealign.settled_fit: every source point already lies on the target)
-    and no colors are used. Then no part can lie on a wrong part of the target, and what the check could still find
-    is a slide of the surface along itself (a spin of a sphere, a shape moved along its symmetry), which geodesics
-    cannot see either: only the color guides can (a textured sphere spun along itself is settled, and its colors
-    find the spin), so with colors the check runs."""
+    Left out ("skipped": "settled", the first solve kept, no guided solve, as the keys of a report of the check that
+    ran say) when the rigid fit was settled (solver.prealign.settled_fit: every source point already lies on the
+    target) and no colors are used. Then no part can lie on a wrong part of the target, and what the check could
+    still find is a slide of the surface along itself (a spin of a sphere, a shape moved along its symmetry), which
+    geodesics cannot see either: only the color guides can (a textured sphere spun along itself is settled, and its
+    colors find the spin), so with colors the check runs."""
     if orientation.get("settled") and color_weight(params, src, tgt) == 0:
-        return "settled"
+        return {"skipped": "settled", "kept": "first", "guided_solve": False}
     return None
-
-
-def skipped_report(reason: str) -> dict:
-    """The report of a global matching left out for `reason` (skip_reason): the first solve is kept, no guided solve
-    ran, as the keys of a report of the check that ran say."""
-    return {"skipped": reason, "kept": "first", "guided_solve": False}
 
 
 def global_pass(src: PreparedSource, tgt: PreparedTarget, graphs: list[DeformationGraph], landmarks,

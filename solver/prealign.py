@@ -50,7 +50,7 @@ template onto its clean frame 0 fits at 0, onto its noisy frame 0 at 0.5-0.6). T
 score: a turned copy of a shape can fit most of its points as closely (a tessellation that maps onto itself under
 the turn, an outline symmetric but for features on a fifth of the surface), but not those features. Deformed
 targets keep the search (crane 0-5, cow 1-3). Without colors the global matching is left out too
-(global_matching.skip_reason); with colors it runs: a settled fit can be slid along the surface (a textured sphere
+(global_matching.skipped_report); with colors it runs: a settled fit can be slid along the surface (a textured sphere
 spun along itself), which only its color guides see."""
 CLOUD_GAP_NEIGHBOURS = 16
 CLOUD_GAP_SCALE = 3.0

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from .geometry import as_surface
-from .global_matching import global_pass, skip_reason, skipped_report
+from .global_matching import global_pass, skipped_report
 from .matching import final_matches
 from .params import RegistrationParams, coerce_params
 from .pipeline import graph_levels, solve_levels
@@ -57,11 +57,8 @@ def register(source, target, params: RegistrationParams | dict | None = None,
     with timings.stage("deform"):
         solve = solve_levels(src, tgt, graphs, landmarks_n, None, params, local_progress)
         timings.update(solve.timings)
-    global_report: dict = {}
-    skipped = skip_reason(orientation, params, src, tgt)
-    if params.global_matching and skipped:
-        global_report = skipped_report(skipped)
-    elif params.global_matching:
+    global_report = skipped_report(orientation, params, src, tgt) if params.global_matching else {}
+    if global_report is None:
         with timings.stage("global"):
             solve, global_report = global_pass(src, tgt, graphs, landmarks_n, params, solve, global_progress)
             timings.update(solve.timings)  # adds the guided solve's phases as guided_*

@@ -71,7 +71,7 @@ class RegistrationResult:
                      guided_solve, kept ("first" or "guided"), and the two coverage scores and the noise scale they
                      were measured with when it ran; when the rigid fit was settled and no colors are used
                      {"skipped": "settled", "kept": "first", "guided_solve": false}
-                     (solver.global_matching.skip_reason: no part can be on a wrong one)
+                     (solver.global_matching.skipped_report: no part can be on a wrong one)
     color          : the photometric term's report: used (bool); when used, pairs (kept in its last step),
                      gain and offset (per channel, last stage) applied to the source's colors
     stretch        : the stretch refinement's report (empty when off; solver.stretch.stretch_pass): kept ("arap"

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..deformation import NodeTransforms
-from ..global_matching import global_pass, skip_reason, skipped_report
+from ..global_matching import global_pass, skipped_report
 from ..graph import DeformationGraph
 from ..params import RegistrationParams
 from ..pipeline import graph_levels, solve_levels
@@ -66,12 +66,9 @@ def register_first_frame(prepared: PreparedSequence, params: RegistrationParams,
     local_progress, global_progress = pair_passes(first_frame_steps(progress, prepared.num_frames),
                                                   params.global_matching)
     solve = solve_levels(src, target, graphs, landmarks, None, params, local_progress)
-    report: dict = {}
     # the template may be in another pose than frame 0 (legs swapped past each other); not when its rigid fit is
-    # settled and no colors are used (global_matching.skip_reason, as solver.register skips it)
-    skipped = skip_reason(orientation, params, src, target)
-    if params.global_matching and skipped:
-        report = skipped_report(skipped)
-    elif params.global_matching:
+    # settled and no colors are used (global_matching.skipped_report, as solver.register skips it)
+    report = skipped_report(orientation, params, src, target) if params.global_matching else {}
+    if report is None:
         solve, report = global_pass(src, target, graphs, landmarks, params, solve, global_progress)
     return FirstFrame(src, target, rot, trans, graphs[-1], solve.transforms, solve.iterations, report)
